@@ -1,0 +1,105 @@
+"""The ``fieldgw`` command line.
+
+Each sub-command lives in its own ``gateway.cmd_*`` module that exposes
+``add_parser(subparsers)``; the parser it adds sets ``func(args) -> int``.
+
+Exit codes: 0 done, 1 mission or check failed, 2 bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from adapters.errors import AdapterError
+from planner.errors import InputError
+
+__all__ = ["main", "build_parser", "UsageError"]
+
+_TOP = ["cmd_demo", "cmd_run", "cmd_simulate", "cmd_replay", "cmd_inspect", "cmd_plot",
+        "cmd_field", "cmd_bridge"]
+_MOCK = ["cmd_mock_uav", "cmd_mock_ugv"]
+
+
+class UsageError(Exception):
+    """A user error found by a command (bad flag combination, missing file): exit code 2."""
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("fieldgw")
+    except Exception:  # pragma: no cover - running from a source tree without install
+        return "0+unknown"
+
+
+def _load(name: str) -> object | None:
+    try:
+        return importlib.import_module(f"gateway.{name}")
+    except ModuleNotFoundError as e:
+        if e.name == f"gateway.{name}":
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser."""
+    p = argparse.ArgumentParser(
+        prog="fieldgw",
+        description="Field gateway for UAV-UGV robot fleets: plans coverage from what the "
+                    "drone sees, drives the ground robots over Zenoh, records every message "
+                    "to MCAP.")
+    p.add_argument("--version", action="version", version=f"fieldgw {_version()}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _TOP:
+        mod = _load(name)
+        if mod is not None:
+            mod.add_parser(sub)  # type: ignore[attr-defined]
+    mock = sub.add_parser("mock", help="run a mock vehicle (real MAVLink / Zenoh on loopback)",
+                          description="Mock vehicles for tests and demos.")
+    msub = mock.add_subparsers(dest="vehicle", metavar="VEHICLE")
+    for name in _MOCK:
+        mod = _load(name)
+        if mod is not None:
+            mod.add_parser(msub)  # type: ignore[attr-defined]
+    mock.set_defaults(func=lambda a: (mock.print_help(), 2)[1])
+    return p
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S", stream=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``fieldgw`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    _setup_logging(args.verbose, args.quiet)
+    try:
+        return int(args.func(args) or 0)
+    except (InputError, UsageError) as e:
+        print(f"fieldgw: error: {e}", file=sys.stderr)
+        return 2
+    except AdapterError as e:
+        print(f"fieldgw: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fieldgw: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
