@@ -1,0 +1,124 @@
+"""The fleet's planning state and the result of one planning step (plain frozen types)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from planner.errors import PlanningError
+
+__all__ = ["FleetState", "Decision", "StepResult", "Reason"]
+
+
+class Reason:
+    """Why a UGV got the move it got (strings, for logs and the recording)."""
+
+    DESCENT = "descent"     # the move lowers H (Algorithm 1)
+    GOAL = "goal"           # complete mode: following the turn-aware path to its goal
+    EVADE = "evade"         # standing on an obstacle's predicted path: moving off it
+    HOLD = "hold"           # no move lowers H (paper mode) / nothing left to do
+    BLOCKED = "blocked"     # a move was wanted but none is safe
+    IDLE = "idle"           # not planned this step (in transit, or inactive)
+
+
+@dataclass(frozen=True)
+class FleetState:
+    """What the planner needs to know about the UGVs.
+
+    Attributes
+    ----------
+    positions : tuple of int
+        The node each UGV is at (for a UGV in transit: the node it is heading for).
+    visited : ndarray of bool (V,)
+        Nodes visited so far (start nodes count as visited).
+    active : tuple of bool
+        UGVs present in the fleet; inactive ones own no cell and block no node.
+    goals : tuple of (int or None)
+        Complete mode: the goal each UGV has committed to.
+    crossing : tuple of (tuple[int, int] or None)
+        Edges UGVs are driving on now (from, to); no one is sent head-on along them.
+    """
+
+    positions: tuple[int, ...]
+    visited: np.ndarray
+    active: tuple[bool, ...] = ()
+    goals: tuple[int | None, ...] = ()
+    crossing: tuple[tuple[int, int] | None, ...] = ()
+
+    def __post_init__(self) -> None:
+        n = len(self.positions)
+        if not self.active:
+            object.__setattr__(self, "active", (True,) * n)
+        if not self.goals:
+            object.__setattr__(self, "goals", (None,) * n)
+        if not self.crossing:
+            object.__setattr__(self, "crossing", (None,) * n)
+        if not (len(self.active) == len(self.goals) == len(self.crossing) == n):
+            raise PlanningError("positions, active, goals and crossing differ in length")
+
+    @classmethod
+    def start(cls, positions: tuple[int, ...] | list[int], n_nodes: int) -> FleetState:
+        """A fleet at its start nodes (which count as visited)."""
+        pos = tuple(int(p) for p in positions)
+        if len(set(pos)) != len(pos):
+            raise PlanningError(f"two UGVs start on one node: {pos}")
+        visited = np.zeros(n_nodes, dtype=bool)
+        visited[list(pos)] = True
+        return cls(pos, visited)
+
+    def after(self, result: StepResult) -> FleetState:
+        """The state after the moves of ``result`` are done (all UGVs arrived)."""
+        pos = tuple(m if m is not None else p for p, m in zip(self.positions, result.moves,
+                                                              strict=True))
+        visited = self.visited.copy()
+        for m in result.moves:
+            if m is not None:
+                visited[m] = True
+        goals = tuple(None if g is not None and visited[g] else g for g in result.goals)
+        return replace(self, positions=pos, visited=visited, goals=goals,
+                       crossing=(None,) * len(pos))
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One UGV's decision in a step."""
+
+    ugv: int
+    move: int | None
+    reason: str
+    score: float = float("nan")
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The outcome of one planning step.
+
+    Attributes
+    ----------
+    moves : tuple of (int or None)
+        The next node of each UGV (None: stay / not planned).
+    decisions : tuple of Decision
+    goals : tuple of (int or None)
+        Goals after the step (complete mode).
+    H : float
+        Coverage cost at the start of the step (Eq. 7), positions before the moves.
+    H_after : float
+        Coverage cost with every move done.
+    owner : ndarray of int (V,)
+        The Voronoi-like partition after the moves (-1: no active UGV reaches the node).
+    """
+
+    moves: tuple[int | None, ...]
+    decisions: tuple[Decision, ...]
+    goals: tuple[int | None, ...]
+    H: float
+    H_after: float
+    owner: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def same_decisions(self, other: StepResult, rel: float = 1e-7) -> bool:
+        """True if both steps move the same UGVs to the same nodes for the same reasons."""
+        return (self.moves == other.moves and self.goals == other.goals
+                and [d.reason for d in self.decisions] == [d.reason for d in other.decisions]
+                and bool(np.isclose(self.H, other.H, rtol=rel, atol=1e-9))
+                and np.array_equal(self.owner, other.owner))

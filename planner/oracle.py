@@ -1,0 +1,267 @@
+"""The plain networkx implementation of one planning step: the test oracle and benchmark baseline.
+
+Everything is recomputed from scratch for every candidate: the turn-aware graph, J from
+every UGV, the partition and H. It is slow on purpose-free, obvious code; the fast planner
+(:mod:`planner.fast`) must make identical decisions.
+
+The step rule (DESIGN.md section 1, both modes):
+
+For each UGV k that is planned this step, in index order, with the UGVs before it already
+moved (and their new nodes visited):
+
+1. ``cands``: k's out-neighbours u that are *safe*: the edge k -> u is not blocked by an
+   obstacle (on it or within the look-ahead), u is not a danger node, no other UGV holds u,
+   heads for u or drives u -> k.
+2. ``score(u)`` = H with k at u; in ``complete`` mode plus the penalty part (c - c0) of the
+   edge k -> u.
+3. If k stands on a danger node and ``cands`` is not empty: move to the best candidate
+   (EVADE).
+4. ``complete`` mode, with a committed goal still unvisited and reachable by safe edges:
+   take the first edge of the turn-aware path there (GOAL).
+5. If the best score is below H (relative tolerance ``tol_rel``): move there (DESCENT).
+6. ``complete`` mode: commit to the unvisited phi-node of k's own cell (else of the whole
+   field) nearest by the safe turn-aware cost, and take the first edge toward it (GOAL);
+   if no goal is reachable, hold (BLOCKED). Paper mode: hold (HOLD).
+
+Ties: candidates whose scores are equal within ``tol_rel`` go to the lowest node id; a node
+whose J from two UGVs is equal within ``tol_rel`` goes to the lower UGV index.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+import networkx as nx
+import numpy as np
+
+from planner.field import Field
+from planner.fleet import Decision, FleetState, Reason, StepResult
+from planner.model import Params
+from planner.weights import EdgeWeights
+
+__all__ = ["oracle_step", "turn_graph", "j_from", "partition", "coverage_cost", "is_turn",
+           "next_hop"]
+
+_SRC = "src"
+
+
+def is_turn(f: Field, e1: tuple[int, int], e2: tuple[int, int], turn_deg: float) -> bool:
+    """True if going e1 then e2 turns by ``turn_deg`` or more."""
+    a, b = f.xy_m[e1[0]], f.xy_m[e1[1]]
+    c = f.xy_m[e2[1]]
+    d1, d2 = b - a, c - b
+    cos = float(d1 @ d2) / (math.hypot(*d1) * math.hypot(*d2))
+    return cos <= math.cos(math.radians(turn_deg)) + 1e-9
+
+
+def turn_graph(f: Field, c: np.ndarray, p: Params,
+               removed: Iterable[int] = ()) -> nx.DiGraph:
+    """The turn-aware graph: a state is (node, incoming edge) = a directed edge.
+
+    Node ``(_SRC, v)`` is "at v with no incoming edge" (a path's start); ``(a, b)`` is "at b,
+    arrived from a". Moving on from (a, b) along (b, c) costs c_bc plus lambda if it turns by
+    ``turn_deg`` or more. Edges whose index is in ``removed`` are left out.
+    """
+    gone = set(removed)
+    G = nx.DiGraph()
+    edges = [(int(f.src[e]), int(f.dst[e]), float(c[e])) for e in range(f.n_edges)
+             if e not in gone]
+    out: dict[int, list[tuple[int, float]]] = {}
+    for a, b, w in edges:
+        out.setdefault(a, []).append((b, w))
+    for v in range(f.n_nodes):
+        G.add_node((_SRC, v))
+        for b, w in out.get(v, []):
+            G.add_edge((_SRC, v), (v, b), weight=w)
+    for a, b, _w in edges:
+        for cc, w2 in out.get(b, []):
+            pen = p.lam if is_turn(f, (a, b), (b, cc), p.turn_deg) else 0.0
+            G.add_edge((a, b), (b, cc), weight=w2 + pen)
+    return G
+
+
+def j_from(f: Field, T: nx.DiGraph, v: int) -> np.ndarray:
+    """J(v, w) for every node w (Eq. 4-5): least turn-aware cost; J(v, v) = 0."""
+    dist = nx.single_source_dijkstra_path_length(T, (_SRC, v), weight="weight")
+    J = np.full(f.n_nodes, np.inf)
+    for state, d in dist.items():
+        node = state[1]
+        if d < J[node]:
+            J[node] = d
+    J[v] = 0.0
+    return J
+
+
+def partition(Js: Sequence[np.ndarray | None], tol: float) -> np.ndarray:
+    """Owner of every node (Eq. 6): least J, ties to the lowest UGV index; -1 if unreachable."""
+    n_nodes = len(next(J for J in Js if J is not None))
+    owner = np.full(n_nodes, -1, dtype=np.int64)
+    for v in range(n_nodes):
+        vals = [(J[v] if J is not None else math.inf) for J in Js]
+        m = min(vals)
+        if math.isinf(m):
+            continue
+        for k, x in enumerate(vals):
+            if x <= m + tol * abs(m) + 1e-12:
+                owner[v] = k
+                break
+    return owner
+
+
+def coverage_cost(Js: Sequence[np.ndarray | None], phi: np.ndarray, tol: float) -> float:
+    """H of Eq. 7: sum over UGVs of J times phi over the nodes of its cell."""
+    owner = partition(Js, tol)
+    H = 0.0
+    for v in range(len(phi)):
+        k = int(owner[v])
+        if phi[v] > 0 and k >= 0:
+            J = Js[k]
+            assert J is not None
+            H += float(J[v]) * float(phi[v])
+    return H
+
+
+def _better(a: float, b: float, tol: float) -> bool:
+    """a is lower than b by more than the tolerance."""
+    return a < b - tol * abs(b) - 1e-12
+
+
+def next_hop(f: Field, T: nx.DiGraph, p_node: int, goal: int, first_edges: Sequence[int],
+             tol: float) -> tuple[int | None, float]:
+    """First node of the least turn-aware path p -> goal (ties to the lowest node id).
+
+    ``first_edges`` are the edges out of p that may be taken.
+    """
+    R = T.reverse(copy=False)
+    targets = [s for s in T.nodes if s[0] != _SRC and s[1] == goal]
+    if not targets:
+        return None, math.inf
+    togo = nx.multi_source_dijkstra_path_length(R, targets, weight="weight")
+    best_u, best = None, math.inf
+    for e in sorted(first_edges, key=lambda e: int(f.dst[e])):
+        a, b = int(f.src[e]), int(f.dst[e])
+        if (a, b) not in togo:
+            continue
+        cost = T[(_SRC, a)][(a, b)]["weight"] + togo[(a, b)]
+        if best_u is None or _better(cost, best, tol):
+            best_u, best = b, cost
+    return best_u, best
+
+
+def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p: Params,
+                plan: Sequence[int] | None = None) -> StepResult:
+    """One planning step, computed the plain way (see the module docstring for the rule).
+
+    Parameters
+    ----------
+    f : Field
+    w : EdgeWeights
+        This step's weights and safety sets.
+    phi0 : ndarray (V,)
+        Density before visits (visited nodes are zeroed here).
+    state : FleetState
+    p : Params
+    plan : sequence of int, optional
+        The UGVs to plan (default: every active UGV).
+    """
+    n = len(state.positions)
+    tol = p.tol_rel
+    T = turn_graph(f, w.c, p)
+    pos = list(state.positions)
+    visited = state.visited.copy()
+    goals = list(state.goals)
+    active = state.active
+    todo = set(range(n) if plan is None else plan)
+
+    def Js_for(positions: Sequence[int]) -> list[np.ndarray | None]:
+        return [j_from(f, T, positions[k]) if active[k] else None for k in range(n)]
+
+    def H_of(positions: Sequence[int]) -> float:
+        return coverage_cost(Js_for(positions), phi0 * ~visited, tol)
+
+    H_start = H_of(pos)
+    moves: list[int | None] = [None] * n
+    decisions: list[Decision] = []
+    for k in range(n):
+        if k not in todo or not active[k]:
+            decisions.append(Decision(k, None, Reason.IDLE))
+            continue
+        here = pos[k]
+        reserved = {pos[j] for j in range(n) if j != k and active[j]}
+        reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+        head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
+
+        def safe(e: int, reserved: set[int] = reserved, head_on: set[tuple[int, int]] = head_on
+                 ) -> bool:
+            a, b = int(f.src[e]), int(f.dst[e])
+            return not (w.blocked[e] or w.danger[b] or b in reserved or (a, b) in head_on)
+
+        out_edges = [e for e in range(f.n_edges) if int(f.src[e]) == here]
+        cand_edges = sorted((e for e in out_edges if safe(e)), key=lambda e: int(f.dst[e]))
+        H_cur = H_of(pos)
+        scores: list[tuple[float, int]] = []
+        for e in cand_edges:
+            u = int(f.dst[e])
+            trial = list(pos)
+            trial[k] = u
+            s = H_of(trial)
+            if p.mode == "complete":
+                s += float(w.penalty[e])
+            scores.append((s, u))
+        best_u, best_s = None, math.inf
+        for s, u in scores:
+            if best_u is None or _better(s, best_s, tol):
+                best_u, best_s = u, s
+
+        move: int | None = None
+        reason = Reason.HOLD
+        if w.danger[here] and best_u is not None:
+            move, reason = best_u, Reason.EVADE
+        else:
+            g = goals[k]
+            if p.mode == "complete" and g is not None and (visited[g] or phi0[g] <= 0):
+                g = goals[k] = None
+            unsafe = [e for e in range(f.n_edges) if not safe(e)]
+            Tm = None
+            if p.mode == "complete" and g is not None:
+                Tm = turn_graph(f, w.c, p, unsafe)
+                hop, _ = next_hop(f, Tm, here, g, cand_edges, tol)
+                if hop is not None:
+                    move, reason = hop, Reason.GOAL
+                else:
+                    goals[k] = None
+            if move is None and p.mode == "complete" and goals[k] is None and (
+                    best_u is None or not _better(best_s, H_cur, tol)):
+                Tm = Tm or turn_graph(f, w.c, p, unsafe)
+                Jm = j_from(f, Tm, here)
+                owner = partition(Js_for(pos), tol)
+                open_ = (~visited) & (phi0 > 0) & np.isfinite(Jm)
+                mine = open_ & (owner == k)
+                pool = mine if mine.any() else open_
+                if pool.any():
+                    idx = np.nonzero(pool)[0]
+                    g = int(idx[np.argmin(Jm[idx])])
+                    ties = [int(v) for v in idx if not _better(Jm[g], Jm[v], tol)]
+                    g = min(ties)
+                    hop, _ = next_hop(f, Tm, here, g, cand_edges, tol)
+                    if hop is not None:
+                        goals[k] = g
+                        move, reason = hop, Reason.GOAL
+                    else:
+                        reason = Reason.BLOCKED
+                elif (~visited & (phi0 > 0)).any():
+                    reason = Reason.BLOCKED
+            elif move is None and best_u is not None and _better(best_s, H_cur, tol):
+                move, reason = best_u, Reason.DESCENT
+        if move is not None:
+            pos[k] = move
+            visited[move] = True
+            moves[k] = move
+            if goals[k] == move:
+                goals[k] = None
+        decisions.append(Decision(k, move, reason, best_s if best_u is not None else math.nan))
+    Js = Js_for(pos)
+    owner = partition(Js, tol)
+    H_after = coverage_cost(Js, phi0 * ~visited, tol)
+    return StepResult(tuple(moves), tuple(decisions), tuple(goals), H_start, H_after, owner)

@@ -1,0 +1,91 @@
+"""The turn-aware state graph in CSR form, for scipy.sparse.csgraph.
+
+States ``0..E-1`` are the directed edges, numbered in order of their head node (state s =
+"at node ``state_node[s]``, arrived along edge ``state_edge[s]``"), so that the reduction
+from state distances to J per node is one contiguous ``minimum.reduceat``; states
+``E..E+V-1`` are "at node v with no incoming edge" (where a path starts). Moving on from
+state e1 = (a, b) along e2 = (b, c) costs ``c[e2] + lam * turn(e1, e2)``; from the start
+state of v along e = (v, x) it costs ``c[e]`` (the first edge carries no turn penalty).
+
+The topology is built once per field; :meth:`TurnGraph.matrix` only fills in the weights.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+
+from planner.field import Field
+
+__all__ = ["TurnGraph"]
+
+
+class TurnGraph:
+    """The turn-aware graph of a field (topology only; weights per call).
+
+    Parameters
+    ----------
+    f : Field
+    turn_deg : float
+        Turns of this angle or more are penalised.
+    """
+
+    def __init__(self, f: Field, turn_deg: float = 90.0) -> None:
+        E, V = f.n_edges, f.n_nodes
+        self.n_edges, self.n_nodes = E, V
+        self.n_states = E + V
+        ptr = f.out_ptr
+        # edge -> edge transitions: e1 = (a, b), e2 in out(b)
+        deg_head = (ptr[1:] - ptr[:-1])[f.dst]
+        t_from = np.repeat(np.arange(E), deg_head)
+        starts = ptr[f.dst]
+        offs = np.arange(len(t_from)) - np.repeat(np.cumsum(deg_head) - deg_head, deg_head)
+        t_to = np.repeat(starts, deg_head) + offs
+        d1 = f.xy_m[f.dst[t_from]] - f.xy_m[f.src[t_from]]
+        d2 = f.xy_m[f.dst[t_to]] - f.xy_m[f.src[t_to]]
+        cos = np.einsum("ij,ij->i", d1, d2) / (np.hypot(d1[:, 0], d1[:, 1])
+                                               * np.hypot(d2[:, 0], d2[:, 1]))
+        turn = cos <= math.cos(math.radians(turn_deg)) + 1e-9
+        # start-state transitions (edge ids for now)
+        s_from = E + f.src
+        s_to = np.arange(E)
+        e_from = np.concatenate([t_from, s_from]).astype(np.int64)
+        e_to = np.concatenate([t_to, s_to]).astype(np.int64)
+        t_turn = np.concatenate([turn, np.zeros(E, dtype=bool)])
+        # renumber edge states by head node
+        self.state_edge = np.lexsort((f.src, f.dst)).astype(np.int64)   # state -> edge
+        self.edge_state = np.empty(E, dtype=np.int64)                    # edge -> state
+        self.edge_state[self.state_edge] = np.arange(E)
+        remap = np.concatenate([self.edge_state, np.arange(E, E + V)])
+        s_f, s_t = remap[e_from], remap[e_to]
+        order = np.lexsort((s_t, s_f))
+        self.t_from, self.t_to, self.t_turn = s_f[order], s_t[order], t_turn[order]
+        self.t_edge = e_to[order]     # the edge driven by a transition (its target state's edge)
+        self.indptr = np.searchsorted(self.t_from, np.arange(self.n_states + 1)).astype(np.int32)
+        self.indices = self.t_to.astype(np.int32)
+        #: node each edge state stands at (ascending)
+        self.state_node = f.dst[self.state_edge].astype(np.int64)
+        counts = np.bincount(self.state_node, minlength=V)
+        if np.any(counts == 0):
+            raise ValueError("every node needs an incoming edge")
+        self.node_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+
+    def data(self, c: np.ndarray, lam: float) -> np.ndarray:
+        """Transition weights for edge weights ``c``."""
+        return c[self.t_edge] + lam * self.t_turn
+
+    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
+        """The CSR matrix for transition weights ``data``."""
+        return sp.csr_matrix((data, self.indices, self.indptr),
+                             shape=(self.n_states, self.n_states))
+
+    def start_state(self, v: int | np.ndarray) -> int | np.ndarray:
+        """The state "at v with no incoming edge"."""
+        return self.n_edges + v
+
+    def node_min(self, dist: np.ndarray) -> np.ndarray:
+        """Least state distance per node (rows of ``dist``; start states ignored)."""
+        d = np.atleast_2d(dist)[:, :self.n_edges]
+        return np.minimum.reduceat(d, self.node_start, axis=1)
