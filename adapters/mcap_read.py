@@ -250,11 +250,14 @@ class Recording:
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
                 return False
-            self._metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
-            self._attachments = [AttachmentInfo(a.name, a.media_type, a.log_time, a.data)
-                                 for a in reader.iter_attachments()]
         except (McapError, struct.error, UnicodeDecodeError, EOFError, OSError, ValueError):
             return False
+        # Metadata and attachments sit in the data section, outside any CRC but their own:
+        # a damaged one is skipped with a warning rather than failing the whole file.
+        for mi in summary.metadata_indexes:
+            self._read_indexed(mi.offset, mi.length, Opcode.METADATA, self._metadata_record)
+        for ai in summary.attachment_indexes:
+            self._read_indexed(ai.offset, ai.length, Opcode.ATTACHMENT, self._attachment_record)
         self._schemas = dict(summary.schemas)
         self._channels = dict(summary.channels)
         self._chunks = sorted((_ChunkRef(ci.chunk_start_offset, ci.chunk_length,
@@ -370,6 +373,29 @@ class Recording:
                 self._channels[rec.id] = rec
         return lo, hi, n
 
+    def _read_indexed(self, offset: int, length: int, opcode: int, parse: Any) -> None:
+        self._fh.seek(offset)
+        raw = self._fh.read(length)
+        try:
+            if len(raw) != length or length < 9 or raw[0] != opcode:
+                raise ValueError("index points at no such record")
+            parse(raw[9:], offset)
+        except (_Corrupt, McapError, struct.error, UnicodeDecodeError, ValueError) as e:
+            self.warnings.append(f"{_opname(opcode)} record at byte {offset} unreadable ({e}): "
+                                 "skipped")
+
+    def _metadata_record(self, body: bytes, offset: int) -> None:
+        m = Metadata.read(ReadDataStream(io.BytesIO(body)))
+        self._metadata.append((m.name, dict(m.metadata)))
+
+    def _attachment_record(self, body: bytes, offset: int) -> None:
+        a = Attachment.read(ReadDataStream(io.BytesIO(body)))
+        if len(body) >= 4:
+            crc = struct.unpack_from("<I", body, len(body) - 4)[0]
+            if crc != 0 and zlib.crc32(body[:-4]) != crc:
+                raise _Corrupt(offset, f"attachment at byte {offset}: CRC mismatch")
+        self._attachments.append(AttachmentInfo(a.name, a.media_type, a.log_time, a.data))
+
     def _scan_loose(self, op: int, body: bytes, offset: int, counts: dict[int, int]) -> None:
         stream = ReadDataStream(io.BytesIO(body))
         if op == Opcode.SCHEMA:
@@ -379,15 +405,9 @@ class Recording:
             c = Channel.read(stream)
             self._channels[c.id] = c
         elif op == Opcode.METADATA:
-            m = Metadata.read(stream)
-            self._metadata.append((m.name, dict(m.metadata)))
+            self._metadata_record(body, offset)
         elif op == Opcode.ATTACHMENT:
-            a = Attachment.read(stream)
-            if len(body) >= 4:
-                crc = struct.unpack_from("<I", body, len(body) - 4)[0]
-                if crc != 0 and zlib.crc32(body[:-4]) != crc:
-                    raise _Corrupt(offset, f"attachment at byte {offset}: CRC mismatch")
-            self._attachments.append(AttachmentInfo(a.name, a.media_type, a.log_time, a.data))
+            self._attachment_record(body, offset)
         else:
             cid, _seq, t, _pub = _MSG_HDR.unpack_from(body, 0)
             if cid not in self._channels:
@@ -400,6 +420,7 @@ class Recording:
         if self._bad_offset is not None and self._bad_offset <= e.offset:
             return
         self._bad_offset = e.offset
+        self._verified = False          # counts and span are recounted on the next query
         good = [c for c in self._chunks if c.offset < e.offset]
         last = max((c.end_ns for c in good), default=None)
         self._end = replace(self._end, complete=False, intact_bytes=e.offset,
@@ -458,6 +479,8 @@ class Recording:
 
     def counts(self) -> dict[str, int]:
         """Messages per topic in the intact part (channels of one topic summed)."""
+        if self._bad_offset is not None and not self._verified:
+            self.verify()
         out: dict[str, int] = {}
         for cid in sorted(self._channels):
             topic = self._channels[cid].topic
@@ -466,6 +489,8 @@ class Recording:
 
     def time_span(self) -> tuple[int, int] | None:
         """First and last message log time (ns) of the intact part, or None with no message."""
+        if self._bad_offset is not None and not self._verified:
+            self.verify()
         return self._span
 
     def metadata(self) -> dict[str, dict[str, str]]:

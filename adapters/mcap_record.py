@@ -9,18 +9,14 @@ SIGKILL stays readable up to its last half second; the file is fsynced every ``f
 
 Channels (DESIGN.md section 4):
 
-============================  ===========  ==========================================
-topic                         encoding     schema
-============================  ===========  ==========================================
-``/mavlink/in``               ``mavlink``  none: one raw MAVLink frame per message
-``/uav/state``, ``/obstacles``,  ``json``  JSON schema from ``msgspec.json.schema``
-``/terrain``, ``/rows``,
-``/hotspots``, ``/planner/step``, any
-``/zenoh/in/<key>``,          ``json``     none: the payload exactly as sent
-``/zenoh/out/<key>``
-``/viz/field``, ``/viz/obstacles``  ``json``  ``foxglove.GeoJSON`` (JSON schema)
-``/viz/ugv/<ugv>``            ``json``     ``foxglove.LocationFix`` (JSON schema)
-============================  ===========  ==========================================
+- ``/mavlink/in``: message encoding ``mavlink``, no schema; one raw MAVLink frame per message.
+- ``/uav/state``, ``/obstacles``, ``/terrain``, ``/rows``, ``/hotspots`` (present from the start,
+  see :data:`EVENT_TOPICS`), ``/planner/step`` and any other event topic: ``json`` with the JSON
+  schema of the msgspec type (``msgspec.json.schema``), named ``fieldgw.<Type>``.
+- ``/zenoh/in/<key>``, ``/zenoh/out/<key>``: ``json``, no schema; the payload exactly as sent;
+  channel metadata ``zenoh_key`` and ``direction``.
+- ``/viz/field``, ``/viz/obstacles``: ``json``, schema ``foxglove.GeoJSON`` (jsonschema).
+- ``/viz/ugv/<ugv>``: ``json``, schema ``foxglove.LocationFix`` (jsonschema).
 
 Metadata ``mission`` holds the caller's mission dict plus versions; ``resumed_from`` (see
 :meth:`Recorder.link_previous`) names the recording a resumed run continues.
@@ -376,6 +372,9 @@ class Recorder:
     # ------------------------------------------------------------------ writing
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
         if not self._open or self._failed:
+            if self.dropped == 0:
+                log.warning("%s: recording %s; dropping further messages (counted)", self.path,
+                            "failed" if self._failed else "closed")
             self.dropped += 1
             return
         seq = self._counts[cid]

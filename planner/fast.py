@@ -30,6 +30,7 @@ from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
 from planner.turns import TurnGraph
+from planner.safety import plan_order
 from planner.weights import EdgeWeights
 
 __all__ = ["FastPlanner"]
@@ -229,10 +230,11 @@ class FastPlanner:
         Js = self._full([pos[k] for k in act])
         H_start = float(np.sum(phi * self._least([Js[pos[k]] for k in act])))
         moves: list[int | None] = [None] * n
-        decisions: list[Decision] = []
-        for k in range(n):
+        decisions: list[Decision | None] = [None] * n
+        order, must_yield = plan_order(f, w, pos, active, sorted(todo))
+        for k in order:
             if k not in todo or not active[k]:
-                decisions.append(Decision(k, None, Reason.IDLE))
+                decisions[k] = Decision(k, None, Reason.IDLE)
                 continue
             here = pos[k]
             others = [j for j in act if j != k]
@@ -270,8 +272,8 @@ class FastPlanner:
 
             move: int | None = None
             reason = Reason.HOLD
-            if w.danger[here] and best_u is not None:
-                move, reason = best_u, Reason.EVADE
+            if (w.danger[here] or k in must_yield) and best_u is not None:
+                move, reason = best_u, Reason.EVADE if w.danger[here] else Reason.YIELD
             else:
                 g = goals[k]
                 if p.mode == "complete" and g is not None and (visited[g] or phi0[g] <= 0):
@@ -308,11 +310,11 @@ class FastPlanner:
                 moves[k] = move
                 if goals[k] == move:
                     goals[k] = None
-            decisions.append(Decision(k, move, reason, best_s if best_u is not None else math.nan))
+            decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
         Jfin = self._full([pos[k] for k in act])
         owner = self._partition([Jfin[pos[k]] if active[k] else None for k in range(n)], tol)
         H_after = float(np.sum(phi0 * ~visited * self._least([Jfin[pos[k]] for k in act])))
-        return StepResult(tuple(moves), tuple(decisions), tuple(goals), H_start, H_after, owner)
+        return StepResult(tuple(moves), tuple(d for d in decisions if d is not None), tuple(goals), H_start, H_after, owner)
 
     # -- helpers ------------------------------------------------------------------------
 

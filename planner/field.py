@@ -470,6 +470,8 @@ def parse_field(doc: Any, source: str = "<field>", origin: tuple[float, float] |
                 raise FieldError(source, where, f"a row box needs 4 corners, it has {len(pts)}")
         elif len(pts) < 3:
             raise FieldError(source, where, "a polygon needs at least 3 corners")
+        if len({(round(x, 4), round(y, 4)) for x, y in pts}) < len(pts):
+            raise FieldError(source, where, "polygon is degenerate (repeated corners)")
         poly = Polygon(pts)
         if not poly.is_valid:
             raise FieldError(source, where, f"polygon is self-intersecting or invalid "

@@ -17,6 +17,7 @@ class Reason:
     DESCENT = "descent"     # the move lowers H (Algorithm 1)
     GOAL = "goal"           # complete mode: following the turn-aware path to its goal
     EVADE = "evade"         # standing on an obstacle's predicted path: moving off it
+    YIELD = "yield"         # making way for a UGV in an obstacle's path
     HOLD = "hold"           # no move lowers H (paper mode) / nothing left to do
     BLOCKED = "blocked"     # a move was wanted but none is safe
     IDLE = "idle"           # not planned this step (in transit, or inactive)

@@ -6,7 +6,7 @@ every UGV, the partition and H. It is slow on purpose-free, obvious code; the fa
 
 The step rule (DESIGN.md section 1, both modes):
 
-For each UGV k that is planned this step, in index order, with the UGVs before it already
+For each UGV k that is planned this step, in index order (but see YIELD), with the UGVs before it already
 moved (and their new nodes visited):
 
 1. ``cands``: k's out-neighbours u that are *safe*: the edge k -> u is not blocked by an
@@ -15,7 +15,8 @@ moved (and their new nodes visited):
 2. ``score(u)`` = H with k at u; in ``complete`` mode plus the penalty part (c - c0) of the
    edge k -> u.
 3. If k stands on a danger node and ``cands`` is not empty: move to the best candidate
-   (EVADE).
+   (EVADE). UGVs holding the only escapes of a UGV in danger are planned first and move to
+   their best candidate too (YIELD; :mod:`planner.safety`).
 4. ``complete`` mode, with a committed goal still unvisited and reachable by safe edges:
    take the first edge of the turn-aware path there (GOAL).
 5. If the best score is below H (relative tolerance ``tol_rel``): move there (DESCENT).
@@ -38,6 +39,7 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
+from planner.safety import plan_order
 from planner.weights import EdgeWeights
 
 __all__ = ["oracle_step", "turn_graph", "j_from", "partition", "coverage_cost", "is_turn",
@@ -182,10 +184,11 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
 
     H_start = H_of(pos)
     moves: list[int | None] = [None] * n
-    decisions: list[Decision] = []
-    for k in range(n):
+    decisions: list[Decision | None] = [None] * n
+    order, must_yield = plan_order(f, w, pos, active, sorted(todo))
+    for k in order:
         if k not in todo or not active[k]:
-            decisions.append(Decision(k, None, Reason.IDLE))
+            decisions[k] = Decision(k, None, Reason.IDLE)
             continue
         here = pos[k]
         reserved = {pos[j] for j in range(n) if j != k and active[j]}
@@ -216,8 +219,8 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
 
         move: int | None = None
         reason = Reason.HOLD
-        if w.danger[here] and best_u is not None:
-            move, reason = best_u, Reason.EVADE
+        if (w.danger[here] or k in must_yield) and best_u is not None:
+            move, reason = best_u, Reason.EVADE if w.danger[here] else Reason.YIELD
         else:
             g = goals[k]
             if p.mode == "complete" and g is not None and (visited[g] or phi0[g] <= 0):
@@ -260,8 +263,8 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             moves[k] = move
             if goals[k] == move:
                 goals[k] = None
-        decisions.append(Decision(k, move, reason, best_s if best_u is not None else math.nan))
+        decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
     Js = Js_for(pos)
     owner = partition(Js, tol)
     H_after = coverage_cost(Js, phi0 * ~visited, tol)
-    return StepResult(tuple(moves), tuple(decisions), tuple(goals), H_start, H_after, owner)
+    return StepResult(tuple(moves), tuple(d for d in decisions if d is not None), tuple(goals), H_start, H_after, owner)

@@ -1,0 +1,307 @@
+"""Planner-only missions: the paper's scenarios with simulated obstacle motion, no network.
+
+A step moves each UGV at most one edge (as Algorithm 1 does) and every obstacle along its
+route for ``step_s`` seconds at its speed. Distances to obstacles are measured against where
+the obstacles really are (detected or not), sampled along each step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planner.errors import PlanningError
+from planner.fast import FastPlanner
+from planner.field import Field
+from planner.fleet import FleetState, StepResult
+from planner.model import Params
+from planner.scenario import ResolvedScenario
+from planner.weights import edge_weights, mud_penalty
+
+__all__ = ["SimResult", "simulate", "default_starts", "lawnmower"]
+
+_SUBSAMPLES = 11
+
+
+@dataclass
+class SimResult:
+    """What a simulated mission did (the JSON of ``fieldgw simulate``)."""
+
+    planner: str
+    mode: str
+    scenario: str
+    field: str
+    n_nodes: int
+    steps: int = 0
+    covered_fraction: float = 0.0
+    H: list[float] = field(default_factory=list)
+    distance_m: dict[str, Any] = field(default_factory=dict)
+    positions: list[list[int]] = field(default_factory=list)
+    min_obstacle_distance_m: float | None = None
+    min_detected_obstacle_distance_m: float | None = None
+    min_ugv_distance_m: float | None = None
+    obstacle_conflicts: int = 0
+    ugv_conflicts: int = 0
+    step_time_s: list[float] = field(default_factory=list)
+    reason: str = ""
+    obstacles: list[list[list[float]]] = field(default_factory=list)  # per step: [id, x, y]
+    cells: list[int] = field(default_factory=list)
+    reasons: list[list[str]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["min_obstacle_distance_m"] = _r(self.min_obstacle_distance_m)
+        d["min_ugv_distance_m"] = _r(self.min_ugv_distance_m)
+        d["min_detected_obstacle_distance_m"] = _r(self.min_detected_obstacle_distance_m)
+        return d
+
+
+def _r(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(float(x), 4)
+
+
+def default_starts(f: Field, n: int) -> list[int]:
+    """Start nodes for n UGVs: the west end of node rows spread evenly from top to bottom.
+
+    On the 4x4-box field with 3 UGVs this gives nodes 0, 24 and 56.
+    """
+    from planner.scenario import _node_rows
+
+    rows = _node_rows(f)
+    if n > f.n_nodes:
+        raise PlanningError(f"{n} UGVs do not fit on {f.n_nodes} nodes")
+    starts: list[int] = []
+    for i in range(n):
+        r = rows[(i * (len(rows) - 1)) // max(n - 1, 1)] if n > 1 else rows[0]
+        r = r[np.argsort(f.xy_m[r, 0])]
+        for v in r:
+            if int(v) not in starts:
+                starts.append(int(v))
+                break
+        else:
+            starts.append(next(v for v in range(f.n_nodes) if v not in starts))
+    return starts
+
+
+class _Tracker:
+    """Distances to obstacles and between UGVs, sampled along each step."""
+
+    def __init__(self, f: Field, sc: ResolvedScenario | None, clearance_m: float) -> None:
+        self.f, self.sc, self.clear = f, sc, clearance_m
+        self.min_obs = np.inf
+        self.min_seen = np.inf
+        self.min_ugv = np.inf
+        self.obs_conflicts = 0
+        self.ugv_conflicts = 0
+
+    def step(self, t_s: float, step_s: float, before: Sequence[int],
+             after: Sequence[int]) -> None:
+        a = self.f.xy_m[list(before)]
+        b = self.f.xy_m[list(after)]
+        hit_o = hit_u = False
+        for s in np.linspace(0.0, 1.0, _SUBSAMPLES):
+            pts = a + (b - a) * s
+            if self.sc is not None:
+                seen = {o.track_id for o in self.sc.obstacles_at(t_s)}
+                for o in self.sc.true_obstacles_at(t_s + s * step_s):
+                    d = float(np.min(np.hypot(pts[:, 0] - o.x_m, pts[:, 1] - o.y_m)))
+                    self.min_obs = min(self.min_obs, d)
+                    if o.track_id in seen:
+                        self.min_seen = min(self.min_seen, d)
+                    hit_o |= d < self.clear - 1e-6
+            if len(pts) > 1:
+                diff = pts[:, None, :] - pts[None, :, :]
+                dd = np.hypot(diff[..., 0], diff[..., 1])
+                dd[np.diag_indices(len(pts))] = np.inf
+                m = float(dd.min())
+                self.min_ugv = min(self.min_ugv, m)
+                hit_u |= m < 1e-6
+        self.obs_conflicts += hit_o
+        self.ugv_conflicts += hit_u
+
+
+def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
+             max_steps: int = 1000, stall_steps: int = 30,
+             clock: Callable[[], float] | None = None,
+             on_step: Callable[[int, StepResult], None] | None = None,
+             step_fn: Callable[..., StepResult] | None = None) -> SimResult:
+    """Run the adaptive planner on a scenario until coverage, a stall or ``max_steps``.
+
+    Parameters
+    ----------
+    f : Field
+    sc : ResolvedScenario
+    p : Params
+    starts : sequence of int
+        Start node of each UGV.
+    max_steps, stall_steps : int
+        Stop after this many steps, or after this many steps in a row with no move (a
+        static scenario stalls at the first step with no move).
+    clock : callable, optional
+        Wall clock (seconds) to time each planner step; without it the times are 0.
+    on_step : callable, optional
+        Called with (step, result) after each step (progress display).
+    step_fn : callable, optional
+        ``step_fn(f, w, phi, state, p) -> StepResult`` instead of the fast planner (the
+        oracle, in tests).
+    """
+    phi = f.phi()
+    if sc.hotspots:
+        phi = f.__class__(f.boxes, f.xy_m, f.src, f.dst, f.length_m, f.mud, sc.hotspots,
+                          f.frame, f.name, f.boundary_m, f.node_box).phi()
+    todo = phi > 0
+    res = SimResult("adaptive", p.mode, sc.scenario.name, f.name, f.n_nodes)
+    state = FleetState.start(starts, f.n_nodes)
+    res.positions.append(list(state.positions))
+    planner = FastPlanner(f, p) if step_fn is None else None
+    step_s = sc.scenario.step_s
+    tracker = _Tracker(f, sc, p.clearance_m)
+    dist = np.zeros(len(starts))
+    mud_cache: dict[tuple[int, ...], np.ndarray] = {}
+    dynamic = any(r.speed_mps > 0 for r in sc.routes)
+    last_detect = max([r.detect_s for r in sc.routes] + list(sc.mud_detect_s) + [0.0])
+    idle = 0
+    res.reason = "max_steps"
+    for i in range(max_steps):
+        if np.all(state.visited[todo]):
+            res.reason = "covered"
+            break
+        t_s = i * step_s
+        mud = list(f.mud) + sc.mud_at(t_s)
+        mkey = tuple(m.patch_id for m in mud)
+        if mkey not in mud_cache:
+            mud_cache[mkey] = mud_penalty(f, mud, p)
+        w = edge_weights(f, sc.obstacles_at(t_s), mud_cache[mkey], p)
+        t0 = clock() if clock else 0.0
+        if planner is not None:
+            r = planner.step(w, phi, state)
+        else:
+            assert step_fn is not None
+            r = step_fn(f, w, phi, state, p)
+        res.step_time_s.append(round((clock() - t0) if clock else 0.0, 6))
+        if i == 0:
+            res.cells = [int(x) for x in r.owner]
+        new = state.after(r)
+        for k, m in enumerate(r.moves):
+            if m is not None:
+                e = f.edge_index(state.positions[k], m)
+                dist[k] += float(f.length_m[e])
+        tracker.step(t_s, step_s, state.positions, new.positions)
+        res.obstacles.append([[o.track_id, round(o.x_m, 3), round(o.y_m, 3)]
+                              for o in sc.true_obstacles_at(t_s)])
+        res.H.append(float(r.H))
+        res.reasons.append([d.reason for d in r.decisions])
+        state = new
+        res.positions.append(list(state.positions))
+        res.steps = i + 1
+        if on_step:
+            on_step(i, r)
+        moved = any(m is not None for m in r.moves)
+        idle = 0 if moved else idle + 1
+        if not moved and ((not dynamic and t_s >= last_detect) or idle >= stall_steps):
+            res.reason = "stalled"
+            break
+    else:
+        if np.all(state.visited[todo]):
+            res.reason = "covered"
+    _finish(res, state.visited, todo, dist, tracker)
+    return res
+
+
+def _finish(res: SimResult, visited: np.ndarray, todo: np.ndarray, dist: np.ndarray,
+            tracker: _Tracker) -> None:
+    res.covered_fraction = round(float(np.mean(visited[todo])) if todo.any() else 1.0, 6)
+    res.distance_m = {"total": round(float(dist.sum()), 3),
+                      "per_ugv": [round(float(d), 3) for d in dist]}
+    res.min_obstacle_distance_m = None if np.isinf(tracker.min_obs) else tracker.min_obs
+    res.min_ugv_distance_m = None if np.isinf(tracker.min_ugv) else tracker.min_ugv
+    res.min_detected_obstacle_distance_m = (None if np.isinf(tracker.min_seen)
+                                            else tracker.min_seen)
+    res.obstacle_conflicts = tracker.obs_conflicts
+    res.ugv_conflicts = tracker.ugv_conflicts
+
+
+def _sweep_order(f: Field, starts: Sequence[int]) -> list[list[int]]:
+    """Boustrophedon tours: node rows split evenly among the UGVs, swept end to end."""
+    from planner.scenario import _node_rows
+
+    rows = [r[np.argsort(f.xy_m[r, 0])] for r in _node_rows(f)]
+    n = len(starts)
+    bands = np.array_split(np.arange(len(rows)), n)
+    # give each UGV the band whose first row is nearest its start (greedy, in index order)
+    free = list(range(n))
+    tours = []
+    for k, s in enumerate(starts):
+        sy = f.xy_m[s, 1]
+        bi = min(free, key=lambda b: (min(abs(f.xy_m[rows[int(i)][0], 1] - sy)
+                                          for i in bands[b]) if len(bands[b]) else 1e18, b))
+        free.remove(bi)
+        band = [int(i) for i in bands[bi]]
+        if band and abs(f.xy_m[rows[band[-1]][0], 1] - sy) < abs(f.xy_m[rows[band[0]][0], 1] - sy):
+            band = band[::-1]
+        tour: list[int] = []
+        x = f.xy_m[s, 0]
+        for j, ri in enumerate(band):
+            r = list(rows[ri])
+            if j == 0 and abs(f.xy_m[r[-1], 0] - x) < abs(f.xy_m[r[0], 0] - x):
+                r = r[::-1]
+            elif j > 0 and tour and abs(f.xy_m[r[-1], 0] - f.xy_m[tour[-1], 0]) < abs(
+                    f.xy_m[r[0], 0] - f.xy_m[tour[-1], 0]):
+                r = r[::-1]
+            tour.extend(int(v) for v in r)
+        tours.append(tour)
+        del k
+    return tours
+
+
+def lawnmower(f: Field, sc: ResolvedScenario, starts: Sequence[int], clearance_m: float = 1.0,
+              max_steps: int = 100_000) -> SimResult:
+    """The boustrophedon baseline: rows split evenly among the UGVs and swept, ignoring
+    obstacles, one edge per step, reported like :func:`simulate`."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    A = sp.csr_matrix((f.length_m, (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
+    routes: list[list[int]] = []
+    for s, tour in zip(starts, _sweep_order(f, starts), strict=True):
+        route = [int(s)]
+        for wp in tour:
+            if wp == route[-1]:
+                continue
+            _, pred = dijkstra(A, indices=route[-1], return_predecessors=True)
+            seg = [wp]
+            while seg[-1] != route[-1]:
+                seg.append(int(pred[seg[-1]]))
+            route.extend(reversed(seg[:-1]))
+        routes.append(route)
+    phi = f.phi()
+    todo = phi > 0
+    res = SimResult("lawnmower", "lawnmower", sc.scenario.name, f.name, f.n_nodes)
+    tracker = _Tracker(f, sc, clearance_m)
+    visited = np.zeros(f.n_nodes, dtype=bool)
+    visited[list(starts)] = True
+    pos = [r[0] for r in routes]
+    res.positions.append(list(pos))
+    dist = np.zeros(len(starts))
+    step_s = sc.scenario.step_s
+    steps = max(len(r) for r in routes) - 1
+    for i in range(min(steps, max_steps)):
+        t_s = i * step_s
+        new = [r[min(i + 1, len(r) - 1)] for r in routes]
+        for k in range(len(pos)):
+            if new[k] != pos[k]:
+                dist[k] += float(f.length_m[f.edge_index(pos[k], new[k])])
+                visited[new[k]] = True
+        tracker.step(t_s, step_s, pos, new)
+        res.obstacles.append([[o.track_id, round(o.x_m, 3), round(o.y_m, 3)]
+                              for o in sc.true_obstacles_at(t_s)])
+        pos = new
+        res.positions.append(list(pos))
+        res.step_time_s.append(0.0)
+        res.steps = i + 1
+    res.reason = "covered" if np.all(visited[todo]) else "max_steps"
+    _finish(res, visited, todo, dist, tracker)
+    return res

@@ -1,0 +1,151 @@
+import json
+import math
+import subprocess
+
+import numpy as np
+import pytest
+
+from planner.errors import FieldError
+from planner.field import grid_field, grid_geojson, load_field, parse_field
+from planner.model import Box
+
+
+def test_grid_is_the_corner_lattice():
+    f = grid_field(4, 4)
+    assert f.n_nodes == 64
+    assert f.n_edges == 2 * 2 * 8 * 7          # 4-neighbour lattice, both ways
+    # node 0 top-left, numbered row by row
+    assert f.xy_m[0, 0] == f.xy_m[:, 0].min() and f.xy_m[0, 1] == f.xy_m[:, 1].max()
+    assert np.all(np.diff(f.xy_m[:8, 0]) > 0) and np.all(f.xy_m[:8, 1] == f.xy_m[0, 1])
+    assert list(f.neighbours(0)) == [1, 8]
+    assert list(f.neighbours(9)) == [1, 8, 10, 17]
+    lengths = sorted(set(np.round(f.length_m, 6)))
+    assert lengths == [1.0, 2.0, 10.0]
+    # every edge has its reverse
+    assert np.all(f.src[f.reverse_edge] == f.dst) and np.all(f.dst[f.reverse_edge] == f.src)
+
+
+def test_no_edge_crosses_a_box():
+    from shapely.geometry import LineString, Polygon
+
+    f = grid_field(3, 3, 10, 2, 1)
+    polys = [Polygon(b.corners_m) for b in f.boxes]
+    for e in range(f.n_edges):
+        seg = LineString([f.xy_m[f.src[e]], f.xy_m[f.dst[e]]])
+        assert not any(seg.relate_pattern(p, "T********") for p in polys)
+
+
+def test_geojson_round_trip_keeps_the_graph(tmp_path):
+    doc = grid_geojson(3, 4, 10, 2, 1, origin=(45.0, 7.0))
+    p = tmp_path / "f.geojson"
+    p.write_text(json.dumps(doc))
+    f = load_field(p)
+    g = grid_field(3, 4, 10, 2, 1, origin=(45.0, 7.0))
+    assert f.n_nodes == g.n_nodes and f.n_edges == g.n_edges
+    assert np.array_equal(f.src, g.src) and np.array_equal(f.dst, g.dst)
+    assert np.allclose(f.xy_m, g.xy_m, atol=0.01)
+    assert np.allclose(f.length_m, g.length_m, atol=0.01)
+
+
+def _rotated(rows, cols, deg):
+    g = grid_field(rows, cols)
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    boxes = []
+    for b in g.boxes:
+        boxes.append(Box(b.row_id, tuple((x * c - y * s, x * s + y * c) for x, y in b.corners_m)))
+    return g, boxes
+
+
+def test_rotated_boxes_give_the_same_graph_shape():
+    from planner.field import build_graph
+
+    g, boxes = _rotated(3, 3, 25.0)
+    xy, src, dst, length, _ = build_graph(boxes, max_link_m=1.6)
+    assert len(xy) == g.n_nodes and len(src) == g.n_edges
+    assert sorted(np.round(length, 6)) == sorted(np.round(g.length_m, 6))
+
+
+def test_irregular_layout_is_connected_and_feasible():
+    from planner.field import _make_field
+    from planner.geo import LocalFrame
+
+    rng = np.random.default_rng(3)
+    boxes = []
+    y = 0.0
+    for r in range(4):
+        x = rng.uniform(0, 2)
+        for c in range(3):
+            L = rng.uniform(6, 12)
+            boxes.append(Box(len(boxes), ((x, y), (x + L, y), (x + L, y - 2), (x, y - 2))))
+            x += L + rng.uniform(0.8, 1.5)
+        y -= 2 + rng.uniform(0.8, 1.5)
+    f = _make_field(boxes, LocalFrame(45, 7), "irregular", "test", max_link_m=4.0)
+    assert f.n_nodes == 48
+    assert np.all(f.length_m > 0)
+
+
+def _doc(features):
+    return {"type": "FeatureCollection", "features": features}
+
+
+def _row(coords, **props):
+    return {"type": "Feature", "properties": {"kind": "row", **props},
+            "geometry": {"type": "Polygon", "coordinates": [coords]}}
+
+
+SQ = [[7.0, 45.0], [7.0001, 45.0], [7.0001, 44.99998], [7.0, 44.99998], [7.0, 45.0]]
+
+
+@pytest.mark.parametrize("doc,where,words", [
+    ([1, 2], "", "FeatureCollection"),
+    (_doc([]), "features", "no 'row'"),
+    (_doc([{"type": "Feature", "properties": {"kind": "tree"}, "geometry": None}]),
+     "feature 0", "kind"),
+    (_doc([_row([[7.0, 45.0], [7.0001, 44.99998], [7.0001, 45.0], [7.0, 44.99998],
+                 [7.0, 45.0]])]), "feature 0", "self-intersecting"),
+    (_doc([_row([[7.0, 45.0], [7.0, 45.0], [7.0, 45.0], [7.0, 45.0], [7.0, 45.0]])]),
+     "feature 0", "degenerate"),
+    (_doc([_row(SQ), _row([[float("nan"), 45.0], [7.0001, 45.0], [7.0001, 44.99998],
+                           [7.0, 44.99998]])]), "feature 1 vertex 0", "finite"),
+    (_doc([_row([[7.0, 95.0], [7.0001, 95.0], [7.0001, 94.99998], [7.0, 94.99998]])]),
+     "feature 0 vertex 0", "out of range"),
+    (_doc([_row(SQ[:3])]), "feature 0", "4 corners"),
+])
+def test_bad_fields_name_the_feature(doc, where, words):
+    with pytest.raises(FieldError) as ei:
+        parse_field(doc, "bad.geojson")
+    msg = str(ei.value)
+    assert msg.startswith("bad.geojson: ")
+    assert where in msg and words in msg
+    assert "\n" not in msg
+
+
+def test_bad_field_file_cli_exit_2(tmp_path, fieldgw_cmd):
+    p = tmp_path / "bad.geojson"
+    p.write_text("{not json")
+    r = subprocess.run(fieldgw_cmd + ["simulate", "--field", str(p), "--scenario", "none"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "bad.geojson" in lines[0] and "line 1" in lines[0]
+    assert "Traceback" not in r.stderr
+
+
+def test_interest_features_set_phi(tmp_path):
+    doc = grid_geojson(2, 2, 10, 2, 1, origin=(45.0, 7.0))
+    doc["features"].append({"type": "Feature",
+                            "properties": {"kind": "interest", "weight": 2.0, "radius_m": 3.0},
+                            "geometry": {"type": "Point", "coordinates": [7.0, 45.0]}})
+    f = parse_field(doc, "f")
+    phi = f.phi()
+    assert set(np.unique(phi)) <= {0.0, 2.0}
+    near = np.hypot(f.xy_m[:, 0], f.xy_m[:, 1]) <= 3.0
+    assert np.array_equal(phi > 0, near)
+
+
+def test_gaussian_phi_is_centred():
+    f = grid_field(4, 4)
+    phi = f.phi()
+    assert phi.max() <= 1.0 and phi.min() > 0
+    # symmetric field: phi symmetric under the 180-degree rotation of node ids
+    assert np.allclose(phi, phi[::-1])
