@@ -1,18 +1,22 @@
 """Sans-I/O MAVLink codec: datagrams or stream bytes in, domain events out; events out as frames.
 
 Decoding (:class:`MavlinkDecoder`)
-    Framing is pymavlink's own parser object (``MAVLink.parse_char``, robust mode) of the
-    field dialect; its per-frame ``decode`` is replaced by :meth:`MavlinkDecoder._frame`, which
-    checks the CRC (with the message's CRC extra), the system id and the signature, and unpacks
-    only the messages the gateway uses, straight from the payload with the dialect's own
-    ``struct`` unpacker (no pymavlink message object per frame). Every other known message is
-    CRC-checked and handed on as a raw frame only.
+    The message table is pymavlink's, generated from the field dialect (CRC extras, ``struct``
+    unpackers, field order) and the CRC is pymavlink's (fastcrc's MCRF4XX). The framing loop
+    is our own (a regex finds start markers, then length, CRC, system id, signature): it
+    unpacks only the messages the gateway uses, straight from the payload (no pymavlink
+    message object per frame), and CRC-checks every other known message without decoding it.
+    pymavlink's ``MAVLink.parse_char`` was the first design and was dropped for two measured
+    reasons: on a bad CRC or bad incompat flags it skips the whole claimed length, so in a
+    byte stream one stray 0xFD byte can swallow up to 280 bytes of good frames after it, and
+    it needs its private state poked to reset at a datagram boundary.
 
-    ``receive_datagram`` treats a datagram as a boundary: the parser is reset before and after
-    it, so garbage or a truncated frame in one datagram never costs a frame of the next; inside
-    a datagram, bytes after a false start are rescanned. ``receive_stream`` (serial, TCP) keeps
-    the parser between calls and resynchronises after a bad frame by rescanning from the byte
-    after its start marker.
+    ``receive_datagram`` treats a datagram as a boundary: nothing carries over, so garbage or
+    a truncated frame in one datagram never costs a frame of the next; inside a datagram, the
+    bytes after a false start are rescanned. ``receive_stream`` (serial, TCP) keeps an
+    incomplete frame for the next call and resynchronises after a bad frame at the byte
+    after its start marker. A frame of an unknown message id (no CRC check possible) is
+    believed only if another start marker or the end of the data follows it.
 
     Both return a list of events: a :class:`RawFrame` for every frame that is intact and
     authentic (CRC, system id, signature), followed by its domain event (``UavState``,
@@ -34,10 +38,10 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from functools import partial
 from typing import Any
 
 import msgspec
@@ -195,7 +199,7 @@ class _RateLimitedLog:
                     f" (+{more} more since the last line)" if more else "")
 
 
-_DONE = object()   # returned to pymavlink's parser for every frame candidate we handled
+_MAGIC = re.compile(b"[\xfd\xfe]")   # MAVLink 2 and MAVLink 1 start markers
 
 
 class MavlinkDecoder:
@@ -234,7 +238,7 @@ class MavlinkDecoder:
     ['RawFrame', 'LinkHealth']
     >>> dec.receive_datagram(b"\\xfd\\x09garbage", 1)
     []
-    >>> dec.rejected["truncated"]
+    >>> dec.rejected["garbage"]
     1
     """
 
@@ -288,8 +292,8 @@ class MavlinkDecoder:
         c = i[MSG_CAMERA_TRACKING_GEO_STATUS]
         self._cam = tuple(c[k] for k in ("tracking_status", "lat", "lon", "vel_n", "vel_e",
                                          "camera_device_id"))
-        self._dgram = self._new_parser()
-        self._stream = self._new_parser()
+        self._pending = b""          # stream bytes of an incomplete frame
+        self._in_garbage = False
 
     # ---------------------------------------------------------------- public API
 
@@ -311,51 +315,37 @@ class MavlinkDecoder:
         out: list[Any] = []
         self._out = out
         self._t_ns = t_ns
-        p = self._dgram
-        _reset(p)
+        self._in_garbage = False
+        buf = bytes(data)
+        end = len(buf)
         try:
-            chunk: Any = data
-            truncated = False
-            while True:
-                m = p.parse_char(chunk)
-                chunk = b""
-                while m is not None:
-                    if m is not _DONE:
-                        self._bad_data(m)
-                    m = p.parse_char(b"")
-                if p.buf_len() <= 0:
-                    break
-                # the datagram ended inside a frame: skip its start byte, rescan the rest
-                truncated = True
-                p.buf_index += 1
-                p.expected_length = 8
-                p.have_prefix_error = False
+            pos = self._scan(buf, 0, end)
+            truncated = pos < end
+            while pos < end:          # ended inside a frame: skip its start byte, rescan
+                self._in_garbage = True
+                pos = self._scan(buf, pos + 1, end)
             if truncated:
-                self._reject("truncated", f"datagram of {len(data)} bytes ends inside a frame")
-        except Exception as e:  # wire data must never raise; pymavlink may
-            self._reject("garbage", f"parser error {type(e).__name__}: {e}")
-        _reset(p)
+                self._reject("truncated", f"datagram of {end} bytes ends inside a frame")
+        except Exception as e:  # pragma: no cover - wire data must never raise
+            self._reject("garbage", f"decoder error {type(e).__name__}: {e}")
         return out
 
     def receive_stream(self, data: bytes | bytearray | memoryview, t_ns: int) -> list[Any]:
         """Decode bytes of a byte stream (serial, TCP); a partial frame waits for more bytes.
 
-        After a bad frame the parser resynchronises on the next start marker, so the loss is
+        After a bad frame the scan resumes at the byte after its start marker, so the loss is
         at most the frames overlapping the corrupted bytes (measured in the fuzz tests).
         """
         out: list[Any] = []
         self._out = out
         self._t_ns = t_ns
-        p = self._stream
+        buf = self._pending + bytes(data) if self._pending else bytes(data)
         try:
-            m = p.parse_char(data)
-            while m is not None:
-                if m is not _DONE:
-                    self._bad_data(m)
-                m = p.parse_char(b"")
-        except Exception as e:
-            self._reject("garbage", f"parser error {type(e).__name__}: {e}")
-            _reset(p)
+            pos = self._scan(buf, 0, len(buf))
+            self._pending = buf[pos:]
+        except Exception as e:  # pragma: no cover - wire data must never raise
+            self._reject("garbage", f"decoder error {type(e).__name__}: {e}")
+            self._pending = b""
         return out
 
     def tick(self, now_ns: int) -> list[LinkHealth]:
@@ -372,82 +362,107 @@ class MavlinkDecoder:
 
     # ---------------------------------------------------------------- framing
 
-    def _new_parser(self) -> Any:
-        p = self._dialect.MAVLink(None)
-        p.robust_parsing = True
-        p.decode = partial(self._frame, p)   # pymavlink's parser calls self.decode(frame)
-        return p
-
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
         self._log(reason, detail)
 
-    def _bad_data(self, m: Any) -> None:
-        reason = str(getattr(m, "reason", ""))
-        data = getattr(m, "data", b"")
-        self._reject("garbage", f"{len(data)} bytes: {reason}")
+    def _garbage(self, detail: str) -> None:
+        """Count a run of skipped bytes once."""
+        if not self._in_garbage:
+            self._in_garbage = True
+            self._reject("garbage", detail)
 
-    def _frame(self, p: Any, b: bytearray) -> object:
-        """One frame candidate from pymavlink's framing: check, unpack, emit."""
-        n = len(b)
-        if b[0] == 0xFD:
-            if n < 12:
-                self._reject("garbage", f"frame of {n} bytes")
-                return _DONE
-            plen = b[1]
-            siglen = 13 if b[2] & 1 else 0
-            sysid, compid = b[5], b[6]
-            msgid = b[7] | (b[8] << 8) | (b[9] << 16)
+    def _scan(self, buf: bytes, pos: int, end: int) -> int:
+        """Decode the frames of ``buf[pos:end]``; returns where an incomplete frame starts
+        (``end`` if none)."""
+        find = _MAGIC.search
+        while pos < end:
+            c = buf[pos]
+            if c != 0xFD and c != 0xFE:
+                m = find(buf, pos, end)
+                nxt = m.start() if m is not None else end
+                self._garbage(f"{nxt - pos} bytes that start no frame")
+                pos = nxt
+                continue
+            if end - pos < 3:
+                return pos
+            plen = buf[pos + 1]
+            if c == 0xFD:
+                flags = buf[pos + 2]
+                if flags & 0xFE:
+                    self._garbage(f"unknown incompat flags 0x{flags:02x}")
+                    pos += 1
+                    continue
+                n = 12 + plen + (13 if flags else 0)
+            else:
+                n = 8 + plen
+            if end - pos < n:
+                return pos
+            if self._frame(buf, pos, n, end):
+                self._in_garbage = False
+                pos += n
+            else:
+                self._in_garbage = True
+                pos += 1
+        return pos
+
+    def _frame(self, buf: bytes, pos: int, n: int, end: int) -> bool:
+        """Check, unpack and emit one frame candidate of ``n`` bytes at ``pos``.
+
+        Returns False if it is no frame after all (the scan resumes at ``pos + 1``).
+        """
+        if buf[pos] == 0xFD:
+            siglen = 13 if buf[pos + 2] else 0
+            sysid, compid = buf[pos + 5], buf[pos + 6]
+            msgid = buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)
             hl = 10
         else:
-            if n < 8:
-                self._reject("garbage", f"frame of {n} bytes")
-                return _DONE
-            plen, siglen, sysid, compid, msgid, hl = b[1], 0, b[3], b[4], b[5], 6
-        if hl + plen + 2 + siglen != n:
-            self._reject("garbage", f"length {plen} does not match a frame of {n} bytes")
-            return _DONE
+            siglen, sysid, compid, msgid, hl = 0, buf[pos + 3], buf[pos + 4], buf[pos + 5], 6
         spec = self._specs.get(msgid)
         if spec is None:
+            # No CRC extra, no CRC check: believe the frame boundary only if another frame
+            # (or the end of the data) follows; else it is a false start in garbage.
+            nxt = pos + n
+            if nxt < end and buf[nxt] != 0xFD and buf[nxt] != 0xFE:
+                return False
             self._reject("unknown_msgid", f"message id {msgid} from {sysid}/{compid} is in "
                          "no known dialect (no CRC check possible)")
-            return _DONE
+            return True
         extra, unpack, size, handler = spec
-        end = hl + plen
-        if _crc16(b[1:end] + extra) != (b[end] | (b[end + 1] << 8)):
+        pend = pos + hl + buf[pos + 1]
+        if _crc16(buf[pos + 1:pend] + extra) != (buf[pend] | (buf[pend + 1] << 8)):
             self._reject("bad_crc", f"message id {msgid}, {n} bytes")
-            # resynchronise: rescan from the byte after this frame's start marker
-            p.buf_index -= n - 1
-            return _DONE
+            return False
         if sysid != self.uav_sysid:
             self._reject("wrong_sysid", f"system id {sysid} (expected {self.uav_sysid}), "
                          f"message id {msgid}")
-            return _DONE
+            return True
+        frame = buf[pos:pos + n] if n != end or pos else buf
         if self._verifier is not None:
             if not siglen:
                 self._reject("unsigned", f"unsigned message id {msgid} while signing is on")
-                return _DONE
-            why = self._verifier.check(b, sysid, compid)
+                return True
+            why = self._verifier.check(frame, sysid, compid)
             if why is not None:
                 self._reject(why, f"message id {msgid} from {sysid}/{compid}")
-                return _DONE
+                return True
         self.accepted[msgid] += 1
         if self._emit_raw:
-            self._out.append(RawFrame(self._t_ns, msgid, sysid, compid, bytes(b)))
+            self._out.append(RawFrame(self._t_ns, msgid, sysid, compid, frame))
         if handler is not None:
-            payload = b[hl:end]
+            plen = pend - pos - hl
             if plen < size:
-                payload += bytes(size - plen)   # MAVLink 2 trims trailing zero bytes
-            elif plen > size:
-                payload = payload[:size]
+                payload = buf[pos + hl:pend] + bytes(size - plen)   # MAVLink 2 trims zeros
+            else:
+                payload = buf[pos + hl:pos + hl + size]
             try:
                 ev = handler(unpack(payload), sysid, compid)
             except _Reject as r:
                 self._reject(r.reason, r.detail)
-                return _DONE
+                return True
             if ev is not None:
                 self._out.append(ev)
-        return _DONE
+        return True
 
     # ---------------------------------------------------------------- messages
 
@@ -589,13 +604,6 @@ class MavlinkDecoder:
         if self._outside(x, y, self._margin_m + radius):
             raise _Reject("outside_field", f"{what} at ({x:.0f}, {y:.0f}) m")
         return Hotspot(self._t_ns, hid, lat, lon, x, y, float(radius), float(weight))
-
-
-def _reset(p: Any) -> None:
-    p.buf = bytearray()
-    p.buf_index = 0
-    p.expected_length = 8
-    p.have_prefix_error = False
 
 
 def _flat_index(cls: Any) -> dict[str, int]:
