@@ -1,0 +1,185 @@
+"""``fieldgw demo``: the whole mission on loopback, against mock vehicles.
+
+Writes a built-in 4x4-box field and a mission config, starts the gateway, one mock UAV and
+three mock UGVs as separate processes (real MAVLink over UDP, real Zenoh on 127.0.0.1,
+free ports), runs the mission to full coverage at an accelerated clock, stops them all and
+prints where the recording and the plots are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from planner.field import DEFAULT_ORIGIN, grid_field
+from planner.scenario import builtin_scenarios, load_scenario
+
+_STARTS = [0, 24, 56]
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("demo", help="the whole mission on loopback against mock vehicles",
+                       description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--scenario", default="regular",
+                   help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file")
+    p.add_argument("--out", default="demo-out", metavar="DIR",
+                   help="folder for the field, config, recordings and plots (default demo-out)")
+    p.add_argument("--speedup", type=float, default=6.0,
+                   help="clock acceleration: UGVs drive and machinery moves this much faster "
+                        "(default 6)")
+    p.add_argument("--timeout", type=float, default=110.0, help="give up after this many s")
+    p.set_defaults(func=run)
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class _Child:
+    def __init__(self, name: str, cmd: list[str], log_path: Path) -> None:
+        self.name = name
+        self.log = log_path.open("w", encoding="utf-8")
+        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
+                                  start_new_session=True, bufsize=1)
+        self.lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.p.stdout is not None
+        for line in self.p.stdout:
+            self.lines.put(line)
+
+    def wait_line(self, prefix: str, timeout: float) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                line = self.lines.get(timeout=0.1)
+            except queue.Empty:
+                if self.p.poll() is not None:
+                    raise RuntimeError(f"{self.name} exited with code {self.p.returncode} "
+                                       f"(log: {self.log.name})") from None
+                continue
+            if line.startswith(prefix):
+                return line.strip()
+        raise RuntimeError(f"{self.name} did not say {prefix!r} within {timeout:.0f} s "
+                           f"(log: {self.log.name})")
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            try:
+                os.killpg(self.p.pid, signal.SIGTERM)
+                self.p.wait(timeout=5)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                try:
+                    os.killpg(self.p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self.p.wait(timeout=5)
+        self.log.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    sc = load_scenario(args.scenario)     # fails early (exit 2) on a bad scenario
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    f = grid_field(4, 4, 10, 2, 1, DEFAULT_ORIGIN)
+    (out / "field.geojson").write_text(json.dumps(f.to_geojson()), encoding="utf-8")
+    scen_arg = args.scenario if not Path(args.scenario).exists() else str(
+        Path(args.scenario).resolve())
+    mav_port = _free_port(socket.SOCK_DGRAM)
+    z_port = _free_port(socket.SOCK_STREAM)
+    speed = 1.0 * args.speedup
+    cfg = f"""[mission]
+field_id = "demo"
+field = "field.geojson"
+ugvs = ["ugv1", "ugv2", "ugv3"]
+starts = {_STARTS}
+mode = "complete"
+scenario = "{sc.name}"
+
+[gateway]
+ugv_speed_mps = {speed}
+max_duration_s = {args.timeout}
+obstacle_ttl_s = {max(3.0 / args.speedup, 0.6)}
+replan_period_s = 0.2
+
+[mavlink]
+url = "udpin:127.0.0.1:{mav_port}"
+uav_sysid = 1
+
+[zenoh]
+mode = "peer"
+listen = ["tcp/127.0.0.1:{z_port}"]
+
+[record]
+dir = "runs"
+"""
+    (out / "mission.toml").write_text(cfg, encoding="utf-8")
+    py = [sys.executable, "-m", "gateway"]
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    children: list[_Child] = []
+    t0 = time.monotonic()
+
+    def say(msg: str) -> None:
+        print(f"[{time.monotonic() - t0:5.1f} s] {msg}", flush=True)
+
+    result: dict[str, Any] = {}
+    try:
+        say(f"field: 4x4 boxes ({f.n_nodes} nodes), scenario {sc.name}; starting the gateway")
+        gw = _Child("gateway", py + ["run", "--config", str(out / "mission.toml")],
+                    logs / "gateway.log")
+        children.append(gw)
+        gw.wait_line("READY", 30)
+        for i, s in enumerate(_STARTS):
+            c = _Child(f"ugv{i + 1}", py + [
+                "mock", "ugv", "--id", f"ugv{i + 1}", "--field-id", "demo",
+                "--field", str(out / "field.geojson"), "--start-node", str(s),
+                "--speed-mps", str(speed), "--zenoh-connect", f"tcp/127.0.0.1:{z_port}"],
+                logs / f"ugv{i + 1}.log")
+            children.append(c)
+        for c in children[1:]:
+            c.wait_line("READY", 30)
+        say("3 mock UGVs up; starting the mock UAV")
+        uav = _Child("uav", py + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav_port}",
+                                  "--field", str(out / "field.geojson"), "--scenario", scen_arg,
+                                  "--time-scale", str(args.speedup)], logs / "uav.log")
+        children.append(uav)
+        uav.wait_line("READY", 30)
+        say("mock UAV flying; mission running")
+        line = gw.wait_line("RESULT", args.timeout)
+        result = json.loads(line.split(" ", 1)[1])
+        gw.p.wait(timeout=20)
+        code = gw.p.returncode
+    except RuntimeError as e:
+        print(f"fieldgw: demo failed: {e}", file=sys.stderr)
+        return 1
+    finally:
+        for c in reversed(children):
+            c.stop()
+    rec = result.get("recording")
+    plots: list[Path] = []
+    if rec:
+        from gateway.cmd_plot import plot_recording
+
+        plots = plot_recording(Path(rec), out / "plots")
+    mo = result.get("min_obstacle_distance_m")
+    say(f"recording: {rec}")
+    for p in plots:
+        say(f"plot: {p}")
+    print(f"demo {sc.name}: {result.get('reason')}, {100 * float(result.get('covered_fraction', 0)):.0f}% "
+          f"covered, {result.get('distance_m')} m driven, min distance to machinery "
+          f"{'-' if mo is None else f'{mo:.2f} m'}")
+    return 0 if code == 0 and result.get("reason") == "covered" else 1

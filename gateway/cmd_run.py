@@ -1,0 +1,53 @@
+"""``fieldgw run``: the gateway on the field laptop."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from gateway.config import load_config, render_config
+from planner.errors import InputError
+from planner.field import load_field
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("run", help="run the gateway (the mission)",
+                       description="Run a mission: MAVLink from the UAV, coverage planning, "
+                                   "waypoints to the UGVs over Zenoh, everything recorded to "
+                                   "MCAP. Ctrl-C holds the UGVs and closes the recording.")
+    p.add_argument("--config", metavar="mission.toml", help="mission config (TOML)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the effective config (defaults filled in) and exit")
+    p.add_argument("--resume", metavar="FILE.mcap",
+                   help="restart a mission from its recording: visited nodes and positions")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also serve a live Foxglove WebSocket view on 127.0.0.1:8765")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    if args.print_config:
+        sys.stdout.write(render_config(cfg))
+        return 0
+    if cfg.rows_from_uav:
+        raise InputError(cfg.source, "key mission.rows_from_uav",
+                         "rows from the UAV are recorded but a mission still needs a field file "
+                         "in this version")
+    fpath = cfg.path(cfg.field)
+    field = load_field(fpath, origin=cfg.origin)
+    if cfg.starts:
+        bad = [s for s in cfg.starts if s >= field.n_nodes]
+        if bad:
+            raise InputError(cfg.source, "key mission.starts", f"node {bad[0]} does not exist "
+                             f"(the field has {field.n_nodes} nodes)")
+    resume = None
+    if args.resume:
+        from gateway.resume import resume_state
+
+        resume = resume_state(Path(args.resume), list(cfg.ugvs))
+    from gateway.runner import run_gateway
+
+    return run_gateway(cfg, field, fpath.read_text(encoding="utf-8"), resume)

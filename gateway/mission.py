@@ -1,0 +1,404 @@
+"""The mission's logic, without I/O: who is where, what is known, when to plan, what to send.
+
+The asyncio runner (:mod:`gateway.runner`) feeds it events with their receive times and
+carries out what it returns; ``fieldgw replay --check`` re-runs its planning steps from
+the recorded inputs. Planning is event-driven: a UGV is planned when it reaches its node
+(or joins), and every UGV standing at a node is re-planned when the weights change.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adapters.events import Hotspot, ObstacleTrack, TerrainPatch
+from adapters.tracks import TrackTable
+from adapters.zenoh_payloads import UgvState, Waypoint
+from planner.fast import FastPlanner
+from planner.field import Field
+from planner.fleet import FleetState, Reason, StepResult
+from planner.model import Interest, MudPatch, Obstacle, Params
+from planner.weights import EdgeWeights, edge_weights, mud_penalty
+
+__all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
+
+log = logging.getLogger("fieldgw.mission")
+
+_NODE_SNAP_M = 2.5
+
+
+@dataclass
+class UgvSlot:
+    """What the gateway knows of one UGV."""
+
+    name: str
+    index: int
+    present: bool = False
+    node: int | None = None          # node it stands on / last reached
+    target: int | None = None        # node it was sent to (None: none pending)
+    seq: int = 0
+    x_m: float = math.nan
+    y_m: float = math.nan
+    last_t_ns: int = 0
+    holding: bool = False
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class StepInputs:
+    """Everything a planning step depends on (recorded, so replay can re-run it)."""
+
+    obstacles: tuple[Obstacle, ...]
+    mud: tuple[MudPatch, ...]
+    hotspots: tuple[Interest, ...]
+    positions: tuple[int, ...]
+    active: tuple[bool, ...]
+    visited: tuple[int, ...]
+    goals: tuple[int | None, ...]
+    crossing: tuple[tuple[int, int] | None, ...]
+    plan: tuple[int, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "obstacles": [[o.track_id, o.x_m, o.y_m, o.vx_mps, o.vy_mps] for o in self.obstacles],
+            "mud": [{"id": m.patch_id, "severity": m.severity, "polygon_m": m.polygon_m}
+                    for m in self.mud],
+            "hotspots": [{"center_m": h.polygon_m[0], "radius_m": h.radius_m, "weight": h.weight}
+                         for h in self.hotspots],
+            "positions": list(self.positions), "active": list(self.active),
+            "visited": list(self.visited), "goals": list(self.goals),
+            "crossing": [list(c) if c else None for c in self.crossing], "plan": list(self.plan),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> StepInputs:
+        return cls(
+            tuple(Obstacle(int(o[0]), *map(float, o[1:5])) for o in d["obstacles"]),
+            tuple(MudPatch(int(m["id"]), tuple(tuple(p) for p in m["polygon_m"]),
+                           float(m["severity"])) for m in d["mud"]),
+            tuple(Interest((tuple(h["center_m"]),), float(h["weight"]), float(h["radius_m"]))
+                  for h in d.get("hotspots", [])),
+            tuple(d["positions"]), tuple(bool(a) for a in d["active"]), tuple(d["visited"]),
+            tuple(d["goals"]), tuple(tuple(c) if c else None for c in d["crossing"]),
+            tuple(d["plan"]))
+
+
+def phi_for(f: Field, hotspots: Sequence[Interest]) -> np.ndarray:
+    """phi from the field's interest areas, plus hotspots from the UAV if any."""
+    if not hotspots:
+        return f.phi()
+    g = Field(f.boxes, f.xy_m, f.src, f.dst, f.length_m, f.mud,
+              tuple(f.interests) + tuple(hotspots), f.frame, f.name, f.boundary_m, f.node_box)
+    return g.phi()
+
+
+def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,
+             mud_cache: dict[tuple[int, ...], np.ndarray] | None = None
+             ) -> tuple[StepResult, EdgeWeights]:
+    """One planning step from its recorded inputs (the runner and replay both use this)."""
+    mud = list(f.mud) + list(inp.mud)
+    key = tuple(sorted((m.patch_id, m.severity) for m in mud))  # type: ignore[misc]
+    cache = mud_cache if mud_cache is not None else {}
+    if key not in cache:
+        cache[key] = mud_penalty(f, mud, p)
+    w = edge_weights(f, inp.obstacles, cache[key], p)
+    visited = np.zeros(f.n_nodes, dtype=bool)
+    visited[list(inp.visited)] = True
+    state = FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing)
+    phi = phi_for(f, inp.hotspots)
+    return planner.step(w, phi, state, plan=list(inp.plan)), w
+
+
+class Mission:
+    """The gateway's mission state.
+
+    Parameters
+    ----------
+    f : Field
+    ugvs : sequence of str
+        UGV ids, in planning order.
+    p : Params
+    starts : sequence of int, optional
+        Start nodes; else each UGV's first reported position snaps to the nearest node.
+    obstacle_ttl_s, hold_radius_m : float
+        Track lifetime; radius around a lost obstacle inside which UGVs hold while the UAV
+        link is down.
+    """
+
+    def __init__(self, f: Field, ugvs: Sequence[str], p: Params,
+                 starts: Sequence[int] = (), obstacle_ttl_s: float = 3.0,
+                 hold_radius_m: float = 15.0) -> None:
+        self.f, self.p = f, p
+        self.slots = [UgvSlot(u, i) for i, u in enumerate(ugvs)]
+        self.by_name = {s.name: s for s in self.slots}
+        self.starts = list(starts)
+        self.planner = FastPlanner(f, p)
+        self.tracks = TrackTable(obstacle_ttl_s)
+        self.mud: dict[int, MudPatch] = {}
+        self.hotspots: dict[int, Interest] = {}
+        self.visited = np.zeros(f.n_nodes, dtype=bool)
+        self.phi = phi_for(f, ())
+        self.goals: list[int | None] = [None] * len(self.slots)
+        self.step_no = 0
+        self.hold_radius_m = hold_radius_m
+        self.link_up = True
+        self.ghosts: dict[int, Obstacle] = {}       # last known obstacles while the link is down
+        self.last_H = math.nan
+        self.weights_key: bytes | None = None
+        self._mud_cache: dict[tuple[int, ...], np.ndarray] = {}
+        self.distance_m = [0.0] * len(self.slots)
+        self.min_obstacle_distance_m = math.inf
+        self.decision_times_s: list[float] = []
+
+    # -- progress -------------------------------------------------------------------------
+
+    @property
+    def todo(self) -> np.ndarray:
+        return self.phi > 0
+
+    def covered_fraction(self) -> float:
+        t = self.todo
+        return float(self.visited[t].mean()) if t.any() else 1.0
+
+    def done(self) -> bool:
+        return bool(np.all(self.visited[self.todo]))
+
+    def restore(self, visited: Sequence[int], positions: dict[str, int]) -> None:
+        """Resume: nodes already visited and last known nodes of the UGVs."""
+        self.visited[list(visited)] = True
+        for name, node in positions.items():
+            if name in self.by_name:
+                self.by_name[name].node = node
+
+    # -- events ---------------------------------------------------------------------------
+
+    def on_track(self, tr: ObstacleTrack) -> None:
+        self.tracks.update(tr)
+
+    def on_patch(self, tp: TerrainPatch) -> None:
+        if tp.vertices_m:
+            poly = tuple(tp.vertices_m)
+        else:
+            poly = tuple((tp.x_m + tp.radius_m * math.cos(a), tp.y_m + tp.radius_m * math.sin(a))
+                         for a in np.linspace(0, 2 * math.pi, 8, endpoint=False))
+        self.mud[tp.patch_id] = MudPatch(10_000 + tp.patch_id, poly, tp.severity)
+
+    def on_hotspot(self, h: Hotspot) -> None:
+        new = Interest(((h.x_m, h.y_m),), h.weight, h.radius_m)
+        if self.hotspots.get(h.hotspot_id) != new:
+            self.hotspots[h.hotspot_id] = new
+            self.phi = phi_for(self.f, list(self.hotspots.values()))
+
+    def on_link(self, up: bool) -> None:
+        if up:
+            self.ghosts.clear()
+        else:
+            self.ghosts = {o.track_id: o for o in self.tracks.current()}
+        self.link_up = up
+
+    def on_joined(self, name: str) -> bool:
+        s = self.by_name.get(name)
+        if s is None:
+            return False
+        s.present = True
+        return True
+
+    def on_left(self, name: str) -> bool:
+        s = self.by_name.get(name)
+        if s is None:
+            return False
+        s.present = False
+        s.target = None
+        self.goals[s.index] = None
+        return True
+
+    def on_state(self, name: str, st: UgvState, t_ns: int) -> bool:
+        """A UGV state; returns True if the UGV now needs a plan (reached its node)."""
+        s = self.by_name.get(name)
+        if s is None:
+            return False
+        s.last_t_ns = t_ns
+        if st.x_m is not None and st.y_m is not None:
+            s.x_m, s.y_m = st.x_m, st.y_m
+        else:
+            x, y = self.f.frame.to_enu(st.lat, st.lon)
+            s.x_m, s.y_m = float(x), float(y)
+        if not s.present:
+            s.present = True
+        node = st.node
+        if node is not None and not 0 <= node < self.f.n_nodes:
+            node = None
+        if s.node is None:
+            # first fix: the configured start, else the nearest node
+            if node is None:
+                near = self.f.nearest_node(s.x_m, s.y_m)
+                if math.hypot(*(self.f.xy_m[near] - (s.x_m, s.y_m))) <= _NODE_SNAP_M:
+                    node = near
+            if node is None:
+                return False
+            s.node = node
+            self.visited[node] = True
+            return True
+        if node is not None and s.target is not None and node == s.target:
+            e = self.f.edge_index(s.node, node)
+            if e >= 0:
+                self.distance_m[s.index] += float(self.f.length_m[e])
+            s.node, s.target = node, None
+            self.visited[node] = True
+            return True
+        if node is not None and s.target is None and node != s.node:
+            s.node = node
+            self.visited[node] = True
+            return True
+        return False
+
+    # -- planning -------------------------------------------------------------------------
+
+    def obstacles(self, now_ns: int) -> list[Obstacle]:
+        """Known obstacles, predicted to ``now_ns`` by their last velocity."""
+        out = []
+        for tr in self.tracks.tracks():
+            dt = max(0.0, (now_ns - tr.t_ns) / 1e9)
+            out.append(Obstacle(tr.track_id, tr.x_m + tr.vx_mps * dt, tr.y_m + tr.vy_mps * dt,
+                                tr.vx_mps, tr.vy_mps))
+        return out
+
+    def inputs(self, now_ns: int, plan: Sequence[int]) -> StepInputs:
+        n = len(self.slots)
+        pos, active, crossing = [], [], []
+        visited = self.visited.copy()
+        for s in self.slots:
+            ok = s.present and s.node is not None
+            active.append(ok)
+            if not ok:
+                pos.append(0)
+                crossing.append(None)
+                continue
+            assert s.node is not None
+            if s.target is not None and s.target != s.node:
+                pos.append(s.target)
+                crossing.append((s.node, s.target))
+                visited[s.target] = True
+            else:
+                pos.append(s.node)
+                crossing.append(None)
+        # inactive UGVs park on a node no one else uses (they own nothing, block nothing)
+        used = {pos[k] for k in range(n) if active[k]}
+        spare = (v for v in range(self.f.n_nodes) if v not in used)
+        for k in range(n):
+            if not active[k]:
+                pos[k] = next(spare)
+        return StepInputs(tuple(self.obstacles(now_ns)), tuple(self.mud.values()),
+                          tuple(self.hotspots.values()), tuple(pos), tuple(active),
+                          tuple(int(v) for v in np.nonzero(visited)[0]), tuple(self.goals),
+                          tuple(crossing), tuple(plan))
+
+    def ready(self) -> list[int]:
+        """UGVs standing at a node with nothing pending, and allowed to move."""
+        out = []
+        for s in self.slots:
+            if s.present and s.node is not None and s.target is None:
+                if not self.link_up and self._near_ghost(s):
+                    continue
+                out.append(s.index)
+        return out
+
+    def _near_ghost(self, s: UgvSlot) -> bool:
+        if s.node is None:
+            return False
+        x, y = self.f.xy_m[s.node]
+        return any(math.hypot(g.x_m - x, g.y_m - y) <= self.hold_radius_m
+                   for g in self.ghosts.values())
+
+    def held_by_link(self) -> list[str]:
+        return [s.name for s in self.slots if s.present and not self.link_up
+                and self._near_ghost(s)]
+
+    def plan(self, now_ns: int, plan: Sequence[int] | None = None
+             ) -> tuple[StepInputs, StepResult, float, bool]:
+        """Run one planning step for ``plan`` (default: every ready UGV).
+
+        Returns the inputs, the result, the decision time in seconds and whether the
+        weights changed since the last step.
+        """
+        todo = self.ready() if plan is None else list(plan)
+        inp = self.inputs(now_ns, todo)
+        t0 = time.perf_counter()
+        res, w = run_step(self.planner, self.f, self.p, inp, self._mud_cache)
+        dt = time.perf_counter() - t0
+        changed = w.key != self.weights_key
+        self.weights_key = w.key
+        self.step_no += 1
+        self.last_H = res.H
+        self.decision_times_s.append(dt)
+        return inp, res, dt, changed
+
+    def apply(self, res: StepResult, now_ns: int) -> list[tuple[str, Waypoint]]:
+        """Carry out a step: the waypoints to send (moves, and holds for newly held UGVs)."""
+        out = []
+        self.goals = list(res.goals)
+        for d in res.decisions:
+            s = self.slots[d.ugv]
+            if d.reason == Reason.IDLE or s.node is None:
+                continue
+            s.reason = d.reason
+            if d.move is not None:
+                s.target = d.move
+                s.holding = False
+                out.append((s.name, self.waypoint(s, d.move, now_ns, False)))
+            elif not s.holding:
+                s.holding = True
+                out.append((s.name, self.waypoint(s, s.node, now_ns, True)))
+        return out
+
+    def hold_all(self, now_ns: int) -> list[tuple[str, Waypoint]]:
+        out = []
+        for s in self.slots:
+            if s.present:
+                node = s.node if s.node is not None else 0
+                s.holding = True
+                out.append((s.name, self.waypoint(s, node, now_ns, True)))
+        return out
+
+    def waypoint(self, s: UgvSlot, node: int, now_ns: int, hold: bool) -> Waypoint:
+        s.seq += 1
+        x, y = self.f.xy_m[node]
+        lat, lon = self.f.frame.to_geodetic(x, y)
+        g = self.goals[s.index]
+        return Waypoint(s.seq, now_ns, int(node), float(lat), float(lon), float(x), float(y),
+                        hold, (int(g),) if g is not None and g != node else ())
+
+    def unsafe_in_transit(self, w: EdgeWeights) -> list[int]:
+        """UGVs driving onto an edge or node that became unsafe (they are sent back)."""
+        out = []
+        for s in self.slots:
+            if s.present and s.node is not None and s.target is not None and s.target != s.node:
+                e = self.f.edge_index(s.node, s.target)
+                if e >= 0 and (w.blocked[e] or w.danger[s.target]) and not w.danger[s.node]:
+                    out.append(s.index)
+        return out
+
+    def send_back(self, k: int, now_ns: int) -> tuple[str, Waypoint]:
+        s = self.slots[k]
+        assert s.node is not None
+        s.target = s.node
+        return s.name, self.waypoint(s, s.node, now_ns, False)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "step": self.step_no, "H": self.last_H, "covered_fraction": self.covered_fraction(),
+            "visited": int(self.visited[self.todo].sum()), "to_visit": int(self.todo.sum()),
+            "ugvs": {s.name: {"present": s.present, "node": s.node, "target": s.target,
+                              "reason": s.reason, "distance_m": round(self.distance_m[s.index], 2)}
+                     for s in self.slots},
+            "obstacles": len(self.tracks), "uav_link_up": self.link_up,
+            "held_by_link": self.held_by_link(),
+        }
+
+
