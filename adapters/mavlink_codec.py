@@ -89,16 +89,22 @@ _MAX_RADIUS_M = 10_000.0
 _MAX_UAV_SPEED_MPS = 100.0
 _LOG_INTERVAL_S = 5.0
 
+
+def _crc16_slow(data: Any, initial: int | None = None) -> int:
+    """CRC-16/MCRF4XX (the X.25 CRC of MAVLink), when fastcrc is missing."""
+    acc = 0xFFFF if initial is None else initial
+    for b in data:
+        tmp = b ^ (acc & 0xFF)
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        acc = (acc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
+    return acc
+
+
+_crc16: Callable[..., int]
 try:
     from fastcrc.crc16 import mcrf4xx as _crc16
 except ImportError:  # pragma: no cover - fastcrc is a pymavlink dependency
-    def _crc16(data: Any, initial: int | None = None) -> int:
-        acc = 0xFFFF if initial is None else initial
-        for b in data:
-            tmp = b ^ (acc & 0xFF)
-            tmp = (tmp ^ (tmp << 4)) & 0xFF
-            acc = (acc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
-        return acc
+    _crc16 = _crc16_slow
 
 
 class RawFrame(msgspec.Struct, frozen=True, tag=True):

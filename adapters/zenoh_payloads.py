@@ -320,6 +320,8 @@ def _decode(dec: msgspec.json.Decoder[Any], payload: bytes) -> Any:
         msg = str(e)
         if msg.startswith("Object missing required field"):
             raise DecodeError("missing_field", msg) from None
+        if msg.startswith("Number out of range"):   # 1e999: would be inf
+            raise DecodeError("nan", msg) from None
         if msg.startswith("Expected `object`"):
             raise DecodeError("not_object", msg) from None
         raise DecodeError("wrong_type", msg) from None

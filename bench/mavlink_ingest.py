@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import os
 import random
 import socket
@@ -205,13 +206,15 @@ def mavutil_baseline(rate: float, count: int, garbage_rate: float = 0.0) -> tupl
     return got, dt
 
 
-def bench_udp(rates: list[int], seconds: float) -> None:
+def bench_udp(rates: list[int], seconds: float, flood_count: int = 100_000) -> None:
     print(f"\n2. UDP loopback, one GLOBAL_POSITION_INT per datagram, {seconds:g} s per rate "
           "(events handed on)")
     print(f"   {'offered/s':>10}  {'receiver':<28}{'received':>10}{'loss':>9}{'frames/s':>11}"
           f"{'vs mavutil':>12}")
+    print("   (frames/s = received / sending time; offered 1,000,000 = unpaced sender, 100,000 "
+          "frames: the ceiling)")
     for r in rates:
-        n = int(r * seconds)
+        n = int(r * seconds) if r < 1_000_000 else flood_count
         b_got, b_dt = mavutil_baseline(r, n)
         o_got, o_dt = ours(r, n)
         for name, got, dt in (("pymavlink mavutil (baseline)", b_got, b_dt),
@@ -236,6 +239,8 @@ def main() -> None:
     ap.add_argument("--rates", default="5000,20000,40000")
     ap.add_argument("--garbage-seconds", type=float, default=6.0)
     ap.add_argument("--memory-frames", type=int, default=200_000)
+    ap.add_argument("--no-flood", action="store_true",
+                    help="skip the unpaced run that shows the ceiling")
     ap.add_argument("--role", default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, default=0, help=argparse.SUPPRESS)
@@ -248,7 +253,9 @@ def main() -> None:
     print(f"mavlink_ingest: python {sys.version.split()[0]}, {os.cpu_count()} cpus, "
           f"rmem_max {Path('/proc/sys/net/core/rmem_max').read_text().strip()} B")
     bench_memory(a.memory_frames)
-    bench_udp([int(x) for x in a.rates.split(",")], a.seconds)
+    logging.getLogger("adapters.mavlink_codec").setLevel(logging.ERROR)
+    rates = [int(x) for x in a.rates.split(",")]
+    bench_udp(rates + ([] if a.no_flood else [1_000_000]), a.seconds, flood_count=100_000)
     bench_garbage(a.garbage_seconds)
 
 

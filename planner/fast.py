@@ -4,15 +4,37 @@ What makes it fast (and still exact):
 
 - The turn-aware graph is built once per field (:class:`planner.turns.TurnGraph`); a weight
   change only refills the CSR data array.
-- J from a node is one ``scipy.sparse.csgraph.dijkstra`` run, cached per (weights, node):
-  when the weights did not change since the last step, a UGV's J is not searched again.
-- H does not depend on how ties are split, only on ``sum(phi * min_k J_k)``. For UGV k at p
-  with the others' least cost M, a candidate u scores ``sum(phi * min(J_u, M))``, and J_u
-  only matters where it is below M. Every state on such a path has cost < M(v) + lam, and
-  J_u >= J_p - c(p, u) - lam, so the search for all of k's candidates runs at once on the
-  sub-graph of states at nodes where ``J_p < M + max c(p, u) + 2 lam``: roughly k's own cell
-  instead of the whole field. Distances on the sub-graph are exact where they matter and
-  too large elsewhere, which ``min(., M)`` absorbs.
+- **J with bounds.** The planner keeps, per node q (while the weights stay the same), an
+  *entry* ``(U, L)``: two arrays with ``L <= J(q, .) <= U`` everywhere; J is known where
+  ``L == U``. A full search gives ``L = U = J``. Most entries come from *bounded* searches
+  on a sub-graph (``TurnGraph.sub_matrix``): distances there are costs of real paths, so
+  ``U >= J``; and a bounded search carries a certificate (below) ``J < B => U = J``, so
+  ``L = min(U, B)`` is a lower bound (where ``U >= B``, J < B is impossible). Entries for one
+  node are merged by ``U = min(U1, U2)``, ``L = max(L1, L2)``.
+- **What H and the partition need.** H does not depend on how ties are split, only on
+  ``sum(phi * min_k J_k)``. Every consumer checks that the minimum it needs is determined:
+  ``min_k L_k == min_k U_k`` on the nodes that matter (phi > 0 for H and scores; every node
+  for the partition, which also needs each ``J_k <= thr`` decided: ``U_k <= thr`` or
+  ``L_k > thr``). Where a check fails, the entries that leave it open are searched again
+  (a bounded search against the current fleet, then, if still open, a full search): the
+  result never depends on the bounds, only the work does.
+- **The certificate.** Let m be any minimum of true J's (of some UGVs) and S >= 0 a slack. On
+  a least path from q to a node v with ``J_q(v) < m(v) + S``, a state at node x with cost d
+  has ``d <= J_q(v) - rest`` and ``m(v) <= m(x) + rest + lam`` (from m's best state at x,
+  follow the path: at most one more turn), so ``d < m(x) + S + lam``, and ``J_q(x) <= d``.
+  So a search on the sub-graph of the nodes x where a lower bound ``lb_q(x)`` of ``J_q(x)``
+  is below ``m_hi(x) + S + lam`` (``m_hi >= m``) finds every such v exactly: ``B = m_lo + S``
+  with ``m_lo <= m``. Lower bounds used: the Euclidean distance from q (every weight is at
+  least the edge's length), an older entry's L, and for a candidate u next to p,
+  ``J_u(x) >= J_p(x) - c(p, u) - lam`` (p -> u, then u's path, at most one more turn).
+  ``S`` (two long edges and some turns) keeps an entry useful for the next steps, when every
+  UGV has moved by one edge.
+- **Sharing.** A UGV's candidates are searched together on one sub-graph (m = the other
+  UGVs' least cost): roughly the UGV's own cell plus a band, instead of the whole field. The
+  node a UGV moves to is one of its candidates, so its entry is already there: no full
+  search after a move. With several positions unknown (a new field or new weights) one
+  multi-source search gives the fleet's exact least cost m, then one bounded search per
+  position. Entries live across steps while the weights do not change.
 - Goal searches (complete mode) are bounded by ``limit`` and widened only when needed.
 """
 
@@ -29,13 +51,18 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.turns import TurnGraph
 from planner.safety import plan_order
+from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
 __all__ = ["FastPlanner"]
 
-_CACHE_ENTRIES = 64
+_CACHE_ENTRIES = 96
+#: relative and absolute slack on region tests (rounding of summed weights)
+_EPS_REL, _EPS_ABS = 1e-9, 1e-9
+
+# an entry: (U, L) with L <= J <= U; L is U itself when the entry is exact
+_Entry = tuple[np.ndarray, np.ndarray]
 
 
 def _better(a: float, b: float, tol: float) -> bool:
@@ -68,63 +95,274 @@ class FastPlanner:
         self._key: bytes | None = None
         self._data: np.ndarray = np.zeros(0)
         self._A: sp.csr_matrix | None = None
-        self._J: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._J: OrderedDict[int, _Entry] = OrderedDict()
+        self._refreshed: set[int] = set()
+        # the Euclidean lower bound needs every weight >= the straight-line edge length
+        chord = np.hypot(*(f.xy_m[f.dst] - f.xy_m[f.src]).T)
+        self._chord_ok = bool(np.all(f.length_m >= chord * (1 - 1e-12)))
+        self._eu_ok = False
+        self._slack = 2.0 * float(np.max(f.length_m, initial=0.0)) + 4.0 * p.lam
         self.stats = {"full_searches": 0, "bounded_searches": 0, "goal_searches": 0,
-                      "cache_hits": 0}
+                      "cache_hits": 0, "multi_searches": 0, "refreshes": 0}
 
-    # -- weights and J ------------------------------------------------------------------
+    # -- weights and entries ------------------------------------------------------------
 
     def _set_weights(self, w: EdgeWeights) -> None:
         if w.key != self._key:
             self._key = w.key
             self._data = self.tg.data(w.c, self.p.lam)
             self._A = self.tg.matrix(self._data)
+            self._AT: sp.csr_matrix | None = None
             self._J.clear()
+            self._eu_ok = self._chord_ok and bool(np.all(w.c >= self.f.length_m))
 
-    def _full(self, nodes: Sequence[int]) -> dict[int, np.ndarray]:
-        """Full J from each node (cached while the weights stay the same)."""
-        out: dict[int, np.ndarray] = {}
-        missing = []
-        for v in dict.fromkeys(int(v) for v in nodes):
-            if v in self._J:
-                self._J.move_to_end(v)
-                out[v] = self._J[v]
-                self.stats["cache_hits"] += 1
-            else:
-                missing.append(v)
-        if missing:
-            d = dijkstra(self._A, directed=True,
-                         indices=np.asarray(self.tg.start_state(np.array(missing))))
-            J = self.tg.node_min(d)
-            self.stats["full_searches"] += len(missing)
-            for i, v in enumerate(missing):
-                J[i, v] = 0.0
-                out[v] = self._J[v] = J[i]
-            while len(self._J) > _CACHE_ENTRIES:
-                self._J.popitem(last=False)
-        return out
+    def _entry(self, v: int) -> _Entry | None:
+        e = self._J.get(v)
+        if e is not None:
+            self._J.move_to_end(v)
+            self.stats["cache_hits"] += 1
+        return e
+
+    def _put(self, v: int, U: np.ndarray, L: np.ndarray) -> None:
+        """Store (or merge into the stored) entry of v."""
+        old = self._J.get(v)
+        if old is not None:
+            U = np.minimum(U, old[0])
+            L = U if L is U and old[1] is old[0] else np.maximum(L, old[1])
+            L = np.minimum(L, U)
+        self._J[v] = (U, L)
+        self._J.move_to_end(v)
+
+    def _trim(self) -> None:
+        """Drop the least recently used entries (between steps only: during a step every
+        entry it touched must stay)."""
+        while len(self._J) > _CACHE_ENTRIES:
+            self._J.popitem(last=False)
+
+    def _full(self, nodes: Sequence[int]) -> None:
+        """Exact entries for ``nodes`` (one batched search)."""
+        nodes = list(dict.fromkeys(int(v) for v in nodes))
+        if not nodes:
+            return
+        d = dijkstra(self._A, directed=True,
+                     indices=np.asarray(self.tg.start_state(np.array(nodes))))
+        J = self.tg.node_min(d)
+        self.stats["full_searches"] += len(nodes)
+        for i, v in enumerate(nodes):
+            J[i, v] = 0.0
+            U = J[i].copy()
+            self._J.pop(v, None)
+            self._put(v, U, U)
 
     def j_from(self, w: EdgeWeights, v: int) -> np.ndarray:
         """J(v, .) for this step's weights."""
         self._set_weights(w)
-        return self._full([v])[v]
+        e = self._J.get(int(v))
+        if e is None or e[1] is not e[0]:
+            self._full([int(v)])
+            e = self._J[int(v)]
+        return e[0]
 
-    def _bounded(self, cands: Sequence[int], region: np.ndarray) -> np.ndarray:
-        """J from each candidate, exact where it beats the others (see module docstring)."""
+    def _euclid(self, v: int) -> np.ndarray:
+        """A lower bound of J(v, .): the straight-line distance (0 if weights allow less)."""
+        if not self._eu_ok:
+            return np.zeros(self.f.n_nodes)
+        d = self.f.xy_m - self.f.xy_m[v]
+        return np.hypot(d[:, 0], d[:, 1]) * (1 - 1e-9)
+
+    def _bounded(self, sources: Sequence[int], region: np.ndarray, bound_hi: np.ndarray
+                 ) -> np.ndarray:
+        """Distances from each source on the sub-graph of ``region`` (rows: sources).
+
+        ``bound_hi`` is the region's threshold (``m_hi + S + lam``); states costlier than
+        its largest value on the region lie on no path the certificate needs, so the
+        search stops there (``limit``).
+        """
         tg = self.tg
-        states = np.concatenate([np.nonzero(region[tg.state_node])[0],
-                                 tg.n_edges + np.asarray(cands)])
-        sub = self._A[states][:, states]
-        src = np.arange(len(states) - len(cands), len(states))
-        d = dijkstra(sub, directed=True, indices=src)
-        self.stats["bounded_searches"] += len(cands)
-        J = np.full((len(cands), tg.n_nodes), np.inf)
-        edge_states = states[:-len(cands)]
-        nodes = tg.state_node[edge_states]
-        for i in range(len(cands)):
-            np.minimum.at(J[i], nodes, d[i, :len(edge_states)])
-            J[i, cands[i]] = 0.0
+        src = np.asarray(sources, dtype=np.int64)
+        region = region.copy()
+        region[src] = True
+        sub, nodes, n_e = tg.sub_matrix(region, self._data, src)
+        ne = int(n_e[0])
+        hi = bound_hi[nodes]
+        lim = float(hi.max()) if len(hi) else 0.0
+        limit = lim * (1 + _EPS_REL) + _EPS_ABS if np.isfinite(lim) else np.inf
+        d = dijkstra(sub, directed=True, indices=ne + np.arange(len(src)), limit=limit)
+        self.stats["bounded_searches"] += len(src)
+        J = tg.sub_node_min(d, nodes, ne)
+        J[np.arange(len(src)), src] = 0.0
         return J
+
+    @staticmethod
+    def _in_region(lb: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        return lb < hi * (1 + _EPS_REL) + _EPS_ABS
+
+    def _min_of(self, qs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(min U, min L) over the entries of ``qs`` (inf if none)."""
+        V = self.f.n_nodes
+        if not qs:
+            return np.full(V, np.inf), np.full(V, np.inf)
+        es = [self._J[q] for q in qs]
+        mu = es[0][0].copy()
+        ml = es[0][1].copy()
+        for U, L in es[1:]:
+            np.minimum(mu, U, out=mu)
+            np.minimum(ml, L, out=ml)
+        return mu, ml
+
+    def _seed(self, fleet: Sequence[int]) -> None:
+        """Entries for the fleet's positions that have none.
+
+        One missing: a full search. Several: one multi-source search gives the exact least
+        cost m over the fleet, then each missing position q gets a bounded search on
+        ``{x : |x - q| < m(x) + S + lam}`` with ``B = m + S`` (module docstring).
+        """
+        missing = [q for q in dict.fromkeys(fleet) if q not in self._J]
+        for q in fleet:
+            if q in self._J:
+                self._entry(q)
+        if len(missing) <= 1:
+            self._full(missing)
+            return
+        tg = self.tg
+        d = dijkstra(self._A, directed=True, indices=np.asarray(tg.start_state(np.array(fleet))),
+                     min_only=True)
+        self.stats["multi_searches"] += 1
+        m = tg.node_min(d)[0]
+        m[list(fleet)] = 0.0
+        S, lam = self._slack, self.p.lam
+        hi = m + S + lam
+        for q in missing:
+            region = self._in_region(self._euclid(q), hi)
+            U = self._bounded([q], region, hi)[0]
+            self._put(q, U, np.minimum(U, m + S))
+
+    def _refresh(self, q: int, fleet: Sequence[int]) -> None:
+        """Tighten q's entry: a bounded search against the rest of ``fleet`` the first
+        time in a step, a full search after that."""
+        self.stats["refreshes"] += 1
+        others = [j for j in fleet if j != q]
+        if q in self._refreshed or not others or q not in self._J:
+            self._full([q])
+            return
+        self._refreshed.add(q)
+        mu, ml = self._min_of(others)
+        S, lam = self._slack, self.p.lam
+        hi = mu + S + lam
+        lb = np.maximum(self._euclid(q), self._J[q][1])
+        U = self._bounded([q], self._in_region(lb, hi), hi)[0]
+        self._put(q, U, np.minimum(U, ml + S))
+
+    def _exact_min(self, qs: Sequence[int], need: np.ndarray, fleet: Sequence[int]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(min U, min L) over ``qs``, refreshed until both are equal on ``need``."""
+        while True:
+            mu, ml = self._min_of(qs)
+            open_ = need & (ml < mu)
+            if not open_.any():
+                return mu, ml
+            for q in qs:
+                U, L = self._J[q]
+                if L is not U and np.any(open_ & (L < mu)):
+                    self._refresh(q, fleet)
+
+    def _exact_partition(self, qs: Sequence[int | None], need: np.ndarray,
+                         fleet: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Owner per node (Eq. 6, ties to the lowest index, -1 unreachable) and the least
+        J; exact on ``need``. ``qs[k]`` is UGV k's node (None: inactive)."""
+        present = [q for q in qs if q is not None]
+        tol = self.p.tol_rel
+        while True:
+            m, _ = self._exact_min(present, need, fleet)
+            thr = m + tol * np.abs(m) + 1e-12
+            again = False
+            for q in present:
+                U, L = self._J[q]
+                if L is not U and np.any(need & (L <= thr) & (U > thr)):
+                    self._refresh(q, fleet)
+                    again = True
+            if not again:
+                break
+        owner = np.full(m.shape[0], -1, dtype=np.int64)
+        for k in range(len(qs) - 1, -1, -1):
+            q = qs[k]
+            if q is not None:
+                owner[self._J[q][0] <= thr] = k
+        owner[np.isinf(m)] = -1
+        return owner, m
+
+    def _candidates(self, here: int, cand_edges: Sequence[int], cands: Sequence[int],
+                    others: Sequence[int], need: np.ndarray, fleet: Sequence[int]
+                    ) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The others' least cost M and each candidate's U, such that
+        ``min(J_u, M_true) == min(U_u, M)`` on ``need`` for every candidate u.
+
+        A score is decided at v when ``min(L_u, M_lo) == min(U_u, M_hi)``. Where it is not
+        and M is open there, the others' entries are tightened; where M is known, u's own
+        entry is: a fresh bounded search against this M always decides it (where
+        ``U_u < M_lo + S`` it is exact, elsewhere both sides are M), and a full search is
+        the last resort.
+        """
+        fresh: set[int] = set()
+        full_done: set[int] = set()
+        while True:
+            mu, ml = self._min_of(others)
+            todo = [u for u in cands if u not in self._J]
+            if todo:
+                self._search_cands(here, cand_edges, todo, mu, ml)
+                fresh.update(todo)
+            bad_m = np.zeros(self.f.n_nodes, dtype=bool)
+            bad_u: list[int] = []
+            for u in cands:
+                U, L = self._J[u]
+                if L is U and not others:
+                    continue
+                open_ = need & (np.minimum(L, ml) < np.minimum(U, mu))
+                if not open_.any():
+                    continue
+                m_open = open_ & (ml < mu)
+                if m_open.any():
+                    bad_m |= m_open
+                else:
+                    bad_u.append(u)
+            if not bad_m.any() and not bad_u:
+                return mu, [self._J[u][0] for u in cands]
+            if bad_m.any():
+                # the others' minimum is open where it decides a score
+                self._exact_min(others, bad_m, fleet)
+                continue
+            # M is known there: the candidate's own entry is too weak
+            again = [u for u in bad_u if u not in fresh]
+            if again:
+                fresh.update(again)
+                self._search_cands(here, cand_edges, again, mu, ml)
+                continue
+            last = [u for u in bad_u if u not in full_done]
+            if not last:
+                raise AssertionError("an exact entry left a score open")
+            self._full(last)
+            full_done.update(last)
+
+    def _search_cands(self, here: int, cand_edges: Sequence[int], todo: Sequence[int],
+                      mu: np.ndarray, ml: np.ndarray) -> None:
+        """Bounded entries for candidates ``todo`` of a UGV at ``here`` (one search).
+
+        m = the others' least cost (``mu >= m >= ml``). Region: nodes x where some
+        candidate's lower bound ``max(|x - u|, L_here(x) - c(here, u) - lam)`` is below
+        ``mu(x) + S + lam``; certificate ``B = ml + S`` (module docstring).
+        """
+        S, lam = self._slack, self.p.lam
+        hi = mu + S + lam
+        Lp = self._J[here][1]
+        cost = {int(self.f.dst[e]): float(self._w.c[e]) for e in cand_edges}
+        lb = np.full(self.f.n_nodes, np.inf)
+        for u in todo:
+            lb_u = np.maximum(self._euclid(u), Lp - cost[u] - lam)
+            np.minimum(lb, lb_u, out=lb)
+        B = self._bounded(list(todo), self._in_region(lb, hi), hi)
+        cert = ml + S
+        for i, u in enumerate(todo):
+            self._put(u, B[i], np.minimum(B[i], cert))
 
     # -- safety -------------------------------------------------------------------------
 
@@ -141,10 +379,10 @@ class FastPlanner:
                 unsafe[e] = True
         return unsafe
 
-    def _masked(self, unsafe: np.ndarray) -> sp.csr_matrix:
-        data = self._data.copy()
-        data[unsafe[self.tg.t_edge]] = np.inf
-        return self.tg.matrix(data)
+    def _masked(self, unsafe: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """The graph without unsafe edges (inf weights), and its transpose."""
+        data = np.where(unsafe[self.tg.t_edge], np.inf, self._data)
+        return self.tg.matrix(data), self.tg.transpose(data)
 
     def _nearest_goal(self, Am: sp.csr_matrix, here: int, pools: Sequence[np.ndarray],
                       scale: float) -> int | None:
@@ -176,16 +414,18 @@ class FastPlanner:
                 return None
             limit = limit * 4 if limit < 1e12 else np.inf
 
-    def _next_hop(self, Am: sp.csr_matrix, here: int, goal: int, first_edges: Sequence[int],
+    def _next_hop(self, AT: sp.csr_matrix, here: int, goal: int, first_edges: Sequence[int],
                   scale: float) -> int | None:
-        """First node of the least safe turn-aware path here -> goal (ties: lowest id)."""
+        """First node of the least safe turn-aware path here -> goal (ties: lowest id).
+
+        ``AT`` is the transposed safe graph: one search from the goal's states gives every
+        state's cost to the goal.
+        """
         tg, f, tol = self.tg, self.f, self.p.tol_rel
         if not first_edges:
             return None
-        AT = Am.T.tocsr()
-        lo, hi = int(tg.node_start[goal]), (int(tg.node_start[goal + 1]) if goal + 1 < f.n_nodes
-                                             else tg.n_edges)
-        targets = np.arange(lo, hi)
+        lo = int(tg.node_start[goal])
+        targets = np.arange(lo, lo + int(tg.node_count[goal]))
         fe = sorted(first_edges, key=lambda e: int(f.dst[e]))
         limit = scale
         while True:
@@ -217,6 +457,8 @@ class FastPlanner:
         tol = p.tol_rel
         self._set_weights(w)
         self._w = w
+        self._refreshed = set()
+        self._trim()
         n = len(state.positions)
         pos = list(state.positions)
         visited = state.visited.copy()
@@ -224,11 +466,14 @@ class FastPlanner:
         active = state.active
         todo = set(range(n) if plan is None else plan)
         phi = phi0 * ~visited
+        need = phi > 0
         scale = 4.0 * float(np.median(f.length_m)) + 4 * p.lam + 1.0
 
         act = [k for k in range(n) if active[k]]
-        Js = self._full([pos[k] for k in act])
-        H_start = float(np.sum(phi * self._least([Js[pos[k]] for k in act])))
+        fleet = [pos[k] for k in act]
+        self._seed(fleet)
+        m0, _ = self._exact_min(fleet, need, fleet)
+        H_start = self._dot(phi, m0, need)
         moves: list[int | None] = [None] * n
         decisions: list[Decision | None] = [None] * n
         order, must_yield = plan_order(f, w, pos, active, sorted(todo))
@@ -237,34 +482,24 @@ class FastPlanner:
                 decisions[k] = Decision(k, None, Reason.IDLE)
                 continue
             here = pos[k]
-            others = [j for j in act if j != k]
-            Jfull = self._full([pos[j] for j in act])
-            Jp = Jfull[here]
-            M = self._least([Jfull[pos[j]] for j in others]) if others else np.full(
-                f.n_nodes, np.inf)
-            H_cur = float(np.sum(phi * np.minimum(Jp, M)))
-            reserved = {pos[j] for j in others}
+            fleet = [pos[j] for j in act]
+            others = [pos[j] for j in act if j != k]
+            m_all, _ = self._exact_min(fleet, need, fleet)
+            H_cur = self._dot(phi, m_all, need)
+            reserved = set(others)
             reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
             head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
             lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
-            out_edges = list(range(lo, hi))
-            unsafe = self._unsafe_edges(w, reserved, head_on)
-            cand_edges = [e for e in out_edges if not unsafe[e]]   # sorted by dst already
+            cand_edges = [e for e in range(lo, hi)           # sorted by dst already
+                          if not (w.blocked[e] or w.danger[f.dst[e]]
+                                  or int(f.dst[e]) in reserved
+                                  or (here, int(f.dst[e])) in head_on)]
             cands = [int(f.dst[e]) for e in cand_edges]
             best_u, best_s = None, math.inf
             if cands:
-                cached = [u for u in cands if u in self._J]
-                rest = [u for u in cands if u not in self._J]
-                Ju: dict[int, np.ndarray] = {u: self._J[u] for u in cached}
-                if rest:
-                    margin = max(float(w.c[e]) for e in cand_edges) + 2 * p.lam
-                    region = Jp < M + margin + 1e-9 * (1 + np.abs(M))
-                    region[rest] = True
-                    B = self._bounded(rest, region)
-                    for i, u in enumerate(rest):
-                        Ju[u] = B[i]
-                for e, u in zip(cand_edges, cands, strict=True):
-                    s = float(np.sum(phi * np.minimum(Ju[u], M)))
+                M, Us = self._candidates(here, cand_edges, cands, others, need, fleet)
+                for e, u, U in zip(cand_edges, cands, Us, strict=True):
+                    s = self._dot(phi, np.minimum(U, M), need)
                     if p.mode == "complete":
                         s += float(w.penalty[e])
                     if best_u is None or _better(s, best_s, tol):
@@ -278,24 +513,27 @@ class FastPlanner:
                 g = goals[k]
                 if p.mode == "complete" and g is not None and (visited[g] or phi0[g] <= 0):
                     g = goals[k] = None
-                Am = None
+                masked: tuple[sp.csr_matrix, sp.csr_matrix] | None = None
                 if p.mode == "complete" and g is not None:
-                    Am = self._masked(unsafe)
-                    hop = self._next_hop(Am, here, g, cand_edges, scale)
+                    masked = self._masked(self._unsafe_edges(w, reserved, head_on))
+                    hop = self._next_hop(masked[1], here, g, cand_edges, scale)
                     if hop is not None:
                         move, reason = hop, Reason.GOAL
                     else:
                         goals[k] = None
                 if move is None and p.mode == "complete" and goals[k] is None and (
                         best_u is None or not _better(best_s, H_cur, tol)):
-                    Am = Am if Am is not None else self._masked(unsafe)
                     open_ = (~visited) & (phi0 > 0)
                     if open_.any():
-                        mine = open_ & (Jp <= self._owner_bound(k, act, pos, Jfull, tol))
+                        if masked is None:
+                            masked = self._masked(self._unsafe_edges(w, reserved, head_on))
+                        qs = [pos[j] if active[j] else None for j in range(n)]
+                        owner, _ = self._exact_partition(qs, open_, fleet)
+                        mine = open_ & (owner == k)
                         pools = [mine, open_] if mine.any() else [open_]
-                        g = self._nearest_goal(Am, here, pools, scale)
-                        hop = None if g is None else self._next_hop(Am, here, g, cand_edges,
-                                                                    scale)
+                        g = self._nearest_goal(masked[0], here, pools, scale)
+                        hop = None if g is None else self._next_hop(masked[1], here, g,
+                                                                    cand_edges, scale)
                         if g is not None and hop is not None:
                             goals[k] = g
                             move, reason = hop, Reason.GOAL
@@ -307,50 +545,22 @@ class FastPlanner:
                 pos[k] = move
                 visited[move] = True
                 phi[move] = 0.0
+                need[move] = False
                 moves[k] = move
                 if goals[k] == move:
                     goals[k] = None
             decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
-        Jfin = self._full([pos[k] for k in act])
-        owner = self._partition([Jfin[pos[k]] if active[k] else None for k in range(n)], tol)
-        H_after = float(np.sum(phi0 * ~visited * self._least([Jfin[pos[k]] for k in act])))
-        return StepResult(tuple(moves), tuple(d for d in decisions if d is not None), tuple(goals), H_start, H_after, owner)
+        fleet = [pos[k] for k in act]
+        self._seed(fleet)       # a no-op unless a UGV moved to a node without an entry
+        qs = [pos[k] if active[k] else None for k in range(n)]
+        owner, m = self._exact_partition(qs, np.ones(f.n_nodes, dtype=bool), fleet)
+        H_after = self._dot(phi, m, need)
+        return StepResult(tuple(moves), tuple(d for d in decisions if d is not None),
+                          tuple(goals), H_start, H_after, owner)
 
     # -- helpers ------------------------------------------------------------------------
 
     @staticmethod
-    def _least(Js: Sequence[np.ndarray]) -> np.ndarray:
-        if not Js:
-            return np.zeros(0)
-        m = Js[0].copy()
-        for J in Js[1:]:
-            np.minimum(m, J, out=m)
-        return m
-
-    @staticmethod
-    def _partition(Js: Sequence[np.ndarray | None], tol: float) -> np.ndarray:
-        """Owner of each node: the lowest UGV index whose J is least within ``tol``."""
-        present = [J for J in Js if J is not None]
-        m = FastPlanner._least(present)
-        owner = np.full(m.shape[0], -1, dtype=np.int64)
-        thr = m + tol * np.abs(m) + 1e-12
-        for k in range(len(Js) - 1, -1, -1):
-            J = Js[k]
-            if J is not None:
-                owner[J <= thr] = k
-        owner[np.isinf(m)] = -1
-        return owner
-
-    def _owner_bound(self, k: int, act: Sequence[int], pos: Sequence[int],
-                     Jfull: dict[int, np.ndarray], tol: float) -> np.ndarray:
-        """Threshold such that ``J_k <= bound`` means node v belongs to UGV k's cell."""
-        lower = [Jfull[pos[j]] for j in act if j < k]
-        higher = [Jfull[pos[j]] for j in act if j > k]
-        m_all = self._least([Jfull[pos[j]] for j in act])
-        thr = m_all + tol * np.abs(m_all) + 1e-12
-        # k owns v iff J_k <= thr and no lower index j has J_j <= thr
-        blocked = np.zeros(len(m_all), dtype=bool)
-        for J in lower:
-            blocked |= J <= thr
-        del higher
-        return np.where(blocked | np.isinf(m_all), -np.inf, thr)
+    def _dot(phi: np.ndarray, J: np.ndarray, need: np.ndarray) -> float:
+        """sum(phi * J) over the nodes with phi > 0 (``need``)."""
+        return float(np.dot(phi[need], J[need]))

@@ -8,6 +8,10 @@ state e1 = (a, b) along e2 = (b, c) costs ``c[e2] + lam * turn(e1, e2)``; from t
 state of v along e = (v, x) it costs ``c[e]`` (the first edge carries no turn penalty).
 
 The topology is built once per field; :meth:`TurnGraph.matrix` only fills in the weights.
+:meth:`TurnGraph.sub_matrix` cuts the graph down to the states at a set of nodes (plus some
+start states) straight from the CSR arrays, and :meth:`TurnGraph.sub_node_min` reduces a
+search on such a sub-graph to J per node. The transpose (for searches toward a goal) reuses
+the same weights through a fixed permutation (:meth:`TurnGraph.transpose`).
 """
 
 from __future__ import annotations
@@ -71,6 +75,14 @@ class TurnGraph:
         if np.any(counts == 0):
             raise ValueError("every node needs an incoming edge")
         self.node_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.node_count = counts.astype(np.int64)
+        #: node the target state of each transition stands at (targets are edge states)
+        self.t_node = self.state_node[self.t_to]
+        # the transpose: transition i of the transposed CSR is transition t_perm[i]
+        self.t_perm = np.lexsort((self.t_from, self.t_to)).astype(np.int64)
+        self.t_indptr = np.searchsorted(self.t_to[self.t_perm],
+                                        np.arange(self.n_states + 1)).astype(np.int32)
+        self.t_indices = self.t_from[self.t_perm].astype(np.int32)
 
     def data(self, c: np.ndarray, lam: float) -> np.ndarray:
         """Transition weights for edge weights ``c``."""
@@ -80,6 +92,74 @@ class TurnGraph:
         """The CSR matrix for transition weights ``data``."""
         return sp.csr_matrix((data, self.indices, self.indptr),
                              shape=(self.n_states, self.n_states))
+
+    def transpose(self, data: np.ndarray) -> sp.csr_matrix:
+        """The transposed CSR matrix (edges reversed) for transition weights ``data``."""
+        return sp.csr_matrix((data[self.t_perm], self.t_indices, self.t_indptr),
+                             shape=(self.n_states, self.n_states))
+
+    def sub_matrix(self, region: np.ndarray, data: np.ndarray, sources: np.ndarray
+                   ) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
+        """The sub-graph of the states at the nodes of ``region`` plus the start states of
+        ``sources``, built directly from the CSR arrays (no scipy fancy indexing).
+
+        Its local states are first the edge states at ``region`` nodes, in global order
+        (so grouped by node, ascending), then the start states of ``sources`` in the order
+        given. A transition is kept when its source state is kept and its target state
+        stands at a ``region`` node. Every path of the sub-graph is a path of the full
+        graph with the same cost, so distances on it are upper bounds of the true ones.
+
+        Parameters
+        ----------
+        region : ndarray of bool (V,)
+            Nodes kept (the sources must be among them).
+        data : ndarray (T,)
+            Transition weights of the full graph.
+        sources : ndarray of int
+            Nodes whose start states are added.
+
+        Returns
+        -------
+        sub : csr_matrix
+        nodes : ndarray of int
+            The ``region`` nodes, ascending.
+        n_edge_states : ndarray of int, shape (1,)
+            Number of local edge states (the start state of ``sources[i]`` is local state
+            ``n_edge_states[0] + i``).
+        """
+        nodes = np.flatnonzero(region)
+        cnt = self.node_count[nodes]
+        n_e = int(cnt.sum())
+        # edge states at region nodes: contiguous blocks node_start[v] .. + count[v]
+        off = np.repeat(self.node_start[nodes] - (np.cumsum(cnt) - cnt), cnt)
+        states = off + np.arange(n_e)
+        states = np.concatenate([states, self.n_edges + np.asarray(sources, dtype=np.int64)])
+        n_loc = len(states)
+        loc = np.full(self.n_states, -1, dtype=np.int64)
+        loc[states] = np.arange(n_loc)
+        lo = self.indptr[states].astype(np.int64)
+        ln = self.indptr[states + 1].astype(np.int64) - lo
+        tot = int(ln.sum())
+        tr = np.repeat(lo - (np.cumsum(ln) - ln), ln) + np.arange(tot)
+        keep = region[self.t_node[tr]]
+        tr = tr[keep]
+        row = np.repeat(np.arange(n_loc), ln)[keep]
+        indptr = np.zeros(n_loc + 1, dtype=np.int64)
+        np.cumsum(np.bincount(row, minlength=n_loc), out=indptr[1:])
+        sub = sp.csr_matrix((data[tr], loc[self.indices[tr]].astype(np.int32),
+                             indptr.astype(np.int32)), shape=(n_loc, n_loc))
+        return sub, nodes, np.array([n_e])
+
+    def sub_node_min(self, dist: np.ndarray, nodes: np.ndarray, n_edge_states: int
+                     ) -> np.ndarray:
+        """J per node (V columns, inf outside ``nodes``) from distances on a sub-graph of
+        :meth:`sub_matrix` (rows: sources; start states ignored)."""
+        d = np.atleast_2d(dist)[:, :n_edge_states]
+        out = np.full((d.shape[0], self.n_nodes), np.inf)
+        cnt = self.node_count[nodes]
+        if len(nodes):
+            out[:, nodes] = np.minimum.reduceat(d, np.cumsum(cnt) - cnt, axis=1)
+        return out
 
     def start_state(self, v: int | np.ndarray) -> int | np.ndarray:
         """The state "at v with no incoming edge"."""

@@ -127,7 +127,7 @@ class MockUav:
         sign = 1.0
         if s > L:
             s, sign = 2 * L - s, -1.0
-        i = int(min(np.searchsorted(self._cum, s, side="right") - 1, len(self.path) - 2))
+        i = min(int(np.searchsorted(self._cum, s, side="right")) - 1, len(self.path) - 2)
         a, b = self.path[i], self.path[i + 1]
         d = b - a
         n = float(np.hypot(*d)) or 1.0

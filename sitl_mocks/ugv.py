@@ -17,13 +17,13 @@ lease), die (SIGKILL itself: no goodbye), slow (drive ``slow_factor`` times slow
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import random
 import signal
 import threading
 import time
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np

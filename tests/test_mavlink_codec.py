@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -298,3 +299,22 @@ def test_stream_mode_splits_frames_anywhere() -> None:
         got += [e.hotspot_id for e in dec.receive_stream(data[i:i + 7], 1)
                 if isinstance(e, Hotspot)]
     assert got == list(range(1, 30))
+
+
+def test_dialect_generation_is_safe_when_processes_race(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
+    code = ("from adapters.mavlink_dialect import load_dialect; "
+            "m = load_dialect(); print(m.MAVLINK_MSG_ID_FIELD_HOTSPOT, m.__file__)")
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    outs = [p.communicate(timeout=60) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    files = {o[0].split()[1] for o in outs}
+    assert len(files) == 1 and all(o[0].split()[0] == "52502" for o in outs)
+    gen = tmp_path / "fieldgw" / "mavgen"
+    assert [p.name for p in gen.iterdir() if p.name.startswith(".gen-")] == []
+    assert len(list(gen.iterdir())) == 1

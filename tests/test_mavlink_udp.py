@@ -186,13 +186,18 @@ def test_track_expires_after_ttl() -> None:
     def cmd(port: int) -> list[str]:
         return mock_cmd(port, scenario="regular", duration=1.5)
 
-    async def main() -> list[tuple[float, Any]]:
-        got: list[tuple[float, Any]] = []
-        tr = await open_mavlink("udpin:127.0.0.1:0", dec, lambda evs: [
-            (table.update(e), last_seen.__setitem__(e.track_id, e.t_ns))
-            for e in evs if isinstance(e, ObstacleTrack)])
+    def on_events(events: list[Any]) -> None:
+        for e in events:
+            if isinstance(e, ObstacleTrack):
+                table.update(e)
+                last_seen[e.track_id] = e.t_ns
+
+    async def main() -> None:
+        tr = await open_mavlink("udpin:127.0.0.1:0", dec, on_events)
         try:
-            proc = await asyncio.to_thread(start, cmd(tr.local_address[1]), "READY uav", 30.0)
+            addr = tr.local_address
+            assert addr is not None
+            proc = await asyncio.to_thread(start, cmd(addr[1]), "READY uav", 30.0)
             try:
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < 3.5:
@@ -202,7 +207,6 @@ def test_track_expires_after_ttl() -> None:
                 stop(proc)
         finally:
             await tr.close()
-        return got
 
     asyncio.run(main())
     assert 101 in last_seen, "no track arrived"

@@ -1,0 +1,94 @@
+"""End to end, in processes on loopback: gateway + mock UAV + 3 mock UGVs (``fieldgw demo``)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from mcap.reader import make_reader
+
+CMD = [sys.executable, "-m", "gateway"]
+CHANNELS = {"/mavlink/in", "/uav/state", "/obstacles", "/planner/step", "/viz/field",
+            "/viz/obstacles"}
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("scenario", ["regular", "sudden", "mud", "headon"])
+def test_demo_mission_completes_and_replays(tmp_path, scenario):
+    out = tmp_path / "demo"
+    r = subprocess.run(CMD + ["demo", "--scenario", scenario, "--out", str(out), "--speedup", "8",
+                              "--timeout", "150"], capture_output=True, text=True, timeout=220)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "100% covered" in r.stdout
+    recs = sorted((out / "runs").glob("*.mcap"))
+    assert len(recs) == 1
+    with recs[0].open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        assert CHANNELS <= topics
+        assert any(t.endswith("/waypoint") for t in topics)
+        assert any(t.endswith("/state") for t in topics)
+        steps = [json.loads(m.data) for _s, c, m in reader.iter_messages(topics=["/planner/step"])]
+    assert steps and steps[-1]["inputs"]["visited"]
+    chk = subprocess.run(CMD + ["replay", str(recs[0]), "--check"], capture_output=True,
+                         text=True, timeout=120)
+    assert chk.returncode == 0, chk.stdout + chk.stderr
+    assert "all decisions identical" in chk.stdout
+    assert (out / "plots").is_dir() and any((out / "plots").glob("*.png"))
+
+
+def test_replay_check_finds_a_divergence(tmp_path):
+    """A recording whose recorded move was tampered with fails the check with exit 1."""
+    from adapters.mcap_record import Recorder
+    from planner.field import grid_field
+
+    f = grid_field(2, 2)
+    rec = Recorder.open(tmp_path, {"field_id": "t", "ugvs": "a", "mode": "complete"},
+                        [("field.geojson", "application/geo+json",
+                          json.dumps(f.to_geojson()).encode())])
+    inputs = {"obstacles": [], "mud": [], "hotspots": [], "positions": [0], "active": [True],
+              "visited": [0], "goals": [None], "crossing": [None], "plan": [0]}
+    rec.write_event("/planner/step", {"step": 1, "moves": [15], "reasons": ["descent"],
+                                      "inputs": inputs, "H": 0.0}, 1)
+    rec.close()
+    r = subprocess.run(CMD + ["replay", str(rec.path), "--check"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1 and "step 1 differs" in r.stdout
+
+
+def test_bad_config_is_one_line_exit_2(tmp_path):
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[mission]\nmode = "fast"\n')
+    r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "m.toml" in lines[0] and "mission.mode" in lines[0]
+    cfg.write_text('[mission]\nfield_id = "x"\n[mavlink]\nuav_sysid = 0\n')
+    r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "uav_sysid" in r.stderr
+    cfg.write_text('[mission]\nwhat = 1\n')
+    r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "mission.what" in r.stderr
+
+
+def test_print_config_shows_every_default():
+    r = subprocess.run(CMD + ["run", "--print-config"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0
+    import tomllib
+
+    doc = tomllib.loads(r.stdout)
+    assert doc["mavlink"]["url"] == "udpin:0.0.0.0:14550" and doc["planner"]["alpha"] == 5.0
+    assert doc["mission"]["ugvs"] == ["ugv1", "ugv2", "ugv3"]
+
+
+def test_missing_field_file_exit_2(tmp_path):
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[mission]\nfield = "nope.geojson"\n')
+    r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "nope.geojson" in r.stderr
