@@ -9,6 +9,7 @@ prints where the recording and the plots are.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -82,10 +83,8 @@ class _Child:
                 os.killpg(self.p.pid, signal.SIGTERM)
                 self.p.wait(timeout=5)
             except (ProcessLookupError, subprocess.TimeoutExpired):
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(self.p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
                 self.p.wait(timeout=5)
         self.log.close()
 

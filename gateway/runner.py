@@ -18,8 +18,15 @@ import threading
 import time
 from typing import Any
 
-
-from adapters.events import Hotspot, LinkHealth, ObstacleLost, ObstacleTrack, RowBox, TerrainPatch, UavState
+from adapters.events import (
+    Hotspot,
+    LinkHealth,
+    ObstacleLost,
+    ObstacleTrack,
+    RowBox,
+    TerrainPatch,
+    UavState,
+)
 from adapters.mavlink_codec import MavlinkDecoder, RawFrame, field_bounds_of
 from adapters.mavlink_transport import MavlinkTransport
 from adapters.mcap_record import Recorder

@@ -101,7 +101,11 @@ class FastPlanner:
         chord = np.hypot(*(f.xy_m[f.dst] - f.xy_m[f.src]).T)
         self._chord_ok = bool(np.all(f.length_m >= chord * (1 - 1e-12)))
         self._eu_ok = False
-        self._slack = 2.0 * float(np.max(f.length_m, initial=0.0)) + 4.0 * p.lam
+        self._marks = self._landmarks()
+        #: certificate slack of seeds and refreshes (positions: next steps move UGVs an edge)
+        self._slack = float(np.max(f.length_m, initial=0.0)) + 2.0 * p.lam
+        #: certificate slack of candidate searches (tuning only; any value >= 0 is exact)
+        self.cand_slack = self._slack
         self.stats = {"full_searches": 0, "bounded_searches": 0, "goal_searches": 0,
                       "cache_hits": 0, "multi_searches": 0, "refreshes": 0}
 
@@ -114,7 +118,7 @@ class FastPlanner:
             self._A = self.tg.matrix(self._data)
             self._AT: sp.csr_matrix | None = None
             self._J.clear()
-            self._eu_ok = self._chord_ok and bool(np.all(w.c >= self.f.length_m))
+            self._eu_ok = bool(np.all(w.c >= self.f.length_m))
 
     def _entry(self, v: int) -> _Entry | None:
         e = self._J.get(v)
@@ -163,12 +167,37 @@ class FastPlanner:
             e = self._J[int(v)]
         return e[0]
 
+    def _landmarks(self) -> np.ndarray:
+        """J0 (J on the base lengths) from a few extreme nodes, once per field (rows)."""
+        xy = self.f.xy_m
+        if len(xy) == 0:
+            return np.zeros((0, 0))
+        keys = [xy[:, 0] + xy[:, 1], xy[:, 0] - xy[:, 1], xy[:, 0], xy[:, 1]]
+        marks = sorted({int(np.argmin(k)) for k in keys} | {int(np.argmax(k)) for k in keys})
+        A0 = self.tg.matrix(self.tg.data(self.f.length_m, self.p.lam))
+        d = dijkstra(A0, directed=True, indices=np.asarray(self.tg.start_state(np.array(marks))))
+        D = self.tg.node_min(d)
+        D[np.arange(len(marks)), marks] = 0.0
+        return D
+
     def _euclid(self, v: int) -> np.ndarray:
-        """A lower bound of J(v, .): the straight-line distance (0 if weights allow less)."""
+        """A lower bound of J(v, .) valid while every weight is at least its base length.
+
+        The straight-line distance (edges are at least their chords), and for each
+        landmark l (module :meth:`_landmarks`): ``J0(l, x) <= J0(l, v) + J0(v, x) + lam``
+        (l's path to v, then v's path: at most one more turn), so
+        ``J(v, x) >= J0(v, x) >= J0(l, x) - J0(l, v) - lam``. 0 when a weight is below its
+        base length.
+        """
         if not self._eu_ok:
             return np.zeros(self.f.n_nodes)
         d = self.f.xy_m - self.f.xy_m[v]
-        return np.hypot(d[:, 0], d[:, 1]) * (1 - 1e-9)
+        lb = np.hypot(d[:, 0], d[:, 1]) * (1 - 1e-9) if self._chord_ok else np.zeros(len(d))
+        D = self._marks
+        for i in range(D.shape[0]):
+            if np.isfinite(D[i, v]):
+                np.maximum(lb, D[i] - D[i, v] - self.p.lam, out=lb)
+        return lb * (1 - 1e-9) - 1e-9
 
     def _bounded(self, sources: Sequence[int], region: np.ndarray, bound_hi: np.ndarray
                  ) -> np.ndarray:
@@ -263,7 +292,7 @@ class FastPlanner:
                 return mu, ml
             for q in qs:
                 U, L = self._J[q]
-                if L is not U and np.any(open_ & (L < mu)):
+                if L is not U and np.any(open_ & (mu > L)):
                     self._refresh(q, fleet)
 
     def _exact_partition(self, qs: Sequence[int | None], need: np.ndarray,
@@ -278,7 +307,7 @@ class FastPlanner:
             again = False
             for q in present:
                 U, L = self._J[q]
-                if L is not U and np.any(need & (L <= thr) & (U > thr)):
+                if L is not U and np.any(need & (thr >= L) & (thr < U)):
                     self._refresh(q, fleet)
                     again = True
             if not again:
@@ -349,9 +378,11 @@ class FastPlanner:
 
         m = the others' least cost (``mu >= m >= ml``). Region: nodes x where some
         candidate's lower bound ``max(|x - u|, L_here(x) - c(here, u) - lam)`` is below
-        ``mu(x) + S + lam``; certificate ``B = ml + S`` (module docstring).
+        ``mu(x) + S + lam``; certificate ``B = ml + S`` (module docstring), with
+        ``S = cand_slack``: a score only needs J_u where it is below m; the node the UGV
+        moves to is tightened on demand when a later consumer needs more.
         """
-        S, lam = self._slack, self.p.lam
+        S, lam = self.cand_slack, self.p.lam
         hi = mu + S + lam
         Lp = self._J[here][1]
         cost = {int(self.f.dst[e]): float(self._w.c[e]) for e in cand_edges}
@@ -562,5 +593,7 @@ class FastPlanner:
 
     @staticmethod
     def _dot(phi: np.ndarray, J: np.ndarray, need: np.ndarray) -> float:
-        """sum(phi * J) over the nodes with phi > 0 (``need``)."""
-        return float(np.dot(phi[need], J[need]))
+        """sum(phi * J) over the nodes with phi > 0 (``need``).
+
+        Not ``np.dot``: BLAS threads spin badly on a busy 2-core machine."""
+        return float(np.sum(phi[need] * J[need]))

@@ -280,10 +280,7 @@ def build_graph(boxes: Sequence[Box], max_link_m: float = 6.0,
 
 
 def _crosses_box(seg: LineString, tree: shapely.STRtree, polys: list[Polygon]) -> bool:
-    for j in tree.query(seg):
-        if seg.relate_pattern(polys[int(j)], "T********"):
-            return True
-    return False
+    return any(seg.relate_pattern(polys[int(j)], "T********") for j in tree.query(seg))
 
 
 def _points_on_segment(xy: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

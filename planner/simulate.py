@@ -246,9 +246,7 @@ def _sweep_order(f: Field, starts: Sequence[int]) -> list[list[int]]:
         x = f.xy_m[s, 0]
         for j, ri in enumerate(band):
             r = list(rows[ri])
-            if j == 0 and abs(f.xy_m[r[-1], 0] - x) < abs(f.xy_m[r[0], 0] - x):
-                r = r[::-1]
-            elif j > 0 and tour and abs(f.xy_m[r[-1], 0] - f.xy_m[tour[-1], 0]) < abs(
+            if j == 0 and abs(f.xy_m[r[-1], 0] - x) < abs(f.xy_m[r[0], 0] - x) or j > 0 and tour and abs(f.xy_m[r[-1], 0] - f.xy_m[tour[-1], 0]) < abs(
                     f.xy_m[r[0], 0] - f.xy_m[tour[-1], 0]):
                 r = r[::-1]
             tour.extend(int(v) for v in r)

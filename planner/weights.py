@@ -110,9 +110,8 @@ def _snap(f: Field, o: Obstacle, p: Params) -> int:
         e = int(best[0])
     else:
         e = int(cand[0])
-    if speed >= p.min_obstacle_speed_mps:
-        if float(ab[e] @ np.array([o.vx_mps, o.vy_mps])) < 0:
-            e = int(f.reverse_edge[e])
+    if speed >= p.min_obstacle_speed_mps and float(ab[e] @ np.array([o.vx_mps, o.vy_mps])) < 0:
+        e = int(f.reverse_edge[e])
     return e
 
 

@@ -72,9 +72,9 @@ def test_irregular_layout_is_connected_and_feasible():
     rng = np.random.default_rng(3)
     boxes = []
     y = 0.0
-    for r in range(4):
+    for _r in range(4):
         x = rng.uniform(0, 2)
-        for c in range(3):
+        for _c in range(3):
             L = rng.uniform(6, 12)
             boxes.append(Box(len(boxes), ((x, y), (x + L, y), (x + L, y - 2), (x, y - 2))))
             x += L + rng.uniform(0.8, 1.5)

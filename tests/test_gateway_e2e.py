@@ -26,7 +26,7 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
         reader = make_reader(fh)
         summary = reader.get_summary()
         topics = {c.topic for c in summary.channels.values()}
-        assert CHANNELS <= topics
+        assert topics >= CHANNELS
         assert any(t.endswith("/waypoint") for t in topics)
         assert any(t.endswith("/state") for t in topics)
         steps = [json.loads(m.data) for _s, c, m in reader.iter_messages(topics=["/planner/step"])]

@@ -1,7 +1,7 @@
 """One full planning step (all UGVs, all candidates): networkx oracle vs the fast planner.
 
-    python bench/planner                    # 1k, 5k, 20k nodes x 3 and 10 UGVs
-    python bench/planner --oracle-cap 120 --sizes 1k,5k
+    python bench/planner_step                    # 1k, 5k, 20k nodes x 3 and 10 UGVs
+    python bench/planner_step --oracle-cap 120 --sizes 1k,5k
 
 The oracle is measured once per case with a time cap: when a case would take longer than
 ``--oracle-cap`` seconds (estimated from its first UGV), the time is extrapolated from the

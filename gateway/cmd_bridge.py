@@ -1,0 +1,69 @@
+"""``fieldgw ugv-bridge``: drive a MAVLink rover (ArduPilot / PX4) from its Zenoh waypoints.
+
+Prints ``READY <ugv>`` once the rover was heard and the UGV's token is declared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from typing import Any
+
+from gateway.cmd_mock_ugv import add_zenoh_flags, zenoh_settings_from_args
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(subparsers: Any) -> None:
+    """Add ``ugv-bridge``."""
+    p = subparsers.add_parser(
+        "ugv-bridge", help="drive a MAVLink rover from its Zenoh waypoints",
+        description="Subscribe to fieldgw/<field>/ugv/<ugv>/waypoint, drive the rover over "
+                    "MAVLink (GUIDED + MISSION_ITEM_INT current=2, or DO_REPOSITION; "
+                    "acknowledged, retried), publish its position as the UGV's state and hold "
+                    "its liveliness token while its HEARTBEAT comes.")
+    p.add_argument("--ugv", required=True, help="UGV id")
+    p.add_argument("--field-id", required=True, help="the mission's field id")
+    p.add_argument("--mavlink", required=True, metavar="URL",
+                   help="pymavlink URL of the rover, e.g. udpin:127.0.0.1:14551, "
+                        "tcp:127.0.0.1:5760, /dev/ttyUSB0")
+    p.add_argument("--sysid", type=int, default=0, help="rover's system id (0: first heard)")
+    p.add_argument("--use-reposition", action="store_true",
+                   help="send MAV_CMD_DO_REPOSITION instead of MISSION_ITEM_INT current=2")
+    p.add_argument("--ack-timeout-s", type=float, default=0.5)
+    p.add_argument("--retries", type=int, default=5)
+    p.add_argument("--heartbeat-timeout-s", type=float, default=3.0)
+    p.add_argument("--arrive-m", type=float, default=0.5,
+                   help="report the waypoint's node when this close")
+    add_zenoh_flags(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run until SIGTERM / Ctrl-C."""
+    from adapters.zenoh_payloads import check_id
+    from adapters.zenoh_session import open_session
+    from gateway.cli import UsageError
+    from gateway.ugv_bridge import BridgeOptions, RoverBridge
+
+    check_id(args.ugv, "--ugv")
+    check_id(args.field_id, "--field-id")
+    if args.retries < 1 or args.ack_timeout_s <= 0 or args.heartbeat_timeout_s <= 0:
+        raise UsageError("--retries must be >= 1, timeouts > 0")
+    opts = BridgeOptions(args.ugv, args.field_id, args.mavlink, args.sysid, args.use_reposition,
+                         args.ack_timeout_s, args.retries, args.heartbeat_timeout_s,
+                         args.arrive_m)
+    session = open_session(zenoh_settings_from_args(args), source="--zenoh-* flags")
+    try:
+        bridge = RoverBridge(session, opts,
+                             on_ready=lambda: print(f"READY {args.ugv}", flush=True))
+        signal.signal(signal.SIGTERM, lambda *_: bridge.stop())
+        signal.signal(signal.SIGINT, lambda *_: bridge.stop())
+        worker = threading.Thread(target=bridge.run, daemon=True)
+        worker.start()
+        while worker.is_alive():
+            worker.join(0.2)
+    finally:
+        session.close()
+    return 0

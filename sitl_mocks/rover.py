@@ -1,0 +1,181 @@
+"""A mock MAVLink rover (ArduPilot Rover's subset the UGV bridge uses), as a real process.
+
+``python -m sitl_mocks.rover --mavlink udpout:127.0.0.1:PORT [--start LAT,LON]`` sends
+HEARTBEAT at 1 Hz and GLOBAL_POSITION_INT at 10 Hz to the URL (MAVLink 2, sysid 1), and
+accepts from whoever talks back:
+
+- ``SET_MODE`` and ``COMMAND_LONG`` ``MAV_CMD_DO_SET_MODE`` (custom modes 15 GUIDED, 4 HOLD,
+  0 MANUAL), acknowledged with ``COMMAND_ACK``;
+- ``MISSION_ITEM_INT`` with ``current=2`` (a guided target), acknowledged with
+  ``MISSION_ACK`` (accepted in GUIDED, else ``MAV_MISSION_DENIED``);
+- ``COMMAND_INT`` ``MAV_CMD_DO_REPOSITION``, acknowledged with ``COMMAND_ACK``.
+
+In GUIDED it drives straight toward its target at ``--speed-mps``. ``--ignore-first N`` drops
+the first N commands unanswered (to test the bridge's retries). Prints ``READY rover``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+
+from pymavlink import mavutil  # noqa: E402
+
+from planner.geo import LocalFrame  # noqa: E402
+
+__all__ = ["MockRover", "main", "GUIDED", "HOLD", "MANUAL"]
+
+GUIDED, HOLD, MANUAL = 15, 4, 0
+_MODES = {GUIDED, HOLD, MANUAL}
+
+
+class MockRover:
+    """The rover's state and its MAVLink handling (one thread)."""
+
+    def __init__(self, url: str, lat: float, lon: float, speed_mps: float,
+                 ignore_first: int = 0, sysid: int = 1) -> None:
+        self.mav = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
+        self.m = self.mav.mav
+        self.frame = LocalFrame(lat, lon)
+        self.x_m = self.y_m = 0.0
+        self.yaw_rad = math.pi / 2
+        self.v_mps = 0.0
+        self.speed_mps = speed_mps
+        self.mode = MANUAL
+        self.target: tuple[float, float] | None = None
+        self.ignore_left = ignore_first
+        self.stop = threading.Event()
+        self.t0 = time.monotonic()
+
+    def _ignored(self) -> bool:
+        if self.ignore_left > 0:
+            self.ignore_left -= 1
+            return True
+        return False
+
+    def handle(self, msg: object) -> None:
+        """React to one received message."""
+        t = msg.get_type()  # type: ignore[attr-defined]
+        mv = mavutil.mavlink
+        if t in ("SET_MODE", "COMMAND_LONG", "MISSION_ITEM_INT", "COMMAND_INT") and self._ignored():
+            return
+        if t == "SET_MODE":
+            ok = msg.custom_mode in _MODES  # type: ignore[attr-defined]
+            if ok:
+                self._set_mode(int(msg.custom_mode))  # type: ignore[attr-defined]
+            self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE,
+                                    mv.MAV_RESULT_ACCEPTED if ok else mv.MAV_RESULT_DENIED)
+        elif t == "COMMAND_LONG" and msg.command == mv.MAV_CMD_DO_SET_MODE:  # type: ignore[attr-defined]
+            mode = int(msg.param2)  # type: ignore[attr-defined]
+            ok = mode in _MODES
+            if ok:
+                self._set_mode(mode)
+            self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE,
+                                    mv.MAV_RESULT_ACCEPTED if ok else mv.MAV_RESULT_DENIED)
+        elif t == "MISSION_ITEM_INT":
+            src = (msg.get_srcSystem(), msg.get_srcComponent())  # type: ignore[attr-defined]
+            if msg.current == 2 and self.mode == GUIDED:  # type: ignore[attr-defined]
+                self._goto(msg.x / 1e7, msg.y / 1e7)  # type: ignore[attr-defined]
+                res = mv.MAV_MISSION_ACCEPTED
+            else:
+                res = mv.MAV_MISSION_DENIED
+            self.m.mission_ack_send(src[0], src[1], res, mv.MAV_MISSION_TYPE_MISSION)
+        elif t == "COMMAND_INT" and msg.command == mv.MAV_CMD_DO_REPOSITION:  # type: ignore[attr-defined]
+            if self.mode != GUIDED:
+                self._set_mode(GUIDED)
+            self._goto(msg.x / 1e7, msg.y / 1e7)  # type: ignore[attr-defined]
+            self.m.command_ack_send(mv.MAV_CMD_DO_REPOSITION, mv.MAV_RESULT_ACCEPTED)
+
+    def _set_mode(self, mode: int) -> None:
+        self.mode = mode
+        if mode != GUIDED:
+            self.target = None
+
+    def _goto(self, lat: float, lon: float) -> None:
+        x, y = self.frame.to_enu(lat, lon)
+        self.target = (float(x), float(y))
+
+    def step(self, dt_s: float) -> None:
+        """Drive toward the target (GUIDED only)."""
+        self.v_mps = 0.0
+        if self.mode != GUIDED or self.target is None:
+            return
+        dx, dy = self.target[0] - self.x_m, self.target[1] - self.y_m
+        d = math.hypot(dx, dy)
+        run = self.speed_mps * dt_s
+        if d <= run:
+            self.x_m, self.y_m = self.target
+            self.target = None
+            return
+        self.yaw_rad = math.atan2(dy, dx)
+        self.x_m += dx / d * run
+        self.y_m += dy / d * run
+        self.v_mps = self.speed_mps
+
+    def send_position(self) -> None:
+        lat, lon = self.frame.to_geodetic(self.x_m, self.y_m)
+        vx = self.v_mps * math.sin(self.yaw_rad)   # north (ENU yaw: 0 east, ccw)
+        vy = self.v_mps * math.cos(self.yaw_rad)   # east
+        hdg = (90.0 - math.degrees(self.yaw_rad)) % 360.0
+        self.m.global_position_int_send(int((time.monotonic() - self.t0) * 1000) & 0xFFFFFFFF,
+                                        int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+                                        0, 0, int(vx * 100), int(vy * 100), 0,
+                                        int(hdg * 100) % 36000)
+
+    def send_heartbeat(self) -> None:
+        mv = mavutil.mavlink
+        self.m.heartbeat_send(mv.MAV_TYPE_GROUND_ROVER, mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                              mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mv.MAV_MODE_FLAG_SAFETY_ARMED,
+                              self.mode, mv.MAV_STATE_ACTIVE)
+
+    def run(self) -> None:
+        """10 Hz loop until :attr:`stop` is set."""
+        nxt_hb = nxt_pos = last = time.monotonic()
+        while not self.stop.is_set():
+            now = time.monotonic()
+            self.step(now - last)
+            last = now
+            if now >= nxt_hb:
+                self.send_heartbeat()
+                nxt_hb += 1.0
+            if now >= nxt_pos:
+                self.send_position()
+                nxt_pos += 0.1
+            while True:
+                msg = self.mav.recv_match(blocking=False)
+                if msg is None:
+                    break
+                self.handle(msg)
+            time.sleep(0.01)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sitl_mocks.rover", description=__doc__)
+    p.add_argument("--mavlink", required=True, help="pymavlink URL, e.g. udpout:127.0.0.1:14551")
+    p.add_argument("--start", default="38.5382,-121.7617", metavar="LAT,LON")
+    p.add_argument("--speed-mps", type=float, default=2.0)
+    p.add_argument("--ignore-first", type=int, default=0, metavar="N",
+                   help="leave the first N commands unanswered")
+    p.add_argument("--sysid", type=int, default=1)
+    a = p.parse_args(argv)
+    lat, lon = (float(v) for v in a.start.split(","))
+    rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid)
+    signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())
+    signal.signal(signal.SIGINT, lambda *_: rover.stop.set())
+    rover.send_heartbeat()
+    print("READY rover", flush=True)
+    rover.run()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""The MAVLink rover bridge (``fieldgw ugv-bridge``) against the mock rover over UDP loopback:
+a waypoint on Zenoh drives the rover there, and its state comes back on Zenoh."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import pytest
+
+from adapters.zenoh_payloads import Waypoint
+from planner.geo import LocalFrame
+from tests.procs import free_port, free_tcp_port, start, stop, wait_for
+from tests.test_ugv_link import close_gateway, open_gateway
+
+START = (38.5382, -121.7617)
+FRAME = LocalFrame(*START)
+
+
+def _wp(seq: int, node: int, x_m: float, y_m: float, hold: bool = False) -> Waypoint:
+    lat, lon = FRAME.to_geodetic(x_m, y_m)
+    return Waypoint(seq=seq, t_ns=time.time_ns(), node=node, lat=float(lat), lon=float(lon),
+                    x_m=x_m, y_m=y_m, hold=hold)
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize(("flags", "ignore_first"), [([], 0), (["--use-reposition"], 0),
+                                                     ([], 2)],
+                         ids=["mission_item", "reposition", "retried"])
+def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_first: int) -> None:
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    udp = free_port()
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    rover = bridge = None
+    try:
+        rover = start([sys.executable, "-m", "sitl_mocks.rover", "--mavlink",
+                       f"udpout:127.0.0.1:{udp}", "--start", f"{START[0]},{START[1]}",
+                       "--speed-mps", "5", "--ignore-first", str(ignore_first)], "READY", 20)
+        bridge = start([sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", "ugv1",
+                        "--field-id", "t1", "--mavlink", f"udpin:127.0.0.1:{udp}",
+                        "--zenoh-connect", ep, "--ack-timeout-s", "0.3", *flags],
+                       "READY ugv1", 30)
+        assert wait_for(lambda: gw.last_state("ugv1") is not None, 10), gw.link.counters
+        st0 = gw.last_state("ugv1")
+        assert st0.lat == pytest.approx(START[0], abs=1e-6) and st0.status == "idle"
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 8.0))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "driving", 5), gw.last_state("ugv1")
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        st = gw.last_state("ugv1")
+        x, y = FRAME.to_enu(st.lat, st.lon)
+        assert abs(float(x)) < 0.6 and abs(float(y) - 8.0) < 0.6
+        assert any(abs(s.heading_deg) < 1 or abs(s.heading_deg - 360) < 1
+                   for s in gw.states("ugv1") if s.status == "driving")   # drove north
+        # hold: HOLD mode, status holding
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 8.0, hold=True))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
+        # the rover goes away: the token drops
+        stop(rover)
+        rover = None
+        assert wait_for(lambda: any(k == "UgvLeft" for k, _ in gw.presence("ugv1")), 6)
+    finally:
+        for p in (bridge, rover):
+            if p is not None:
+                stop(p)
+        close_gateway(gw)
