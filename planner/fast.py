@@ -24,18 +24,30 @@ What makes it fast (and still exact):
   follow the path: at most one more turn), so ``d < m(x) + S + lam``, and ``J_q(x) <= d``.
   So a search on the sub-graph of the nodes x where a lower bound ``lb_q(x)`` of ``J_q(x)``
   is below ``m_hi(x) + S + lam`` (``m_hi >= m``) finds every such v exactly: ``B = m_lo + S``
-  with ``m_lo <= m``. Lower bounds used: the Euclidean distance from q (every weight is at
-  least the edge's length), an older entry's L, and for a candidate u next to p,
+  with ``m_lo <= m``; it may also stop at the largest threshold on the region (``limit``),
+  since every state it needs costs less. Lower bounds of J: the straight-line distance
+  and landmarks (both need every weight at least its base length, which Eq. 1-3
+  guarantee; checked per weights, else left out): ``J(q, x) >= J0(l, x) - J0(l, q) - lam`` for J0 on the base
+  lengths from a few extreme nodes l, computed once per field (on a grid, the corners give
+  the Manhattan distance); an older entry's L; and for a candidate u next to p,
   ``J_u(x) >= J_p(x) - c(p, u) - lam`` (p -> u, then u's path, at most one more turn).
-  ``S`` (two long edges and some turns) keeps an entry useful for the next steps, when every
-  UGV has moved by one edge.
-- **Sharing.** A UGV's candidates are searched together on one sub-graph (m = the other
-  UGVs' least cost): roughly the UGV's own cell plus a band, instead of the whole field. The
-  node a UGV moves to is one of its candidates, so its entry is already there: no full
-  search after a move. With several positions unknown (a new field or new weights) one
-  multi-source search gives the fleet's exact least cost m, then one bounded search per
-  position. Entries live across steps while the weights do not change.
-- Goal searches (complete mode) are bounded by ``limit`` and widened only when needed.
+  ``S`` = the longest edge plus two turns: a neighbour's candidate is at most one edge from
+  it, so an entry stays useful for the next UGVs and steps. A region of most of the field
+  is searched in full instead (exact, and no sub-graph to build).
+- **Candidates.** A UGV's candidates are searched together on one sub-graph (m = the other
+  UGVs' least cost): its own cell plus a band, instead of the whole field; and only those
+  whose score can matter: the score's lower bound from ``lb_u`` prunes the others
+  (:meth:`FastPlanner._scores` argues why the choice cannot change). The node a UGV moves
+  to was a candidate, so its entry is usually there: no full search after a move. With
+  several positions unknown (a new field or new weights) one multi-source search gives
+  the fleet's exact least cost m, then one bounded search per position. Entries live
+  across steps while the weights do not change.
+- Goal searches (complete mode) are bounded by ``limit`` and widened only when needed; the
+  safe graph and its transpose share one masked weight array.
+
+What limits it: scipy's Dijkstra over the cells and bands (each UGV's own cell is searched
+about twice per step: once as a position when weights change, once for its best candidate),
+plus per-search overhead (sub-graph and CSR construction, input validation) on small fields.
 """
 
 from __future__ import annotations
@@ -58,6 +70,8 @@ from planner.weights import EdgeWeights
 __all__ = ["FastPlanner"]
 
 _CACHE_ENTRIES = 96
+#: a region with more than this share of the nodes is searched in full
+_FULL_SHARE = 0.6
 #: relative and absolute slack on region tests (rounding of summed weights)
 _EPS_REL, _EPS_ABS = 1e-9, 1e-9
 
@@ -102,10 +116,13 @@ class FastPlanner:
         self._chord_ok = bool(np.all(f.length_m >= chord * (1 - 1e-12)))
         self._eu_ok = False
         self._marks = self._landmarks()
-        #: certificate slack of seeds and refreshes (positions: next steps move UGVs an edge)
+        self._marks_ok = np.isfinite(self._marks)
+        self._x, self._y = f.xy_m[:, 0].copy(), f.xy_m[:, 1].copy()
+        self._lb0: dict[int, np.ndarray] = {}     # _euclid per node (weight-independent)
+        # certificate slack of seeds and refreshes (positions: next steps move UGVs an edge)
         self._slack = float(np.max(f.length_m, initial=0.0)) + 2.0 * p.lam
-        #: certificate slack of candidate searches (tuning only; any value >= 0 is exact)
-        self.cand_slack = self._slack
+        # certificate slack of candidate searches (tuning only; any value >= 0 is exact)
+        self._cand_slack = self._slack
         self.stats = {"full_searches": 0, "bounded_searches": 0, "goal_searches": 0,
                       "cache_hits": 0, "multi_searches": 0, "refreshes": 0}
 
@@ -116,7 +133,6 @@ class FastPlanner:
             self._key = w.key
             self._data = self.tg.data(w.c, self.p.lam)
             self._A = self.tg.matrix(self._data)
-            self._AT: sp.csr_matrix | None = None
             self._J.clear()
             self._eu_ok = bool(np.all(w.c >= self.f.length_m))
 
@@ -130,10 +146,11 @@ class FastPlanner:
     def _put(self, v: int, U: np.ndarray, L: np.ndarray) -> None:
         """Store (or merge into the stored) entry of v."""
         old = self._J.get(v)
-        if old is not None:
+        if old is not None and old[1] is old[0]:
+            U = L = old[0]                  # already exact
+        elif old is not None and L is not U:
             U = np.minimum(U, old[0])
-            L = U if L is U and old[1] is old[0] else np.maximum(L, old[1])
-            L = np.minimum(L, U)
+            L = np.minimum(np.maximum(L, old[1]), U)
         self._J[v] = (U, L)
         self._J.move_to_end(v)
 
@@ -191,17 +208,28 @@ class FastPlanner:
         """
         if not self._eu_ok:
             return np.zeros(self.f.n_nodes)
-        d = self.f.xy_m - self.f.xy_m[v]
-        lb = np.hypot(d[:, 0], d[:, 1]) * (1 - 1e-9) if self._chord_ok else np.zeros(len(d))
-        D = self._marks
-        for i in range(D.shape[0]):
-            if np.isfinite(D[i, v]):
-                np.maximum(lb, D[i] - D[i, v] - self.p.lam, out=lb)
+        got = self._lb0.get(v)
+        if got is None:
+            if len(self._lb0) >= _CACHE_ENTRIES:
+                self._lb0.clear()
+            got = self._lb0[v] = self._euclid_new(v)
+        return got
+
+    def _euclid_new(self, v: int) -> np.ndarray:
+        if self._chord_ok:
+            lb = np.hypot(self._x - self._x[v], self._y - self._y[v])
+        else:
+            lb = np.zeros(self.f.n_nodes)
+        D, lam = self._marks, self.p.lam
+        for r in range(D.shape[0]):
+            if self._marks_ok[r, v]:
+                np.maximum(lb, D[r] - (D[r, v] + lam), out=lb)
         return lb * (1 - 1e-9) - 1e-9
 
     def _bounded(self, sources: Sequence[int], region: np.ndarray, bound_hi: np.ndarray
-                 ) -> np.ndarray:
-        """Distances from each source on the sub-graph of ``region`` (rows: sources).
+                 ) -> tuple[np.ndarray, bool]:
+        """J from each source on the sub-graph of ``region`` (rows: sources), and whether
+        it is exact (a full search, when the region is most of the field).
 
         ``bound_hi`` is the region's threshold (``m_hi + S + lam``); states costlier than
         its largest value on the region lie on no path the certificate needs, so the
@@ -211,6 +239,13 @@ class FastPlanner:
         src = np.asarray(sources, dtype=np.int64)
         region = region.copy()
         region[src] = True
+        if np.count_nonzero(region) > _FULL_SHARE * len(region):
+            # most of the field: a plain full search is as cheap, and exact
+            d = dijkstra(self._A, directed=True, indices=np.asarray(tg.start_state(src)))
+            self.stats["full_searches"] += len(src)
+            J = tg.node_min(d)
+            J[np.arange(len(src)), src] = 0.0
+            return J, True
         sub, nodes, n_e = tg.sub_matrix(region, self._data, src)
         ne = int(n_e[0])
         hi = bound_hi[nodes]
@@ -220,7 +255,19 @@ class FastPlanner:
         self.stats["bounded_searches"] += len(src)
         J = tg.sub_node_min(d, nodes, ne)
         J[np.arange(len(src)), src] = 0.0
-        return J
+        return J, False
+
+    def _store(self, q: int, U: np.ndarray, exact: bool, cert: np.ndarray) -> None:
+        """Store a bounded search's result with its certificate ``J < cert => U == J``.
+
+        The lower bound also takes the geometric one (:meth:`_euclid`): far from q it is
+        much stronger than the certificate, so other UGVs' checks pass without searches.
+        """
+        if exact:
+            self._put(q, U, U)
+            return
+        low = np.maximum(np.minimum(U, cert), self._euclid(q))
+        self._put(q, U, np.minimum(low, U))
 
     @staticmethod
     def _in_region(lb: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -244,7 +291,7 @@ class FastPlanner:
 
         One missing: a full search. Several: one multi-source search gives the exact least
         cost m over the fleet, then each missing position q gets a bounded search on
-        ``{x : |x - q| < m(x) + S + lam}`` with ``B = m + S`` (module docstring).
+        ``{x : lb_q(x) < m(x) + S + lam}`` with ``B = m + S`` (module docstring).
         """
         missing = [q for q in dict.fromkeys(fleet) if q not in self._J]
         for q in fleet:
@@ -263,8 +310,22 @@ class FastPlanner:
         hi = m + S + lam
         for q in missing:
             region = self._in_region(self._euclid(q), hi)
-            U = self._bounded([q], region, hi)[0]
-            self._put(q, U, np.minimum(U, m + S))
+            J, exact = self._bounded([q], region, hi)
+            self._store(q, J[0], exact, m + S)
+
+    def _ensure(self, q: int, fleet: Sequence[int]) -> None:
+        """An entry for q (a node a UGV moved to whose score was not needed): a bounded
+        search against the rest of ``fleet``, as in :meth:`_refresh`."""
+        if q in self._J:
+            return
+        others = [j for j in fleet if j != q]
+        if not others:
+            self._full([q])
+            return
+        mu, ml = self._min_of(others)
+        hi = mu + self._slack + self.p.lam
+        J, exact = self._bounded([q], self._in_region(self._euclid(q), hi), hi)
+        self._store(q, J[0], exact, ml + self._slack)
 
     def _refresh(self, q: int, fleet: Sequence[int]) -> None:
         """Tighten q's entry: a bounded search against the rest of ``fleet`` the first
@@ -279,8 +340,8 @@ class FastPlanner:
         S, lam = self._slack, self.p.lam
         hi = mu + S + lam
         lb = np.maximum(self._euclid(q), self._J[q][1])
-        U = self._bounded([q], self._in_region(lb, hi), hi)[0]
-        self._put(q, U, np.minimum(U, ml + S))
+        J, exact = self._bounded([q], self._in_region(lb, hi), hi)
+        self._store(q, J[0], exact, ml + S)
 
     def _exact_min(self, qs: Sequence[int], need: np.ndarray, fleet: Sequence[int]
                    ) -> tuple[np.ndarray, np.ndarray]:
@@ -314,11 +375,56 @@ class FastPlanner:
                 break
         owner = np.full(m.shape[0], -1, dtype=np.int64)
         for k in range(len(qs) - 1, -1, -1):
-            q = qs[k]
-            if q is not None:
-                owner[self._J[q][0] <= thr] = k
+            qk = qs[k]
+            if qk is not None:
+                owner[self._J[qk][0] <= thr] = k
         owner[np.isinf(m)] = -1
         return owner, m
+
+    def _scores(self, here: int, cand_edges: Sequence[int], cands: Sequence[int],
+                others: Sequence[int], need: np.ndarray, fleet: Sequence[int],
+                phi: np.ndarray) -> dict[int, float]:
+        """Exact scores of the candidates that can matter to the choice (by node).
+
+        A candidate's score has the lower bound ``sum(phi * min(lb_u, M_lo))`` (+ its edge
+        penalty in complete mode), ``lb_u`` a lower bound of J_u (:meth:`_lower_cand`).
+        The candidate with the least bound is scored exactly first; a candidate is left
+        out only while its bound exceeds ``(s_max + 1e-12) / (1 - tol)`` for the largest
+        exact score s_max. Leaving such candidates out does not change the choice of the
+        step rule's loop (in node order, replace the best when lower by more than tol):
+        a left-out u is higher than every scored one, so it can be the best only while
+        no scored candidate has been seen (a scored one never loses to it), and the next
+        scored candidate replaces it (lower by more than tol), as it replaces "none" in
+        the loop without u.
+        """
+        p = self.p
+        tol = p.tol_rel
+        pen = {int(self.f.dst[e]): (float(self._w.penalty[e]) if p.mode == "complete" else 0.0)
+               for e in cand_edges}
+        mu, ml = self._min_of(others)
+        lb_s: dict[int, float] = {}
+        for u in cands:
+            lb = self._lower_cand(here, cand_edges, u)
+            lb_s[u] = self._dot(phi, np.minimum(lb, ml), need) + pen[u]
+        scored: dict[int, float] = {}
+        todo = [min(cands, key=lambda u: (lb_s[u], u))]
+        while todo:
+            M, Us = self._candidates(here, cand_edges, todo, others, need, fleet)
+            for u, U in zip(todo, Us, strict=True):
+                scored[u] = self._dot(phi, np.minimum(U, M), need) + pen[u]
+            s_max = max(scored.values())
+            cut = (s_max * (1 + 1e-11) + 2e-12) / (1 - tol) if tol < 1 else math.inf
+            todo = [u for u in cands if u not in scored and not lb_s[u] > cut]
+        return scored
+
+    def _lower_cand(self, here: int, cand_edges: Sequence[int], u: int) -> np.ndarray:
+        """A lower bound of J_u for a candidate u next to ``here`` (see _search_cands)."""
+        c = next(float(self._w.c[e]) for e in cand_edges if int(self.f.dst[e]) == u)
+        lb = np.maximum(self._euclid(u), self._J[here][1] - c - self.p.lam)
+        e = self._J.get(u)
+        if e is not None:
+            np.maximum(lb, e[1], out=lb)
+        return lb
 
     def _candidates(self, here: int, cand_edges: Sequence[int], cands: Sequence[int],
                     others: Sequence[int], need: np.ndarray, fleet: Sequence[int]
@@ -334,25 +440,25 @@ class FastPlanner:
         """
         fresh: set[int] = set()
         full_done: set[int] = set()
+        first = True
         while True:
             mu, ml = self._min_of(others)
             todo = [u for u in cands if u not in self._J]
+            if first:
+                # cached entries too weak where M is known: search them with the rest
+                todo += [u for u in cands if u in self._J
+                         and self._open(u, mu, ml, need)[1]]
+                first = False
             if todo:
                 self._search_cands(here, cand_edges, todo, mu, ml)
                 fresh.update(todo)
             bad_m = np.zeros(self.f.n_nodes, dtype=bool)
             bad_u: list[int] = []
             for u in cands:
-                U, L = self._J[u]
-                if L is U and not others:
-                    continue
-                open_ = need & (np.minimum(L, ml) < np.minimum(U, mu))
-                if not open_.any():
-                    continue
-                m_open = open_ & (ml < mu)
-                if m_open.any():
+                m_open, u_open = self._open(u, mu, ml, need)
+                if m_open is not None:
                     bad_m |= m_open
-                else:
+                elif u_open:
                     bad_u.append(u)
             if not bad_m.any() and not bad_u:
                 return mu, [self._J[u][0] for u in cands]
@@ -372,6 +478,21 @@ class FastPlanner:
             self._full(last)
             full_done.update(last)
 
+    def _open(self, u: int, mu: np.ndarray, ml: np.ndarray, need: np.ndarray
+              ) -> tuple[np.ndarray | None, bool]:
+        """Where u's score is undecided: (nodes where M is open too, or None; whether it
+        is undecided where M is known)."""
+        up, low = self._J[u]
+        if low is up and np.isinf(ml).all():
+            return None, False
+        open_ = need & (np.minimum(low, ml) < np.minimum(up, mu))
+        if not open_.any():
+            return None, False
+        m_open = open_ & (ml < mu)
+        if m_open.any():
+            return m_open, False
+        return None, True
+
     def _search_cands(self, here: int, cand_edges: Sequence[int], todo: Sequence[int],
                       mu: np.ndarray, ml: np.ndarray) -> None:
         """Bounded entries for candidates ``todo`` of a UGV at ``here`` (one search).
@@ -379,21 +500,20 @@ class FastPlanner:
         m = the others' least cost (``mu >= m >= ml``). Region: nodes x where some
         candidate's lower bound ``max(|x - u|, L_here(x) - c(here, u) - lam)`` is below
         ``mu(x) + S + lam``; certificate ``B = ml + S`` (module docstring), with
-        ``S = cand_slack``: a score only needs J_u where it is below m; the node the UGV
-        moves to is tightened on demand when a later consumer needs more.
+        ``S = _cand_slack``. A score alone would need ``S = 0`` (J_u only matters below
+        m), but the node the UGV moves to becomes a position the other UGVs and the next
+        steps read up to an edge beyond m; measured, the same S as for seeds is cheapest
+        (smaller ones make later consumers refresh, often twice).
         """
-        S, lam = self.cand_slack, self.p.lam
+        S, lam = self._cand_slack, self.p.lam
         hi = mu + S + lam
-        Lp = self._J[here][1]
-        cost = {int(self.f.dst[e]): float(self._w.c[e]) for e in cand_edges}
         lb = np.full(self.f.n_nodes, np.inf)
         for u in todo:
-            lb_u = np.maximum(self._euclid(u), Lp - cost[u] - lam)
-            np.minimum(lb, lb_u, out=lb)
-        B = self._bounded(list(todo), self._in_region(lb, hi), hi)
+            np.minimum(lb, self._lower_cand(here, cand_edges, u), out=lb)
+        J, exact = self._bounded(list(todo), self._in_region(lb, hi), hi)
         cert = ml + S
         for i, u in enumerate(todo):
-            self._put(u, B[i], np.minimum(B[i], cert))
+            self._store(u, J[i], exact, cert)
 
     # -- safety -------------------------------------------------------------------------
 
@@ -528,13 +648,10 @@ class FastPlanner:
             cands = [int(f.dst[e]) for e in cand_edges]
             best_u, best_s = None, math.inf
             if cands:
-                M, Us = self._candidates(here, cand_edges, cands, others, need, fleet)
-                for e, u, U in zip(cand_edges, cands, Us, strict=True):
-                    s = self._dot(phi, np.minimum(U, M), need)
-                    if p.mode == "complete":
-                        s += float(w.penalty[e])
-                    if best_u is None or _better(s, best_s, tol):
-                        best_u, best_s = u, s
+                scored = self._scores(here, cand_edges, cands, others, need, fleet, phi)
+                for u in cands:
+                    if u in scored and (best_u is None or _better(scored[u], best_s, tol)):
+                        best_u, best_s = u, scored[u]
 
             move: int | None = None
             reason = Reason.HOLD
@@ -574,6 +691,7 @@ class FastPlanner:
                     move, reason = best_u, Reason.DESCENT
             if move is not None:
                 pos[k] = move
+                self._ensure(move, [pos[j] for j in act])
                 visited[move] = True
                 phi[move] = 0.0
                 need[move] = False

@@ -26,6 +26,11 @@ from planner.field import Field
 __all__ = ["TurnGraph"]
 
 
+def _ranges(lo: np.ndarray, ln: np.ndarray, total: int) -> np.ndarray:
+    """The concatenation of ``arange(lo[i], lo[i] + ln[i])`` over i."""
+    return np.repeat(lo - (np.cumsum(ln) - ln), ln) + np.arange(total)
+
+
 class TurnGraph:
     """The turn-aware graph of a field (topology only; weights per call).
 
@@ -76,6 +81,10 @@ class TurnGraph:
             raise ValueError("every node needs an incoming edge")
         self.node_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         self.node_count = counts.astype(np.int64)
+        # transitions out of the edge states at node v: node_tptr[v] .. + node_tlen[v]
+        self.t_count = np.diff(self.indptr).astype(np.int32)
+        self.node_tptr = self.indptr[self.node_start].astype(np.int64)
+        self.node_tlen = self.indptr[self.node_start + counts].astype(np.int64) - self.node_tptr
         #: node the target state of each transition stands at (targets are edge states)
         self.t_node = self.state_node[self.t_to]
         # the transpose: transition i of the transposed CSR is transition t_perm[i]
@@ -105,8 +114,9 @@ class TurnGraph:
 
         Its local states are first the edge states at ``region`` nodes, in global order
         (so grouped by node, ascending), then the start states of ``sources`` in the order
-        given. A transition is kept when its source state is kept and its target state
-        stands at a ``region`` node. Every path of the sub-graph is a path of the full
+        given, then a sink. Every transition out of a kept state is kept; one into a state
+        outside the region points at the sink instead (the sink has no way out, so it is on
+        no path between kept states). Every path between kept states of the sub-graph is a path of the full
         graph with the same cost, so distances on it are upper bounds of the true ones.
 
         Parameters
@@ -130,24 +140,27 @@ class TurnGraph:
         nodes = np.flatnonzero(region)
         cnt = self.node_count[nodes]
         n_e = int(cnt.sum())
+        src = np.asarray(sources, dtype=np.int64)
         # edge states at region nodes: contiguous blocks node_start[v] .. + count[v]
-        off = np.repeat(self.node_start[nodes] - (np.cumsum(cnt) - cnt), cnt)
-        states = off + np.arange(n_e)
-        states = np.concatenate([states, self.n_edges + np.asarray(sources, dtype=np.int64)])
-        n_loc = len(states)
-        loc = np.full(self.n_states, -1, dtype=np.int64)
-        loc[states] = np.arange(n_loc)
-        lo = self.indptr[states].astype(np.int64)
-        ln = self.indptr[states + 1].astype(np.int64) - lo
-        tot = int(ln.sum())
-        tr = np.repeat(lo - (np.cumsum(ln) - ln), ln) + np.arange(tot)
-        keep = region[self.t_node[tr]]
-        tr = tr[keep]
-        row = np.repeat(np.arange(n_loc), ln)[keep]
-        indptr = np.zeros(n_loc + 1, dtype=np.int64)
-        np.cumsum(np.bincount(row, minlength=n_loc), out=indptr[1:])
-        sub = sp.csr_matrix((data[tr], loc[self.indices[tr]].astype(np.int32),
-                             indptr.astype(np.int32)), shape=(n_loc, n_loc))
+        states = _ranges(self.node_start[nodes], cnt, n_e)
+        starts = self.n_edges + src
+        # local states: region edge states, the sources' start states, one sink; a
+        # transition to a state outside the region goes to the sink, which has none out
+        # (so it lies on no path to a region state and changes no distance there)
+        n_loc = n_e + len(src) + 1
+        loc = np.full(self.n_states, n_loc - 1, dtype=np.int32)
+        loc[states] = np.arange(n_e, dtype=np.int32)
+        loc[starts] = np.arange(n_e, n_loc - 1, dtype=np.int32)
+        # transitions out of those states: one contiguous block per node, then per source
+        t_lo = np.concatenate([self.node_tptr[nodes], self.indptr[starts]])
+        t_ln = np.concatenate([self.node_tlen[nodes],
+                               self.indptr[starts + 1] - self.indptr[starts]])
+        tr = _ranges(t_lo, t_ln, int(t_ln.sum()))
+        indptr = np.zeros(n_loc + 1, dtype=np.int32)
+        np.cumsum(self.t_count[states], out=indptr[1:n_e + 1])
+        indptr[n_e + 1:n_loc] = indptr[n_e] + np.cumsum(t_ln[len(nodes):])
+        indptr[-1] = indptr[-2]
+        sub = sp.csr_matrix((data[tr], loc[self.indices[tr]], indptr), shape=(n_loc, n_loc))
         return sub, nodes, np.array([n_e])
 
     def sub_node_min(self, dist: np.ndarray, nodes: np.ndarray, n_edge_states: int
