@@ -108,10 +108,15 @@ starts = {_STARTS}
 mode = "complete"
 scenario = "{sc.name}"
 
+[planner]
+v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock
+
 [gateway]
 ugv_speed_mps = {speed}
+ugv_turn_rate_dps = {90.0 * args.speedup}
 max_duration_s = {args.timeout}
 obstacle_ttl_s = {max(3.0 / args.speedup, 0.6)}
+max_obstacle_speed_mps = {15.0 * args.speedup}
 replan_period_s = 0.2
 
 [mavlink]
@@ -146,7 +151,8 @@ dir = "runs"
             c = _Child(f"ugv{i + 1}", py + [
                 "mock", "ugv", "--id", f"ugv{i + 1}", "--field-id", "demo",
                 "--field", str(out / "field.geojson"), "--start-node", str(s),
-                "--speed-mps", str(speed), "--zenoh-connect", f"tcp/127.0.0.1:{z_port}"],
+                "--speed-mps", str(speed), "--turn-rate-dps", str(90.0 * args.speedup),
+                "--zenoh-connect", f"tcp/127.0.0.1:{z_port}"],
                 logs / f"ugv{i + 1}.log")
             children.append(c)
         for c in children[1:]:

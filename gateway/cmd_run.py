@@ -24,6 +24,8 @@ def add_parser(sub: Any) -> None:
                    help="restart a mission from its recording: visited nodes and positions")
     p.add_argument("--foxglove", action="store_true",
                    help="also serve a live Foxglove WebSocket view on 127.0.0.1:8765")
+    p.add_argument("--foxglove-port", type=int, default=8765, metavar="PORT",
+                   help="port of the Foxglove view (default 8765; 0 picks a free one)")
     p.set_defaults(func=run)
 
 
@@ -50,4 +52,5 @@ def run(args: argparse.Namespace) -> int:
         resume = resume_state(Path(args.resume), list(cfg.ugvs))
     from gateway.runner import run_gateway
 
-    return run_gateway(cfg, field, fpath.read_text(encoding="utf-8"), resume)
+    return run_gateway(cfg, field, fpath.read_text(encoding="utf-8"), resume,
+                       args.foxglove_port if args.foxglove else None)

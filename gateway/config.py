@@ -36,6 +36,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "outside_margin_m": 50.0,
         "hold_radius_m": 15.0,
         "ugv_speed_mps": 1.0,
+        "ugv_turn_rate_dps": 90.0,
+        "safety_horizon_s": 0.0,
         "replan_period_s": 0.5,
         "status_period_s": 1.0,
         "ugv_join_timeout_s": 20.0,

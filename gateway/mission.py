@@ -151,6 +151,7 @@ class Mission:
         self.ghosts: dict[int, Obstacle] = {}       # last known obstacles while the link is down
         self.last_H = math.nan
         self.weights_key: bytes | None = None
+        self.last_weights: EdgeWeights | None = None
         self._mud_cache: dict[tuple[int, ...], np.ndarray] = {}
         self.distance_m = [0.0] * len(self.slots)
         self.min_obstacle_distance_m = math.inf
@@ -334,6 +335,7 @@ class Mission:
         dt = time.perf_counter() - t0
         changed = w.key != self.weights_key
         self.weights_key = w.key
+        self.last_weights = w
         self.step_no += 1
         self.last_H = res.H
         self.decision_times_s.append(dt)
@@ -373,6 +375,14 @@ class Mission:
         g = self.goals[s.index]
         return Waypoint(s.seq, now_ns, int(node), float(lat), float(lon), float(x), float(y),
                         hold, (int(g),) if g is not None and g != node else ())
+
+    def current_weights(self, now_ns: int) -> EdgeWeights:
+        """This moment's weights and safety sets (for checking UGVs in transit)."""
+        mud = list(self.f.mud) + list(self.mud.values())
+        key = tuple(sorted((m.patch_id, m.severity) for m in mud))  # type: ignore[misc]
+        if key not in self._mud_cache:
+            self._mud_cache[key] = mud_penalty(self.f, mud, self.p)
+        return edge_weights(self.f, self.obstacles(now_ns), self._mud_cache[key], self.p)
 
     def unsafe_in_transit(self, w: EdgeWeights) -> list[int]:
         """UGVs driving onto an edge or node that became unsafe (they are sent back)."""

@@ -16,6 +16,7 @@ import math
 import signal
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 from adapters.events import (
@@ -33,11 +34,30 @@ from adapters.mcap_record import Recorder
 from adapters.zenoh_payloads import Plan, PlanUgv, UgvJoined, UgvLeft, UgvState
 from gateway.config import MissionConfig, render_config
 from gateway.mission import Mission
+from planner.model import Params
 from planner.field import Field
 
 __all__ = ["Gateway", "run_gateway"]
 
 log = logging.getLogger("fieldgw.gateway")
+
+
+def safety_params(cfg: MissionConfig, field: Field) -> Params:
+    """The planner parameters with the safety horizon the UGVs need.
+
+    A UGV sent onto a node must be able to reach it, wait for its next plan and leave it
+    again before the machinery gets there. The planner times each edge at the UGV's speed;
+    the fixed part is two half turns at its turn rate and two planning periods.
+    ``gateway.safety_horizon_s`` > 0 overrides the fixed part.
+    """
+    g = cfg.gateway
+    v = max(float(g["ugv_speed_mps"]), 1e-3)
+    h = float(g["safety_horizon_s"])
+    if h <= 0:
+        turn = 180.0 / max(float(g["ugv_turn_rate_dps"]), 1e-3)
+        h = 2 * turn + 2 * float(g["replan_period_s"])
+    del field
+    return replace(cfg.params, safety_horizon_s=h, ugv_speed_mps=v)
 
 
 class Gateway:
@@ -49,7 +69,8 @@ class Gateway:
         self.f = field
         self.field_text = field_text
         g = cfg.gateway
-        self.mission = Mission(field, cfg.ugvs, cfg.params, cfg.starts,
+        self.params = safety_params(cfg, field)
+        self.mission = Mission(field, cfg.ugvs, self.params, cfg.starts,
                                obstacle_ttl_s=float(g["obstacle_ttl_s"]),
                                hold_radius_m=float(g["hold_radius_m"]))
         self.resume = resume
@@ -67,6 +88,9 @@ class Gateway:
         self.started_ns = time.time_ns()
         self.result: dict[str, Any] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.console: Any = None
+        self.live: Any = None
+        self.foxglove_port: int | None = None
         self._loop_thread = 0
 
     # -- recording helpers ----------------------------------------------------------------
@@ -160,8 +184,12 @@ class Gateway:
             s = m.by_name.get(ev.ugv)
             if self.rec is not None and s is not None:
                 self.rec.write_viz_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
+                if self.live is not None:
+                    with contextlib.suppress(Exception):
+                        self.live.log_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
                 for o in m.tracks.tracks():
-                    d = math.hypot(o.x_m - s.x_m, o.y_m - s.y_m)
+                    dt = max(0.0, (t_ns - o.t_ns) / 1e9)   # where the track is now
+                    d = math.hypot(o.x_m + o.vx_mps * dt - s.x_m, o.y_m + o.vy_mps * dt - s.y_m)
                     m.min_obstacle_distance_m = min(m.min_obstacle_distance_m, d)
 
     def _send(self, cmds: list[tuple[str, Any]]) -> None:
@@ -189,14 +217,17 @@ class Gateway:
                 return
             todo = m.ready()
             if not todo:
+                self._check_in_transit(now)
                 continue
             inp, res, dt, changed = await asyncio.to_thread(m.plan, now, todo)
             now = time.time_ns()
             cmds = m.apply(res, now)
+            if m.last_weights is not None:
+                cmds += self._send_back(m.unsafe_in_transit(m.last_weights), now)
             w_inputs = inp.to_json()
             self.counters["steps"] += 1
             step = {
-                "step": m.step_no, "t_ns": now, "mode": self.cfg.params.mode,
+                "step": m.step_no, "t_ns": now, "mode": self.params.mode,
                 "weights_changed": changed, "H": res.H, "H_after": res.H_after,
                 "moves": list(res.moves), "reasons": [d.reason for d in res.decisions],
                 "goals": list(res.goals), "decision_time_s": dt,
@@ -214,6 +245,21 @@ class Gateway:
             self._send(cmds)
             self._publish_plan(res, now)
 
+    def _send_back(self, ugvs: list[int], now: int) -> list[tuple[str, Any]]:
+        out = []
+        for k in ugvs:
+            name, wp = self.mission.send_back(k, now)
+            log.warning("%s sent back to node %d: machinery ahead on its way", name, wp.node)
+            out.append((name, wp))
+        return out
+
+    def _check_in_transit(self, now: int) -> None:
+        m = self.mission
+        if not any(s.target is not None and s.target != s.node for s in m.slots):
+            return
+        w = m.current_weights(now)
+        self._send(self._send_back(m.unsafe_in_transit(w), now))
+
     def _record_lost(self, lost: ObstacleLost) -> None:
         log.info("machinery %d not seen for %.0f s: track dropped", lost.track_id,
                  self.mission.tracks.ttl_ns / 1e9)
@@ -228,7 +274,7 @@ class Gateway:
                              float(m.f.xy_m[s.node][1]) if s.node is not None else None,
                              s.target) for s in m.slots)
         with contextlib.suppress(Exception):
-            self.link.publish_plan(Plan(m.step_no, now, float(res.H), self.cfg.params.mode, ugvs))
+            self.link.publish_plan(Plan(m.step_no, now, float(res.H), self.params.mode, ugvs))
 
     def status(self) -> dict[str, Any]:
         m = self.mission
@@ -256,6 +302,11 @@ class Gateway:
                          "up" if m.link_up else "LOST")
             if self.rec is not None:
                 self.rec.write_viz_obstacles(self._obstacles_geojson(), time.time_ns())
+            if self.live is not None:
+                with contextlib.suppress(Exception):
+                    self.live.log_obstacles(self._obstacles_geojson(), time.time_ns())
+            if self.console is not None:
+                self.console.update(self.status())
             maxd = float(self.cfg.gateway["max_duration_s"])
             if maxd > 0 and (time.time_ns() - self.started_ns) / 1e9 > maxd:
                 log.error("mission did not finish within max_duration_s = %.0f s", maxd)
@@ -289,6 +340,25 @@ class Gateway:
 
     # -- lifecycle ------------------------------------------------------------------------
 
+    def _start_views(self) -> None:
+        """The live console (on a terminal) and the Foxglove WebSocket view (--foxglove)."""
+        from gateway.console import ConsoleView
+
+        self.console = ConsoleView()
+        self.console.start()
+        if self.console.running:
+            root = logging.getLogger()
+            for h in list(root.handlers):
+                root.removeHandler(h)
+            root.addHandler(self.console.log_handler())
+        if self.foxglove_port is not None:
+            from gateway.foxglove_live import LiveView
+
+            self.live = LiveView.start("127.0.0.1", self.foxglove_port)
+            self.live.log_field(self.f.to_geojson(), time.time_ns())
+            log.info("Foxglove live view on ws://127.0.0.1:%d (open it with Foxglove's "
+                     "'Open connection', Foxglove WebSocket)", self.live.port)
+
     async def run(self) -> int:
         from adapters.ugv_link import UgvLink
         from adapters.zenoh_session import open_session
@@ -296,13 +366,14 @@ class Gateway:
         cfg = self.cfg
         loop = asyncio.get_running_loop()
         self._loop, self._loop_thread = loop, threading.get_ident()
-        meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": cfg.params.mode,
-                "config": render_config(cfg), "field": cfg.field,
+        meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
+                "config": render_config(replace(cfg, params=self.params)), "field": cfg.field,
                 "origin": f"{self.f.frame.lat0_deg},{self.f.frame.lon0_deg}",
                 "versions": _versions()}
         self.rec = Recorder.open(cfg.record_dir, meta, [
             ("field.geojson", "application/geo+json", self.field_text.encode()),
-            ("mission.toml", "application/toml", render_config(cfg).encode())])
+            ("mission.toml", "application/toml",
+             render_config(replace(cfg, params=self.params)).encode())])
         self.rec.start_autoflush(loop)
         self.rec.declare_topic("/planner/step", dict)
         if self.resume:
@@ -334,6 +405,7 @@ class Gateway:
                      cfg.mavlink["url"], cfg.zenoh.get("mode"), cfg.zenoh.get("listen"),
                      self.f.name, self.f.n_nodes, ", ".join(cfg.ugvs))
             print(f"READY gateway {json.dumps({'mavlink': self.mav.local_address})}", flush=True)
+            self._start_views()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 with contextlib.suppress(NotImplementedError, RuntimeError):
                     loop.add_signal_handler(sig, lambda: asyncio.ensure_future(
@@ -348,6 +420,11 @@ class Gateway:
                     await t
             await asyncio.sleep(0.2)   # let the hold waypoints go out
         finally:
+            if self.console is not None:
+                self.console.stop()
+            if self.live is not None:
+                with contextlib.suppress(Exception):
+                    self.live.stop()
             if self.link is not None:
                 with contextlib.suppress(Exception):
                     self.link.close()
@@ -375,9 +452,10 @@ def _versions() -> str:
 
 
 def run_gateway(cfg: MissionConfig, field: Field, field_text: str,
-                resume: dict[str, Any] | None = None) -> int:
+                resume: dict[str, Any] | None = None, foxglove_port: int | None = None) -> int:
     """Run a mission to its end; returns the exit code."""
     gw = Gateway(cfg, field, field_text, resume)
+    gw.foxglove_port = foxglove_port
     return asyncio.run(gw.run())
 
 

@@ -36,6 +36,14 @@ class Params:
         An obstacle further than this from every edge is on no edge (it weighs nothing).
     min_obstacle_speed_mps : float
         Below this speed an obstacle has no direction (no look-ahead).
+    safety_horizon_s : float
+        Safety: the edges an obstacle will reach within this many seconds (at its speed,
+        along its predicted path) are blocked too, beyond the N look-ahead edges. 0 (the
+        default, as in ``fieldgw simulate``) keeps the look-ahead alone; the gateway sets it
+        from the UGVs' speed, since a UGV needs time to enter a node and leave it again.
+    ugv_speed_mps : float
+        Safety: the UGVs' speed, for timing the horizon per edge (0: every edge the
+        obstacle reaches within ``safety_horizon_s`` is blocked).
     clearance_m : float
         Safety: nodes closer than this to an obstacle's predicted path are not entered.
     mode : str
@@ -54,6 +62,8 @@ class Params:
     obstacle_snap_m: float = 2.0
     min_obstacle_speed_mps: float = 0.05
     clearance_m: float = 1.0
+    safety_horizon_s: float = 0.0
+    ugv_speed_mps: float = 0.0
     mode: str = "complete"
     tol_rel: float = 1e-9
 

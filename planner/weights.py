@@ -12,7 +12,8 @@ c = c0 + mud (Eq. 3) + look-ahead (Eq. 2) + obstacle (Eq. 1); see DESIGN.md sect
   both inclusive.
 
 Safety sets: ``blocked`` holds every edge an obstacle is on or will be on within the
-look-ahead (both directions); ``danger`` holds the nodes on those edges and every node
+look-ahead (both directions), extended along its motion to ``speed * safety_horizon_s``
+metres ahead when that is further; ``danger`` holds the nodes on those edges and every node
 closer than ``clearance_m`` to an obstacle or to its predicted path.
 """
 
@@ -115,6 +116,27 @@ def _snap(f: Field, o: Obstacle, p: Params) -> int:
     return e
 
 
+def _walk(f: Field, e0: int, vel: np.ndarray):  # type: ignore[no-untyped-def]
+    """Edges that continue the motion from edge e0, one by one (straightest within 45 deg)."""
+    used = {int(f.undirected_id[e0])}
+    head = int(f.dst[e0])
+    while True:
+        lo, hi = int(f.out_ptr[head]), int(f.out_ptr[head + 1])
+        best, best_cos = -1, COS_CONTINUE
+        for e in range(lo, hi):
+            if int(f.undirected_id[e]) in used:
+                continue
+            vec = f.xy_m[f.dst[e]] - f.xy_m[head]
+            cos = float(vec @ vel) / float(np.hypot(*vec))
+            if cos > best_cos + 1e-12:
+                best, best_cos = e, cos
+        if best < 0:
+            return
+        yield best
+        used.add(int(f.undirected_id[best]))
+        head = int(f.dst[best])
+
+
 def obstacle_path(f: Field, o: Obstacle, pre: np.ndarray, p: Params) -> list[tuple[int, float]]:
     """The obstacle's edge and its look-ahead edges with their penalty factors.
 
@@ -129,28 +151,59 @@ def obstacle_path(f: Field, o: Obstacle, pre: np.ndarray, p: Params) -> list[tup
         return []
     out = [(e0, 1.0)]
     speed = o.speed_mps
-    if speed < p.min_obstacle_speed_mps:
+    if speed < p.min_obstacle_speed_mps or p.n_lookahead < 1:
         return out
     vel = np.array([o.vx_mps, o.vy_mps]) / speed
     d = float(pre[e0])
-    used = {int(f.undirected_id[e0])}
-    head = int(f.dst[e0])
-    for _ in range(int(p.n_lookahead)):
-        lo, hi = int(f.out_ptr[head]), int(f.out_ptr[head + 1])
-        best, best_cos = -1, COS_CONTINUE
-        for e in range(lo, hi):
-            if int(f.undirected_id[e]) in used:
-                continue
-            vec = f.xy_m[f.dst[e]] - f.xy_m[head]
-            cos = float(vec @ vel) / float(np.hypot(*vec))
-            if cos > best_cos + 1e-12:
-                best, best_cos = e, cos
-        if best < 0:
+    for i, e in enumerate(_walk(f, e0, vel)):
+        d += float(pre[e])
+        out.append((e, math.exp(-d / p.d0_m)))
+        if i + 1 >= int(p.n_lookahead):
             break
-        d += float(pre[best])
-        out.append((best, math.exp(-d / p.d0_m)))
-        used.add(int(f.undirected_id[best]))
-        head = int(f.dst[best])
+    return out
+
+
+def safety_path(f: Field, o: Obstacle, path: list[tuple[int, float]], reach_m: float
+                ) -> list[tuple[int, float, float]]:
+    """Where the obstacle goes next: edges in the order it drives them, with the distances
+    (metres along its way) at which it enters and leaves each, up to ``reach_m``.
+
+    First its own edge and the look-ahead edges, then the edges that continue its motion.
+    Machinery turns round at the end of a row: when the motion cannot go on (no edge within
+    45 degrees of it) before ``reach_m``, the way back is added, past the obstacle's position,
+    along the way it came.
+    """
+    if not path:
+        return []
+    q = np.array([o.x_m, o.y_m])
+    e0 = path[0][0]
+    d = float(np.hypot(*(f.xy_m[f.dst[e0]] - q)))
+    out = [(e0, 0.0, d)]
+    for e, _ in path[1:]:
+        out.append((e, d, d + float(f.length_m[e])))
+        d += float(f.length_m[e])
+    speed = o.speed_mps
+    if d >= reach_m or speed <= 0:
+        return out
+    vel = np.array([o.vx_mps, o.vy_mps]) / speed
+    for i, e in enumerate(_walk(f, e0, vel)):
+        if i < len(path) - 1:
+            continue
+        out.append((e, d, d + float(f.length_m[e])))
+        d += float(f.length_m[e])
+        if d >= reach_m or len(out) > 10_000:
+            return out
+    # dead end: back the way it came
+    d = 2 * d
+    r0 = int(f.reverse_edge[e0])
+    back = float(np.hypot(*(f.xy_m[f.src[e0]] - q)))
+    out.append((r0, d, d + back))
+    d += back
+    for e in _walk(f, r0, -vel):
+        if d >= reach_m or len(out) > 10_000:
+            break
+        out.append((e, d, d + float(f.length_m[e])))
+        d += float(f.length_m[e])
     return out
 
 
@@ -179,15 +232,70 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
         for e, fac in path:
             c[e] += P * fac
             c[rev[e]] += P * fac
+        for e, _ in path:       # on it or within the look-ahead: never entered
             blocked[e] = blocked[rev[e]] = True
             danger[f.src[e]] = danger[f.dst[e]] = True
+        near = [e for e, _ in path]
+        if p.safety_horizon_s > 0 and path and o.speed_mps >= p.min_obstacle_speed_mps:
+            near += _timed_safety(f, o, path, p, blocked, danger)
         # nodes near the obstacle or its predicted path
         segs = [((o.x_m, o.y_m), (o.x_m, o.y_m))]
-        segs += [(tuple(f.xy_m[f.src[e]]), tuple(f.xy_m[f.dst[e]])) for e, _ in path]
+        segs += [(tuple(f.xy_m[f.src[e]]), tuple(f.xy_m[f.dst[e]])) for e in near]
         for a, b in segs:
             danger |= _near_segment(f.xy_m, np.array(a), np.array(b), p.clearance_m)
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
     return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m)
+
+
+def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Params,
+                  blocked: np.ndarray, danger: np.ndarray) -> list[int]:
+    """Block what the obstacle reaches before a UGV could be through (``safety_horizon_s``).
+
+    With the UGVs' speed v (``ugv_speed_mps``) and the fixed part T (``safety_horizon_s``:
+    turns and one planning period), a UGV that takes edge u -> v must reach v, and leave it
+    by v's shortest edge, before the machine gets to v:
+
+    - node v is a danger node if the machine reaches it within T + (shortest edge of v) / v;
+    - edge u -> v is blocked if the machine reaches v within T + (c0(u, v) + shortest edge
+      of v) / v, or reaches the edge itself within T + c0(u, v) / v (both directions).
+
+    Without ``ugv_speed_mps`` every edge within ``speed * T`` is blocked outright. Returns the
+    edges the machine reaches within T (for the clearance check).
+    """
+    speed = o.speed_mps
+    v = p.ugv_speed_mps
+    T = p.safety_horizon_s
+    rev = f.reverse_edge
+    if v <= 0:
+        sp = safety_path(f, o, path, speed * T)
+        for e, d_in, _ in sp:
+            if d_in < speed * T:
+                blocked[e] = blocked[rev[e]] = True
+                danger[f.src[e]] = danger[f.dst[e]] = True
+        return [e for e, d_in, _ in sp if d_in < speed * T]
+    Lmax = float(f.length_m.max())
+    sp = safety_path(f, o, path, speed * (T + 2 * Lmax / v))
+    arrive: dict[int, float] = {}
+    soon = []
+    for e, d_in, d_out in sp:
+        a, b = int(f.src[e]), int(f.dst[e])
+        arrive[a] = min(arrive.get(a, np.inf), d_in)
+        arrive[b] = min(arrive.get(b, np.inf), d_out)
+        if d_in < speed * (T + float(f.length_m[e]) / v):
+            blocked[e] = blocked[rev[e]] = True
+        if d_in < speed * T:
+            soon.append(e)
+    ptr = f.out_ptr
+    for node, a in arrive.items():
+        lo, hi = int(ptr[node]), int(ptr[node + 1])
+        exit_m = float(f.length_m[lo:hi].min())
+        if a < speed * (T + exit_m / v):
+            danger[node] = True
+        for e in range(lo, hi):          # out-edges; their reverses are the ways in
+            r = int(rev[e])
+            if a < speed * (T + (float(f.length_m[r]) + exit_m) / v):
+                blocked[r] = True
+    return soon
 
 
 def _near_segment(xy: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:

@@ -154,6 +154,7 @@ class MockUav:
             self._next_rows += _REPEAT_S
         if wall_s >= nx["pos"]:
             x, y, vx, vy = self.uav_state(t_s)
+            vx, vy = vx * c.time_scale, vy * c.time_scale
             lat, lon = self._geo(x, y)
             heading = math.degrees(math.atan2(vx, vy)) % 360.0
             out.append(self.enc.global_position_int(
@@ -166,8 +167,10 @@ class MockUav:
                 if o is None:
                     continue
                 lat, lon = self._geo(o.x_m, o.y_m)
+                # velocities in wall-clock m/s: scenario time runs time_scale times faster
                 out.append(self.enc.adsb_vehicle(r.track_id, lat, lon, self.field.frame.alt0_m,
-                                                 o.vx_mps, o.vy_mps, r.emitter_type,
+                                                 o.vx_mps * c.time_scale,
+                                                 o.vy_mps * c.time_scale, r.emitter_type,
                                                  f"M{r.track_id}"))
             nx["trk"] += _TRACK_S
         for i, (m, d) in enumerate(zip(self.scenario.mud, self.scenario.mud_detect_s,

@@ -1,6 +1,7 @@
 """End to end, in processes on loopback: gateway + mock UAV + 3 mock UGVs (``fieldgw demo``)."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -20,6 +21,11 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
                               "--timeout", "150"], capture_output=True, text=True, timeout=220)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "100% covered" in r.stdout
+    # UGV states (10 Hz) against the machine's track extrapolated to the same instant; the
+    # grid's lanes are exactly 1 m apart, so allow the sampling error of a 10 Hz report.
+    d = re.search(r"min distance to machinery ([0-9.]+) m", r.stdout)
+    if scenario != "mud":
+        assert d is not None and float(d.group(1)) >= 0.9, r.stdout
     recs = sorted((out / "runs").glob("*.mcap"))
     assert len(recs) == 1
     with recs[0].open("rb") as fh:

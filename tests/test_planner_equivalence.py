@@ -31,7 +31,10 @@ def worlds(draw):
         mud.append(MudPatch(i, ((cx - r, cy - r), (cx + r, cy - r), (cx + r, cy + r),
                                 (cx - r, cy + r)), draw(st.floats(0, 3))))
     mode = draw(st.sampled_from(["paper", "complete"]))
-    return f, starts, obs, mud, Params(mode=mode)
+    horizon = draw(st.sampled_from([0.0, 0.0, 1.0, 4.0]))
+    ugv_speed = draw(st.sampled_from([0.0, 1.0, 6.0]))
+    return f, starts, obs, mud, Params(mode=mode, safety_horizon_s=horizon,
+                                       ugv_speed_mps=ugv_speed)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -75,3 +75,25 @@ def test_weights_never_accumulate(a, b):
     assert np.array_equal(w_a.c, again.c)
     assert np.all(w_a.c >= F.length_m)
     assert np.array_equal(edge_weights(F, [], [], P).c, F.length_m)
+
+
+def test_timed_safety_blocks_what_the_machine_reaches_first():
+    # machine on node row 4 (y = -0.5) heading east at 3 m/s from the west end
+    f = F
+    row4 = [v for v in range(f.n_nodes) if abs(f.xy_m[v, 1] - f.xy_m[32, 1]) < 1e-9]
+    o = Obstacle(1, f.xy_m[32, 0] + 0.5, f.xy_m[32, 1], 3.0, 0.0)
+    base = edge_weights(f, [o], [], P)
+    timed = edge_weights(f, [o], [], Params(safety_horizon_s=2.0, ugv_speed_mps=1.0))
+    # never less safe than the look-ahead alone, and the weights are the same
+    assert np.all(timed.blocked >= base.blocked) and np.all(timed.danger >= base.danger)
+    assert np.array_equal(timed.c, base.c)
+    # the far end of the row: reached after ~42 m, i.e. 14 s: safe to visit briefly
+    assert not timed.danger[row4[-1]]
+    # a long horizon: the machine turns round at the row's end and comes back, so the row
+    # behind it is unsafe too
+    # (from x = 11.0 to the east end and back to node 36 at x = 0.5 is 31.5 m: 10.5 s)
+    o2 = Obstacle(1, f.xy_m[38, 0] - 0.5, f.xy_m[38, 1], 3.0, 0.0)
+    long = edge_weights(f, [o2], [], Params(safety_horizon_s=10.0, ugv_speed_mps=1.0))
+    short = edge_weights(f, [o2], [], Params(safety_horizon_s=5.0, ugv_speed_mps=1.0))
+    assert long.danger[36] and not short.danger[36]
+    assert not edge_weights(f, [o2], [], P).danger[36]
