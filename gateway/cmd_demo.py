@@ -4,6 +4,12 @@ Writes a built-in 4x4-box field and a mission config, starts the gateway, one mo
 three mock UGVs as separate processes (real MAVLink over UDP, real Zenoh on 127.0.0.1,
 free ports), runs the mission to full coverage at an accelerated clock, stops them all and
 prints where the recording and the plots are.
+
+``--secure`` runs the same mission through a Zenoh router process with the secure profile of
+``examples/secure`` (mutual TLS, user/password, access control): the example files are
+copied into ``OUT/secure``, a test PKI is written into ``OUT/secure/certs`` with its
+``make-certs.sh`` (needs openssl), and the gateway and the UGVs connect to the router as
+clients with their own certificates and credentials.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import contextlib
 import json
 import os
 import queue
+import shutil
 import signal
 import socket
 import subprocess
@@ -26,6 +33,8 @@ from planner.field import DEFAULT_ORIGIN, grid_field
 from planner.scenario import builtin_scenarios, load_scenario
 
 _STARTS = [0, 24, 56]
+_SECURE_EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "secure"
+_UGVS = [f"ugv{i + 1}" for i in range(len(_STARTS))]
 
 
 def add_parser(sub: Any) -> None:
@@ -39,6 +48,9 @@ def add_parser(sub: Any) -> None:
                    help="clock acceleration: UGVs drive and machinery moves this much faster "
                         "(default 6)")
     p.add_argument("--timeout", type=float, default=110.0, help="give up after this many s")
+    p.add_argument("--secure", action="store_true",
+                   help="through a Zenoh router with TLS + user/password + access control "
+                        "(examples/secure; certificates generated into OUT/secure/certs)")
     p.set_defaults(func=run)
 
 
@@ -89,6 +101,60 @@ class _Child:
         self.log.close()
 
 
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return json.dumps(v)
+
+
+def prepare_secure(out: Path, ugvs: list[str]) -> Path:
+    """Copy ``examples/secure`` into ``out/secure``, add a client file per UGV, make the PKI.
+
+    Returns the folder. Raises InputError (exit 2) when the example or openssl is missing
+    or the certificate script fails.
+    """
+    from planner.errors import InputError
+
+    if not (_SECURE_EXAMPLE / "make-certs.sh").is_file():
+        raise InputError(str(_SECURE_EXAMPLE), "", "the secure example is not installed")
+    if shutil.which("openssl") is None:
+        raise InputError("--secure", "", "needs openssl to write the test certificates")
+    sec = out / "secure"
+    sec.mkdir(parents=True, exist_ok=True)
+    for f in _SECURE_EXAMPLE.iterdir():
+        if f.is_file():
+            shutil.copy(f, sec / f.name)
+    template = (sec / "ugv1.json5").read_text(encoding="utf-8")
+    creds = dict(line.split(":", 1) for line in
+                 (sec / "credentials.txt").read_text(encoding="utf-8").split() if ":" in line)
+    for u in ugvs:
+        if not (sec / f"{u}.json5").exists():
+            if u not in creds:
+                raise InputError(str(sec / "credentials.txt"), u, "no password for this UGV")
+            (sec / f"{u}.json5").write_text(
+                template.replace("ugv1-field-secret", creds[u]).replace("ugv1", u),
+                encoding="utf-8")
+    r = subprocess.run(["sh", str(sec / "make-certs.sh"), str(sec / "certs"), "gateway", *ugvs],
+                       capture_output=True, text=True, timeout=120)
+    if r.returncode != 0:
+        raise InputError(str(sec / "make-certs.sh"), "", f"failed: {r.stderr.strip()[-300:]}")
+    return sec
+
+
+def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
+    """The gateway's ``[zenoh]`` table for the secure router (paths relative to ``rel``)."""
+    from adapters.zenoh_session import settings_from_flags
+
+    gw = settings_from_flags(config_file=str(sec / "gateway.json5"))
+    lines = ["[zenoh]", 'mode = "client"', f"connect = [{_toml(endpoint)}]", "listen = []", "",
+             "[zenoh.tls]"]
+    for k, v in gw.get("tls", {}).items():
+        lines.append(f"{k} = {_toml(v if isinstance(v, bool) else f'{rel}/{v}')}")
+    lines += ["", "[zenoh.usrpwd]"]
+    lines += [f"{k} = {_toml(v)}" for k, v in gw.get("usrpwd", {}).items()]
+    return "\n".join(lines) + "\n"
+
+
 def run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)     # fails early (exit 2) on a bad scenario
     out = Path(args.out)
@@ -123,13 +189,16 @@ replan_period_s = 0.2
 url = "udpin:127.0.0.1:{mav_port}"
 uav_sysid = 1
 
-[zenoh]
-mode = "peer"
-listen = ["tcp/127.0.0.1:{z_port}"]
-
 [record]
 dir = "runs"
+
 """
+    sec = prepare_secure(out, _UGVS) if args.secure else None
+    z_ep = f"{'tls' if sec else 'tcp'}/127.0.0.1:{z_port}"
+    if sec is None:
+        cfg += f'[zenoh]\nmode = "peer"\nlisten = ["{z_ep}"]\n'
+    else:
+        cfg += _secure_zenoh_toml(sec, sec.name, z_ep)
     (out / "mission.toml").write_text(cfg, encoding="utf-8")
     py = [sys.executable, "-m", "gateway"]
     logs = out / "logs"
@@ -142,20 +211,33 @@ dir = "runs"
 
     result: dict[str, Any] = {}
     try:
+        if sec is not None:
+            router = _Child("zenoh router", [sys.executable, "-m", "sitl_mocks.zenoh_router",
+                                             "--listen", z_ep, "--config",
+                                             str(sec / "zenoh-router.json5")],
+                            logs / "zenoh-router.log")
+            children.append(router)
+            router.wait_line("READY", 30)
+            say(f"zenoh router: {z_ep} (mutual TLS, user/password, access control; "
+                f"certificates in {sec / 'certs'})")
         say(f"field: 4x4 boxes ({f.n_nodes} nodes), scenario {sc.name}; starting the gateway")
         gw = _Child("gateway", py + ["run", "--config", str(out / "mission.toml")],
                     logs / "gateway.log")
         children.append(gw)
         gw.wait_line("READY", 30)
-        for i, s in enumerate(_STARTS):
-            c = _Child(f"ugv{i + 1}", py + [
-                "mock", "ugv", "--id", f"ugv{i + 1}", "--field-id", "demo",
+        ugv_children = []
+        for u, s in zip(_UGVS, _STARTS, strict=True):
+            zflags = ["--zenoh-connect", z_ep]
+            if sec is not None:
+                zflags += ["--zenoh-mode", "client", "--zenoh-config", str(sec / f"{u}.json5")]
+            c = _Child(u, py + [
+                "mock", "ugv", "--id", u, "--field-id", "demo",
                 "--field", str(out / "field.geojson"), "--start-node", str(s),
                 "--speed-mps", str(speed), "--turn-rate-dps", str(90.0 * args.speedup),
-                "--zenoh-connect", f"tcp/127.0.0.1:{z_port}"],
-                logs / f"ugv{i + 1}.log")
+                *zflags], logs / f"{u}.log")
             children.append(c)
-        for c in children[1:]:
+            ugv_children.append(c)
+        for c in ugv_children:
             c.wait_line("READY", 30)
         say("3 mock UGVs up; starting the mock UAV")
         uav = _Child("uav", py + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav_port}",

@@ -24,7 +24,7 @@ from planner.fast import FastPlanner
 from planner.field import Field
 from planner.fleet import FleetState, Reason, StepResult
 from planner.model import Interest, MudPatch, Obstacle, Params
-from planner.weights import EdgeWeights, edge_weights, mud_penalty
+from planner.weights import EdgeWeights, edge_weights, mud_penalty, snap_edge
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
 
@@ -156,6 +156,8 @@ class Mission:
         self.distance_m = [0.0] * len(self.slots)
         self.min_obstacle_distance_m = math.inf
         self.decision_times_s: list[float] = []
+        self.cells: dict[str, int] = {}
+        self._track_sig: dict[int, tuple[int, float]] = {}
 
     # -- progress -------------------------------------------------------------------------
 
@@ -179,8 +181,15 @@ class Mission:
 
     # -- events ---------------------------------------------------------------------------
 
-    def on_track(self, tr: ObstacleTrack) -> None:
+    def on_track(self, tr: ObstacleTrack) -> bool:
+        """A track report; True if it changes what the planner sees: a new track, another
+        edge, another direction or a speed change of more than 10 %."""
         self.tracks.update(tr)
+        o = Obstacle(tr.track_id, tr.x_m, tr.y_m, tr.vx_mps, tr.vy_mps)
+        sig = (snap_edge(self.f, o, self.p), o.speed_mps)
+        old = self._track_sig.get(tr.track_id)
+        self._track_sig[tr.track_id] = sig
+        return old is None or old[0] != sig[0] or abs(old[1] - sig[1]) > 0.1 * max(old[1], 0.1)
 
     def on_patch(self, tp: TerrainPatch) -> None:
         if tp.vertices_m:
@@ -405,7 +414,8 @@ class Mission:
             "step": self.step_no, "H": self.last_H, "covered_fraction": self.covered_fraction(),
             "visited": int(self.visited[self.todo].sum()), "to_visit": int(self.todo.sum()),
             "ugvs": {s.name: {"present": s.present, "node": s.node, "target": s.target,
-                              "reason": s.reason, "distance_m": round(self.distance_m[s.index], 2)}
+                              "reason": s.reason, "distance_m": round(self.distance_m[s.index], 2),
+                              "cell_size": self.cells.get(s.name)}
                      for s in self.slots},
             "obstacles": len(self.tracks), "uav_link_up": self.link_up,
             "held_by_link": self.held_by_link(),

@@ -126,13 +126,14 @@ class Gateway:
             return
         if isinstance(ev, ObstacleTrack):
             new = ev.track_id not in {t.track_id for t in m.tracks.tracks()}
-            m.on_track(ev)
+            changed = m.on_track(ev)
             if rec:
                 rec.write_event("/obstacles", ev, t_ns)
             if new:
                 log.info("machinery %d seen at (%.1f, %.1f) m, %.1f m/s", ev.track_id, ev.x_m,
                          ev.y_m, math.hypot(ev.vx_mps, ev.vy_mps))
-            self._plan_needed.set()
+            if changed:      # a refresh that keeps it on the same edge waits for the period
+                self._plan_needed.set()
         elif isinstance(ev, TerrainPatch):
             fresh = ev.patch_id not in m.mud
             m.on_patch(ev)
@@ -242,6 +243,7 @@ class Gateway:
                               for d in res.decisions if d.reason != "idle")
             log.info("step %d: H %.1f, %s (%.1f ms), %.0f%% covered", m.step_no, res.H, moves,
                      dt * 1e3, 100 * m.covered_fraction())
+            m.cells = {m.slots[k].name: int((res.owner == k).sum()) for k in range(len(m.slots))}
             self._send(cmds)
             self._publish_plan(res, now)
 
@@ -281,12 +283,19 @@ class Gateway:
         return {"t_ns": time.time_ns(),
                 "links": {"uav": "up" if m.link_up else "lost",
                           "ugvs": {s.name: s.present for s in m.slots}},
-                "counters": {**self.counters,
-                             **{f"mavlink_rejected_{k}": v for k, v in (
-                                 self.decoder.counters().items() if self.decoder else [])},
-                             **{f"zenoh_rejected_{k}": v for k, v in getattr(
-                                 self.link, "counters", {}).items()}},
+                "counters": {**self.counters, **self._link_counters()},
                 "progress": m.summary()}
+
+    def _link_counters(self) -> dict[str, int]:
+        """``mavlink_accepted``, ``mavlink_rejected_<reason>`` and the UGV link's own
+        counters as ``zenoh_<name>`` (``zenoh_rej_<reason>`` are its rejections)."""
+        out: dict[str, int] = {}
+        if self.decoder is not None:
+            for k, v in self.decoder.counters().items():
+                out["mavlink_accepted" if k == "accepted" else f"mavlink_rejected_{k}"] = v
+        for k, v in (getattr(self.link, "counters", {}) or {}).items():
+            out[f"zenoh_{k}"] = v
+        return out
 
     async def _status_loop(self) -> None:
         period = float(self.cfg.gateway["status_period_s"])
@@ -331,9 +340,10 @@ class Gateway:
                        "distance_m": round(sum(m.distance_m), 2), "steps": m.step_no,
                        "min_obstacle_distance_m": (None if math.isinf(m.min_obstacle_distance_m)
                                                    else round(m.min_obstacle_distance_m, 3)),
-                       "recording": str(self.rec.path) if self.rec else None}
+                       "recording": str(self.rec.path) if self.rec else None,
+                       "counters": {**self.counters, **self._link_counters()}}
         if self.rec is not None:
-            self.rec.add_metadata("result", {k: str(v) for k, v in self.result.items()})
+            self.rec.add_metadata("result", {k: json.dumps(v) for k, v in self.result.items()})
         log.info("mission %s: %.0f%% covered, %.0f m driven, %d steps", reason,
                  100 * m.covered_fraction(), sum(m.distance_m), m.step_no)
         self._stop.set()

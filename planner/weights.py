@@ -31,7 +31,7 @@ from shapely.geometry import Polygon
 from planner.field import Field
 from planner.model import MudPatch, Obstacle, Params
 
-__all__ = ["EdgeWeights", "edge_weights", "mud_penalty", "obstacle_path", "obstacle_factor",
+__all__ = ["EdgeWeights", "edge_weights", "snap_edge", "mud_penalty", "obstacle_path", "obstacle_factor",
            "COS_CONTINUE"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
@@ -85,6 +85,11 @@ def mud_penalty(f: Field, mud: Sequence[MudPatch], p: Params) -> np.ndarray:
     has = np.isfinite(worst)
     out[has] = p.beta * np.exp(worst[has])
     return out
+
+
+def snap_edge(f: Field, o: Obstacle, p: Params) -> int:
+    """Directed edge index the obstacle is on (in its direction of motion), or -1."""
+    return _snap(f, o, p)
 
 
 def _snap(f: Field, o: Obstacle, p: Params) -> int:

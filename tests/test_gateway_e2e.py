@@ -98,3 +98,47 @@ def test_missing_field_file_exit_2(tmp_path):
     r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "nope.geojson" in r.stderr
+
+
+def _field(tmp_path):
+    f = tmp_path / "field.geojson"
+    subprocess.run(CMD + ["field", "grid", "--rows", "2", "--cols", "2", "-o", str(f)],
+                   check=True, capture_output=True, timeout=60)
+    return f
+
+
+def test_port_in_use_is_one_clear_line(tmp_path):
+    import socket
+
+    _field(tmp_path)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        cfg = tmp_path / "m.toml"
+        cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n[record]\ndir = "runs"\n'
+                       '[zenoh]\nlisten = []\n')
+        r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                           timeout=60)
+    assert r.returncode == 2, r.stderr
+    errors = [x for x in r.stderr.splitlines() if "error" in x]
+    assert len(errors) == 1 and str(port) in errors[0] and "in use" in errors[0]
+    assert "Traceback" not in r.stderr
+
+
+def test_zenoh_port_in_use_is_one_clear_line(tmp_path):
+    import socket
+
+    _field(tmp_path)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cfg = tmp_path / "m.toml"
+        cfg.write_text('[mavlink]\nurl = "udpin:127.0.0.1:0"\n'
+                       f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n')
+        r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                           timeout=60)
+    assert r.returncode == 2, r.stderr
+    errors = [x for x in r.stderr.splitlines() if "error" in x]
+    assert len(errors) == 1 and str(port) in errors[0], r.stderr
+    assert "Traceback" not in r.stderr

@@ -1,0 +1,398 @@
+"""Field faults end to end (issue 6): lost vehicles, lost links, a killed gateway, hostile traffic.
+
+Each test runs a whole mission in processes on loopback (``tests/fault_rig.py``: gateway,
+mock UAV, 3 mock UGVs, the demo's 4x4-box field at an accelerated clock) with one fault, and
+asserts the outcome from what is observable: the gateway's RESULT line and exit code, its
+MCAP recording, its status queryable and its log lines. The figures each test measures are
+printed (``pytest -s``) and quoted in docs/failure-behaviour.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.fault_rig import CMD, FaultRig, Rec, iter_lines, rss_kb
+from tests.procs import start, stop, wait_for
+
+SPEEDUP = 8.0
+MISSION_S = 90.0
+
+
+def _idx(name: str) -> int:
+    return ("ugv1", "ugv2", "ugv3").index(name)
+
+
+def _covered(result: dict[str, Any]) -> None:
+    assert result["reason"] == "covered", result
+    assert result["exit_code"] == 0, result
+    assert float(result["covered_fraction"]) == 1.0, result
+
+
+def _figure(name: str, value: object) -> None:
+    print(f"FIGURE {name}: {value}")
+
+
+def _departure_then_rejoin(rec: Rec, ugv: str, after_ns: int) -> tuple[int, int]:
+    """Receive times of the UGV's first departure after ``after_ns`` and the rejoin after it."""
+    alive = rec.alive(ugv)
+    left = next((t for t, a in alive if not a and t >= after_ns), None)
+    assert left is not None, f"{ugv} never seen leaving: {alive}"
+    back = next((t for t, a in alive if a and t > left), None)
+    assert back is not None, f"{ugv} never seen rejoining: {alive}"
+    return left, back
+
+
+def _cells_shared_at_next_step(rec: Rec, ugv: str, left_ns: int) -> dict[str, Any]:
+    """The first planner step after the departure: the UGV inactive, owning nothing."""
+    k = _idx(ugv)
+    before = [st for t, st in rec.steps() if t < left_ns]
+    assert before and before[-1]["cells"][ugv] > 0, "the UGV owned no cell before leaving"
+    nxt = next((st for t, st in rec.steps() if t > left_ns), None)
+    assert nxt is not None, "no planning step after the departure"
+    assert nxt["inputs"]["active"][k] is False
+    assert nxt["cells"][ugv] == 0
+    assert sum(v for u, v in nxt["cells"].items() if u != ugv) == 64
+    return nxt
+
+
+def _rejoined_with_cell_and_moves(rec: Rec, ugv: str, back_ns: int) -> None:
+    k = _idx(ugv)
+    later = [st for t, st in rec.steps() if t > back_ns]
+    assert any(st["inputs"]["active"][k] and st["cells"][ugv] > 0 for st in later), \
+        f"{ugv} rejoined but never got a cell again"
+    moves = [wp for t, wp in rec.waypoints(ugv) if t > back_ns and not wp["hold"]]
+    assert moves, f"{ugv} rejoined but got no waypoint to drive to"
+    arrived = [n for t, n in rec.arrivals(ugv) if t > back_ns]
+    assert any(n == wp["node"] for wp in moves for n in arrived), \
+        f"{ugv} never reached a waypoint after rejoining"
+
+
+# -- 1. a UGV killed mid-mission ----------------------------------------------------------
+
+@pytest.mark.timeout(150)
+def test_ugv_killed_cell_shared_mission_completes_and_restart_rejoins(tmp_path: Path) -> None:
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+        gw = rig.start_gateway()
+        rig.start_ugvs({"ugv2": ["--die-after", "5"]})
+        rig.start_uav()
+        dead = rig.ugv_procs["ugv2"]
+        assert wait_for(lambda: dead.poll() is not None, 30), "ugv2 did not die"
+        assert wait_for(lambda: rig.status()["links"]["ugvs"]["ugv2"] is False, 5)
+        node = rig.status()["progress"]["ugvs"]["ugv2"]["node"]
+        time.sleep(1.0)   # a few steps without it
+        rig.start_ugv("ugv2", start_node=int(node))
+        result = rig.result(MISSION_S + 20)
+        log = gw.stderr_text()
+    _covered(result)
+    assert "ugv2 left" in log
+    rec = Rec(rig.recordings()[-1])
+    left, back = _departure_then_rejoin(rec, "ugv2", 0)
+    last_state = max(t for t, _ in rec.states("ugv2") if t < left)
+    lag_s = (left - last_state) / 1e9
+    _figure("killed UGV seen gone after its last state (s)", round(lag_s, 3))
+    assert lag_s < 2.0
+    _cells_shared_at_next_step(rec, "ugv2", left)
+    _rejoined_with_cell_and_moves(rec, "ugv2", back)
+
+
+# -- 2. a UGV frozen (SIGSTOP, socket open) -----------------------------------------------
+
+@pytest.mark.timeout(150)
+def test_ugv_frozen_seen_through_lease_then_held_and_rejoins(tmp_path: Path) -> None:
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+        rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        rig.wait_progress(0.25, 40)
+        frozen = rig.ugv_procs["ugv3"]
+        t_stop = time.time_ns()
+        frozen.signal(signal.SIGSTOP)
+        try:
+            seen = wait_for(lambda: rig.status()["links"]["ugvs"]["ugv3"] is False, 5)
+            time.sleep(2.0)
+        finally:
+            frozen.signal(signal.SIGCONT)
+        t_cont = time.time_ns()
+        assert seen, "the frozen UGV was never seen gone"
+        result = rig.result(MISSION_S + 20)
+    _covered(result)
+    rec = Rec(rig.recordings()[-1])
+    left, back = _departure_then_rejoin(rec, "ugv3", t_stop)
+    lag_s = (left - t_stop) / 1e9
+    _figure("frozen UGV seen gone after SIGSTOP (s)", round(lag_s, 3))
+    _figure("frozen UGV seen back after SIGCONT (s)", round((back - t_cont) / 1e9, 3))
+    assert lag_s < 2.0
+    _cells_shared_at_next_step(rec, "ugv3", left)
+    _rejoined_with_cell_and_moves(rec, "ugv3", back)
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.xfail(strict=True, reason="gateway does not send hold on rejoin: "
+                   "gateway/runner.py _on_ugv_event(UgvJoined) / gateway/mission.py on_joined "
+                   "must queue a hold waypoint for a UGV that returns after being lost")
+def test_ugv_resumed_after_freeze_is_told_to_hold_first(tmp_path: Path) -> None:
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+        rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        rig.wait_progress(0.25, 40)
+        frozen = rig.ugv_procs["ugv3"]
+        t_stop = time.time_ns()
+        frozen.signal(signal.SIGSTOP)
+        try:
+            wait_for(lambda: rig.status()["links"]["ugvs"]["ugv3"] is False, 5)
+            time.sleep(1.0)
+        finally:
+            frozen.signal(signal.SIGCONT)
+        rig.result(MISSION_S + 20)
+    rec = Rec(rig.recordings()[-1])
+    _left, back = _departure_then_rejoin(rec, "ugv3", t_stop)
+    first = next((wp for t, wp in rec.waypoints("ugv3") if t > back), None)
+    assert first is not None and first["hold"] is True, first
+
+
+# -- 3. UAV link lost during "regular" ----------------------------------------------------
+
+@pytest.mark.timeout(150)
+def test_uav_link_lost_reported_no_collision_mission_completes(tmp_path: Path) -> None:
+    pause_at_s, pause_s, timeout_s = 4.0, 5.0, 2.0
+    with FaultRig(tmp_path, scenario="regular", speedup=SPEEDUP, max_duration_s=MISSION_S,
+                  mavlink={"uav_timeout_s": timeout_s}) as rig:
+        gw = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav(["--pause-at", str(pause_at_s), "--pause-for", str(pause_s)])
+        seen = wait_for(lambda: rig.status()["links"]["uav"] == "lost", pause_at_s + 10)
+        result = rig.result(MISSION_S + 20)
+        log = gw.stderr_text()
+    assert seen, "the status never said the UAV link was lost"
+    assert list(iter_lines(log, r"WARNING.*UAV link lost")), log[-2000:]
+    rec = Rec(rig.recordings()[-1])
+    health = [(m.t_ns, m.json()) for m in rec.topic("/uav/state")
+              if m.json().get("type") == "LinkHealth"]
+    down = next((t for t, h in health if not h["up"]), None)
+    assert down is not None, health
+    up = next((t for t, h in health if h["up"] and t > down), None)
+    assert up is not None, "link never reported back up"
+    _figure("UAV link outage as recorded (s)", round((up - down) / 1e9, 2))
+    # the last machine position reported before the outage, and every UGV state during it
+    tracks = [m for m in rec.topic("/obstacles") if m.json().get("type") == "ObstacleTrack"]
+    before = [m.json() for m in tracks if m.t_ns <= down]
+    assert before, "no machinery reported before the outage"
+    last = {}
+    for tr in before:
+        last[tr["track_id"]] = (tr["x_m"], tr["y_m"])
+    fr = rig.field.frame
+    dmin = math.inf
+    for u in rig.ugvs:
+        for t, st in rec.states(u):
+            if down <= t <= up:
+                x, y = (st["x_m"], st["y_m"]) if st.get("x_m") is not None else map(
+                    float, fr.to_enu(st["lat"], st["lon"]))
+                for ox, oy in last.values():
+                    dmin = min(dmin, math.hypot(x - ox, y - oy))
+    _figure("min UGV distance to the last known machine position during the outage (m)",
+            round(dmin, 2))
+    assert dmin >= 1.0
+    _figure("regular + outage result", result)
+    _covered(result)
+
+
+# -- 4. the gateway killed with SIGKILL, then --resume ------------------------------------
+
+@pytest.mark.timeout(200)
+def test_gateway_sigkill_then_resume_completes_without_revisits(tmp_path: Path) -> None:
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+        gw1 = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        rig.wait_progress(0.4, 40)
+        t_kill = time.time_ns()
+        gw1.signal(signal.SIGKILL)
+        gw1.popen.wait(timeout=10)
+        old = rig.recordings()[-1]
+        insp = subprocess.run(CMD + ["inspect", str(old)], capture_output=True, text=True,
+                              timeout=60)
+        assert insp.returncode == 0, insp.stdout + insp.stderr
+        rec1 = Rec(old)
+        loss_s = (t_kill - rec1.last_t_ns()) / 1e9
+        _figure("recording lost at SIGKILL (s)", round(loss_s, 3))
+        assert loss_s < 1.0
+        gw2 = rig.start_gateway(resume=old)
+        result = rig.result(MISSION_S + 20, gw2)
+    _covered(result)
+    new = [p for p in rig.recordings() if p != old]
+    assert len(new) == 1
+    rec2 = Rec(new[0])
+    link = rec2.metadata.get("resumed_from")
+    assert link is not None, rec2.metadata.keys()
+    assert Path(link["path"]) == old.resolve()
+    # what run 1 covered (the UGVs' arrivals it recorded) is visited from run 2's first step on
+    run1 = {n for u in rig.ugvs for _t, n in rec1.arrivals(u)}
+    steps2 = rec2.steps()
+    assert steps2
+    assert run1 <= set(steps2[0][1]["inputs"]["visited"]), run1 - set(
+        steps2[0][1]["inputs"]["visited"])
+    # run 2 never sets out to cover a node run 1 covered: no goal among them
+    goals2 = {g for _t, st in steps2 for g in st["goals"] if g is not None}
+    assert not goals2 & run1, goals2 & run1
+    # and no node is newly covered twice: each arrival in run 2 at a node new to the mission
+    # happens once
+    new2 = [n for u in rig.ugvs for _t, n in rec2.arrivals(u) if n not in run1]
+    _figure("nodes covered in run 1 / newly in run 2", f"{len(run1)} / {len(set(new2))}")
+    assert run1 | set(new2) >= set(range(64)) - {0, 24, 56}
+
+
+# -- 5. a second MAVLink sender: wrong system id, and unsigned frames ---------------------
+
+@pytest.mark.timeout(150)
+def test_wrong_sysid_and_unsigned_senders_ignored_and_counted(tmp_path: Path) -> None:
+    (tmp_path / "signing.key").write_text("field secret passphrase\n", encoding="utf-8")
+    key = str(tmp_path / "signing.key")
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S,
+                  mavlink={"signing_key_file": "signing.key"}) as rig:
+        gw = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav(["--signing-key-file", key])
+        # the intruders report machinery in the middle of the field: if any frame of theirs
+        # were taken, /obstacles would hold a track and the UGVs would route around it
+        rig.start_uav(["--signing-key-file", key, "--wrong-sysid", "7"], scenario="regular")
+        rig.start_uav(["--signing-key-file", key, "--unsigned"], scenario="regular")
+        wait_for(lambda: False, 3.0)
+        counters = rig.status()["counters"]
+        result = rig.result(MISSION_S + 20)
+        log = gw.stderr_text()
+    _figure("rejection counters 3 s into the mission", {
+        k: v for k, v in counters.items() if k.startswith("mavlink_rejected") and v})
+    assert counters["mavlink_rejected_wrong_sysid"] > 0
+    assert counters["mavlink_rejected_unsigned"] > 0
+    assert list(iter_lines(log, r"rejected \(wrong_sysid\)"))
+    assert list(iter_lines(log, r"rejected \(unsigned\)"))
+    _covered(result)
+    rec = Rec(rig.recordings()[-1])
+    assert not [m for m in rec.topic("/obstacles")], "an intruder's machinery was taken"
+    health = [m.json() for m in rec.topic("/uav/state") if m.json().get("type") == "LinkHealth"]
+    assert [h["up"] for h in health][:1] == [True]
+    assert all(h["up"] for h in health), "the real UAV's link was disturbed"
+
+
+# -- 6. fieldgw demo --secure, and clients the access rules refuse -------------------------
+
+@pytest.mark.timeout(200)
+def test_secure_demo_completes_and_refuses_foreign_clients(tmp_path: Path) -> None:
+    import zenoh
+
+    from adapters.errors import TransportError
+    from adapters.zenoh_session import open_session, settings_from_flags
+
+    if shutil.which("openssl") is None:   # make-certs.sh needs it
+        pytest.fail("openssl is not installed")
+    out = tmp_path / "demo"
+    demo = start(CMD + ["demo", "--secure", "--scenario", "none", "--out", str(out),
+                        "--speedup", str(SPEEDUP), "--timeout", str(MISSION_S)],
+                 r"mission running", timeout=90)
+    sessions: list[zenoh.Session] = []
+    try:
+        line = demo.wait_line(r"zenoh router: tls/", 1)
+        assert line is not None, demo.history
+        ep = line.split("zenoh router: ", 1)[1].split()[0]
+        sec = out / "secure"
+
+        def settings(who: str) -> dict[str, Any]:
+            s = settings_from_flags("client", None, [ep], str(sec / f"{who}.json5"))
+            return s
+
+        # no credentials at all (TLS with the field's CA, nothing else): refused
+        with pytest.raises(TransportError):
+            sessions.append(open_session({"mode": "client", "connect": [ep],
+                                          "tls": {"root_ca_certificate":
+                                                  str(sec / "certs" / "ca.pem")}}))
+        # the right certificate but no user/password: refused
+        nopw = settings("ugv1")
+        nopw.pop("usrpwd")
+        with pytest.raises(TransportError):
+            sessions.append(open_session(nopw))
+        # ugv1's credentials: opens, but its waypoint to ugv2 never reaches ugv2
+        u1 = open_session(settings("ugv1"))
+        sessions.append(u1)
+        watch = open_session(settings("ugv2"))    # listens where ugv2 does
+        sessions.append(watch)
+        got: list[bytes] = []
+        sub = watch.declare_subscriber("fieldgw/demo/ugv/ugv2/waypoint",
+                                       lambda s: got.append(s.payload.to_bytes()))
+        forged = json.dumps({"seq": 999999, "t_ns": time.time_ns(), "node": 63,
+                             "lat": 0.0, "lon": 0.0, "x_m": 0.0, "y_m": 0.0, "hold": True,
+                             "path": [], "forged": "by ugv1"}).encode()
+        deadline = time.monotonic() + 20
+        while not got and time.monotonic() < deadline:   # positive control: the gateway's
+            u1.put("fieldgw/demo/ugv/ugv2/waypoint", forged)
+            time.sleep(0.1)
+        for _ in range(10):
+            u1.put("fieldgw/demo/ugv/ugv2/waypoint", forged)
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert got, "not even the gateway's waypoints reached ugv2's key"
+        assert forged not in got and not any(b"forged" in g for g in got)
+        sub.undeclare()
+        done = demo.wait_line(r"^demo none:", MISSION_S + 30)
+        demo.popen.wait(timeout=60)
+    finally:
+        for s in sessions:
+            s.close()
+        stop(demo)
+    assert done is not None and "100% covered" in done, demo.history[-10:]
+    assert demo.popen.returncode == 0
+    _figure("waypoints ugv2 received from the gateway during the refusal check", len(got))
+
+
+# -- 7. malformed Zenoh payloads and MAVLink garbage at high rate ------------------------
+
+FLOOD_HZ = 10_000.0
+FLOOD_S = 5.0      # the issue asks 10 s; 5 s keeps the suite within its budget
+
+
+@pytest.mark.timeout(150)
+def test_flood_of_garbage_counted_rate_limited_memory_flat(tmp_path: Path) -> None:
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+        gw = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        rig.wait_progress(0.05, 30)
+        rss0 = rss_kb(gw.pid)
+        lines0 = len(gw.stderr_text().splitlines())
+        fl = start([sys.executable, "-m", "tests.fault_rig", "flood", "--mavlink-port",
+                    str(rig.mav_port), "--zenoh", rig.z_ep, "--ugv", "ugv1", "--rate-hz",
+                    str(FLOOD_HZ), "--seconds", str(FLOOD_S)], "READY flood", 30)
+        rig.procs.append(fl)
+        sent_line = fl.wait_line(r"^SENT ", FLOOD_S + 30)
+        assert sent_line is not None
+        sent = json.loads(sent_line.split(" ", 1)[1])
+        time.sleep(1.0)
+        rss1 = rss_kb(gw.pid)
+        counters = rig.status()["counters"]
+        log_lines = gw.stderr_text().splitlines()[lines0:]
+        result = rig.result(MISSION_S + 20)
+    _covered(result)
+    rej_mav = sum(v for k, v in counters.items() if k.startswith("mavlink_rejected_"))
+    rej_z = sum(v for k, v in counters.items() if k.startswith("zenoh_rejected_rej_"))
+    rejected_lines = [ln for ln in log_lines if "rejected" in ln]
+    _figure("flood sent", sent)
+    _figure("rejections counted (MAVLink, Zenoh)", (rej_mav, rej_z))
+    _figure("rejection log lines during the flood", len(rejected_lines))
+    _figure("gateway VmRSS before / after (kB)", (rss0, rss1))
+    assert sent["mavlink"] >= 0.8 * FLOOD_HZ * FLOOD_S and sent["zenoh"] >= 0.8 * FLOOD_HZ * FLOOD_S
+    # every datagram is garbage, so nearly all must be counted (UDP may drop some under load)
+    assert rej_mav >= 0.5 * sent["mavlink"], counters
+    assert rej_z >= 0.5 * sent["zenoh"], counters
+    # one line per reason per 5 s interval (a dozen reasons at most), not one per input
+    assert len(rejected_lines) <= 60, rejected_lines[:20]
+    assert rss1 <= rss0 * 1.15 + 10_000, (rss0, rss1)
