@@ -68,7 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
         mod = _load(name)
         if mod is not None:
             mod.add_parser(msub)  # type: ignore[attr-defined]
-    mock.set_defaults(func=lambda a: (mock.print_help(), 2)[1])
+    def mock_help(_args: argparse.Namespace) -> int:
+        mock.print_help()
+        return 2
+
+    mock.set_defaults(func=mock_help)
     return p
 
 

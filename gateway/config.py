@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
+from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Any
 
@@ -80,7 +81,7 @@ class MissionConfig:
     mavlink: dict[str, Any]
     zenoh: dict[str, Any]
     record_dir: Path
-    raw: dict[str, Any] = field(default_factory=dict)
+    raw: dict[str, Any] = dc_field(default_factory=dict)
 
     def path(self, p: str) -> Path:
         """A path of the config, relative to the config file's folder."""

@@ -99,11 +99,11 @@ def phi_for(f: Field, hotspots: Sequence[Interest]) -> np.ndarray:
 
 
 def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,
-             mud_cache: dict[tuple[int, ...], np.ndarray] | None = None
+             mud_cache: dict[Any, np.ndarray] | None = None
              ) -> tuple[StepResult, EdgeWeights]:
     """One planning step from its recorded inputs (the runner and replay both use this)."""
     mud = list(f.mud) + list(inp.mud)
-    key = tuple(sorted((m.patch_id, m.severity) for m in mud))  # type: ignore[misc]
+    key = tuple(sorted((m.patch_id, m.severity) for m in mud))
     cache = mud_cache if mud_cache is not None else {}
     if key not in cache:
         cache[key] = mud_penalty(f, mud, p)
@@ -152,7 +152,7 @@ class Mission:
         self.last_H = math.nan
         self.weights_key: bytes | None = None
         self.last_weights: EdgeWeights | None = None
-        self._mud_cache: dict[tuple[int, ...], np.ndarray] = {}
+        self._mud_cache: dict[Any, np.ndarray] = {}
         self.distance_m = [0.0] * len(self.slots)
         self.min_obstacle_distance_m = math.inf
         self.decision_times_s: list[float] = []
@@ -281,7 +281,9 @@ class Mission:
 
     def inputs(self, now_ns: int, plan: Sequence[int]) -> StepInputs:
         n = len(self.slots)
-        pos, active, crossing = [], [], []
+        pos: list[int] = []
+        active: list[bool] = []
+        crossing: list[tuple[int, int] | None] = []
         visited = self.visited.copy()
         for s in self.slots:
             ok = s.present and s.node is not None
@@ -388,7 +390,7 @@ class Mission:
     def current_weights(self, now_ns: int) -> EdgeWeights:
         """This moment's weights and safety sets (for checking UGVs in transit)."""
         mud = list(self.f.mud) + list(self.mud.values())
-        key = tuple(sorted((m.patch_id, m.severity) for m in mud))  # type: ignore[misc]
+        key = tuple(sorted((m.patch_id, m.severity) for m in mud))
         if key not in self._mud_cache:
             self._mud_cache[key] = mud_penalty(self.f, mud, self.p)
         return edge_weights(self.f, self.obstacles(now_ns), self._mud_cache[key], self.p)

@@ -17,7 +17,7 @@ from planner.field import Field  # noqa: E402
 
 __all__ = ["plot_mission", "plot_time"]
 
-_COLORS = plt.get_cmap("tab10").colors
+_COLORS = plt.get_cmap("tab10").colors  # type: ignore[attr-defined]
 
 
 def _field_axes(ax: Any, f: Field) -> None:

@@ -34,8 +34,8 @@ from adapters.mcap_record import Recorder
 from adapters.zenoh_payloads import Plan, PlanUgv, UgvJoined, UgvLeft, UgvState
 from gateway.config import MissionConfig, render_config
 from gateway.mission import Mission
-from planner.model import Params
 from planner.field import Field
+from planner.model import Params
 
 __all__ = ["Gateway", "run_gateway"]
 

@@ -134,7 +134,7 @@ class ObstacleRoute:
             s, sign = L, 0.0
         seg = np.hypot(*np.diff(self.points_m, axis=0).T)
         cum = np.concatenate([[0.0], np.cumsum(seg)])
-        i = int(min(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1))
+        i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
         if sign < 0 and s == cum[i] and i > 0:
             i -= 1          # moving backwards: at a vertex, take the segment behind it
         a, b = self.points_m[i], self.points_m[i + 1]
@@ -431,15 +431,15 @@ def resolve(sc: Scenario, f: Field) -> ResolvedScenario:
         if m.polygon_m:
             poly = m.polygon_m
         else:
-            c = m.center_m if m.center_m is not None else frac(m.center_frac or (0.5, 0.5))
-            poly = tuple((c[0] + m.radius_m * math.cos(a), c[1] + m.radius_m * math.sin(a))
+            cen = m.center_m if m.center_m is not None else frac(m.center_frac or (0.5, 0.5))
+            poly = tuple((cen[0] + m.radius_m * math.cos(a), cen[1] + m.radius_m * math.sin(a))
                          for a in np.linspace(0, 2 * math.pi, 8, endpoint=False))
         mud.append(MudPatch(i + 1, tuple(poly), m.severity))
         mud_t.append(m.detect_step * sc.step_s)
     hots = []
     for h in sc.hotspots:
-        c = h.center_m if h.center_m is not None else frac(h.center_frac or (0.5, 0.5))
-        hots.append(Interest((c,), h.weight, h.radius_m))
+        hc = h.center_m if h.center_m is not None else frac(h.center_frac or (0.5, 0.5))
+        hots.append(Interest((hc,), h.weight, h.radius_m))
     return ResolvedScenario(sc, tuple(routes), tuple(mud), tuple(mud_t), tuple(hots))
 
 

@@ -8,7 +8,8 @@ the obstacles really are (detected or not), sampled along each step.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from typing import Any
 
 import numpy as np
@@ -37,19 +38,19 @@ class SimResult:
     n_nodes: int
     steps: int = 0
     covered_fraction: float = 0.0
-    H: list[float] = field(default_factory=list)
-    distance_m: dict[str, Any] = field(default_factory=dict)
-    positions: list[list[int]] = field(default_factory=list)
+    H: list[float] = dc_field(default_factory=list)
+    distance_m: dict[str, Any] = dc_field(default_factory=dict)
+    positions: list[list[int]] = dc_field(default_factory=list)
     min_obstacle_distance_m: float | None = None
     min_detected_obstacle_distance_m: float | None = None
     min_ugv_distance_m: float | None = None
     obstacle_conflicts: int = 0
     ugv_conflicts: int = 0
-    step_time_s: list[float] = field(default_factory=list)
+    step_time_s: list[float] = dc_field(default_factory=list)
     reason: str = ""
-    obstacles: list[list[list[float]]] = field(default_factory=list)  # per step: [id, x, y]
-    cells: list[int] = field(default_factory=list)
-    reasons: list[list[str]] = field(default_factory=list)
+    obstacles: list[list[list[float]]] = dc_field(default_factory=list)  # per step: [id, x, y]
+    cells: list[int] = dc_field(default_factory=list)
+    reasons: list[list[str]] = dc_field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -154,7 +155,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
                           f.frame, f.name, f.boundary_m, f.node_box).phi()
     todo = phi > 0
     res = SimResult("adaptive", p.mode, sc.scenario.name, f.name, f.n_nodes)
-    state = FleetState.start(starts, f.n_nodes)
+    state = FleetState.start(list(starts), f.n_nodes)
     res.positions.append(list(state.positions))
     planner = FastPlanner(f, p) if step_fn is None else None
     step_s = sc.scenario.step_s

@@ -291,14 +291,14 @@ def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Param
         if d_in < speed * T:
             soon.append(e)
     ptr = f.out_ptr
-    for node, a in arrive.items():
+    for node, when in arrive.items():
         lo, hi = int(ptr[node]), int(ptr[node + 1])
         exit_m = float(f.length_m[lo:hi].min())
-        if a < speed * (T + exit_m / v):
+        if when < speed * (T + exit_m / v):
             danger[node] = True
         for e in range(lo, hi):          # out-edges; their reverses are the ways in
             r = int(rev[e])
-            if a < speed * (T + (float(f.length_m[r]) + exit_m) / v):
+            if when < speed * (T + (float(f.length_m[r]) + exit_m) / v):
                 blocked[r] = True
     return soon
 
