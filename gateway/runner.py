@@ -342,8 +342,6 @@ class Gateway:
                                                    else round(m.min_obstacle_distance_m, 3)),
                        "recording": str(self.rec.path) if self.rec else None,
                        "counters": {**self.counters, **self._link_counters()}}
-        if self.rec is not None:
-            self.rec.add_metadata("result", {k: json.dumps(v) for k, v in self.result.items()})
         log.info("mission %s: %.0f%% covered, %.0f m driven, %d steps", reason,
                  100 * m.covered_fraction(), sum(m.distance_m), m.step_no)
         self._stop.set()
@@ -443,7 +441,15 @@ class Gateway:
                     self.session.close()
             if self.mav is not None:
                 await self.mav.close()
+            await asyncio.sleep(0.05)      # samples handed over from zenoh's threads
+            if self.result:
+                # counted after the links closed, so they match what was recorded
+                self.result["counters"] = {**self.counters, **self._link_counters()}
             if self.rec is not None:
+                if self.result:
+                    with contextlib.suppress(Exception):
+                        self.rec.add_metadata("result", {k: json.dumps(v)
+                                                         for k, v in self.result.items()})
                 self.rec.close()
         print("RESULT " + json.dumps(self.result), flush=True)
         return self.exit_code

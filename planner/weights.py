@@ -244,10 +244,9 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
         if p.safety_horizon_s > 0 and path and o.speed_mps >= p.min_obstacle_speed_mps:
             near += _timed_safety(f, o, path, p, blocked, danger)
         # nodes near the obstacle or its predicted path
-        segs = [((o.x_m, o.y_m), (o.x_m, o.y_m))]
-        segs += [(tuple(f.xy_m[f.src[e]]), tuple(f.xy_m[f.dst[e]])) for e in near]
-        for a, b in segs:
-            danger |= _near_segment(f.xy_m, np.array(a), np.array(b), p.clearance_m)
+        A = np.vstack([[o.x_m, o.y_m], f.xy_m[f.src[near]]])
+        B = np.vstack([[o.x_m, o.y_m], f.xy_m[f.dst[near]]])
+        danger |= _near_segments(f.xy_m, A, B, p.clearance_m)
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
     return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m)
 
@@ -303,13 +302,20 @@ def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Param
     return soon
 
 
-def _near_segment(xy: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:
-    ab = b - a
-    L2 = float(ab @ ab)
-    if L2 == 0:
-        d = np.hypot(xy[:, 0] - a[0], xy[:, 1] - a[1])
-    else:
-        t = np.clip(((xy - a) @ ab) / L2, 0, 1)
-        proj = a + np.outer(t, ab)
-        d = np.hypot(xy[:, 0] - proj[:, 0], xy[:, 1] - proj[:, 1])
-    return np.asarray(d < r - 1e-9)
+def _near_segments(xy: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np.ndarray:
+    """Nodes closer than r to any of the segments A[i] -> B[i] (points where A == B)."""
+    lo = np.minimum(A, B).min(axis=0) - r
+    hi = np.maximum(A, B).max(axis=0) + r
+    cand = np.nonzero(np.all((xy >= lo) & (xy <= hi), axis=1))[0]
+    out = np.zeros(len(xy), dtype=bool)
+    if cand.size == 0:
+        return out
+    P = xy[cand][:, None, :]                     # (n, 1, 2)
+    AB = (B - A)[None, :, :]                     # (1, S, 2)
+    L2 = np.einsum("ijk,ijk->ij", AB, AB)        # (1, S)
+    t = np.einsum("ijk,ijk->ij", P - A[None], AB) / np.where(L2 > 0, L2, 1.0)
+    t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
+    proj = A[None] + t[..., None] * AB
+    d = np.hypot(P[..., 0] - proj[..., 0], P[..., 1] - proj[..., 1])
+    out[cand] = d.min(axis=1) < r - 1e-9
+    return out

@@ -172,9 +172,19 @@ def test_uav_link_lost_reported_no_collision_mission_completes(tmp_path: Path) -
         rig.start_ugvs()
         rig.start_uav(["--pause-at", str(pause_at_s), "--pause-for", str(pause_s)])
         seen = wait_for(lambda: rig.status()["links"]["uav"] == "lost", pause_at_s + 10)
+        held: set[str] = set()
+
+        def outage_over() -> bool:
+            st = rig.status()
+            held.update(st["progress"].get("held_by_link", []))
+            return bool(st["links"]["uav"] == "up")
+
+        wait_for(outage_over, pause_s + 5, 0.1)
         result = rig.result(MISSION_S + 20)
         log = gw.stderr_text()
     assert seen, "the status never said the UAV link was lost"
+    _figure("UGVs held (near the last known machinery) during the outage", sorted(held))
+    assert held, "no UGV held near the last known machinery while the link was down"
     assert list(iter_lines(log, r"WARNING.*UAV link lost")), log[-2000:]
     rec = Rec(rig.recordings()[-1])
     health = [(m.t_ns, m.json()) for m in rec.topic("/uav/state")
@@ -383,7 +393,8 @@ def test_flood_of_garbage_counted_rate_limited_memory_flat(tmp_path: Path) -> No
         result = rig.result(MISSION_S + 20)
     _covered(result)
     rej_mav = sum(v for k, v in counters.items() if k.startswith("mavlink_rejected_"))
-    rej_z = sum(v for k, v in counters.items() if k.startswith("zenoh_rejected_rej_"))
+    # UgvLink's rejection counters (rej_<reason>) under the status's zenoh_ prefix
+    rej_z = sum(v for k, v in counters.items() if k.startswith("zenoh_") and "rej_" in k)
     rejected_lines = [ln for ln in log_lines if "rejected" in ln]
     _figure("flood sent", sent)
     _figure("rejections counted (MAVLink, Zenoh)", (rej_mav, rej_z))

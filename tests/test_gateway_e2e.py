@@ -37,6 +37,24 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
         assert any(t.endswith("/state") for t in topics)
         steps = [json.loads(m.data) for _s, c, m in reader.iter_messages(topics=["/planner/step"])]
     assert steps and steps[-1]["inputs"]["visited"]
+    # every message the gateway counted in and out is in the recording
+    from adapters.mcap_read import open_recording
+
+    rec = open_recording(recs[0])
+    counters = json.loads(rec.metadata()["result"]["counters"])
+    counts = rec.counts()
+    assert counts["/mavlink/in"] == counters["datagrams"] > 0
+    assert sum(n for t, n in counts.items() if t.startswith("/zenoh/in/")) == counters["zenoh_in"]
+    waypoints = sum(n for t, n in counts.items() if t.endswith("/waypoint"))
+    assert waypoints == counters["waypoints"] > 0
+    assert counts["/planner/step"] == counters["steps"]
+    # the Foxglove views decode as their schemas say
+    for _t, _ts, data in rec.messages(["/viz/ugv/ugv1"]):
+        fix = json.loads(data)
+        assert {"latitude", "longitude", "timestamp"} <= set(fix)
+        break
+    else:
+        raise AssertionError("no /viz/ugv/ugv1 message")
     chk = subprocess.run(CMD + ["replay", str(recs[0]), "--check"], capture_output=True,
                          text=True, timeout=120)
     assert chk.returncode == 0, chk.stdout + chk.stderr
