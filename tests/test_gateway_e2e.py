@@ -160,3 +160,55 @@ def test_zenoh_port_in_use_is_one_clear_line(tmp_path):
     errors = [x for x in r.stderr.splitlines() if "error" in x]
     assert len(errors) == 1 and str(port) in errors[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.timeout(90)
+def test_run_with_foxglove_serves_the_visual_channels_and_stops_on_sigint(tmp_path):
+    """`fieldgw run --foxglove`: a WebSocket client sees /viz/field advertised; Ctrl-C
+    (SIGINT) stops the gateway with exit 0 and a readable recording."""
+    import os
+    import re as _re
+    import signal
+    import time
+
+    from test_foxglove_live import WsClient
+
+    _field(tmp_path)
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[mavlink]\nurl = "udpin:127.0.0.1:0"\n[zenoh]\nlisten = []\n')
+    p = subprocess.Popen(CMD + ["run", "--config", str(cfg), "--foxglove", "--foxglove-port",
+                                "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        port = None
+        end = time.monotonic() + 40
+        assert p.stderr is not None
+        while time.monotonic() < end and port is None:
+            line = p.stderr.readline()
+            m = _re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+            if m:
+                port = int(m.group(1))
+        assert port, "no Foxglove log line"
+        ws = WsClient(port)
+        topics = set()
+        for _op, payload in ws.frames(3.0):
+            try:
+                msg = json.loads(payload)
+            except ValueError:
+                continue
+            if msg.get("op") == "advertise":
+                topics |= {c["topic"] for c in msg["channels"]}
+            if "/viz/field" in topics:
+                break
+        ws.close()
+        assert "/viz/field" in topics
+        os.killpg(p.pid, signal.SIGINT)
+        assert p.wait(timeout=30) == 0
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    recs = list((tmp_path / "runs").glob("*.mcap"))
+    r = subprocess.run(CMD + ["inspect", str(recs[0])], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "complete" in r.stdout
