@@ -48,6 +48,8 @@ class UgvSlot:
     last_t_ns: int = 0
     holding: bool = False
     reason: str = ""
+    left_before: bool = False      # it left once: it is told to hold when it comes back
+    relocate: bool = False         # a waypoint to its nearest node is due
 
 
 @dataclass(frozen=True)
@@ -225,6 +227,8 @@ class Mission:
             return False
         s.present = False
         s.target = None
+        s.node = None            # where it is when it comes back is learnt again
+        s.left_before = True
         self.goals[s.index] = None
         return True
 
@@ -251,6 +255,12 @@ class Mission:
                 if math.hypot(*(self.f.xy_m[near] - (s.x_m, s.y_m))) <= _NODE_SNAP_M:
                     node = near
             if node is None:
+                if not s.left_before:
+                    return False
+                # back from a freeze or a restart between nodes: drive to the nearest node
+                near = self.f.nearest_node(s.x_m, s.y_m)
+                s.node = s.target = near
+                s.relocate = True
                 return False
             s.node = node
             self.visited[node] = True

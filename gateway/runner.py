@@ -172,8 +172,14 @@ class Gateway:
         m = self.mission
         t_ns = time.time_ns()
         if isinstance(ev, UgvJoined):
+            s = m.by_name.get(ev.ugv)
+            back = s is not None and s.left_before
             if m.on_joined(ev.ugv):
-                log.info("%s joined", ev.ugv)
+                log.info("%s %s", ev.ugv, "is back: told to hold, then rejoins" if back
+                         else "joined")
+                if back and s is not None and not math.isnan(s.x_m):
+                    near = m.f.nearest_node(s.x_m, s.y_m)
+                    self._send([(s.name, m.waypoint(s, near, t_ns, True))])
                 self._plan_needed.set()
         elif isinstance(ev, UgvLeft):
             if m.on_left(ev.ugv):
@@ -183,6 +189,10 @@ class Gateway:
             if m.on_state(ev.ugv, ev, t_ns):
                 self._plan_needed.set()
             s = m.by_name.get(ev.ugv)
+            if s is not None and s.relocate and s.node is not None:
+                s.relocate = False
+                log.info("%s is between nodes: sent to node %d first", s.name, s.node)
+                self._send([(s.name, m.waypoint(s, s.node, t_ns, False))])
             if self.rec is not None and s is not None:
                 self.rec.write_viz_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
                 if self.live is not None:
