@@ -32,6 +32,15 @@ _ROW_TOL_M = 0.3       # corners whose northing differs by less than this share 
 _MIN_BOX_AREA_M2 = 0.01
 
 
+@dataclass(frozen=True)
+class EdgeIndex:
+    """Undirected edges (``und``: the lower-index direction) and a k-d tree of midpoints."""
+
+    tree: Any
+    und: np.ndarray
+    half_max: float
+
+
 @dataclass(frozen=True, eq=False)
 class Field:
     """A field and its directed graph.
@@ -99,6 +108,15 @@ class Field:
         """Shapely LineStrings of the edges (for geometric queries)."""
         coords = np.stack([self.xy_m[self.src], self.xy_m[self.dst]], axis=1)
         return shapely.linestrings(coords)
+
+    @cached_property
+    def edge_index_geometry(self) -> EdgeIndex:
+        """A k-d tree over the midpoints of the undirected edges (for obstacle snapping)."""
+        from scipy.spatial import cKDTree
+
+        und = np.nonzero(self.src < self.dst)[0]
+        mid = (self.xy_m[self.src[und]] + self.xy_m[self.dst[und]]) / 2
+        return EdgeIndex(cKDTree(mid), und, float(self.length_m.max()) / 2)
 
     def edge_index(self, u: int, v: int) -> int:
         """Index of edge u -> v, or -1."""

@@ -93,31 +93,41 @@ def snap_edge(f: Field, o: Obstacle, p: Params) -> int:
 
 
 def _snap(f: Field, o: Obstacle, p: Params) -> int:
-    """Directed edge index the obstacle is on, or -1."""
-    a = f.xy_m[f.src]
-    b = f.xy_m[f.dst]
-    ab = b - a
-    L2 = np.einsum("ij,ij->i", ab, ab)
+    """Directed edge index the obstacle is on, or -1.
+
+    Only the undirected edges whose midpoint lies within ``obstacle_snap_m`` plus half the
+    longest edge are measured (a k-d tree over the midpoints, built once per field): any
+    edge within ``obstacle_snap_m`` of the obstacle is among them.
+    """
+    g = f.edge_index_geometry
     q = np.array([o.x_m, o.y_m])
+    near = g.tree.query_ball_point(q, p.obstacle_snap_m + g.half_max + 1e-9)
+    if not near:
+        return -1
+    cand0 = g.und[np.sort(np.asarray(near, dtype=np.int64))]
+    a = f.xy_m[f.src[cand0]]
+    ab = f.xy_m[f.dst[cand0]] - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
     t = np.clip(np.einsum("ij,ij->i", q - a, ab) / L2, 0.0, 1.0)
     proj = a + ab * t[:, None]
     d = np.hypot(proj[:, 0] - q[0], proj[:, 1] - q[1])
-    und = f.src < f.dst
-    d = np.where(und, d, np.inf)
     dmin = float(d.min())
     if dmin > p.obstacle_snap_m:
         return -1
-    cand = np.nonzero(d <= dmin + 1e-6)[0]
+    sel = np.nonzero(d <= dmin + 1e-6)[0]
+    cand = cand0[sel]
     speed = o.speed_mps
     if speed >= p.min_obstacle_speed_mps and len(cand) > 1:
         vel = np.array([o.vx_mps, o.vy_mps]) / speed
-        cos = np.abs(ab[cand] @ vel) / np.sqrt(L2[cand])
+        cos = np.abs(ab[sel] @ vel) / np.sqrt(L2[sel])
         best = cand[np.lexsort((cand, -np.round(cos, 9)))]
         e = int(best[0])
     else:
         e = int(cand[0])
-    if speed >= p.min_obstacle_speed_mps and float(ab[e] @ np.array([o.vx_mps, o.vy_mps])) < 0:
-        e = int(f.reverse_edge[e])
+    if speed >= p.min_obstacle_speed_mps:
+        vec = f.xy_m[f.dst[e]] - f.xy_m[f.src[e]]
+        if float(vec @ np.array([o.vx_mps, o.vy_mps])) < 0:
+            e = int(f.reverse_edge[e])
     return e
 
 
