@@ -60,6 +60,20 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
     assert chk.returncode == 0, chk.stdout + chk.stderr
     assert "all decisions identical" in chk.stdout
     assert (out / "plots").is_dir() and any((out / "plots").glob("*.png"))
+    if scenario == "regular":
+        # a recording cut in the middle (a power cut): inspect and replay read what is
+        # intact, say where it ends, and leave the file as it is
+        cut = tmp_path / "cut.mcap"
+        data = recs[0].read_bytes()
+        cut.write_bytes(data[: len(data) // 2])
+        before = cut.read_bytes()
+        ins = subprocess.run(CMD + ["inspect", str(cut)], capture_output=True, text=True,
+                             timeout=60)
+        assert ins.returncode == 0 and "INCOMPLETE" in ins.stdout.upper(), ins.stdout
+        chk = subprocess.run(CMD + ["replay", str(cut), "--check"], capture_output=True,
+                             text=True, timeout=120)
+        assert chk.returncode == 0 and "ends early" in chk.stdout, chk.stdout + chk.stderr
+        assert cut.read_bytes() == before
 
 
 def test_replay_check_finds_a_divergence(tmp_path):
