@@ -135,7 +135,7 @@ class Mission:
 
     def __init__(self, f: Field, ugvs: Sequence[str], p: Params,
                  starts: Sequence[int] = (), obstacle_ttl_s: float = 3.0,
-                 hold_radius_m: float = 15.0) -> None:
+                 hold_radius_m: float = 15.0, uav_timeout_s: float = 5.0) -> None:
         self.f, self.p = f, p
         self.slots = [UgvSlot(u, i) for i, u in enumerate(ugvs)]
         self.by_name = {s.name: s for s in self.slots}
@@ -160,6 +160,8 @@ class Mission:
         self.decision_times_s: list[float] = []
         self.cells: dict[str, int] = {}
         self._track_sig: dict[int, tuple[int, float]] = {}
+        self.last_seen: dict[int, ObstacleTrack] = {}
+        self.uav_timeout_ns = int(uav_timeout_s * 1e9)
 
     # -- progress -------------------------------------------------------------------------
 
@@ -187,6 +189,7 @@ class Mission:
         """A track report; True if it changes what the planner sees: a new track, another
         edge, another direction or a speed change of more than 10 %."""
         self.tracks.update(tr)
+        self.last_seen[tr.track_id] = tr
         o = Obstacle(tr.track_id, tr.x_m, tr.y_m, tr.vx_mps, tr.vy_mps)
         sig = (snap_edge(self.f, o, self.p), o.speed_mps)
         old = self._track_sig.get(tr.track_id)
@@ -207,11 +210,26 @@ class Mission:
             self.hotspots[h.hotspot_id] = new
             self.phi = phi_for(self.f, list(self.hotspots.values()))
 
-    def on_link(self, up: bool) -> None:
+    def on_link(self, up: bool, t_ns: int | None = None) -> None:
+        """The UAV link went up or down.
+
+        When it goes down, every track reported within the link timeout plus the track
+        TTL before the loss becomes a *ghost*: its last known position (predicted by its
+        velocity up to its last report's TTL) is kept as a standing obstacle, and UGVs
+        within ``hold_radius_m`` of it hold, until the link returns.
+        """
         if up:
             self.ghosts.clear()
         else:
-            self.ghosts = {o.track_id: o for o in self.tracks.current()}
+            now = t_ns if t_ns is not None else max(
+                [t.t_ns for t in self.last_seen.values()] + [0])
+            window = self.uav_timeout_ns + self.tracks.ttl_ns
+            ttl_s = self.tracks.ttl_ns / 1e9
+            self.ghosts = {}
+            for tid, tr in self.last_seen.items():
+                if now - tr.t_ns <= window:
+                    self.ghosts[tid] = Obstacle(tid, tr.x_m + tr.vx_mps * ttl_s,
+                                                tr.y_m + tr.vy_mps * ttl_s, 0.0, 0.0)
         self.link_up = up
 
     def on_joined(self, name: str) -> bool:
@@ -281,12 +299,17 @@ class Mission:
     # -- planning -------------------------------------------------------------------------
 
     def obstacles(self, now_ns: int) -> list[Obstacle]:
-        """Known obstacles, predicted to ``now_ns`` by their last velocity."""
+        """Known obstacles, predicted to ``now_ns`` by their last velocity; while the UAV link
+        is down, the ghosts of expired tracks stand where they were last known."""
         out = []
+        live = set()
         for tr in self.tracks.tracks():
             dt = max(0.0, (now_ns - tr.t_ns) / 1e9)
+            live.add(tr.track_id)
             out.append(Obstacle(tr.track_id, tr.x_m + tr.vx_mps * dt, tr.y_m + tr.vy_mps * dt,
                                 tr.vx_mps, tr.vy_mps))
+        if not self.link_up:
+            out += [g for tid, g in sorted(self.ghosts.items()) if tid not in live]
         return out
 
     def inputs(self, now_ns: int, plan: Sequence[int]) -> StepInputs:

@@ -72,7 +72,8 @@ class Gateway:
         self.params = safety_params(cfg, field)
         self.mission = Mission(field, cfg.ugvs, self.params, cfg.starts,
                                obstacle_ttl_s=float(g["obstacle_ttl_s"]),
-                               hold_radius_m=float(g["hold_radius_m"]))
+                               hold_radius_m=float(g["hold_radius_m"]),
+                               uav_timeout_s=float(cfg.mavlink["uav_timeout_s"]))
         self.resume = resume
         self.rec: Recorder | None = None
         self.link: Any = None
@@ -156,7 +157,7 @@ class Gateway:
             self._on_link(ev, t_ns)
 
     def _on_link(self, ev: LinkHealth, t_ns: int) -> None:
-        self.mission.on_link(ev.up)
+        self.mission.on_link(ev.up, t_ns)
         if self.rec:
             self.rec.write_event("/uav/state", ev, t_ns)
         if ev.up:
