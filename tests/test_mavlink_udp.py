@@ -29,6 +29,7 @@ from tests.procs import start, stop
 GRID = "4x4"
 FIELD = grid_field(4, 4)
 SCALE = 8.0                       # scenario seconds per wall second
+MAX_SPEED = 15.0 * SCALE          # velocities arrive in wall-clock m/s: scenario m/s x SCALE
 
 CUSTOM = """
 name = "custom"
@@ -94,7 +95,9 @@ def route_samples(rs: ResolvedScenario, t_max_s: float) -> dict[int, tuple[np.nd
     for r in rs.routes:
         st = [r.state_at(float(t)) for t in ts]
         p = np.array([(o.x_m, o.y_m) if o else (np.nan, np.nan) for o in st])
-        v = np.array([(o.vx_mps, o.vy_mps) if o else (np.nan, np.nan) for o in st])
+        # the mock reports wall-clock velocities: scenario time runs SCALE times faster
+        v = np.array([(o.vx_mps * SCALE, o.vy_mps * SCALE) if o else (np.nan, np.nan)
+                      for o in st])
         out[r.track_id] = (p, v)
     return out
 
@@ -124,7 +127,8 @@ def check_patches(events: list[TerrainPatch], rs: ResolvedScenario) -> None:
 
 def scenario_run(name: str, scenario_arg: str) -> None:
     rs = resolve(load_scenario(scenario_arg), FIELD)
-    dec = MavlinkDecoder(FIELD.frame, 1, field_bounds=field_bounds_of(FIELD.xy_m))
+    dec = MavlinkDecoder(FIELD.frame, 1, field_bounds=field_bounds_of(FIELD.xy_m),
+                         max_obstacle_speed_mps=MAX_SPEED)
     got = asyncio.run(run_link(lambda port: mock_cmd(port, scenario=scenario_arg), 2.8, dec))
     evs = [e for _, e in got]
     c = dec.counters()
@@ -174,7 +178,7 @@ def test_custom_scenario_with_hotspots_polygon_mud_and_point_obstacles(tmp_path:
 
 @pytest.mark.timeout(60)
 def test_track_expires_after_ttl() -> None:
-    dec = MavlinkDecoder(FIELD.frame, 1)
+    dec = MavlinkDecoder(FIELD.frame, 1, max_obstacle_speed_mps=MAX_SPEED)
     table = TrackTable(ttl_s=1.0)
     lost: list[tuple[int, int]] = []
     last_seen: dict[int, int] = {}
@@ -218,7 +222,7 @@ def test_track_expires_after_ttl() -> None:
 
 @pytest.mark.timeout(60)
 def test_link_loss_detected_and_recovered() -> None:
-    dec = MavlinkDecoder(FIELD.frame, 1, uav_timeout_s=1.5)
+    dec = MavlinkDecoder(FIELD.frame, 1, uav_timeout_s=1.5, max_obstacle_speed_mps=MAX_SPEED)
     link: list[tuple[int, LinkHealth]] = []
 
     def tick(now_ns: int) -> None:
@@ -248,7 +252,8 @@ def test_signing_and_fault_switches_over_udp(tmp_path: Path) -> None:
     key = key_from_passphrase("field secret")
 
     def counts(*extra: str, signed: bool = True) -> dict[str, int]:
-        dec = MavlinkDecoder(FIELD.frame, 1, signing_key=key if signed else None)
+        dec = MavlinkDecoder(FIELD.frame, 1, signing_key=key if signed else None,
+                             max_obstacle_speed_mps=MAX_SPEED)
         asyncio.run(run_link(lambda p: mock_cmd(p, "--signing-key-file", str(keyfile), *extra,
                                                 scenario="regular", duration=1.2), 1.4, dec))
         return dec.counters()
@@ -296,7 +301,7 @@ def test_tcp_stream_link_round_trip() -> None:
     from adapters.mavlink_codec import MavlinkEncoder
 
     async def main() -> list[Any]:
-        dec = MavlinkDecoder(FIELD.frame, 1)
+        dec = MavlinkDecoder(FIELD.frame, 1, max_obstacle_speed_mps=MAX_SPEED)
         got: list[Any] = []
         server = await open_mavlink("tcpin:127.0.0.1:0", dec, got.extend)
         try:
