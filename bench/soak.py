@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{'0':>14} {'MET' if drop_mav == 0 else 'NOT MET'}")
     print(f"{'  UAV mock local drops (socket errors)':<40} {uav_dropped:>16}")
     print(f"{'UGV states: status counter rx_state':<40} "
-          f"{ctr.get('zenoh_rejected_rx_state', '?'):>16}")
+          f"{ctr.get('zenoh_rx_state', ctr.get('zenoh_rejected_rx_state', '?')):>16}")
     print(f"{'  /zenoh/in/.../state recorded':<40} {n_state:>16}")
     print(f"{'waypoints: gateway counter':<40} {ctr.get('waypoints', '?'):>16}")
     print(f"{'  /zenoh/out/.../waypoint recorded':<40} {n_wp:>16}")
