@@ -18,6 +18,7 @@ from planner.errors import InputError
 from planner.fast import FastPlanner
 from planner.field import parse_field
 from planner.model import Params
+from planner.weights import MudCache
 
 
 def add_parser(sub: Any) -> None:
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     steps, rec = planner_steps(path)
     f, p = _mission(rec, path)
     planner = FastPlanner(f, p)
-    cache: dict[Any, Any] = {}
+    cache = MudCache(f, p)
     t0 = time.perf_counter()
     tty = sys.stderr.isatty()
     for i, (_t, st) in enumerate(steps):

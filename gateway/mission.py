@@ -24,7 +24,7 @@ from planner.fast import FastPlanner
 from planner.field import Field
 from planner.fleet import FleetState, Reason, StepResult
 from planner.model import Interest, MudPatch, Obstacle, Params
-from planner.weights import EdgeWeights, edge_weights, mud_penalty, snap_edge
+from planner.weights import EdgeWeights, MudCache, edge_weights, snap_edge
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
 
@@ -95,21 +95,14 @@ def phi_for(f: Field, hotspots: Sequence[Interest]) -> np.ndarray:
     """phi from the field's interest areas, plus hotspots from the UAV if any."""
     if not hotspots:
         return f.phi()
-    g = Field(f.boxes, f.xy_m, f.src, f.dst, f.length_m, f.mud,
-              tuple(f.interests) + tuple(hotspots), f.frame, f.name, f.boundary_m, f.node_box)
-    return g.phi()
+    return f.with_interests(tuple(f.interests) + tuple(hotspots)).phi()
 
 
 def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,
-             mud_cache: dict[Any, np.ndarray] | None = None
-             ) -> tuple[StepResult, EdgeWeights]:
+             mud_cache: MudCache | None = None) -> tuple[StepResult, EdgeWeights]:
     """One planning step from its recorded inputs (the runner and replay both use this)."""
-    mud = list(f.mud) + list(inp.mud)
-    key = tuple(sorted((m.patch_id, m.severity) for m in mud))
-    cache = mud_cache if mud_cache is not None else {}
-    if key not in cache:
-        cache[key] = mud_penalty(f, mud, p)
-    w = edge_weights(f, inp.obstacles, cache[key], p)
+    cache = mud_cache if mud_cache is not None else MudCache(f, p)
+    w = edge_weights(f, inp.obstacles, cache.penalty(list(f.mud) + list(inp.mud)), p)
     visited = np.zeros(f.n_nodes, dtype=bool)
     visited[list(inp.visited)] = True
     state = FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing)
@@ -154,7 +147,7 @@ class Mission:
         self.last_H = math.nan
         self.weights_key: bytes | None = None
         self.last_weights: EdgeWeights | None = None
-        self._mud_cache: dict[Any, np.ndarray] = {}
+        self._mud_cache = MudCache(f, p)
         self.distance_m = [0.0] * len(self.slots)
         self.min_obstacle_distance_m = math.inf
         self.decision_times_s: list[float] = []
@@ -422,11 +415,8 @@ class Mission:
 
     def current_weights(self, now_ns: int) -> EdgeWeights:
         """This moment's weights and safety sets (for checking UGVs in transit)."""
-        mud = list(self.f.mud) + list(self.mud.values())
-        key = tuple(sorted((m.patch_id, m.severity) for m in mud))
-        if key not in self._mud_cache:
-            self._mud_cache[key] = mud_penalty(self.f, mud, self.p)
-        return edge_weights(self.f, self.obstacles(now_ns), self._mud_cache[key], self.p)
+        mud = self._mud_cache.penalty(list(self.f.mud) + list(self.mud.values()))
+        return edge_weights(self.f, self.obstacles(now_ns), mud, self.p)
 
     def unsafe_in_transit(self, w: EdgeWeights) -> list[int]:
         """UGVs driving onto an edge or node that became unsafe (they are sent back)."""

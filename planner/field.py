@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any, TypeGuard
@@ -151,8 +151,11 @@ class Field:
 
     def with_mud(self, mud: Sequence[MudPatch]) -> Field:
         """A copy with other mud patches (the graph is shared)."""
-        return Field(self.boxes, self.xy_m, self.src, self.dst, self.length_m, tuple(mud),
-                     self.interests, self.frame, self.name, self.boundary_m, self.node_box)
+        return replace(self, mud=tuple(mud))
+
+    def with_interests(self, interests: Sequence[Interest]) -> Field:
+        """A copy with other interest areas, so another phi (the graph is shared)."""
+        return replace(self, interests=tuple(interests))
 
     def to_geojson(self) -> dict[str, Any]:
         """The field as a GeoJSON FeatureCollection in WGS84 (RFC 7946 lon/lat order)."""

@@ -20,7 +20,7 @@ from planner.field import Field
 from planner.fleet import FleetState, StepResult
 from planner.model import Params
 from planner.scenario import ResolvedScenario
-from planner.weights import edge_weights, mud_penalty
+from planner.weights import MudCache, edge_weights
 
 __all__ = ["SimResult", "simulate", "default_starts", "lawnmower"]
 
@@ -151,8 +151,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
     """
     phi = f.phi()
     if sc.hotspots:
-        phi = f.__class__(f.boxes, f.xy_m, f.src, f.dst, f.length_m, f.mud, sc.hotspots,
-                          f.frame, f.name, f.boundary_m, f.node_box).phi()
+        phi = f.with_interests(sc.hotspots).phi()
     todo = phi > 0
     res = SimResult("adaptive", p.mode, sc.scenario.name, f.name, f.n_nodes)
     state = FleetState.start(list(starts), f.n_nodes)
@@ -161,7 +160,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
     step_s = sc.scenario.step_s
     tracker = _Tracker(f, sc, p.clearance_m)
     dist = np.zeros(len(starts))
-    mud_cache: dict[tuple[int, ...], np.ndarray] = {}
+    mud_cache = MudCache(f, p)
     dynamic = any(r.speed_mps > 0 for r in sc.routes)
     last_detect = max([r.detect_s for r in sc.routes] + list(sc.mud_detect_s) + [0.0])
     idle = 0
@@ -172,10 +171,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
             break
         t_s = i * step_s
         mud = list(f.mud) + sc.mud_at(t_s)
-        mkey = tuple(m.patch_id for m in mud)
-        if mkey not in mud_cache:
-            mud_cache[mkey] = mud_penalty(f, mud, p)
-        w = edge_weights(f, sc.obstacles_at(t_s), mud_cache[mkey], p)
+        w = edge_weights(f, sc.obstacles_at(t_s), mud_cache.penalty(mud), p)
         t0 = clock() if clock else 0.0
         if planner is not None:
             r = planner.step(w, phi, state)

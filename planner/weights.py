@@ -31,7 +31,7 @@ from shapely.geometry import Polygon
 from planner.field import Field
 from planner.model import MudPatch, Obstacle, Params
 
-__all__ = ["EdgeWeights", "edge_weights", "snap_edge", "mud_penalty", "obstacle_path", "obstacle_factor",
+__all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
            "COS_CONTINUE"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
@@ -70,6 +70,24 @@ class EdgeWeights:
 def obstacle_factor(speed_mps: float, p: Params) -> float:
     """P = alpha * exp(v_obs^2 / v0^2) of Eq. 1 (the exponent capped to stay finite)."""
     return p.alpha * math.exp(min(speed_mps ** 2 / p.v0_mps ** 2, _EXP_CAP))
+
+
+class MudCache:
+    """Eq. 3 penalties per set of mud patches, computed once per set (patches change rarely,
+    the geometry test is the costly part of a weight update)."""
+
+    def __init__(self, f: Field, p: Params) -> None:
+        self.f, self.p = f, p
+        self._by_key: dict[tuple[tuple[int, float, tuple[tuple[float, float], ...]], ...],
+                           np.ndarray] = {}
+
+    def penalty(self, mud: Sequence[MudPatch]) -> np.ndarray:
+        """:func:`mud_penalty` of these patches (cached)."""
+        key = tuple(sorted((m.patch_id, m.severity, m.polygon_m) for m in mud))
+        pen = self._by_key.get(key)
+        if pen is None:
+            pen = self._by_key[key] = mud_penalty(self.f, mud, self.p)
+        return pen
 
 
 def mud_penalty(f: Field, mud: Sequence[MudPatch], p: Params) -> np.ndarray:
