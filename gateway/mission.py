@@ -24,7 +24,7 @@ from planner.fast import FastPlanner
 from planner.field import Field
 from planner.fleet import FleetState, Reason, StepResult
 from planner.model import Interest, MudPatch, Obstacle, Params
-from planner.weights import EdgeWeights, MudCache, edge_weights, snap_edge
+from planner.weights import EdgeWeights, MudCache, edge_weights, predict_obstacle, snap_edge
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
 
@@ -221,8 +221,8 @@ class Mission:
             self.ghosts = {}
             for tid, tr in self.last_seen.items():
                 if now - tr.t_ns <= window:
-                    self.ghosts[tid] = Obstacle(tid, tr.x_m + tr.vx_mps * ttl_s,
-                                                tr.y_m + tr.vy_mps * ttl_s, 0.0, 0.0)
+                    g = self.predicted(tr, ttl_s)
+                    self.ghosts[tid] = Obstacle(tid, g.x_m, g.y_m, 0.0, 0.0)
         self.link_up = up
 
     def on_joined(self, name: str) -> bool:
@@ -291,16 +291,21 @@ class Mission:
 
     # -- planning -------------------------------------------------------------------------
 
+    def predicted(self, tr: ObstacleTrack, dt_s: float) -> Obstacle:
+        """A track ``dt_s`` seconds after its report, moved along the lanes
+        (:func:`planner.weights.predict_obstacle`: it turns round at the end of a row)."""
+        return predict_obstacle(self.f, Obstacle(tr.track_id, tr.x_m, tr.y_m, tr.vx_mps,
+                                                 tr.vy_mps), dt_s, self.p)
+
     def obstacles(self, now_ns: int) -> list[Obstacle]:
-        """Known obstacles, predicted to ``now_ns`` by their last velocity; while the UAV link
-        is down, the ghosts of expired tracks stand where they were last known."""
+        """Known obstacles, predicted to ``now_ns`` along the lanes by their last velocity;
+        while the UAV link is down, the ghosts of expired tracks stand where they were last
+        known."""
         out = []
         live = set()
         for tr in self.tracks.tracks():
-            dt = max(0.0, (now_ns - tr.t_ns) / 1e9)
             live.add(tr.track_id)
-            out.append(Obstacle(tr.track_id, tr.x_m + tr.vx_mps * dt, tr.y_m + tr.vy_mps * dt,
-                                tr.vx_mps, tr.vy_mps))
+            out.append(self.predicted(tr, max(0.0, (now_ns - tr.t_ns) / 1e9)))
         if not self.link_up:
             out += [g for tid, g in sorted(self.ghosts.items()) if tid not in live]
         return out

@@ -199,9 +199,9 @@ class Gateway:
                 if self.live is not None:
                     with contextlib.suppress(Exception):
                         self.live.log_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
-                for o in m.tracks.tracks():
-                    dt = max(0.0, (t_ns - o.t_ns) / 1e9)   # where the track is now
-                    d = math.hypot(o.x_m + o.vx_mps * dt - s.x_m, o.y_m + o.vy_mps * dt - s.y_m)
+                for tr in m.tracks.tracks():      # where the machine is now
+                    o = m.predicted(tr, max(0.0, (t_ns - tr.t_ns) / 1e9))
+                    d = math.hypot(o.x_m - s.x_m, o.y_m - s.y_m)
                     m.min_obstacle_distance_m = min(m.min_obstacle_distance_m, d)
 
     def _send(self, cmds: list[tuple[str, Any]]) -> None:

@@ -32,7 +32,7 @@ from planner.field import Field
 from planner.model import MudPatch, Obstacle, Params
 
 __all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
-           "COS_CONTINUE"]
+           "predict_obstacle", "COS_CONTINUE"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
 COS_CONTINUE = math.cos(math.radians(45)) - 1e-9
@@ -238,6 +238,71 @@ def safety_path(f: Field, o: Obstacle, path: list[tuple[int, float]], reach_m: f
         out.append((e, d, d + float(f.length_m[e])))
         d += float(f.length_m[e])
     return out
+
+
+def predict_obstacle(f: Field, o: Obstacle, dt_s: float, p: Params) -> Obstacle:
+    """Where the obstacle is ``dt_s`` seconds after it was seen, moving along the field's edges.
+
+    Machinery follows the lanes: from the edge it is on it takes the edges that continue its
+    motion (as :func:`safety_path` does) and turns round at the end of a row, onto the edge
+    it came by. A straight-line extrapolation would carry it off the end of the row, where it
+    snaps to no edge and so blocks nothing. An obstacle on no edge, or slower than
+    ``min_obstacle_speed_mps``, moves in a straight line.
+
+    Returns
+    -------
+    Obstacle
+        The same track at its predicted position, with its speed kept and its velocity along
+        the edge it is then on.
+    """
+    speed = o.speed_mps
+    if dt_s <= 0:
+        return o
+    straight = Obstacle(o.track_id, o.x_m + o.vx_mps * dt_s, o.y_m + o.vy_mps * dt_s,
+                        o.vx_mps, o.vy_mps)
+    if speed < p.min_obstacle_speed_mps:
+        return straight
+    e0 = _snap(f, o, p)
+    if e0 < 0:
+        return straight
+    s = speed * dt_s
+    xy = f.xy_m
+    pts = [np.array([o.x_m, o.y_m])]
+    e, vel = e0, np.array([o.vx_mps, o.vy_mps]) / speed
+    done = 0.0
+    for _ in range(64):               # legs: each ends where it reaches s or the end of a row
+        pts.append(xy[f.dst[e]])
+        done += float(np.hypot(*(pts[-1] - pts[-2])))
+        last = e
+        if done < s:
+            for e2 in _walk(f, e, vel):
+                pts.append(xy[f.dst[e2]])
+                done += float(f.length_m[e2])
+                last = e2
+                if done >= s or len(pts) > 20_000:
+                    break
+        if done >= s or len(pts) > 20_000:
+            break
+        e = int(f.reverse_edge[last])         # end of the row: turn round
+        vel = xy[f.dst[e]] - xy[f.src[e]]
+        vel = vel / float(np.hypot(*vel))
+    return _along(o, np.asarray(pts, dtype=float), s, speed)
+
+
+def _along(o: Obstacle, pts: np.ndarray, s: float, speed: float) -> Obstacle:
+    """The point ``s`` metres along the polyline (its end if shorter), heading along it."""
+    seg = np.diff(pts, axis=0)
+    L = np.hypot(seg[:, 0], seg[:, 1])
+    keep = L > 1e-9
+    seg, L, start = seg[keep], L[keep], pts[:-1][keep]
+    if len(L) == 0:
+        return Obstacle(o.track_id, float(pts[0, 0]), float(pts[0, 1]), o.vx_mps, o.vy_mps)
+    cum = np.concatenate([[0.0], np.cumsum(L)])
+    i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(L) - 1)
+    u = seg[i] / L[i]
+    pos = start[i] + u * min(s - cum[i], L[i])
+    return Obstacle(o.track_id, float(pos[0]), float(pos[1]),
+                    float(u[0] * speed), float(u[1] * speed))
 
 
 def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch] | np.ndarray,

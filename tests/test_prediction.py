@@ -1,0 +1,120 @@
+"""Obstacle prediction along the lanes: machinery turns round at the end of a row.
+
+A track is reported at 5 Hz; between reports the gateway predicts where the machine is. A
+straight-line prediction carried a machine near the end of a row off the field, where it
+snapped to no edge and blocked nothing: the demo's "sudden" mission then sent a UGV down the
+machine's lane just as the machine turned round (0.2 m apart, CI run of 2026-12-13).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from adapters.events import ObstacleTrack
+from adapters.zenoh_payloads import UgvState
+from gateway.mission import Mission
+from planner.field import grid_field
+from planner.model import Obstacle, Params
+from planner.weights import predict_obstacle, snap_edge
+
+F = grid_field(4, 4, 10, 2, 1)           # the demo's field: x from -21.5 to 21.5
+P = Params()
+LANE_Y = 2.5                             # the lane of row 2 (the "sudden" machine 104)
+X_END = float(F.xy_m[:, 0].max())
+
+
+def test_straight_along_the_lane_when_no_row_end_is_reached():
+    o = Obstacle(1, -15.0, LANE_Y, 8.0, 0.0)
+    q = predict_obstacle(F, o, 0.5, P)
+    assert (q.x_m, q.y_m) == (-11.0, LANE_Y)
+    assert (q.vx_mps, q.vy_mps) == (8.0, 0.0)
+
+
+def test_turns_round_at_the_end_of_the_row():
+    o = Obstacle(104, 19.79, LANE_Y, 24.0, 0.0)
+    dt = 0.17                                    # 4.08 m: 1.71 m to the end, 2.37 m back
+    q = predict_obstacle(F, o, dt, P)
+    assert math.isclose(q.x_m, X_END - (24.0 * dt - (X_END - 19.79)), abs_tol=1e-9)
+    assert math.isclose(q.y_m, LANE_Y, abs_tol=1e-9)
+    assert q.vx_mps < 0 and math.isclose(q.speed_mps, 24.0)
+    assert snap_edge(F, q, P) >= 0
+    # the straight line leaves the field and blocks nothing: the fault this guards against
+    straight = Obstacle(104, 19.79 + 24.0 * dt, LANE_Y, 24.0, 0.0)
+    assert snap_edge(F, straight, P) < 0
+
+
+def test_comes_back_past_where_it_was_seen():
+    o = Obstacle(7, 20.5, LANE_Y, 10.0, 0.0)     # 1 m to the end, then 14 m back
+    q = predict_obstacle(F, o, 1.5, P)
+    assert math.isclose(q.x_m, X_END - 14.0, abs_tol=1e-9) and q.vx_mps == -10.0
+
+
+def test_off_the_lanes_and_slow_obstacles_move_in_a_straight_line():
+    off = Obstacle(1, 0.0, 40.0, 3.0, 4.0)       # far outside the field
+    q = predict_obstacle(F, off, 2.0, P)
+    assert (q.x_m, q.y_m, q.vx_mps, q.vy_mps) == (6.0, 48.0, 3.0, 4.0)
+    still = Obstacle(2, 0.0, LANE_Y, 0.01, 0.0)
+    assert predict_obstacle(F, still, 10.0, P).x_m == 0.1
+    assert predict_obstacle(F, still, 0.0, P) is still
+
+
+@settings(max_examples=200, deadline=None)
+@given(x=st.floats(-21.5, 21.5), lane=st.sampled_from([-5.5, -0.5, 0.5, 2.5, 3.5, 5.5]),
+       speed=st.floats(0.5, 30.0), east=st.booleans(), dt=st.floats(0.0, 3.0))
+def test_a_machine_on_a_lane_stays_on_it(x, lane, speed, east, dt):
+    o = Obstacle(1, x, lane, speed if east else -speed, 0.0)
+    q = predict_obstacle(F, o, dt, P)
+    assert math.isclose(q.y_m, lane, abs_tol=1e-6)            # same lane
+    assert -21.5 - 1e-6 <= q.x_m <= 21.5 + 1e-6               # never off the end
+    assert math.isclose(q.speed_mps, speed, rel_tol=1e-9)     # same speed
+    assert math.hypot(q.x_m - x, q.y_m - lane) <= speed * dt + 1e-6
+    # the distance driven is the time elapsed: fold the lane at its ends
+    L = 43.0
+    u = ((x + 21.5) + (1 if east else -1) * speed * dt) % (2 * L)
+    want = (u if u <= L else 2 * L - u) - 21.5
+    assert math.isclose(q.x_m, want, abs_tol=1e-6)
+
+
+def _mission() -> Mission:
+    p = Params(v0_mps=8.0, safety_horizon_s=0.9, ugv_speed_mps=8.0)   # the demo's, 8x clock
+    m = Mission(F, ["ugv1", "ugv2", "ugv3"], p, [0, 24, 56], obstacle_ttl_s=0.6)
+    for name, node in (("ugv1", 8), ("ugv2", 13), ("ugv3", 19)):
+        x, y = map(float, F.xy_m[node])
+        m.on_joined(name)
+        m.on_state(name, UgvState(1, 0.0, 0.0, 0.0, 0.0, node, "idle", x, y), 1)
+    return m
+
+
+def test_the_sudden_incident_is_not_repeated():
+    """The recorded step: ugv3 on node 19 of the machine's lane, the machine 1.7 m from the
+    east end heading east, its report 0.17 s old. It turns round and comes back down the lane,
+    so ugv3 must not be sent west along it (it was, and was caught up)."""
+    m = _mission()
+    t0 = 10**18
+    m.on_track(ObstacleTrack(t0, 104, "adsb", 0.0, 0.0, 19.79, 2.4977, 24.0, 0.0))
+    now = t0 + 170_000_000
+    (o,) = m.obstacles(now)
+    assert o.x_m < X_END and o.vx_mps < 0
+    inp, res, _, _ = m.plan(now)
+    w = m.last_weights
+    assert w is not None
+    lane_edge = F.edge_index(19, 18)
+    assert w.blocked[lane_edge] and w.danger[19]
+    move = res.decisions[2].move
+    assert move != 18
+    if move is not None:
+        assert not w.blocked[F.edge_index(19, move)] and not w.danger[move]
+
+
+def test_ghosts_stand_on_the_lane():
+    m = _mission()
+    t0 = 10**18
+    m.on_track(ObstacleTrack(t0, 104, "adsb", 0.0, 0.0, 21.0, LANE_Y, 24.0, 0.0))
+    m.on_link(False, t0)
+    g = m.ghosts[104]
+    assert g.x_m <= X_END and (g.vx_mps, g.vy_mps) == (0.0, 0.0)
+    assert np.isclose(g.y_m, LANE_Y)
