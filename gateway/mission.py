@@ -24,6 +24,7 @@ from planner.fast import FastPlanner
 from planner.field import Field
 from planner.fleet import FleetState, Reason, StepResult
 from planner.model import Interest, MudPatch, Obstacle, Params
+from planner.safety import turn_back
 from planner.weights import EdgeWeights, MudCache, edge_weights, predict_obstacle, snap_edge
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
@@ -124,12 +125,19 @@ class Mission:
     obstacle_ttl_s, hold_radius_m : float
         Track lifetime; radius around a lost obstacle inside which UGVs hold while the UAV
         link is down.
+    uav_timeout_s : float
+        UAV link timeout (for the ghosts of its last tracks).
+    turn_back_s : float
+        Seconds a UGV needs to turn round (180 degrees), for the choice between driving on
+        and turning back when its way becomes unsafe.
     """
 
     def __init__(self, f: Field, ugvs: Sequence[str], p: Params,
                  starts: Sequence[int] = (), obstacle_ttl_s: float = 3.0,
-                 hold_radius_m: float = 15.0, uav_timeout_s: float = 5.0) -> None:
+                 hold_radius_m: float = 15.0, uav_timeout_s: float = 5.0,
+                 turn_back_s: float = 0.0) -> None:
         self.f, self.p = f, p
+        self.turn_back_s = turn_back_s
         self.slots = [UgvSlot(u, i) for i, u in enumerate(ugvs)]
         self.by_name = {s.name: s for s in self.slots}
         self.starts = list(starts)
@@ -424,12 +432,19 @@ class Mission:
         return edge_weights(self.f, self.obstacles(now_ns), mud, self.p)
 
     def unsafe_in_transit(self, w: EdgeWeights) -> list[int]:
-        """UGVs driving onto an edge or node that became unsafe (they are sent back)."""
+        """UGVs between nodes whose way on became unsafe and that do better to turn back
+        (:func:`planner.safety.turn_back`); they are sent back."""
         out = []
         for s in self.slots:
             if s.present and s.node is not None and s.target is not None and s.target != s.node:
-                e = self.f.edge_index(s.node, s.target)
-                if e >= 0 and (w.blocked[e] or w.danger[s.target]) and not w.danger[s.node]:
+                a, b = self.f.xy_m[s.node], self.f.xy_m[s.target]
+                ab = b - a
+                L2 = float(ab @ ab)
+                done = 0.0
+                if L2 > 0 and not (math.isnan(s.x_m) or math.isnan(s.y_m)):
+                    t = float((np.array([s.x_m, s.y_m]) - a) @ ab) / L2
+                    done = min(max(t, 0.0), 1.0) * math.sqrt(L2)
+                if turn_back(self.f, w, s.node, s.target, done, self.p, self.turn_back_s):
                     out.append(s.index)
         return out
 

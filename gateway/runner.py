@@ -73,7 +73,8 @@ class Gateway:
         self.mission = Mission(field, cfg.ugvs, self.params, cfg.starts,
                                obstacle_ttl_s=float(g["obstacle_ttl_s"]),
                                hold_radius_m=float(g["hold_radius_m"]),
-                               uav_timeout_s=float(cfg.mavlink["uav_timeout_s"]))
+                               uav_timeout_s=float(cfg.mavlink["uav_timeout_s"]),
+                               turn_back_s=180.0 / max(float(g["ugv_turn_rate_dps"]), 1e-3))
         self.resume = resume
         self.rec: Recorder | None = None
         self.link: Any = None

@@ -638,7 +638,9 @@ class FastPlanner:
             m_all, _ = self._exact_min(fleet, need, fleet)
             H_cur = self._dot(phi, m_all, need)
             reserved = set(others)
-            reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+            if not w.danger[here]:  # a UGV in danger may take a node another is leaving
+                reserved |= {c[0] for j, c in enumerate(state.crossing)
+                             if j != k and c and active[j]}
             head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
             lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
             cand_edges = [e for e in range(lo, hi)           # sorted by dst already

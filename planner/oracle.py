@@ -11,7 +11,9 @@ moved (and their new nodes visited):
 
 1. ``cands``: k's out-neighbours u that are *safe*: the edge k -> u is not blocked by an
    obstacle (on it or within the look-ahead), u is not a danger node, no other UGV holds u,
-   heads for u or drives u -> k.
+   heads for u or drives u -> k, and none is leaving u (unless k stands on a danger node:
+   getting out of the machinery's way comes first, and the other UGV drives away from u
+   as fast as k drives to it).
 2. ``score(u)`` = H with k at u; in ``complete`` mode plus the penalty part (c - c0) of the
    edge k -> u.
 3. If k stands on a danger node and ``cands`` is not empty: move to the best candidate
@@ -192,7 +194,8 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             continue
         here = pos[k]
         reserved = {pos[j] for j in range(n) if j != k and active[j]}
-        reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+        if not w.danger[here]:      # a UGV in danger may take a node another is leaving
+            reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
         head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
 
         def safe(e: int, reserved: set[int] = reserved, head_on: set[tuple[int, int]] = head_on

@@ -5,16 +5,22 @@ reached by an unblocked edge, not itself in danger) is held by another UGV, thos
 make way first (YIELD): they are planned before everyone else in the step and move to their
 best safe neighbour even if H does not fall, so the escape is free when the UGV in danger
 is planned.
+
+A UGV between two nodes when its way becomes unsafe either drives on or turns back
+(:func:`turn_back`), whichever leaves it more time to spare before the machinery arrives.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from planner.field import Field
+from planner.model import Params
 from planner.weights import EdgeWeights
 
-__all__ = ["yielders", "plan_order"]
+__all__ = ["yielders", "plan_order", "transit_margins", "turn_back"]
 
 
 def yielders(f: Field, w: EdgeWeights, positions: Sequence[int], active: Sequence[bool],
@@ -50,3 +56,50 @@ def plan_order(f: Field, w: EdgeWeights, positions: Sequence[int], active: Seque
     y = yielders(f, w, positions, active, plan)
     rest = [k for k in range(len(positions)) if k not in y]
     return y + rest, set(y)
+
+
+def _exit_m(f: Field, node: int) -> float:
+    lo, hi = int(f.out_ptr[node]), int(f.out_ptr[node + 1])
+    return float(f.length_m[lo:hi].min()) if hi > lo else 0.0
+
+
+def transit_margins(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params,
+                    turn_back_s: float) -> tuple[float, float]:
+    """Seconds to spare, for a UGV ``done_m`` metres along edge u -> v, if it drives on to v
+    and if it turns back to u.
+
+    Either way it must reach the node and leave it by its shortest edge (the fixed part
+    ``safety_horizon_s`` covers the turns and the planning periods) before the first
+    machine gets there (``w.arrival_s``); turning back costs ``turn_back_s`` more.
+
+    Returns
+    -------
+    (on_s, back_s) : tuple of float
+        Negative means the machine gets there first; inf means none is coming.
+    """
+    if w.arrival_s is None or p.ugv_speed_mps <= 0:
+        raise ValueError("transit margins need timed weights (ugv_speed_mps > 0)")
+    e = f.edge_index(u, v)
+    L = float(f.length_m[e]) if e >= 0 else float(np.hypot(*(f.xy_m[v] - f.xy_m[u])))
+    done = min(max(done_m, 0.0), L)
+    sp, T = p.ugv_speed_mps, p.safety_horizon_s
+    on = float(w.arrival_s[v]) - ((L - done) / sp + T + _exit_m(f, v) / sp)
+    back = float(w.arrival_s[u]) - (turn_back_s + done / sp + T + _exit_m(f, u) / sp)
+    return on, back
+
+
+def turn_back(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params,
+              turn_back_s: float = 0.0) -> bool:
+    """Whether a UGV ``done_m`` metres along edge u -> v should turn back to u.
+
+    Only when its way on (the edge, or v) is unsafe, and turning back leaves more time to
+    spare than driving on (:func:`transit_margins`). Without timed weights: when the way on
+    is unsafe and u is not in danger.
+    """
+    e = f.edge_index(u, v)
+    if not ((e >= 0 and w.blocked[e]) or w.danger[v]):
+        return False
+    if w.arrival_s is None or p.ugv_speed_mps <= 0:
+        return not bool(w.danger[u])
+    on, back = transit_margins(f, w, u, v, done_m, p, turn_back_s)
+    return back > on

@@ -57,6 +57,10 @@ class EdgeWeights:
         Digest of ``c``: equal keys mean equal weights (the fast planner's J cache key).
     penalty : ndarray (E,)
         The part of each weight above its base length, c - c0 (the driven-edge penalty).
+    arrival_s : ndarray (V,) or None
+        Seconds until the first obstacle reaches each node along its predicted way (inf if
+        none does within the safety reach; 0 on a danger node without a time), when the
+        safety horizon is timed (``ugv_speed_mps`` > 0).
     """
 
     c: np.ndarray
@@ -65,6 +69,7 @@ class EdgeWeights:
     danger: np.ndarray
     key: bytes
     penalty: np.ndarray
+    arrival_s: np.ndarray | None = None
 
 
 def obstacle_factor(speed_mps: float, p: Params) -> float:
@@ -324,6 +329,8 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
     blocked = np.zeros(f.n_edges, dtype=bool)
     danger = np.zeros(f.n_nodes, dtype=bool)
     rev = f.reverse_edge
+    timed = p.safety_horizon_s > 0 and p.ugv_speed_mps > 0
+    arrival = np.full(f.n_nodes, np.inf) if timed else None
     for o in obstacles:
         P = obstacle_factor(o.speed_mps, p)
         path = obstacle_path(f, o, pre, p)
@@ -335,17 +342,20 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
             danger[f.src[e]] = danger[f.dst[e]] = True
         near = [e for e, _ in path]
         if p.safety_horizon_s > 0 and path and o.speed_mps >= p.min_obstacle_speed_mps:
-            near += _timed_safety(f, o, path, p, blocked, danger)
+            near += _timed_safety(f, o, path, p, blocked, danger, arrival)
         # nodes near the obstacle or its predicted path
         A = np.vstack([[o.x_m, o.y_m], f.xy_m[f.src[near]]])
         B = np.vstack([[o.x_m, o.y_m], f.xy_m[f.dst[near]]])
         danger |= _near_segments(f.xy_m, A, B, p.clearance_m)
+    if arrival is not None:
+        arrival[danger & np.isinf(arrival)] = 0.0
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
-    return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m)
+    return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m, arrival)
 
 
 def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Params,
-                  blocked: np.ndarray, danger: np.ndarray) -> list[int]:
+                  blocked: np.ndarray, danger: np.ndarray,
+                  arrival: np.ndarray | None = None) -> list[int]:
     """Block what the obstacle reaches before a UGV could be through (``safety_horizon_s``).
 
     With the UGVs' speed v (``ugv_speed_mps``) and the fixed part T (``safety_horizon_s``:
@@ -357,7 +367,8 @@ def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Param
       of v) / v, or reaches the edge itself within T + c0(u, v) / v (both directions).
 
     Without ``ugv_speed_mps`` every edge within ``speed * T`` is blocked outright. Returns the
-    edges the machine reaches within T (for the clearance check).
+    edges the machine reaches within T (for the clearance check). ``arrival`` (V,), if given,
+    is lowered to the seconds at which this machine reaches each node on its way.
     """
     speed = o.speed_mps
     v = p.ugv_speed_mps
@@ -383,6 +394,10 @@ def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Param
         if d_in < speed * T:
             soon.append(e)
     ptr = f.out_ptr
+    if arrival is not None:
+        nodes = np.fromiter(arrive.keys(), dtype=np.int64, count=len(arrive))
+        when_s = np.fromiter(arrive.values(), dtype=float, count=len(arrive)) / speed
+        np.minimum.at(arrival, nodes, when_s)
     for node, when in arrive.items():
         lo, hi = int(ptr[node]), int(ptr[node + 1])
         exit_m = float(f.length_m[lo:hi].min())

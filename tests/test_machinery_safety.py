@@ -17,9 +17,13 @@ from hypothesis import strategies as st
 from adapters.events import ObstacleTrack
 from adapters.zenoh_payloads import UgvState
 from gateway.mission import Mission
+from planner.fast import FastPlanner
 from planner.field import grid_field
+from planner.fleet import FleetState, Reason
 from planner.model import Obstacle, Params
-from planner.weights import predict_obstacle, snap_edge
+from planner.oracle import oracle_step
+from planner.safety import transit_margins, turn_back
+from planner.weights import edge_weights, predict_obstacle, snap_edge
 
 F = grid_field(4, 4, 10, 2, 1)           # the demo's field: x from -21.5 to 21.5
 P = Params()
@@ -118,3 +122,87 @@ def test_ghosts_stand_on_the_lane():
     g = m.ghosts[104]
     assert g.x_m <= X_END and (g.vx_mps, g.vy_mps) == (0.0, 0.0)
     assert np.isclose(g.y_m, LANE_Y)
+
+
+# -- a UGV between two nodes when machinery comes: drive on or turn back ------------------
+
+PT = Params(v0_mps=8.0, safety_horizon_s=0.9, ugv_speed_mps=8.0)
+TURN_BACK_S = 0.25                       # 180 degrees at 720 deg/s
+
+
+def test_drives_on_to_the_row_end_when_the_machine_comes_from_behind():
+    """The demo's second close pass: ugv1 6.2 m along 17 -> 16 (west, to the row end), the
+    machine seen at x=16.4 heading west. Turning back meets it on the lane; driving on
+    reaches the row end 1.1 s before it."""
+    w = edge_weights(F, [Obstacle(104, 16.4, LANE_Y, -24.0, 0.0)], [], PT)
+    assert w.arrival_s is not None and w.blocked[F.edge_index(17, 16)]
+    on, back = transit_margins(F, w, 17, 16, 6.2, PT, TURN_BACK_S)
+    assert on > 0 > back
+    assert not turn_back(F, w, 17, 16, 6.2, PT, TURN_BACK_S)
+
+
+def test_turns_back_when_the_machine_comes_head_on():
+    """2 m along 18 -> 19 (east), the machine at x=21 heading west: it reaches 19 first, so
+    back to 18 (the machine is there 0.4 s later) is the better of two bad choices."""
+    w = edge_weights(F, [Obstacle(104, 21.0, LANE_Y, -24.0, 0.0)], [], PT)
+    on, back = transit_margins(F, w, 18, 19, 2.0, PT, TURN_BACK_S)
+    assert back > on
+    assert turn_back(F, w, 18, 19, 2.0, PT, TURN_BACK_S)
+
+
+def test_nothing_coming_means_no_turning_back():
+    w = edge_weights(F, [], [], PT)
+    assert not turn_back(F, w, 17, 16, 3.0, PT, TURN_BACK_S)
+    assert np.isinf(w.arrival_s).all()
+
+
+def test_without_timing_the_old_rule_holds():
+    p = Params()
+    w = edge_weights(F, [Obstacle(104, 16.4, LANE_Y, -24.0, 0.0)], [], p)
+    assert w.arrival_s is None and w.blocked.any()
+    for e in range(F.n_edges):
+        u, v = int(F.src[e]), int(F.dst[e])
+        want = bool((w.blocked[e] or w.danger[v]) and not w.danger[u])
+        assert turn_back(F, w, u, v, 0.5, p) == want
+
+
+def test_mission_sends_back_only_who_gains_by_it():
+    m = Mission(F, ["ugv1", "ugv2", "ugv3"], PT, [0, 24, 56], obstacle_ttl_s=0.6,
+                turn_back_s=TURN_BACK_S)
+    for name, node in (("ugv1", 17), ("ugv2", 18), ("ugv3", 56)):
+        x, y = map(float, F.xy_m[node])
+        m.on_joined(name)
+        m.on_state(name, UgvState(1, 0.0, 0.0, 0.0, 0.0, node, "idle", x, y), 1)
+    m.slots[0].target, m.slots[1].target = 16, 19          # both driving west / east
+    m.on_state("ugv1", UgvState(2, 0.0, 0.0, 270.0, 8.0, None, "driving", -17.7, LANE_Y), 2)
+    m.on_state("ugv2", UgvState(2, 0.0, 0.0, 90.0, 8.0, None, "driving", -9.5, LANE_Y), 2)
+    t0 = 10**18
+    m.on_track(ObstacleTrack(t0, 104, "adsb", 0.0, 0.0, 16.4, LANE_Y, -24.0, 0.0))
+    w = m.current_weights(t0)
+    assert w.blocked[F.edge_index(17, 16)] and w.blocked[F.edge_index(18, 19)]
+    # ugv1 is 6.2 m on its way to the row end: on. ugv2 is 1 m out of 18 heading straight
+    # for the machine: back.
+    assert m.unsafe_in_transit(w) == [1]
+
+
+def test_a_ugv_in_danger_may_take_the_node_another_is_leaving():
+    """The demo's third close pass: ugv2 on node 20 of the machine's lane, its one safe
+    escape node 12, which ugv1 had just left (driving 12 -> 13). It held ("blocked") and
+    the machine drove past 0.4 m away. Oracle and fast planner now both evade to 12."""
+    obstacles = [Obstacle(103, -7.98, -0.5, 24.0, 0.0), Obstacle(104, 8.0, LANE_Y, -24.0, 0.0)]
+    w = edge_weights(F, obstacles, [], PT)
+    assert w.danger[20] and not w.danger[12] and not w.blocked[F.edge_index(20, 12)]
+    visited = np.zeros(F.n_nodes, dtype=bool)
+    visited[[13, 20, 43, 12, 42]] = True
+    state = FleetState((13, 20, 43), visited, (True, True, True), (None, None, None),
+                       ((12, 13), None, (42, 43)))
+    phi = np.ones(F.n_nodes)
+    for res in (oracle_step(F, w, phi, state, PT, plan=[1]),
+                FastPlanner(F, PT).step(w, phi, state, plan=[1])):
+        d = res.decisions[1]
+        assert (d.move, d.reason) == (12, Reason.EVADE)
+    # not in danger, the node being left stays reserved
+    calm = edge_weights(F, [], [], PT)
+    for res in (oracle_step(F, calm, phi, state, PT, plan=[1]),
+                FastPlanner(F, PT).step(calm, phi, state, plan=[1])):
+        assert res.decisions[1].move != 12
