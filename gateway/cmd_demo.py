@@ -263,10 +263,12 @@ dir = "runs"
 
         plots = plot_recording(Path(rec), out / "plots")
     mo = result.get("min_obstacle_distance_m")
+    mf = result.get("min_obstacle_distance_first_sight_m")
     say(f"recording: {rec}")
     for p in plots:
         say(f"plot: {p}")
     print(f"demo {sc.name}: {result.get('reason')}, {100 * float(result.get('covered_fraction', 0)):.0f}% "
           f"covered, {result.get('distance_m')} m driven, min distance to machinery "
-          f"{'-' if mo is None else f'{mo:.2f} m'}")
+          f"{'-' if mo is None else f'{mo:.2f} m'}"
+          f"{'' if mf is None or mo is None or mf >= mo else f' ({mf:.2f} m at first sight)'}")
     return 0 if code == 0 and result.get("reason") == "covered" else 1

@@ -157,7 +157,9 @@ class Mission:
         self.last_weights: EdgeWeights | None = None
         self._mud_cache = MudCache(f, p)
         self.distance_m = [0.0] * len(self.slots)
-        self.min_obstacle_distance_m = math.inf
+        self.min_obstacle_distance_m = math.inf        # once seen for the reaction time
+        self.min_obstacle_distance_any_m = math.inf    # including the moment of first sight
+        self.first_seen_ns: dict[int, int] = {}
         self.decision_times_s: list[float] = []
         self.cells: dict[str, int] = {}
         self._track_sig: dict[int, tuple[int, float]] = {}
@@ -191,6 +193,7 @@ class Mission:
         edge, another direction or a speed change of more than 10 %."""
         self.tracks.update(tr)
         self.last_seen[tr.track_id] = tr
+        self.first_seen_ns.setdefault(tr.track_id, tr.t_ns)
         o = Obstacle(tr.track_id, tr.x_m, tr.y_m, tr.vx_mps, tr.vy_mps)
         sig = (snap_edge(self.f, o, self.p), o.speed_mps)
         old = self._track_sig.get(tr.track_id)
@@ -296,6 +299,23 @@ class Mission:
             self.visited[node] = True
             return True
         return False
+
+    def note_clearance(self, s: UgvSlot, t_ns: int) -> None:
+        """Measure the UGV's distance to every machine, predicted to ``t_ns``.
+
+        Two minima: over all time, and counting only machines seen for at least the
+        reaction time (``safety_horizon_s``: a machine first seen next to a UGV cannot be
+        avoided, the UAV saw it too late).
+        """
+        if math.isnan(s.x_m) or math.isnan(s.y_m):
+            return
+        react_ns = int(self.p.safety_horizon_s * 1e9)
+        for tr in self.tracks.tracks():
+            o = self.predicted(tr, max(0.0, (t_ns - tr.t_ns) / 1e9))
+            d = math.hypot(o.x_m - s.x_m, o.y_m - s.y_m)
+            self.min_obstacle_distance_any_m = min(self.min_obstacle_distance_any_m, d)
+            if t_ns - self.first_seen_ns.get(tr.track_id, tr.t_ns) >= react_ns:
+                self.min_obstacle_distance_m = min(self.min_obstacle_distance_m, d)
 
     # -- planning -------------------------------------------------------------------------
 

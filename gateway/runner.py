@@ -42,6 +42,10 @@ __all__ = ["Gateway", "run_gateway"]
 log = logging.getLogger("fieldgw.gateway")
 
 
+def _metres(d: float) -> float | None:
+    return None if math.isinf(d) else round(d, 3)
+
+
 def safety_params(cfg: MissionConfig, field: Field) -> Params:
     """The planner parameters with the safety horizon the UGVs need.
 
@@ -195,15 +199,13 @@ class Gateway:
                 s.relocate = False
                 log.info("%s is between nodes: sent to node %d first", s.name, s.node)
                 self._send([(s.name, m.waypoint(s, s.node, t_ns, False))])
+            if s is not None:
+                m.note_clearance(s, t_ns)
             if self.rec is not None and s is not None:
                 self.rec.write_viz_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
                 if self.live is not None:
                     with contextlib.suppress(Exception):
                         self.live.log_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
-                for tr in m.tracks.tracks():      # where the machine is now
-                    o = m.predicted(tr, max(0.0, (t_ns - tr.t_ns) / 1e9))
-                    d = math.hypot(o.x_m - s.x_m, o.y_m - s.y_m)
-                    m.min_obstacle_distance_m = min(m.min_obstacle_distance_m, d)
 
     def _send(self, cmds: list[tuple[str, Any]]) -> None:
         for name, wp in cmds:
@@ -275,6 +277,7 @@ class Gateway:
         self._send(self._send_back(m.unsafe_in_transit(w), now))
 
     def _record_lost(self, lost: ObstacleLost) -> None:
+        self.mission.first_seen_ns.pop(lost.track_id, None)
         log.info("machinery %d not seen for %.0f s: track dropped", lost.track_id,
                  self.mission.tracks.ttl_ns / 1e9)
         if self.rec:
@@ -350,8 +353,9 @@ class Gateway:
             self._send(m.hold_all(now))
         self.result = {"reason": reason, "covered_fraction": m.covered_fraction(),
                        "distance_m": round(sum(m.distance_m), 2), "steps": m.step_no,
-                       "min_obstacle_distance_m": (None if math.isinf(m.min_obstacle_distance_m)
-                                                   else round(m.min_obstacle_distance_m, 3)),
+                       "min_obstacle_distance_m": _metres(m.min_obstacle_distance_m),
+                       "min_obstacle_distance_first_sight_m":
+                           _metres(m.min_obstacle_distance_any_m),
                        "recording": str(self.rec.path) if self.rec else None,
                        "counters": {**self.counters, **self._link_counters()}}
         log.info("mission %s: %.0f%% covered, %.0f m driven, %d steps", reason,

@@ -32,11 +32,14 @@ from planner.field import Field
 from planner.model import MudPatch, Obstacle, Params
 
 __all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
-           "predict_obstacle", "COS_CONTINUE"]
+           "predict_obstacle", "COS_CONTINUE", "CLEARANCE_TOL_M"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
 COS_CONTINUE = math.cos(math.radians(45)) - 1e-9
 _EXP_CAP = 700.0
+#: "Closer than clearance_m" to the millimetre: field corners converted from WGS84 carry
+#: float error (about 3e-5 m), which must not put the far side of a 1 m gap in danger.
+CLEARANCE_TOL_M = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -425,5 +428,5 @@ def _near_segments(xy: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np
     t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
     proj = A[None] + t[..., None] * AB
     d = np.hypot(P[..., 0] - proj[..., 0], P[..., 1] - proj[..., 1])
-    out[cand] = d.min(axis=1) < r - 1e-9
+    out[cand] = d.min(axis=1) < r - CLEARANCE_TOL_M
     return out

@@ -18,7 +18,7 @@ from adapters.events import ObstacleTrack
 from adapters.zenoh_payloads import UgvState
 from gateway.mission import Mission
 from planner.fast import FastPlanner
-from planner.field import grid_field
+from planner.field import grid_field, grid_geojson, parse_field
 from planner.fleet import FleetState, Reason
 from planner.model import Obstacle, Params
 from planner.oracle import oracle_step
@@ -206,3 +206,33 @@ def test_a_ugv_in_danger_may_take_the_node_another_is_leaving():
     for res in (oracle_step(F, calm, phi, state, PT, plan=[1]),
                 FastPlanner(F, PT).step(calm, phi, state, plan=[1])):
         assert res.decisions[1].move != 12
+
+
+def test_clearance_counts_a_machine_once_seen_for_the_reaction_time():
+    m = _mission()                                   # ugv3 on node 19, (-0.5, 2.5)
+    s = m.by_name["ugv3"]
+    t0 = 10**18
+    m.on_track(ObstacleTrack(t0, 104, "adsb", 0.0, 0.0, -1.0, LANE_Y, 0.0, 0.0))
+    m.note_clearance(s, t0)                          # first seen 0.5 m away: too late
+    assert math.isclose(m.min_obstacle_distance_any_m, 0.5)
+    assert math.isinf(m.min_obstacle_distance_m)
+    later = t0 + int(0.9e9)                          # seen for safety_horizon_s
+    m.on_track(ObstacleTrack(later, 104, "adsb", 0.0, 0.0, -1.5, LANE_Y, 0.0, 0.0))
+    m.note_clearance(s, later)
+    assert math.isclose(m.min_obstacle_distance_m, 1.0)
+    assert math.isclose(m.min_obstacle_distance_any_m, 0.5)
+
+
+def test_the_far_side_of_a_one_metre_gap_is_clear_on_a_geodetic_field():
+    """The demo's field goes through WGS84 (GeoJSON): its corners are off by ~3e-5 m. With a
+    strict "closer than 1 m" every node across a 1 m gap from a machine's lane was in
+    danger, which cut the field in two while both machines ran: a mission stalled at 98 %."""
+    geo = parse_field(grid_geojson(4, 4, 10, 2, 1))
+    gap = np.abs(np.diff(np.unique(np.round(geo.xy_m[:, 1], 3))))
+    assert np.any(np.abs(gap - 1.0) > 1e-6)                  # not exactly 1 m: float error
+    for o in (Obstacle(103, 0.0, -0.5, 24.0, 0.0), Obstacle(104, 5.0, LANE_Y, -3.0, 0.0)):
+        exact = edge_weights(F, [o], [], P).danger
+        assert np.array_equal(edge_weights(geo, [o], [], P).danger, exact)
+        # the nodes 1 m across the gap from the lane are not in danger
+        across = np.isclose(F.xy_m[:, 1], o.y_m + 1.0) | np.isclose(F.xy_m[:, 1], o.y_m - 1.0)
+        assert across.any() and not exact[across & (np.abs(F.xy_m[:, 0] - o.x_m) > 12)].any()
