@@ -172,7 +172,7 @@ def test_ugv_resumed_after_freeze_is_told_to_hold_first(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(150)
 def test_uav_link_lost_reported_no_collision_mission_completes(tmp_path: Path) -> None:
-    pause_at_s, pause_s, timeout_s = 4.0, 5.0, 2.0
+    pause_at_s, pause_s, timeout_s = 4.0, 10.0, 2.0
     with FaultRig(tmp_path, scenario="regular", speedup=SPEEDUP, max_duration_s=MISSION_S,
                   mavlink={"uav_timeout_s": timeout_s}) as rig:
         gw = rig.start_gateway()
@@ -394,7 +394,7 @@ def test_secure_demo_completes_and_refuses_foreign_clients(tmp_path: Path) -> No
 # -- 7. malformed Zenoh payloads and MAVLink garbage at high rate ------------------------
 
 FLOOD_HZ = 10_000.0
-FLOOD_S = 5.0      # the issue asks 10 s; 5 s keeps the suite within its budget
+FLOOD_S = 10.0     # 10k/s of each kind for 10 s, as the issue asks
 
 
 @pytest.mark.timeout(150)
