@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from adapters.events import Hotspot, ObstacleTrack, TerrainPatch
+from adapters.events import Hotspot, ObstacleLost, ObstacleTrack, TerrainPatch
 from adapters.tracks import TrackTable
 from adapters.zenoh_payloads import UgvState, Waypoint
 from planner.fast import FastPlanner
@@ -25,7 +25,14 @@ from planner.field import Field
 from planner.fleet import FleetState, Reason, StepResult
 from planner.model import Interest, MudPatch, Obstacle, Params
 from planner.safety import turn_back
-from planner.weights import EdgeWeights, MudCache, edge_weights, predict_obstacle, snap_edge
+from planner.weights import (
+    EdgeWeights,
+    MudCache,
+    edge_weights,
+    predict_obstacle,
+    route_edges,
+    snap_edge,
+)
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
 
@@ -160,6 +167,7 @@ class Mission:
         self.min_obstacle_distance_m = math.inf        # once seen for the reaction time
         self.min_obstacle_distance_any_m = math.inf    # including the moment of first sight
         self.first_seen_ns: dict[int, int] = {}
+        self.uav_heard_ns = 0
         self.decision_times_s: list[float] = []
         self.cells: dict[str, int] = {}
         self._track_sig: dict[int, tuple[int, float]] = {}
@@ -200,6 +208,25 @@ class Mission:
         self._track_sig[tr.track_id] = sig
         return old is None or old[0] != sig[0] or abs(old[1] - sig[1]) > 0.1 * max(old[1], 0.1)
 
+    def on_uav_heard(self, t_ns: int) -> None:
+        """Any valid message from the UAV (its tracks expire only while it talks)."""
+        self.uav_heard_ns = max(self.uav_heard_ns, t_ns)
+
+    def expire_tracks(self, now_ns: int) -> list[ObstacleLost]:
+        """Drop the tracks the UAV stopped reporting (one :class:`ObstacleLost` each).
+
+        A track expires after ``obstacle_ttl_s`` without a report while the UAV itself
+        is heard (the machine left its view). While the UAV is silent its tracks are kept,
+        predicted along their lanes, until the link is declared lost and they become
+        ghosts; a silent UAV must not make the machinery vanish.
+        """
+        if self.link_up and now_ns - self.uav_heard_ns > self.tracks.ttl_ns:
+            return []
+        lost = self.tracks.expire(now_ns)
+        for e in lost:
+            self.first_seen_ns.pop(e.track_id, None)
+        return lost
+
     def on_patch(self, tp: TerrainPatch) -> None:
         if tp.vertices_m:
             poly = tuple(tp.vertices_m)
@@ -218,9 +245,11 @@ class Mission:
         """The UAV link went up or down.
 
         When it goes down, every track reported within the link timeout plus the track
-        TTL before the loss becomes a *ghost*: its last known position (predicted by its
-        velocity up to its last report's TTL) is kept as a standing obstacle, and UGVs
-        within ``hold_radius_m`` of it hold, until the link returns.
+        TTL before the loss becomes a *ghost*: the machine as last seen, at its last
+        reported position with its last velocity. Its way from there is closed to the UGVs
+        (:meth:`ghost_obstacles`), and UGVs within ``hold_radius_m`` of its last known
+        position hold (unless they stand in its way: they move off it), until the link
+        returns.
         """
         if up:
             self.ghosts.clear()
@@ -228,12 +257,10 @@ class Mission:
             now = t_ns if t_ns is not None else max(
                 [t.t_ns for t in self.last_seen.values()] + [0])
             window = self.uav_timeout_ns + self.tracks.ttl_ns
-            ttl_s = self.tracks.ttl_ns / 1e9
             self.ghosts = {}
             for tid, tr in self.last_seen.items():
                 if now - tr.t_ns <= window:
-                    g = self.predicted(tr, ttl_s)
-                    self.ghosts[tid] = Obstacle(tid, g.x_m, g.y_m, 0.0, 0.0)
+                    self.ghosts[tid] = Obstacle(tid, tr.x_m, tr.y_m, tr.vx_mps, tr.vy_mps)
         self.link_up = up
 
     def on_joined(self, name: str) -> bool:
@@ -327,15 +354,32 @@ class Mission:
 
     def obstacles(self, now_ns: int) -> list[Obstacle]:
         """Known obstacles, predicted to ``now_ns`` along the lanes by their last velocity;
-        while the UAV link is down, the ghosts of expired tracks stand where they were last
-        known."""
+        while the UAV link is down, the ghosts of the tracks it can no longer report
+        (:meth:`ghost_obstacles`)."""
         out = []
         live = set()
         for tr in self.tracks.tracks():
             live.add(tr.track_id)
             out.append(self.predicted(tr, max(0.0, (now_ns - tr.t_ns) / 1e9)))
         if not self.link_up:
-            out += [g for tid, g in sorted(self.ghosts.items()) if tid not in live]
+            for tid, g in sorted(self.ghosts.items()):
+                if tid not in live:
+                    out += self.ghost_obstacles(g, now_ns)
+        return out
+
+    def ghost_obstacles(self, g: Obstacle, now_ns: int) -> list[Obstacle]:
+        """A machine not seen since the link went down, as standing obstacles: where it was
+        last seen, and every edge of its way from there that it could have reached since
+        (its last speed over the time since it was seen, plus the safety horizon; round at
+        the row end), as one standing obstacle in the middle of each edge of that way. Its
+        lane is closed to the UGVs until the UAV sees it again."""
+        seen = self.last_seen.get(g.track_id)
+        age_s = 0.0 if seen is None else max(0.0, (now_ns - seen.t_ns) / 1e9)
+        reach_m = g.speed_mps * (age_s + self.p.safety_horizon_s)
+        out = [Obstacle(g.track_id, g.x_m, g.y_m)]
+        for e in route_edges(self.f, g, reach_m, self.p):     # one at each edge's middle
+            x, y = (self.f.xy_m[self.f.src[e]] + self.f.xy_m[self.f.dst[e]]) / 2
+            out.append(Obstacle(g.track_id, float(x), float(y)))
         return out
 
     def inputs(self, now_ns: int, plan: Sequence[int]) -> StepInputs:
@@ -370,12 +414,18 @@ class Mission:
                           tuple(int(v) for v in np.nonzero(visited)[0]), tuple(self.goals),
                           tuple(crossing), tuple(plan))
 
-    def ready(self) -> list[int]:
-        """UGVs standing at a node with nothing pending, and allowed to move."""
+    def ready(self, w: EdgeWeights | None = None) -> list[int]:
+        """UGVs standing at a node with nothing pending, and allowed to move.
+
+        While the UAV link is down, UGVs near a ghost hold, except those standing on a
+        danger node of ``w`` (this moment's weights): they are planned, so that they move
+        off the machine's way (evade) if they can.
+        """
         out = []
         for s in self.slots:
             if s.present and s.node is not None and s.target is None:
-                if not self.link_up and self._near_ghost(s):
+                if not self.link_up and self._near_ghost(s) and not (
+                        w is not None and w.danger[s.node]):
                     continue
                 out.append(s.index)
         return out
@@ -399,7 +449,14 @@ class Mission:
         weights changed since the last step.
         """
         todo = self.ready() if plan is None else list(plan)
-        inp = self.inputs(now_ns, todo)
+        return self.solve(self.inputs(now_ns, todo))
+
+    def solve(self, inp: StepInputs) -> tuple[StepInputs, StepResult, float, bool]:
+        """Run one planning step on a snapshot of the inputs (:meth:`inputs`).
+
+        The runner takes the snapshot on the event loop and solves it in a worker thread,
+        so the thread never reads state the loop is changing.
+        """
         t0 = time.perf_counter()
         res, w = run_step(self.planner, self.f, self.p, inp, self._mud_cache)
         dt = time.perf_counter() - t0

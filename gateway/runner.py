@@ -128,6 +128,8 @@ class Gateway:
     def _on_uav_event(self, ev: Any, t_ns: int) -> None:
         m = self.mission
         rec = self.rec
+        if not isinstance(ev, LinkHealth):
+            m.on_uav_heard(t_ns)
         if isinstance(ev, RawFrame):
             return
         if isinstance(ev, ObstacleTrack):
@@ -222,7 +224,7 @@ class Gateway:
                 await asyncio.wait_for(self._plan_needed.wait(), timeout=period)
             self._plan_needed.clear()
             now = time.time_ns()
-            for lost in m.tracks.expire(now):
+            for lost in m.expire_tracks(now):
                 self._record_lost(lost)
             if self.decoder is not None:
                 for ev in self.decoder.tick(now):
@@ -230,11 +232,12 @@ class Gateway:
             if m.done():
                 await self._finish("covered")
                 return
-            todo = m.ready()
+            todo = m.ready(None if m.link_up else m.current_weights(now))
             if not todo:
                 self._check_in_transit(now)
                 continue
-            inp, res, dt, changed = await asyncio.to_thread(m.plan, now, todo)
+            snapshot = m.inputs(now, todo)        # on the loop: the thread only reads it
+            inp, res, dt, changed = await asyncio.to_thread(m.solve, snapshot)
             now = time.time_ns()
             cmds = m.apply(res, now)
             if m.last_weights is not None:
@@ -277,7 +280,6 @@ class Gateway:
         self._send(self._send_back(m.unsafe_in_transit(w), now))
 
     def _record_lost(self, lost: ObstacleLost) -> None:
-        self.mission.first_seen_ns.pop(lost.track_id, None)
         log.info("machinery %d not seen for %.0f s: track dropped", lost.track_id,
                  self.mission.tracks.ttl_ns / 1e9)
         if self.rec:

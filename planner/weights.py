@@ -32,7 +32,7 @@ from planner.field import Field
 from planner.model import MudPatch, Obstacle, Params
 
 __all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
-           "predict_obstacle", "COS_CONTINUE", "CLEARANCE_TOL_M"]
+           "predict_obstacle", "route_edges", "COS_CONTINUE", "CLEARANCE_TOL_M"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
 COS_CONTINUE = math.cos(math.radians(45)) - 1e-9
@@ -311,6 +311,24 @@ def _along(o: Obstacle, pts: np.ndarray, s: float, speed: float) -> Obstacle:
     pos = start[i] + u * min(s - cum[i], L[i])
     return Obstacle(o.track_id, float(pos[0]), float(pos[1]),
                     float(u[0] * speed), float(u[1] * speed))
+
+
+def route_edges(f: Field, o: Obstacle, reach_m: float, p: Params) -> list[int]:
+    """The edges an obstacle drives within ``reach_m`` along its predicted way
+    (:func:`safety_path`: the edges that continue its motion, round at the row end), each
+    once (either direction), in the order it reaches them; empty if it is on no edge or
+    slower than ``min_obstacle_speed_mps``."""
+    if o.speed_mps < p.min_obstacle_speed_mps:
+        return []
+    path = obstacle_path(f, o, f.length_m, p)
+    out: list[int] = []
+    seen: set[int] = set()
+    for e, d_in, _ in safety_path(f, o, path, reach_m):
+        u = int(f.undirected_id[e])
+        if d_in <= reach_m and u not in seen:
+            seen.add(u)
+            out.append(int(e))
+    return out
 
 
 def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch] | np.ndarray,

@@ -114,14 +114,12 @@ def test_the_sudden_incident_is_not_repeated():
         assert not w.blocked[F.edge_index(19, move)] and not w.danger[move]
 
 
-def test_ghosts_stand_on_the_lane():
+def test_a_ghost_is_the_machine_as_last_seen():
     m = _mission()
     t0 = 10**18
     m.on_track(ObstacleTrack(t0, 104, "adsb", 0.0, 0.0, 21.0, LANE_Y, 24.0, 0.0))
     m.on_link(False, t0)
-    g = m.ghosts[104]
-    assert g.x_m <= X_END and (g.vx_mps, g.vy_mps) == (0.0, 0.0)
-    assert np.isclose(g.y_m, LANE_Y)
+    assert m.ghosts[104] == Obstacle(104, 21.0, LANE_Y, 24.0, 0.0)
 
 
 # -- a UGV between two nodes when machinery comes: drive on or turn back ------------------
@@ -236,3 +234,64 @@ def test_the_far_side_of_a_one_metre_gap_is_clear_on_a_geodetic_field():
         # the nodes 1 m across the gap from the lane are not in danger
         across = np.isclose(F.xy_m[:, 1], o.y_m + 1.0) | np.isclose(F.xy_m[:, 1], o.y_m - 1.0)
         assert across.any() and not exact[across & (np.abs(F.xy_m[:, 0] - o.x_m) > 12)].any()
+
+
+# -- a silent UAV: its machinery must not vanish ------------------------------------------
+
+
+def test_tracks_of_a_silent_uav_are_kept_until_the_link_is_lost():
+    m = _mission()                                   # obstacle_ttl_s = 0.6
+    t0 = 10**18
+    m.on_uav_heard(t0)
+    m.on_track(ObstacleTrack(t0, 101, "adsb", 0.0, 0.0, -16.2, -0.5, 24.0, 0.0))
+    # the UAV goes silent: 1.5 s later the track is past its TTL but kept (predicted on)
+    assert m.expire_tracks(t0 + 1_500_000_000) == []
+    (o,) = m.obstacles(t0 + 1_500_000_000)
+    assert o.y_m == -0.5 and -21.5 <= o.x_m <= 21.5
+    # the UAV talks again without the track: the machine left its view, the track expires
+    m.on_uav_heard(t0 + 1_600_000_000)
+    assert [e.track_id for e in m.expire_tracks(t0 + 1_600_000_000)] == [101]
+    assert 101 not in m.first_seen_ns
+
+
+def test_a_ghost_is_the_machine_as_last_seen_and_blocks_its_way():
+    m = _mission()
+    t0 = 10**18
+    m.on_uav_heard(t0)
+    m.on_track(ObstacleTrack(t0, 101, "adsb", 0.0, 0.0, -16.2, -0.5, 24.0, 0.0))
+    m.on_link(False, t0 + 2_100_000_000)
+    m.expire_tracks(t0 + 2_200_000_000)              # link down: the live track expires
+    obs = m.obstacles(t0 + 2_200_000_000)
+    # where it was seen, then standing obstacles along the way it could have gone since
+    assert (obs[0].x_m, obs[0].y_m, obs[0].speed_mps) == (-16.2, -0.5, 0.0)
+    assert all(o.speed_mps == 0 and o.y_m == -0.5 for o in obs)
+    w = m.current_weights(t0 + 2_200_000_000)
+    lane = np.isclose(F.xy_m[:, 1], -0.5)
+    # 24 m/s for 2.2 s + 0.9 s: the whole 43 m lane, and nothing off it
+    assert w.danger[lane].all() and not w.danger[~lane].any()
+    ends = F.xy_m[F.src], F.xy_m[F.dst]
+    on_lane = np.isclose(ends[0][:, 1], -0.5) & np.isclose(ends[1][:, 1], -0.5)
+    assert w.blocked[on_lane].all()
+    # soon after the loss only the stretch it could have reached is closed
+    m.on_link(True, t0 + 2_300_000_000)
+    m.on_link(False, t0 + 100_000_000)
+    w0 = m.current_weights(t0 + 100_000_000)
+    assert w0.danger[lane].sum() < lane.sum()
+
+
+def test_a_held_ugv_in_a_ghosts_way_is_planned_and_evades():
+    m = _mission()                                   # ugv1 on 8, ugv2 on 13, ugv3 on 19
+    m.hold_radius_m = 100.0
+    t0 = 10**18
+    m.on_uav_heard(t0)
+    m.on_track(ObstacleTrack(t0, 104, "adsb", 0.0, 0.0, -16.0, LANE_Y, 24.0, 0.0))
+    m.on_link(False, t0 + 2_100_000_000)
+    m.expire_tracks(t0 + 2_200_000_000)
+    now = t0 + 2_200_000_000
+    w = m.current_weights(now)
+    assert w.danger[19] and not w.danger[8] and not w.danger[13]
+    assert m.ready() == []                           # all within 15 m of the ghost: held
+    assert m.ready(w) == [2]                         # but ugv3 stands in its way
+    _, res, _, _ = m.plan(now, m.ready(w))
+    d = res.decisions[2]
+    assert d.reason == Reason.EVADE and d.move is not None and not w.danger[d.move]
