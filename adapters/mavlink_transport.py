@@ -6,7 +6,7 @@
 ``udpout:HOST:PORT``    send datagrams to HOST:PORT, receive the answers
 ``tcp:HOST:PORT``       connect to a TCP server (a byte stream)
 ``tcpin:HOST:PORT``     accept one TCP client at a time
-``serial:DEV:BAUD``     a serial port (also ``/dev/ttyUSB0:57600``, ``COM3:57600``); needs pyserial
+``serial:DEV:BAUD``     a serial port (also ``/dev/ttyUSB0:57600``, ``COM3:57600``), by pyserial
 ======================  =======================================================================
 
 A transport only moves bytes: it calls ``on_data(data, t_ns)`` with each datagram (UDP) or each

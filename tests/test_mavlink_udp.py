@@ -322,3 +322,49 @@ def test_tcp_stream_link_round_trip() -> None:
 
     got = asyncio.run(main())
     assert [e.hotspot_id for e in got if isinstance(e, Hotspot)] == list(range(1, 51))
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="needs a pseudo-terminal")
+def test_serial_link_round_trip_over_a_pseudo_terminal() -> None:
+    """serial:DEV:BAUD through pyserial on a real tty (the slave end of a pty): frames
+    written at the master end in odd-sized pieces are decoded as a stream, and what the
+    gateway sends comes out at the master end."""
+    import os
+    import pty
+    import tty
+
+    from adapters.mavlink_codec import MavlinkEncoder
+
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    dev = os.ttyname(slave)
+
+    async def main() -> tuple[list[Any], bytes]:
+        dec = MavlinkDecoder(FIELD.frame, 1, max_obstacle_speed_mps=MAX_SPEED)
+        got: list[Any] = []
+        link = await open_mavlink(f"serial:{dev}:57600", dec, got.extend)
+        try:
+            assert link.kind == "stream"
+            enc = MavlinkEncoder(1)
+            data = b"".join(enc.hotspot(i, FIELD.frame.lat0_deg, FIELD.frame.lon0_deg, 1, 1)
+                            for i in range(1, 31))
+            for i in range(0, len(data), 17):
+                os.write(master, data[i:i + 17])
+                await asyncio.sleep(0)
+            deadline = time.monotonic() + 5
+            while sum(isinstance(e, Hotspot) for e in got) < 30 and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            assert link.send(b"\xfd hello")
+            await asyncio.sleep(0.05)
+            back = os.read(master, 64)
+        finally:
+            await link.close()
+        return got, back
+
+    try:
+        got, back = asyncio.run(main())
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert [e.hotspot_id for e in got if isinstance(e, Hotspot)] == list(range(1, 31))
+    assert back == b"\xfd hello"
