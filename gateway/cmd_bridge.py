@@ -30,7 +30,8 @@ def add_parser(subparsers: Any) -> None:
                         "tcp:127.0.0.1:5760, /dev/ttyUSB0")
     p.add_argument("--sysid", type=int, default=0, help="rover's system id (0: first heard)")
     p.add_argument("--use-reposition", action="store_true",
-                   help="send MAV_CMD_DO_REPOSITION instead of MISSION_ITEM_INT current=2")
+                   help="ArduPilot: send MAV_CMD_DO_REPOSITION instead of MISSION_ITEM_INT "
+                        "current=2 (a PX4 rover, known by its HEARTBEAT, always gets it)")
     p.add_argument("--ack-timeout-s", type=float, default=0.5)
     p.add_argument("--retries", type=int, default=5)
     p.add_argument("--heartbeat-timeout-s", type=float, default=3.0)

@@ -29,14 +29,21 @@ def planner_steps(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], Any]:
 
 
 def resume_state(path: Path, ugvs: list[str]) -> dict[str, Any]:
-    """Visited nodes (every node any step saw visited, plus every move) and positions."""
+    """Visited nodes and last known positions.
+
+    Visited: every node a UGV reported reaching, and every node a step saw visited except
+    the nodes UGVs were then driving to (a step counts a UGV's target as visited so that no
+    one else heads there; a UGV killed or sent back on its way never reached it). The steps
+    carry what an earlier run of a resumed mission covered.
+    """
     steps, rec = planner_steps(path)
     visited: set[int] = set()
     positions: dict[str, int] = {}
     last_t = None
     for t_ns, st in steps:
         inp = st["inputs"]
-        visited.update(inp["visited"])
+        heading_for = {int(c[1]) for c in inp.get("crossing", []) if c}
+        visited.update(int(v) for v in inp["visited"] if int(v) not in heading_for)
         for k, (pos, act) in enumerate(zip(inp["positions"], inp["active"], strict=False)):
             if act and k < len(ugvs):
                 positions[ugvs[k]] = pos

@@ -10,7 +10,12 @@ GLOBAL_POSITION_INT as the UGV's state, and drives the rover to each waypoint it
    ``use_reposition``, ``COMMAND_INT MAV_CMD_DO_REPOSITION`` until COMMAND_ACK).
 
 Each step is retried (``retries`` times, ``ack_timeout_s`` apart) when no answer comes.
-``hold=true`` sets HOLD mode (4). The node reached is reported when the rover is within
+``hold=true`` sets HOLD mode (4).
+
+A PX4 rover (HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``) is driven the PX4 way, which has no
+GUIDED mode and no guided mission item: each waypoint is a ``MAV_CMD_DO_REPOSITION`` (which
+switches the mode itself), and ``hold=true`` sets AUTO.LOITER (``DO_SET_MODE`` with main
+mode 4 in param2 and sub mode 3 in param3). The node reached is reported when the rover is within
 ``arrive_m`` of the waypoint. If the heartbeat stops for ``heartbeat_timeout_s`` the token is
 dropped (the gateway sees the UGV leave), and declared again when heartbeats return.
 """
@@ -39,10 +44,11 @@ from adapters.ugv_link import UgvEndpoint  # noqa: E402
 from adapters.zenoh_payloads import UgvState, Waypoint  # noqa: E402
 from planner.geo import LocalFrame  # noqa: E402
 
-__all__ = ["BridgeOptions", "RoverBridge", "GUIDED", "HOLD"]
+__all__ = ["BridgeOptions", "RoverBridge", "GUIDED", "HOLD", "PX4_HOLD"]
 
 log = logging.getLogger(__name__)
-GUIDED, HOLD = 15, 4
+GUIDED, HOLD = 15, 4                    # ArduPilot Rover custom modes
+PX4_HOLD = (4, 3)                       # PX4 main mode AUTO, sub mode LOITER
 
 
 @dataclass(frozen=True)
@@ -91,6 +97,7 @@ class RoverBridge:
         self._sysid = opts.target_sysid
         self._last_hb = 0.0
         self.mode: int | None = None
+        self.px4 = False
         self.target: Waypoint | None = None
         self.node: int | None = None
         self.holding = False
@@ -122,6 +129,12 @@ class RoverBridge:
             self.mav.target_component = msg.get_srcComponent()
             self._last_hb = time.monotonic()
             self.mode = int(msg.custom_mode)
+            px4 = msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+            if px4 != self.px4:
+                self.px4 = px4
+                log.info("rover sysid %d is %s", msg.get_srcSystem(),
+                         "PX4: waypoints as DO_REPOSITION, hold as AUTO.LOITER" if px4
+                         else "ArduPilot")
             self.counters["rx_heartbeat"] += 1
             if self._endpoint is None:
                 self._endpoint = UgvEndpoint(self.session, self.opts.field_id, self.opts.ugv,
@@ -182,14 +195,15 @@ class RoverBridge:
         self.counters[f"timeout_{what}"] += 1
         return False
 
-    def _set_mode(self, mode: int) -> bool:
+    def _set_mode(self, mode: int, sub_mode: int = 0) -> bool:
+        """``DO_SET_MODE``: ArduPilot's custom mode, or PX4's main mode and sub mode."""
         mv = mavutil.mavlink
 
         def send() -> None:
             self.mav.mav.command_long_send(self._sysid, self.mav.target_component,
                                            mv.MAV_CMD_DO_SET_MODE, 0,
                                            mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
-                                           0, 0, 0, 0, 0)
+                                           sub_mode, 0, 0, 0, 0)
 
         def ack(m: Any) -> bool | None:
             if m.get_type() == "COMMAND_ACK" and m.command == mv.MAV_CMD_DO_SET_MODE:
@@ -198,13 +212,13 @@ class RoverBridge:
 
         ok = self._until_ack(send, ack, "set_mode")
         if ok:
-            self.mode = mode
+            self.mode = (mode << 16 | sub_mode << 24) if self.px4 else mode
         return ok
 
     def _goto(self, wp: Waypoint) -> bool:
         mv = mavutil.mavlink
         lat_i, lon_i = int(round(wp.lat * 1e7)), int(round(wp.lon * 1e7))
-        if self.opts.use_reposition:
+        if self.opts.use_reposition or self.px4:
             def send() -> None:
                 self.mav.mav.command_int_send(self._sysid, self.mav.target_component,
                                               mv.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -232,10 +246,11 @@ class RoverBridge:
 
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
-            if self._set_mode(HOLD):
+            if self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD):
                 self.holding, self.target = True, None
             return
-        if self.mode != GUIDED and not self.opts.use_reposition and not self._set_mode(GUIDED):
+        if (not self.px4 and self.mode != GUIDED and not self.opts.use_reposition
+                and not self._set_mode(GUIDED)):
             return
         if self._goto(wp):
             self.counters["waypoints_driven"] += 1

@@ -12,6 +12,12 @@ accepts from whoever talks back:
 
 In GUIDED it drives straight toward its target at ``--speed-mps``. ``--ignore-first N`` drops
 the first N commands unanswered (to test the bridge's retries). Prints ``READY rover``.
+
+``--autopilot px4`` speaks PX4's dialect instead: HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``
+and custom modes as main mode << 16 | sub mode << 24; ``DO_SET_MODE`` takes the main mode in
+param2 and the sub mode in param3 (AUTO.LOITER = Hold, MANUAL); a guided ``MISSION_ITEM_INT``
+is answered ``MAV_MISSION_UNSUPPORTED``, as PX4 does; ``DO_REPOSITION`` drives it to the
+point (in AUTO.LOITER).
 """
 
 from __future__ import annotations
@@ -36,13 +42,21 @@ __all__ = ["MockRover", "main", "GUIDED", "HOLD", "MANUAL"]
 
 GUIDED, HOLD, MANUAL = 15, 4, 0
 _MODES = {GUIDED, HOLD, MANUAL}
+#: PX4 custom modes: main mode in bits 16-23, sub mode in bits 24-31.
+PX4_MANUAL, PX4_AUTO, PX4_AUTO_LOITER = 1, 4, 3
+
+
+def px4_mode(main: int, sub: int = 0) -> int:
+    """PX4's ``custom_mode`` for a main and sub mode."""
+    return (main << 16) | (sub << 24)
 
 
 class MockRover:
     """The rover's state and its MAVLink handling (one thread)."""
 
     def __init__(self, url: str, lat: float, lon: float, speed_mps: float,
-                 ignore_first: int = 0, sysid: int = 1) -> None:
+                 ignore_first: int = 0, sysid: int = 1, autopilot: str = "ardupilot") -> None:
+        self.px4 = autopilot == "px4"
         self.mav = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.m = self.mav.mav
         self.frame = LocalFrame(lat, lon)
@@ -69,13 +83,16 @@ class MockRover:
         if t in ("SET_MODE", "COMMAND_LONG", "MISSION_ITEM_INT", "COMMAND_INT") and self._ignored():
             return
         if t == "SET_MODE":
-            ok = msg.custom_mode in _MODES  # type: ignore[attr-defined]
+            cm = int(msg.custom_mode)  # type: ignore[attr-defined]
+            mode = self._from_px4(cm >> 16 & 0xFF, cm >> 24 & 0xFF) if self.px4 else cm
+            ok = mode in _MODES
             if ok:
-                self._set_mode(int(msg.custom_mode))  # type: ignore[attr-defined]
+                self._set_mode(mode)
             self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE,
                                     mv.MAV_RESULT_ACCEPTED if ok else mv.MAV_RESULT_DENIED)
         elif t == "COMMAND_LONG" and msg.command == mv.MAV_CMD_DO_SET_MODE:  # type: ignore[attr-defined]
-            mode = int(msg.param2)  # type: ignore[attr-defined]
+            p2, p3 = int(msg.param2), int(msg.param3)  # type: ignore[attr-defined]
+            mode = self._from_px4(p2, p3) if self.px4 else p2   # PX4: main, sub mode
             ok = mode in _MODES
             if ok:
                 self._set_mode(mode)
@@ -83,6 +100,10 @@ class MockRover:
                                     mv.MAV_RESULT_ACCEPTED if ok else mv.MAV_RESULT_DENIED)
         elif t == "MISSION_ITEM_INT":
             src = (msg.get_srcSystem(), msg.get_srcComponent())  # type: ignore[attr-defined]
+            if self.px4:    # PX4 has no guided mission item: use DO_REPOSITION
+                self.m.mission_ack_send(src[0], src[1], mv.MAV_MISSION_UNSUPPORTED,
+                                        mv.MAV_MISSION_TYPE_MISSION)
+                return
             if msg.current == 2 and self.mode == GUIDED:  # type: ignore[attr-defined]
                 self._goto(msg.x / 1e7, msg.y / 1e7)  # type: ignore[attr-defined]
                 res = mv.MAV_MISSION_ACCEPTED
@@ -94,6 +115,24 @@ class MockRover:
                 self._set_mode(GUIDED)
             self._goto(msg.x / 1e7, msg.y / 1e7)  # type: ignore[attr-defined]
             self.m.command_ack_send(mv.MAV_CMD_DO_REPOSITION, mv.MAV_RESULT_ACCEPTED)
+
+    @staticmethod
+    def _from_px4(main: int, sub: int) -> int:
+        """PX4 main/sub mode to the mock's own: AUTO.LOITER is Hold, MANUAL is manual."""
+        if main == PX4_AUTO and sub == PX4_AUTO_LOITER:
+            return HOLD
+        if main == PX4_MANUAL:
+            return MANUAL
+        return -1
+
+    def custom_mode(self) -> int:
+        """The HEARTBEAT's custom_mode: ArduPilot Rover's number, or PX4's encoding (driving
+        to a DO_REPOSITION target is AUTO.LOITER there too)."""
+        if not self.px4:
+            return self.mode
+        if self.mode == MANUAL:
+            return px4_mode(PX4_MANUAL)
+        return px4_mode(PX4_AUTO, PX4_AUTO_LOITER)
 
     def _set_mode(self, mode: int) -> None:
         self.mode = mode
@@ -133,9 +172,10 @@ class MockRover:
 
     def send_heartbeat(self) -> None:
         mv = mavutil.mavlink
-        self.m.heartbeat_send(mv.MAV_TYPE_GROUND_ROVER, mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        self.m.heartbeat_send(mv.MAV_TYPE_GROUND_ROVER,
+                              mv.MAV_AUTOPILOT_PX4 if self.px4 else mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
                               mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mv.MAV_MODE_FLAG_SAFETY_ARMED,
-                              self.mode, mv.MAV_STATE_ACTIVE)
+                              self.custom_mode(), mv.MAV_STATE_ACTIVE)
 
     def run(self) -> None:
         """10 Hz loop until :attr:`stop` is set."""
@@ -166,9 +206,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--ignore-first", type=int, default=0, metavar="N",
                    help="leave the first N commands unanswered")
     p.add_argument("--sysid", type=int, default=1)
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="which autopilot's modes and commands to speak")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
-    rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid)
+    rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot)
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())
     signal.signal(signal.SIGINT, lambda *_: rover.stop.set())
     rover.send_heartbeat()

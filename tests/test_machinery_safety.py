@@ -295,3 +295,4 @@ def test_a_held_ugv_in_a_ghosts_way_is_planned_and_evades():
     _, res, _, _ = m.plan(now, m.ready(w))
     d = res.decisions[2]
     assert d.reason == Reason.EVADE and d.move is not None and not w.danger[d.move]
+

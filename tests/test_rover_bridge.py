@@ -24,10 +24,14 @@ def _wp(seq: int, node: int, x_m: float, y_m: float, hold: bool = False) -> Wayp
 
 
 @pytest.mark.timeout(90)
-@pytest.mark.parametrize(("flags", "ignore_first"), [([], 0), (["--use-reposition"], 0),
-                                                     ([], 2)],
-                         ids=["mission_item", "reposition", "retried"])
-def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_first: int) -> None:
+@pytest.mark.parametrize(("flags", "ignore_first", "autopilot"),
+                         [([], 0, "ardupilot"), (["--use-reposition"], 0, "ardupilot"),
+                          ([], 2, "ardupilot"), ([], 0, "px4"), ([], 2, "px4")],
+                         ids=["mission_item", "reposition", "retried", "px4", "px4_retried"])
+def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_first: int,
+                                                    autopilot: str) -> None:
+    """A PX4 rover answers a guided mission item with UNSUPPORTED and knows no GUIDED mode:
+    the bridge must see PX4 in the HEARTBEAT and use DO_REPOSITION and AUTO.LOITER."""
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     udp = free_port()
     gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
@@ -35,7 +39,8 @@ def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_fir
     try:
         rover = start([sys.executable, "-m", "sitl_mocks.rover", "--mavlink",
                        f"udpout:127.0.0.1:{udp}", "--start", f"{START[0]},{START[1]}",
-                       "--speed-mps", "5", "--ignore-first", str(ignore_first)], "READY", 20)
+                       "--speed-mps", "5", "--ignore-first", str(ignore_first),
+                       "--autopilot", autopilot], "READY", 20)
         bridge = start([sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", "ugv1",
                         "--field-id", "t1", "--mavlink", f"udpin:127.0.0.1:{udp}",
                         "--zenoh-connect", ep, "--ack-timeout-s", "0.3", *flags],
