@@ -63,7 +63,7 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.safety import plan_order
+from planner.safety import plan_order, refuge_forbidden
 from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
@@ -643,9 +643,11 @@ class FastPlanner:
                              if j != k and c and active[j]}
             head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
             lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
+            no_way_out = refuge_forbidden(f, w, pos, active, k)
             cand_edges = [e for e in range(lo, hi)           # sorted by dst already
                           if not (w.blocked[e] or w.danger[f.dst[e]]
                                   or int(f.dst[e]) in reserved
+                                  or int(f.dst[e]) in no_way_out
                                   or (here, int(f.dst[e])) in head_on)]
             cands = [int(f.dst[e]) for e in cand_edges]
             best_u, best_s = None, math.inf

@@ -13,7 +13,9 @@ moved (and their new nodes visited):
    obstacle (on it or within the look-ahead), u is not a danger node, no other UGV holds u,
    heads for u or drives u -> k, and none is leaving u (unless k stands on a danger node:
    getting out of the machinery's way comes first, and the other UGV drives away from u
-   as fast as k drives to it).
+   as fast as k drives to it); with timed weights, u is not a threatened node without a
+   free refuge next to it, nor another threatened UGV's last free refuge
+   (:func:`planner.safety.refuge_forbidden`).
 2. ``score(u)`` = H with k at u; in ``complete`` mode plus the penalty part (c - c0) of the
    edge k -> u.
 3. If k stands on a danger node and ``cands`` is not empty: move to the best candidate
@@ -41,7 +43,7 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.safety import plan_order
+from planner.safety import plan_order, refuge_forbidden
 from planner.weights import EdgeWeights
 
 __all__ = ["oracle_step", "turn_graph", "j_from", "partition", "coverage_cost", "is_turn",
@@ -203,8 +205,10 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             a, b = int(f.src[e]), int(f.dst[e])
             return not (w.blocked[e] or w.danger[b] or b in reserved or (a, b) in head_on)
 
+        no_way_out = refuge_forbidden(f, w, pos, active, k)
         out_edges = [e for e in range(f.n_edges) if int(f.src[e]) == here]
-        cand_edges = sorted((e for e in out_edges if safe(e)), key=lambda e: int(f.dst[e]))
+        cand_edges = sorted((e for e in out_edges if safe(e) and int(f.dst[e]) not in no_way_out),
+                            key=lambda e: int(f.dst[e]))
         H_cur = H_of(pos)
         scores: list[tuple[float, int]] = []
         for e in cand_edges:

@@ -20,7 +20,7 @@ from planner.field import Field
 from planner.model import Params
 from planner.weights import EdgeWeights
 
-__all__ = ["yielders", "plan_order", "transit_margins", "turn_back"]
+__all__ = ["yielders", "plan_order", "transit_margins", "turn_back", "refuge_forbidden"]
 
 
 def yielders(f: Field, w: EdgeWeights, positions: Sequence[int], active: Sequence[bool],
@@ -103,3 +103,51 @@ def turn_back(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params
         return not bool(w.danger[u])
     on, back = transit_margins(f, w, u, v, done_m, p, turn_back_s)
     return back > on
+
+
+def _refuge(w: EdgeWeights, v: int) -> bool:
+    """No machine comes to v within the safety reach, and v is not in danger."""
+    assert w.arrival_s is not None
+    return not w.danger[v] and bool(np.isinf(w.arrival_s[v]))
+
+
+def _free_refuges(f: Field, w: EdgeWeights, v: int, taken: set[int]) -> set[int]:
+    lo, hi = int(f.out_ptr[v]), int(f.out_ptr[v + 1])
+    return {int(f.dst[e]) for e in range(lo, hi)
+            if not w.blocked[e] and int(f.dst[e]) not in taken and _refuge(w, int(f.dst[e]))}
+
+
+def refuge_forbidden(f: Field, w: EdgeWeights, positions: Sequence[int],
+                     active: Sequence[bool], k: int) -> set[int]:
+    """Neighbours of UGV k's node it must not move to, so that every UGV keeps a way out.
+
+    A node is *threatened* when a machine reaches it within the safety reach
+    (``w.arrival_s`` finite), and a *refuge* when none does and it is not in danger. The
+    timed rule lets a UGV onto a threatened node if it can leave it in time; this makes
+    sure there is somewhere to go:
+
+    - k does not move to a threatened node that has no refuge neighbour (by an unblocked
+      edge) that no other UGV holds or heads for;
+    - k does not take the last such refuge of another UGV standing on (or heading for) a
+      threatened node.
+
+    Only with timed weights, and not for a UGV in danger (getting out comes first).
+    """
+    here = int(positions[k])
+    if w.arrival_s is None or w.danger[here]:
+        return set()
+    others = {j: int(positions[j]) for j in range(len(positions)) if active[j] and j != k}
+    taken = set(others.values())
+    lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
+    out: set[int] = set()
+    for e in range(lo, hi):
+        u = int(f.dst[e])
+        if np.isfinite(w.arrival_s[u]) and not _free_refuges(f, w, u, taken):
+            out.add(u)
+    for j, pj in others.items():
+        if not np.isfinite(w.arrival_s[pj]):
+            continue
+        exits = _free_refuges(f, w, pj, {p for i, p in others.items() if i != j})
+        if len(exits) == 1:
+            out |= exits
+    return out

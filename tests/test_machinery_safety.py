@@ -22,7 +22,7 @@ from planner.field import grid_field, grid_geojson, parse_field
 from planner.fleet import FleetState, Reason
 from planner.model import Obstacle, Params
 from planner.oracle import oracle_step
-from planner.safety import transit_margins, turn_back
+from planner.safety import refuge_forbidden, transit_margins, turn_back
 from planner.weights import edge_weights, predict_obstacle, snap_edge
 
 F = grid_field(4, 4, 10, 2, 1)           # the demo's field: x from -21.5 to 21.5
@@ -296,3 +296,38 @@ def test_a_held_ugv_in_a_ghosts_way_is_planned_and_evades():
     d = res.decisions[2]
     assert d.reason == Reason.EVADE and d.move is not None and not w.danger[d.move]
 
+
+
+def test_no_ugv_is_sent_where_it_would_have_no_way_out():
+    """The demo's headon close pass (CI, 2026-12-13): ugv1 on node 3 of the machine's lane
+    (y = 5.5), the machine heading for the row end and bound to come back. Node 4 was timed
+    safe, but its one refuge, node 12, was ugv3's target: on 4, ugv1 could only hold, and
+    the machine passed 0.6 m away. Now neither planner sends it to 4."""
+    w = edge_weights(F, [Obstacle(102, 10.72, 5.5, 24.0, 0.0)], [], PT)
+    assert w.arrival_s is not None
+    assert np.isfinite(w.arrival_s[4]) and not w.danger[4] and not w.blocked[F.edge_index(3, 4)]
+    visited = np.zeros(F.n_nodes, dtype=bool)
+    visited[[3, 11, 12, 13, 48, 49, 56]] = True
+    state = FleetState((3, 49, 12), visited, (True, True, True), (None, None, None),
+                       (None, (48, 49), (13, 12)))
+    phi = np.ones(F.n_nodes)
+    assert 4 in refuge_forbidden(F, w, state.positions, state.active, 0)
+    for res in (oracle_step(F, w, phi, state, PT, plan=[0]),
+                FastPlanner(F, PT).step(w, phi, state, plan=[0])):
+        assert res.decisions[0].move != 4
+    # with 12 free, 4 has its way out and may be taken
+    free = FleetState((3, 49, 13), visited, (True, True, True), (None, (48, 49), None),
+                      (None, (48, 49), None))
+    assert 4 not in refuge_forbidden(F, w, free.positions, free.active, 0)
+
+
+def test_no_ugv_takes_the_last_way_out_of_another():
+    """ugv1 on lane node 4 (machine coming), its one free refuge node 12; ugv3 on 13 must
+    not take 12."""
+    w = edge_weights(F, [Obstacle(102, -5.0, 5.5, -24.0, 0.0)], [], PT)  # back via the end
+    assert w.arrival_s is not None and np.isfinite(w.arrival_s[4]) and not w.danger[4]
+    forbid = refuge_forbidden(F, w, (4, 49, 13), (True, True, True), 2)
+    assert 12 in forbid
+    # ugv1 in danger itself is not held back by the rule
+    assert refuge_forbidden(F, edge_weights(F, [Obstacle(102, 2.0, 5.5, -24.0, 0.0)], [], PT),
+                            (4, 49, 13), (True, True, True), 0) == set()
