@@ -338,7 +338,16 @@ class Mission:
             return
         react_ns = int(self.p.safety_horizon_s * 1e9)
         for tr in self.tracks.tracks():
-            o = self.predicted(tr, max(0.0, (t_ns - tr.t_ns) / 1e9))
+            dt_s = max(0.0, (t_ns - tr.t_ns) / 1e9)
+            # along its lane the machine is at most speed * dt from where it was reported:
+            # skip the prediction (run for every UGV state) when it cannot set a new minimum
+            near_m = math.hypot(tr.x_m - s.x_m, tr.y_m - s.y_m) - math.hypot(
+                tr.vx_mps, tr.vy_mps) * dt_s
+            if near_m >= self.min_obstacle_distance_any_m and (
+                    near_m >= self.min_obstacle_distance_m
+                    or t_ns - self.first_seen_ns.get(tr.track_id, tr.t_ns) < react_ns):
+                continue
+            o = self.predicted(tr, dt_s)
             d = math.hypot(o.x_m - s.x_m, o.y_m - s.y_m)
             self.min_obstacle_distance_any_m = min(self.min_obstacle_distance_any_m, d)
             if t_ns - self.first_seen_ns.get(tr.track_id, tr.t_ns) >= react_ns:
