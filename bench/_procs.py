@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,17 @@ __all__ = ["PY", "ROOT", "Fleet", "Proc", "free_port", "free_tcp_port", "grid_fi
            "mission_toml", "spread_starts", "vmrss_kb", "query_status", "start", "stop"]
 
 PY = [sys.executable, "-m", "gateway"]
+
+
+def work_dir(out: str, prefix: str) -> tuple[Path, tempfile.TemporaryDirectory[str] | None]:
+    """The bench's work folder: ``out`` if given (kept), else a temporary one (returned too,
+    for the caller to clean up)."""
+    if out:
+        work = Path(out)
+        work.mkdir(parents=True, exist_ok=True)
+        return work, None
+    tmp = tempfile.TemporaryDirectory(prefix=prefix)
+    return Path(tmp.name), tmp
 
 
 def grid_field_file(out_dir: Path, rows: int, cols: int) -> Path:

@@ -29,7 +29,6 @@ import queue
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,6 +47,7 @@ from _procs import (  # noqa: E402
     grid_field_file,
     mission_toml,
     spread_starts,
+    work_dir,
 )
 
 from adapters.mavlink_codec import MavlinkEncoder  # noqa: E402
@@ -342,13 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-mps", type=float, default=4.0, help="mock UGV speed")
     ap.add_argument("--out", default="", help="keep the work folder here (default: temp)")
     a = ap.parse_args(argv)
-    tmp = None
-    if a.out:
-        work = Path(a.out)
-        work.mkdir(parents=True, exist_ok=True)
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="fieldgw-latency-")
-        work = Path(tmp.name)
+    work, tmp = work_dir(a.out, "fieldgw-latency-")
     results = []
     try:
         for spec in a.fields.split(","):

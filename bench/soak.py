@@ -22,7 +22,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -42,6 +41,7 @@ from _procs import (  # noqa: E402
     query_status,
     spread_starts,
     vmrss_kb,
+    work_dir,
 )
 
 from adapters.zenoh_session import open_session  # noqa: E402
@@ -99,13 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     rows, cols = (int(v) for v in a.grid.lower().split("x"))
     run_s = a.minutes * 60.0
     warm_s = a.warmup_s or max(10.0, 0.15 * run_s)
-    tmp = None
-    if a.out:
-        work = Path(a.out)
-        work.mkdir(parents=True, exist_ok=True)
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="fieldgw-soak-")
-        work = Path(tmp.name)
+    work, tmp = work_dir(a.out, "fieldgw-soak-")
     fpath = grid_field_file(work, rows, cols)
     scen = scenario_toml(work / "soak.toml", rows)
     names = [f"ugv{i + 1}" for i in range(a.ugvs)]

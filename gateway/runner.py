@@ -36,6 +36,7 @@ from gateway.config import MissionConfig, render_config
 from gateway.mission import Mission
 from planner.field import Field
 from planner.model import Params
+from planner.weights import EdgeWeights
 
 __all__ = ["Gateway", "run_gateway"]
 
@@ -232,9 +233,10 @@ class Gateway:
             if m.done():
                 await self._finish("covered")
                 return
-            todo = m.ready(None if m.link_up else m.current_weights(now))
+            w_now = None if m.link_up else m.current_weights(now)   # ghosts: who must evade
+            todo = m.ready(w_now)
             if not todo:
-                self._check_in_transit(now)
+                self._check_in_transit(now, w_now)
                 continue
             snapshot = m.inputs(now, todo)        # on the loop: the thread only reads it
             inp, res, dt, changed = await asyncio.to_thread(m.solve, snapshot)
@@ -272,11 +274,12 @@ class Gateway:
             out.append((name, wp))
         return out
 
-    def _check_in_transit(self, now: int) -> None:
+    def _check_in_transit(self, now: int, w: EdgeWeights | None = None) -> None:
         m = self.mission
         if not any(s.target is not None and s.target != s.node for s in m.slots):
             return
-        w = m.current_weights(now)
+        if w is None:
+            w = m.current_weights(now)
         self._send(self._send_back(m.unsafe_in_transit(w), now))
 
     def _record_lost(self, lost: ObstacleLost) -> None:

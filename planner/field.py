@@ -104,6 +104,14 @@ class Field:
         return np.minimum(np.arange(self.n_edges), self.reverse_edge)
 
     @cached_property
+    def exit_m(self) -> np.ndarray:
+        """Length of each node's shortest out-edge (the quickest way off it; 0 if none)."""
+        out = np.zeros(self.n_nodes)
+        has = np.diff(self.out_ptr) > 0
+        out[has] = np.minimum.reduceat(self.length_m, self.out_ptr[:-1][has])
+        return out
+
+    @cached_property
     def edge_geoms(self) -> np.ndarray:
         """Shapely LineStrings of the edges (for geometric queries)."""
         coords = np.stack([self.xy_m[self.src], self.xy_m[self.dst]], axis=1)

@@ -58,11 +58,6 @@ def plan_order(f: Field, w: EdgeWeights, positions: Sequence[int], active: Seque
     return y + rest, set(y)
 
 
-def _exit_m(f: Field, node: int) -> float:
-    lo, hi = int(f.out_ptr[node]), int(f.out_ptr[node + 1])
-    return float(f.length_m[lo:hi].min()) if hi > lo else 0.0
-
-
 def transit_margins(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params,
                     turn_back_s: float) -> tuple[float, float]:
     """Seconds to spare, for a UGV ``done_m`` metres along edge u -> v, if it drives on to v
@@ -83,8 +78,8 @@ def transit_margins(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: 
     L = float(f.length_m[e]) if e >= 0 else float(np.hypot(*(f.xy_m[v] - f.xy_m[u])))
     done = min(max(done_m, 0.0), L)
     sp, T = p.ugv_speed_mps, p.safety_horizon_s
-    on = float(w.arrival_s[v]) - ((L - done) / sp + T + _exit_m(f, v) / sp)
-    back = float(w.arrival_s[u]) - (turn_back_s + done / sp + T + _exit_m(f, u) / sp)
+    on = float(w.arrival_s[v]) - ((L - done) / sp + T + float(f.exit_m[v]) / sp)
+    back = float(w.arrival_s[u]) - (turn_back_s + done / sp + T + float(f.exit_m[u]) / sp)
     return on, back
 
 

@@ -421,7 +421,7 @@ def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Param
         np.minimum.at(arrival, nodes, when_s)
     for node, when in arrive.items():
         lo, hi = int(ptr[node]), int(ptr[node + 1])
-        exit_m = float(f.length_m[lo:hi].min())
+        exit_m = float(f.exit_m[node])
         if when < speed * (T + exit_m / v):
             danger[node] = True
         for e in range(lo, hi):          # out-edges; their reverses are the ways in

@@ -117,22 +117,29 @@ def test_ugv_killed_cell_shared_mission_completes_and_restart_rejoins(tmp_path: 
 
 # -- 2. a UGV frozen (SIGSTOP, socket open) -----------------------------------------------
 
+def _freeze_mid_mission(rig: FaultRig, ugv: str, frozen_s: float) -> tuple[int, bool, int]:
+    """Start the mission, SIGSTOP the UGV at 25 % coverage until the gateway sees it gone
+    (5 s at most) and ``frozen_s`` more, then SIGCONT it. Returns the stop time, whether it
+    was seen gone, and the resume time."""
+    rig.start_gateway()
+    rig.start_ugvs()
+    rig.start_uav()
+    rig.wait_progress(0.25, 40)
+    frozen = rig.ugv_procs[ugv]
+    t_stop = time.time_ns()
+    frozen.signal(signal.SIGSTOP)
+    try:
+        seen = wait_for(lambda: rig.status()["links"]["ugvs"][ugv] is False, 5)
+        time.sleep(frozen_s)
+    finally:
+        frozen.signal(signal.SIGCONT)
+    return t_stop, bool(seen), time.time_ns()
+
+
 @pytest.mark.timeout(150)
 def test_ugv_frozen_seen_through_lease_then_held_and_rejoins(tmp_path: Path) -> None:
     with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
-        rig.start_gateway()
-        rig.start_ugvs()
-        rig.start_uav()
-        rig.wait_progress(0.25, 40)
-        frozen = rig.ugv_procs["ugv3"]
-        t_stop = time.time_ns()
-        frozen.signal(signal.SIGSTOP)
-        try:
-            seen = wait_for(lambda: rig.status()["links"]["ugvs"]["ugv3"] is False, 5)
-            time.sleep(2.0)
-        finally:
-            frozen.signal(signal.SIGCONT)
-        t_cont = time.time_ns()
+        t_stop, seen, t_cont = _freeze_mid_mission(rig, "ugv3", 2.0)
         assert seen, "the frozen UGV was never seen gone"
         result = rig.result(MISSION_S + 20)
     _covered(result)
@@ -149,18 +156,7 @@ def test_ugv_frozen_seen_through_lease_then_held_and_rejoins(tmp_path: Path) -> 
 @pytest.mark.timeout(150)
 def test_ugv_resumed_after_freeze_is_told_to_hold_first(tmp_path: Path) -> None:
     with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
-        rig.start_gateway()
-        rig.start_ugvs()
-        rig.start_uav()
-        rig.wait_progress(0.25, 40)
-        frozen = rig.ugv_procs["ugv3"]
-        t_stop = time.time_ns()
-        frozen.signal(signal.SIGSTOP)
-        try:
-            wait_for(lambda: rig.status()["links"]["ugvs"]["ugv3"] is False, 5)
-            time.sleep(1.0)
-        finally:
-            frozen.signal(signal.SIGCONT)
+        t_stop, _seen, _t_cont = _freeze_mid_mission(rig, "ugv3", 1.0)
         rig.result(MISSION_S + 20)
     rec = Rec(rig.recordings()[-1])
     _left, back = _departure_then_rejoin(rec, "ugv3", t_stop)
