@@ -11,7 +11,7 @@
 
 Everything runs on 127.0.0.1 on ports the OS gave (bind port 0); every process is stopped
 (its process group) when the ``with`` block ends, whatever happened. The mission config is
-the demo's (``gateway/cmd_demo.py``: 4x4-box field, UGVs from nodes 0, 24, 56, an
+the demo's (``gateway/cli/demo.py``: 4x4-box field, UGVs from nodes 0, 24, 56, an
 accelerated clock) with keys the test may override.
 
 ``python -m tests.fault_rig flood ...`` is a traffic generator (MAVLink garbage and malformed

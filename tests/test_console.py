@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rich.console import Console
 
-from gateway.console import ConsoleView, one_line, rejections, render
+from gateway.runtime.console import ConsoleView, one_line, rejections, render
 
 
 def status(**over: Any) -> dict[str, Any]:

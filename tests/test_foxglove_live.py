@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from adapters.errors import TransportError
-from gateway.foxglove_live import LiveView
+from gateway.runtime.foxglove_live import LiveView
 
 FIELD = {"type": "FeatureCollection", "features": []}
 

@@ -1,5 +1,5 @@
 """The dependency direction of STYLE.md holds: planner is pure; nothing imports gateway or
-sitl_mocks except the entry points (gateway/cmd_*.py, gateway's own modules) and tests."""
+sitl_mocks except the entry points (gateway/cli/*.py) and tests."""
 
 import ast
 from pathlib import Path
@@ -36,6 +36,6 @@ def test_only_entry_points_import_the_mocks():
     for pkg in ("planner", "adapters", "sitl_mocks"):
         for p in (ROOT / pkg).glob("*.py"):
             assert "gateway" not in _imports(p), f"{pkg}/{p.name} imports gateway"
-    for p in (ROOT / "gateway").glob("*.py"):
+    for p in (ROOT / "gateway").rglob("*.py"):
         if "sitl_mocks" in _imports(p):
-            assert p.name.startswith("cmd_"), f"gateway/{p.name} imports sitl_mocks"
+            assert p.parent.name == "cli", f"{p.relative_to(ROOT)} imports sitl_mocks"

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from adapters.events import ObstacleTrack
 from adapters.zenoh_payloads import UgvState
-from gateway.mission import Mission
+from gateway.core.mission import Mission
 from planner.fast import FastPlanner
 from planner.field import grid_field, grid_geojson, parse_field
 from planner.fleet import FleetState, Reason

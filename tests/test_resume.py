@@ -8,7 +8,7 @@ def test_resume_does_not_count_a_node_a_ugv_was_only_driving_to(tmp_path) -> Non
     killed while ugv1 drove to node 44 must not resume with 44 covered: CI run of
     2026-12-13 ended "100 % covered" with node 44 never reached."""
     from adapters.mcap_record import Recorder
-    from gateway.resume import resume_state
+    from gateway.recordings.resume import resume_state
 
     rec = Recorder.open(tmp_path, {"mission": {"field_id": "demo"}}, start_t_ns=10**18)
     state = b'{"t_ns": 1, "lat": 0, "lon": 0, "heading_deg": 0, "speed_mps": 0, "node": 36,' \

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from gateway.resume import planner_steps
+from gateway.recordings.resume import planner_steps
 
 
 def add_parser(sub: Any) -> None:
@@ -20,8 +20,8 @@ def add_parser(sub: Any) -> None:
 
 def plot_recording(path: Path, out: Path) -> list[Path]:
     """Write mission.png and mission_time.png for a recording; returns the paths."""
-    from gateway.cmd_replay import _mission
-    from gateway.plots import plot_mission, plot_time
+    from gateway.cli.replay import _mission
+    from gateway.recordings.plots import plot_mission, plot_time
 
     steps, rec = planner_steps(path)
     f, _p = _mission(rec, path)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gateway.resume import planner_steps
+from gateway.recordings.resume import planner_steps
 from planner.errors import InputError
 from planner.fast import FastPlanner
 from planner.field import parse_field
@@ -22,7 +22,7 @@ from planner.weights import MudCache
 
 
 def add_parser(sub: Any) -> None:
-    from gateway.cmd_mock_ugv import add_zenoh_flags
+    from gateway.cli.args import add_zenoh_flags
 
     p = sub.add_parser("replay", help="re-run or re-send a recorded mission",
                        description="--check: re-run the planner on the recorded inputs in "
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.file)
     if args.live:
         return _live(path, args)
-    from gateway.mission import StepInputs, run_step
+    from gateway.core.mission import StepInputs, run_step
 
     steps, rec = planner_steps(path)
     f, p = _mission(rec, path)
@@ -181,7 +181,7 @@ def live_target(args: argparse.Namespace) -> LiveTarget:
         A bad ``--rate``, ``--mavlink``, ``--wait-s`` or ``--zenoh-*`` flag.
     """
     from adapters.zenoh_session import zenoh_config
-    from gateway.cmd_mock_ugv import zenoh_settings_from_args
+    from gateway.cli.args import zenoh_settings_from_args
 
     rate = float(args.rate)
     if not (math.isfinite(rate) and rate > 0):

@@ -47,10 +47,10 @@ def run(args: argparse.Namespace) -> int:
                              f"(the field has {field.n_nodes} nodes)")
     resume = None
     if args.resume:
-        from gateway.resume import resume_state
+        from gateway.recordings.resume import resume_state
 
         resume = resume_state(Path(args.resume), list(cfg.ugvs))
-    from gateway.runner import run_gateway
+    from gateway.runtime.runner import run_gateway
 
     return run_gateway(cfg, field, fpath.read_text(encoding="utf-8"), resume,
                        args.foxglove_port if args.foxglove else None)

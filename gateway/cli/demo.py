@@ -259,7 +259,7 @@ dir = "runs"
     rec = result.get("recording")
     plots: list[Path] = []
     if rec:
-        from gateway.cmd_plot import plot_recording
+        from gateway.cli.plot import plot_recording
 
         plots = plot_recording(Path(rec), out / "plots")
     mo = result.get("min_obstacle_distance_m")

@@ -10,7 +10,7 @@ import signal
 import threading
 from typing import Any
 
-from gateway.cmd_mock_ugv import add_zenoh_flags, zenoh_settings_from_args
+from gateway.cli.args import add_zenoh_flags, zenoh_settings_from_args
 
 __all__ = ["add_parser", "run"]
 
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from adapters.zenoh_payloads import check_id
     from adapters.zenoh_session import open_session
     from gateway.cli import UsageError
-    from gateway.ugv_bridge import BridgeOptions, RoverBridge
+    from gateway.ugv.bridge import BridgeOptions, RoverBridge
 
     check_id(args.ugv, "--ugv")
     check_id(args.field_id, "--field-id")

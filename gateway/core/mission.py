@@ -1,6 +1,6 @@
 """The mission's logic, without I/O: who is where, what is known, when to plan, what to send.
 
-The asyncio runner (:mod:`gateway.runner`) feeds it events with their receive times and
+The asyncio runner (:mod:`gateway.runtime.runner`) feeds it events with their receive times and
 carries out what it returns; ``fieldgw replay --check`` re-runs its planning steps from
 the recorded inputs. Planning is event-driven: a UGV is planned when it reaches its node
 (or joins), and every UGV standing at a node is re-planned when the weights change.

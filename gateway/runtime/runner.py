@@ -33,7 +33,7 @@ from adapters.mavlink_transport import MavlinkTransport
 from adapters.mcap_record import Recorder
 from adapters.zenoh_payloads import Plan, PlanUgv, UgvJoined, UgvLeft, UgvState
 from gateway.config import MissionConfig, render_config
-from gateway.mission import Mission
+from gateway.core.mission import Mission
 from planner.field import Field
 from planner.model import Params
 from planner.weights import EdgeWeights
@@ -371,7 +371,7 @@ class Gateway:
 
     def _start_views(self) -> None:
         """The live console (on a terminal) and the Foxglove WebSocket view (--foxglove)."""
-        from gateway.console import ConsoleView
+        from gateway.runtime.console import ConsoleView
 
         self.console = ConsoleView()
         self.console.start()
@@ -381,7 +381,7 @@ class Gateway:
                 root.removeHandler(h)
             root.addHandler(self.console.log_handler())
         if self.foxglove_port is not None:
-            from gateway.foxglove_live import LiveView
+            from gateway.runtime.foxglove_live import LiveView
 
             self.live = LiveView.start("127.0.0.1", self.foxglove_port)
             self.live.log_field(self.f.to_geojson(), time.time_ns())

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gateway.fieldargs import add_field_args, field_from_args
+from gateway.cli.args import add_field_args, field_from_args
 from planner.errors import InputError
 from planner.model import Params
 from planner.scenario import builtin_scenarios, load_scenario, resolve
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(out) + "\n", encoding="utf-8")
     if args.plot:
-        from gateway.plots import plot_mission, plot_time
+        from gateway.recordings.plots import plot_mission, plot_time
 
         png = Path(args.plot)
         title = f"{res.planner} / {res.mode} / {res.scenario}: {res.covered_fraction:.0%} covered"

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from gateway.fieldargs import parse_origin, parse_pair
+from gateway.cli.args import parse_origin, parse_pair
 from planner.errors import FieldError
 from planner.field import DEFAULT_ORIGIN, grid_geojson, load_field
 

@@ -1,6 +1,6 @@
 """The ``fieldgw`` command line.
 
-Each sub-command lives in its own ``gateway.cmd_*`` module that exposes
+Each sub-command lives in its own ``gateway.cli.<command>`` module that exposes
 ``add_parser(subparsers)``; the parser it adds sets ``func(args) -> int``.
 
 Exit codes: 0 done, 1 mission or check failed, 2 bad input (one line on stderr).
@@ -19,9 +19,8 @@ from planner.errors import InputError
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-_TOP = ["cmd_demo", "cmd_run", "cmd_simulate", "cmd_replay", "cmd_inspect", "cmd_plot",
-        "cmd_field", "cmd_bridge"]
-_MOCK = ["cmd_mock_uav", "cmd_mock_ugv"]
+_TOP = ["demo", "run", "simulate", "replay", "inspect", "plot", "field", "bridge"]
+_MOCK = ["mock_uav", "mock_ugv"]
 
 
 class UsageError(Exception):
@@ -39,9 +38,9 @@ def _version() -> str:
 
 def _load(name: str) -> object | None:
     try:
-        return importlib.import_module(f"gateway.{name}")
+        return importlib.import_module(f"gateway.cli.{name}")
     except ModuleNotFoundError as e:
-        if e.name == f"gateway.{name}":
+        if e.name == f"gateway.cli.{name}":
             return None
         raise
 

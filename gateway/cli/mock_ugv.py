@@ -12,33 +12,9 @@ import sys
 from typing import Any
 
 from gateway.cli import UsageError
+from gateway.cli.args import add_zenoh_flags, zenoh_settings_from_args
 
-__all__ = ["add_parser", "run", "add_zenoh_flags", "zenoh_settings_from_args", "load_mock_field"]
-
-
-def add_zenoh_flags(p: argparse.ArgumentParser, lease_ms: int | None = 1000) -> None:
-    """The ``--zenoh-*`` flags shared by the mocks and the bridge."""
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--zenoh-mode", choices=["peer", "client"], default=None,
-                   help="peer (default) or client (to a router)")
-    g.add_argument("--zenoh-connect", action="append", default=[], metavar="EP",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--zenoh-listen", action="append", default=[], metavar="EP",
-                   help="endpoint to listen on (repeatable)")
-    g.add_argument("--zenoh-config", metavar="FILE.json5",
-                   help="a JSON object of [zenoh] keys (tls, usrpwd, config, ...)")
-    if lease_ms is not None:
-        g.add_argument("--lease-ms", type=int, default=lease_ms,
-                       help=f"transport lease this UGV announces (default {lease_ms} ms): a "
-                            "frozen UGV is noticed after about this long")
-
-
-def zenoh_settings_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``[zenoh]`` table the flags describe."""
-    from adapters.zenoh_session import settings_from_flags
-
-    return settings_from_flags(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
-                               args.zenoh_config, getattr(args, "lease_ms", None))
+__all__ = ["add_parser", "run", "load_mock_field"]
 
 
 def _pair(text: str, flag: str, sep: str = ",") -> tuple[float, float]:

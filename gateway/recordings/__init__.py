@@ -1,0 +1,1 @@
+"""Working with mission recordings after the fact: resume, plots."""

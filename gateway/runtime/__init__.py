@@ -1,0 +1,1 @@
+"""The running gateway process: transports, the planner worker, views, supervision."""
