@@ -44,6 +44,21 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from adapters import events
 from adapters.errors import EncodeError, RecordingError
+from adapters.topics import (
+    METADATA_MISSION,
+    METADATA_RESUMED_FROM,
+    TOPIC_HOTSPOTS,
+    TOPIC_MAVLINK,
+    TOPIC_OBSTACLES,
+    TOPIC_ROWS,
+    TOPIC_TERRAIN,
+    TOPIC_UAV_STATE,
+    TOPIC_VIZ_FIELD,
+    TOPIC_VIZ_OBSTACLES,
+    VIZ_UGV_PREFIX,
+    viz_ugv_topic,
+    zenoh_topic,
+)
 
 __all__ = [
     "Recorder",
@@ -61,17 +76,12 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TOPIC_MAVLINK = "/mavlink/in"
-TOPIC_VIZ_FIELD = "/viz/field"
-TOPIC_VIZ_OBSTACLES = "/viz/obstacles"
-VIZ_UGV_PREFIX = "/viz/ugv/"
-
 EVENT_TOPICS: dict[str, Any] = {
-    "/uav/state": events.UavState | events.LinkHealth,
-    "/obstacles": events.ObstacleTrack | events.ObstacleLost,
-    "/terrain": events.TerrainPatch,
-    "/rows": events.RowBox,
-    "/hotspots": events.Hotspot,
+    TOPIC_UAV_STATE: events.UavState | events.LinkHealth,
+    TOPIC_OBSTACLES: events.ObstacleTrack | events.ObstacleLost,
+    TOPIC_TERRAIN: events.TerrainPatch,
+    TOPIC_ROWS: events.RowBox,
+    TOPIC_HOTSPOTS: events.Hotspot,
 }
 """The decoded-event topics and the msgspec type (or union) each channel's schema describes."""
 
@@ -306,7 +316,7 @@ class Recorder:
             meta.setdefault("mcap_version", _pkg_version("mcap"))
             meta.setdefault("msgspec_version", _pkg_version("msgspec"))
             meta.setdefault("python_version", sys.version.split()[0])
-            writer.add_metadata("mission", meta)
+            writer.add_metadata(METADATA_MISSION, meta)
             for name, media_type, data in attachments:
                 writer.add_attachment(create_time=t0, log_time=t0, name=name,
                                       media_type=media_type, data=bytes(data))
@@ -421,7 +431,7 @@ class Recorder:
         if cid is None:
             if direction not in ("in", "out"):
                 raise EncodeError(f"zenoh direction must be 'in' or 'out', not {direction!r}")
-            cid = self._channel(f"/zenoh/{direction}/{key.strip('/')}", "json", 0,
+            cid = self._channel(zenoh_topic(direction, key), "json", 0,
                                 {"zenoh_key": key, "direction": direction})
             self._zenoh[(direction, key)] = cid
         self._add(cid, t_ns, payload if isinstance(payload, bytes) else bytes(payload))
@@ -439,7 +449,7 @@ class Recorder:
         """Record a UGV position as a ``foxglove.LocationFix`` on ``/viz/ugv/<ugv>``."""
         cid = self._viz_ugv.get(ugv)
         if cid is None:
-            cid = self._channel(VIZ_UGV_PREFIX + ugv, "json",
+            cid = self._channel(viz_ugv_topic(ugv), "json",
                                 self._schema("foxglove.LocationFix", LOCATION_FIX_SCHEMA))
             self._viz_ugv[ugv] = cid
         self._add(cid, t_ns, location_fix_message(ugv, lat, lon, alt, t_ns, heading_deg))
@@ -463,7 +473,7 @@ class Recorder:
             data["size_bytes"] = str(p.stat().st_size)
         if last_log_time_ns is not None:
             data["last_log_time_ns"] = str(int(last_log_time_ns))
-        self.add_metadata("resumed_from", data)
+        self.add_metadata(METADATA_RESUMED_FROM, data)
 
     # ------------------------------------------------------------------ flushing
     def maybe_flush(self) -> None:

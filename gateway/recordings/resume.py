@@ -8,6 +8,7 @@ from typing import Any
 
 from adapters.errors import RecordingError
 from adapters.mcap_read import open_recording
+from adapters.topics import TOPIC_PLANNER_STEP, ZENOH_IN_PREFIX
 from planner.errors import InputError
 
 __all__ = ["resume_state", "planner_steps"]
@@ -20,7 +21,7 @@ def planner_steps(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], Any]:
     except RecordingError as e:
         raise InputError(str(path), "", str(e)) from None
     out = []
-    for _topic, t_ns, data in rec.messages(["/planner/step"]):
+    for _topic, t_ns, data in rec.messages([TOPIC_PLANNER_STEP]):
         try:
             out.append((t_ns, json.loads(data)))
         except ValueError:
@@ -48,7 +49,7 @@ def resume_state(path: Path, ugvs: list[str]) -> dict[str, Any]:
             if act and k < len(ugvs):
                 positions[ugvs[k]] = pos
         last_t = t_ns
-    topics = [c.topic for c in rec.channels() if c.topic.startswith("/zenoh/in/")
+    topics = [c.topic for c in rec.channels() if c.topic.startswith(ZENOH_IN_PREFIX)
               and c.topic.endswith("/state")]
     for topic, _t, data in rec.messages(topics) if topics else []:
         try:

@@ -22,12 +22,10 @@ from adapters.errors import TransportError
 from adapters.mcap_record import (
     GEOJSON_SCHEMA,
     LOCATION_FIX_SCHEMA,
-    TOPIC_VIZ_FIELD,
-    TOPIC_VIZ_OBSTACLES,
-    VIZ_UGV_PREFIX,
     geojson_message,
     location_fix_message,
 )
+from adapters.topics import TOPIC_VIZ_FIELD, TOPIC_VIZ_OBSTACLES, viz_ugv_topic
 
 __all__ = ["LiveView"]
 
@@ -88,14 +86,14 @@ class LiveView:
             return
         ch = self._ugvs.get(ugv)
         if ch is None:
-            ch = foxglove.Channel(VIZ_UGV_PREFIX + ugv, schema=_LOCATION_FIX,
+            ch = foxglove.Channel(viz_ugv_topic(ugv), schema=_LOCATION_FIX,
                                   message_encoding="json", context=self._context)
             self._ugvs[ugv] = ch
         ch.log(location_fix_message(ugv, lat, lon, alt, t_ns, heading_deg), log_time=t_ns)
 
     def topics(self) -> list[str]:
         """The advertised topics."""
-        return [TOPIC_VIZ_FIELD, TOPIC_VIZ_OBSTACLES, *(VIZ_UGV_PREFIX + u for u in self._ugvs)]
+        return [TOPIC_VIZ_FIELD, TOPIC_VIZ_OBSTACLES, *(viz_ugv_topic(u) for u in self._ugvs)]
 
     def stop(self) -> None:
         """Close the channels and stop the server. Idempotent."""
