@@ -2,12 +2,13 @@
 
 :func:`open_recording` opens the file read-only and picks one of two paths:
 
-- **Summary intact** (footer, summary CRC and indexes good): the ``mcap`` seeking reader's summary
-  gives channels, counts, time span, metadata and attachments; messages are read chunk by chunk
-  from the chunk index.
+- **Summary intact** (footer, summary CRC and indexes good): the ``mcap`` library's seeking
+  reader gives channels, counts, time span, metadata and attachments, and reads the messages
+  (``iter_messages`` in log-time order, chunk CRCs checked).
 - **Otherwise** (a killed run has no summary; a cut or damaged file has a bad one): a streaming
   scan from the start reads record after record, checks every chunk's CRC, and stops at the first
-  record that is cut short or corrupt.
+  record that is cut short or corrupt. The library cannot say where a cut file's intact part
+  ends, so this scan is our own (it uses the library's record parsers).
 
 Either way :attr:`Recording.end_state` says whether the file is complete or where its intact part
 ends (byte offset, last good log time, error text), and :meth:`Recording.messages` yields the
@@ -161,7 +162,7 @@ def _decompress(chunk: Chunk, offset: int) -> bytes:
         else:
             raise _Corrupt(offset, f"chunk at byte {offset}: unknown compression "
                                    f"{chunk.compression!r}")
-    except zstandard.ZstdError as e:
+    except (zstandard.ZstdError, OverflowError) as e:
         raise _Corrupt(offset, f"chunk at byte {offset}: zstd: {e}") from e
     except ImportError as e:
         raise _Corrupt(offset, f"chunk at byte {offset}: lz4 not installed") from e
@@ -218,6 +219,7 @@ class Recording:
         self._end = EndState(True, size, size, None)
         self._bad_offset: int | None = None          # first corrupt chunk found lazily
         self._verified = False
+        self._reader: SeekingReader | None = None     # the mcap library's reader (summary path)
         self.warnings: list[str] = []
         """Damaged records that could be skipped (a metadata or attachment record)."""
 
@@ -246,7 +248,7 @@ class Recording:
                 return False
         try:
             fh.seek(0)
-            reader = SeekingReader(fh)
+            reader = SeekingReader(fh, validate_crcs=True)
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
                 return False
@@ -271,6 +273,7 @@ class Recording:
             self._span = (stats.message_start_time, stats.message_end_time)
         last = self._span[1] if self._span else None
         self._end = EndState(True, self._size, self._size, last, "", summary_used=True)
+        self._reader = reader
         return True
 
     def _scan(self) -> None:
@@ -433,8 +436,16 @@ class Recording:
             raise _Corrupt(ref.offset, f"chunk at byte {ref.offset}: not a chunk record")
         try:
             chunk = Chunk.read(ReadDataStream(io.BytesIO(memoryview(raw)[9:])))
-        except (McapError, struct.error, UnicodeDecodeError, ValueError) as e:
+        except (McapError, struct.error, UnicodeDecodeError, ValueError, OverflowError) as e:
             raise _Corrupt(ref.offset, f"chunk at byte {ref.offset}: {e}") from e
+        # The sizes inside must describe exactly this record: the mcap library reads a chunk
+        # from the file by its own length fields, and would allocate whatever they say.
+        compression = chunk.compression.encode()
+        at = 9 + 28 + 4 + len(compression)
+        (data_len,) = struct.unpack_from("<Q", raw, at) if len(raw) >= at + 8 else (-1,)
+        if data_len != len(chunk.data) or at + 8 + data_len != ref.length:
+            raise _Corrupt(ref.offset, f"chunk at byte {ref.offset}: length fields disagree "
+                                       f"with the record")
         return _decompress(chunk, ref.offset)
 
     def verify(self) -> EndState:
@@ -507,8 +518,46 @@ class Recording:
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
         """Yield ``(topic, log_time_ns, data)`` of the intact part in log-time order (file order
-        among equal times). A corrupt chunk met on the way ends the intact part there."""
+        among equal times). A corrupt chunk met on the way ends the intact part there.
+
+        With an intact summary whose chunks were CRC-checked (``verify=True`` or after
+        :meth:`verify`), the ``mcap`` library's indexed reader (``SeekingReader.iter_messages``)
+        does the reading. Unchecked chunks are read by our own decoder, which bounds every size
+        field by the bytes actually there (the library trusts a chunk's ``uncompressed_size``
+        and would try to allocate a flipped one). Both give the same order.
+        """
         wanted = None if topics is None else frozenset(topics)
+        if self._reader is not None and self._verified and self._bad_offset is None:
+            yield from self._library_messages(wanted)
+        else:
+            yield from self._own_messages(wanted)
+
+    def _library_messages(self, wanted: frozenset[str] | None) -> Iterator[tuple[str, int, bytes]]:
+        assert self._reader is not None
+        n = 0
+        it = self._reader.iter_messages(topics=None if wanted is None else sorted(wanted),
+                                        log_time_order=True)
+        while True:
+            try:
+                _schema, channel, message = next(it)
+            except StopIteration:
+                return
+            except (McapError, ValueError, KeyError, EOFError, OverflowError, struct.error,
+                    zstandard.ZstdError) as e:
+                # A chunk is corrupt: find which (and so where the intact part ends), then go
+                # on with the chunks before it, in the same order, after what was yielded.
+                self._verified = False
+                self.verify()
+                if self._bad_offset is None:        # not a chunk we can name: end here
+                    self._mark_corrupt(_Corrupt(self._size, f"unreadable message data: {e}"))
+                break
+            n += 1
+            yield channel.topic, message.log_time, bytes(message.data)
+        for k, item in enumerate(self._own_messages(wanted)):
+            if k >= n:
+                yield item
+
+    def _own_messages(self, wanted: frozenset[str] | None) -> Iterator[tuple[str, int, bytes]]:
         cids = {cid for cid, c in self._channels.items() if wanted is None or c.topic in wanted}
         topic_of = {cid: c.topic for cid, c in self._channels.items()}
         # Heap of (time, file offset, index, payload): a chunk enters at its start time with
