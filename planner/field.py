@@ -19,16 +19,34 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from planner.errors import FieldError
-from planner.geo import LocalFrame
+from planner.geo import LocalFrame, mean_origin, wrap_lon
 from planner.model import Box, Interest, MudPatch
 
 __all__ = ["Field", "load_field", "parse_field", "grid_field", "grid_geojson", "build_graph",
-           "DEFAULT_ORIGIN", "gaussian_phi"]
+           "DEFAULT_ORIGIN", "gaussian_phi", "MAX_BOXES", "MAX_FEATURES", "MAX_FIELD_FILE_BYTES",
+           "MAX_RING_VERTICES", "FOREIGN_MEMBER", "file_origin", "check_box_count"]
 
 #: Where synthetic fields are put on the globe when no origin is given (a farm near Davis, CA).
 DEFAULT_ORIGIN = (38.5382, -121.7617)
 
 _ROW_TOL_M = 0.3       # corners whose northing differs by less than this share a node row
+
+#: The most row boxes a field may have (field files, ``field grid``, ``--grid``, a survey):
+#: 400,000 nodes. Larger inputs are refused with one line before anything is built.
+MAX_BOXES = 100_000
+#: The most features a field file may hold (rows plus mud, interest and boundary features).
+MAX_FEATURES = 2 * MAX_BOXES
+#: The largest field file read (bytes); checked before the file is read. A file of
+#: MAX_BOXES rows as ``fieldgw field grid`` writes it is about 48 MB.
+MAX_FIELD_FILE_BYTES = 128 * 1024 * 1024
+#: The most JSON arrays (``[``: positions and rings) a field file may hold, counted in its
+#: bytes before they are parsed, so that parsing stays within a few hundred MB.
+MAX_JSON_ARRAYS = 8 * MAX_FEATURES
+#: The most vertices of one polygon ring (mud, interest, boundary).
+MAX_RING_VERTICES = 10_000
+#: The RFC 7946 foreign member of a field file's FeatureCollection that carries the frame
+#: origin: ``"fieldgw": {"origin": [lat, lon]}``.
+FOREIGN_MEMBER = "fieldgw"
 _MIN_BOX_AREA_M2 = 0.01
 
 
@@ -170,9 +188,13 @@ class Field:
         feats: list[dict[str, Any]] = []
 
         def ring(pts: Sequence[tuple[float, float]]) -> list[list[float]]:
+            # RFC 7946 section 3.1.6: exterior rings counterclockwise (in the ENU plane)
             xs = np.array([p[0] for p in pts])
             ys = np.array([p[1] for p in pts])
+            if _signed_area(xs, ys) < 0:
+                xs, ys = xs[::-1], ys[::-1]
             lat, lon = self.frame.to_geodetic(xs, ys)
+            lon = wrap_lon(lon)
             r = [[round(float(lo), 9), round(float(la), 9)] for la, lo in zip(lat, lon, strict=True)]
             return r + [r[0]]
 
@@ -186,7 +208,8 @@ class Field:
         for it in self.interests:
             if it.radius_m > 0:
                 lat, lon = self.frame.to_geodetic(it.polygon_m[0][0], it.polygon_m[0][1])
-                geom = {"type": "Point", "coordinates": [float(lon), float(lat)]}
+                geom = {"type": "Point", "coordinates": [round(float(wrap_lon(lon)), 9),
+                                                         round(float(lat), 9)]}
                 props = {"kind": "interest", "weight": it.weight, "radius_m": it.radius_m}
             else:
                 geom = {"type": "Polygon", "coordinates": [ring(it.polygon_m)]}
@@ -195,9 +218,16 @@ class Field:
         if self.boundary_m:
             feats.append({"type": "Feature", "properties": {"kind": "boundary"},
                           "geometry": {"type": "Polygon", "coordinates": [ring(self.boundary_m)]}})
+        # RFC 7946 section 7.1: no "properties" member on a FeatureCollection; the frame's
+        # origin travels in a foreign member of our own (docs/field-file.md)
         return {"type": "FeatureCollection",
-                "properties": {"origin": [self.frame.lat0_deg, self.frame.lon0_deg]},
+                FOREIGN_MEMBER: {"origin": [self.frame.lat0_deg, self.frame.lon0_deg]},
                 "features": feats}
+
+
+def _signed_area(xs: np.ndarray, ys: np.ndarray) -> float:
+    """Twice the signed area of a ring (> 0: counterclockwise)."""
+    return float(np.dot(xs, np.roll(ys, -1)) - np.dot(np.roll(xs, -1), ys))
 
 
 def gaussian_phi(xy_m: np.ndarray) -> np.ndarray:
@@ -358,6 +388,7 @@ def grid_field(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0
     """
     if rows < 1 or cols < 1:
         raise FieldError("--grid", "RxC", "needs at least one row and one column")
+    check_box_count(rows, cols)      # before anything is allocated
     if min(box_l_m, box_w_m) <= 0 or gap_m <= 0:
         raise FieldError("--grid", "--box/--gap", "box sizes and gap must be > 0")
     width = cols * box_l_m + (cols - 1) * gap_m
@@ -375,9 +406,29 @@ def grid_field(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0
                        interests, max_link_m=link)
 
 
+def check_box_count(rows: int, cols: int, source: str = "--grid") -> None:
+    """Refuse a grid of more than :data:`MAX_BOXES` boxes before anything is allocated.
+
+    Raises
+    ------
+    FieldError
+        One line: the box count asked for and the limit.
+    """
+    if rows * cols > MAX_BOXES:
+        raise FieldError(source, "", f"{rows} x {cols} = {rows * cols} boxes is more than "
+                         f"the {MAX_BOXES} a field may have")
+
+
 def grid_geojson(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0,
                  gap_m: float = 1.0, origin: tuple[float, float] = DEFAULT_ORIGIN) -> dict[str, Any]:
-    """The GeoJSON of a regular grid field (see :func:`grid_field`)."""
+    """The GeoJSON of a regular grid field (see :func:`grid_field`).
+
+    Raises
+    ------
+    FieldError
+        More than :data:`MAX_BOXES` boxes (checked before anything is built).
+    """
+    check_box_count(rows, cols, "--rows/--cols")
     return grid_field(rows, cols, box_l_m, box_w_m, gap_m, origin).to_geojson()
 
 
@@ -396,17 +447,53 @@ def load_field(path: str | Path, origin: tuple[float, float] | None = None,
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        size = p.stat().st_size
+        if size > MAX_FIELD_FILE_BYTES:
+            raise FieldError(str(p), "", f"{size} bytes is more than the "
+                             f"{MAX_FIELD_FILE_BYTES // (1024 * 1024)} MiB a field file may have")
+        data = p.read_bytes()
     except OSError as e:
         raise FieldError(str(p), "", f"cannot read: {e.strerror or e}") from None
+    # bound the parse before it starts: json.loads of a million features takes gigabytes
+    n_feat = data.count(b'"Feature"')
+    if n_feat > MAX_FEATURES:
+        raise FieldError(str(p), "features", f"{n_feat} features is more than the "
+                         f"{MAX_FEATURES} a field file may have (at most {MAX_BOXES} rows)")
+    n_arr = data.count(b"[")
+    if n_arr > MAX_JSON_ARRAYS:
+        raise FieldError(str(p), "", f"{n_arr} JSON arrays (coordinates) is more than the "
+                         f"{MAX_JSON_ARRAYS} a field file may have")
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise FieldError(str(p), "", "not GeoJSON: not UTF-8 text") from None
+    del data
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise FieldError(str(p), f"line {e.lineno} column {e.colno}",
                          f"not GeoJSON: invalid JSON ({e.msg})") from None
+    except RecursionError:
+        raise FieldError(str(p), "", "not GeoJSON: JSON nested too deeply") from None
+    del text
     return parse_field(doc, str(p), origin, max_link_m)
+
+
+def file_origin(doc: Any) -> tuple[float, float] | None:
+    """The frame origin a field document carries, as (lat, lon), or None.
+
+    Read from the foreign member ``"fieldgw": {"origin": [lat, lon]}``; files written before
+    it carried the origin in a top-level ``properties`` member (not RFC 7946), still read.
+    """
+    if not isinstance(doc, dict):
+        return None
+    for member in (FOREIGN_MEMBER, "properties"):
+        m = doc.get(member)
+        o = m.get("origin") if isinstance(m, dict) else None
+        if isinstance(o, list) and len(o) == 2 and all(map(_num, o)) \
+                and -90 <= o[0] <= 90 and -180 <= o[1] <= 180:
+            return (float(o[0]), float(o[1]))
+    return None
 
 
 def _num(v: Any) -> TypeGuard[float]:
@@ -420,6 +507,9 @@ def _lonlat_ring(geom: Any, src: str, where: str) -> list[tuple[float, float]]:
     if not isinstance(coords, list) or not coords or not isinstance(coords[0], list):
         raise FieldError(src, where, "Polygon has no coordinates")
     ring = coords[0]
+    if len(ring) > MAX_RING_VERTICES:
+        raise FieldError(src, where, f"{len(ring)} vertices is more than the "
+                         f"{MAX_RING_VERTICES} a polygon may have")
     out = []
     for i, c in enumerate(ring):
         if not isinstance(c, list) or len(c) < 2 or not _num(c[0]) or not _num(c[1]):
@@ -443,6 +533,9 @@ def parse_field(doc: Any, source: str = "<field>", origin: tuple[float, float] |
     feats = doc.get("features")
     if not isinstance(feats, list):
         raise FieldError(source, "features", "missing or not a list")
+    if len(feats) > MAX_FEATURES:
+        raise FieldError(source, "features", f"{len(feats)} features is more than the "
+                         f"{MAX_FEATURES} a field file may have (at most {MAX_BOXES} rows)")
     rings: list[tuple[int, str, list[tuple[float, float]], dict[str, Any]]] = []
     points: list[tuple[int, tuple[float, float], dict[str, Any]]] = []
     for i, ft in enumerate(feats):
@@ -468,14 +561,15 @@ def parse_field(doc: Any, source: str = "<field>", origin: tuple[float, float] |
     row_rings = [r for r in rings if r[1] == "row"]
     if not row_rings:
         raise FieldError(source, "features", "no 'row' features: a field needs plant rows")
+    if len(row_rings) > MAX_BOXES:
+        raise FieldError(source, "features", f"{len(row_rings)} row features is more than the "
+                         f"{MAX_BOXES} a field may have")
     if origin is None:
-        doc_origin = (doc.get("properties") or {}).get("origin") if isinstance(
-            doc.get("properties"), dict) else None
-        if isinstance(doc_origin, list) and len(doc_origin) == 2 and all(map(_num, doc_origin)):
-            origin = (float(doc_origin[0]), float(doc_origin[1]))
-        else:
-            allc = np.array([c for r in row_rings for c in r[2]])
-            origin = (float(allc[:, 1].mean()), float(allc[:, 0].mean()))
+        origin = file_origin(doc)
+    if origin is None:
+        # the centre of the row corners (right across the 180th meridian and near the poles)
+        allc = np.array([c for r in row_rings for c in r[2]])
+        origin = mean_origin(allc[:, 1], allc[:, 0])
     frame = LocalFrame(origin[0], origin[1])
 
     def to_m(ring: list[tuple[float, float]]) -> tuple[tuple[float, float], ...]:

@@ -1,6 +1,10 @@
+import contextlib
+import dataclasses
 import json
 import math
+import resource
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -149,3 +153,147 @@ def test_gaussian_phi_is_centred():
     assert phi.max() <= 1.0 and phi.min() > 0
     # symmetric field: phi symmetric under the 180-degree rotation of node ids
     assert np.allclose(phi, phi[::-1])
+
+
+# --------------------------------------------------------------------------------------------
+# RFC 7946 (issue #12): no top-level "properties", exterior rings counterclockwise
+
+
+def _rfc7946_problems(doc):
+    """What an independent validator (geojson-validator) and RFC 7946 section 7.1 object to."""
+    import logging
+
+    import geojson_validator
+
+    logging.getLogger("geojson_validator").setLevel(logging.ERROR)
+    with contextlib.suppress(Exception):
+        geojson_validator.configure_logging(enabled=False)
+    out = dict(geojson_validator.validate_structure(doc))
+    res = geojson_validator.validate_geometries(
+        doc, criteria_problematic=("holes", "self_intersection", "duplicate_nodes",
+                                   "3d_coordinates", "outside_lat_lon_boundaries"))
+    out.update({f"invalid {k}": v for k, v in res["invalid"].items()})
+    out.update({f"problematic {k}": v for k, v in res["problematic"].items()})
+    # section 7.1: members of Features are not allowed on a FeatureCollection
+    for member in ("properties", "geometry", "coordinates"):
+        if member in doc:
+            out[f"FeatureCollection has a '{member}' member"] = [member]
+    return out
+
+
+def _full_field():
+    from planner.model import Interest, MudPatch
+
+    g = grid_field(3, 3, 10, 2, 1, origin=(45.0, 7.0))
+    mud = [MudPatch(0, ((0, 0), (4, 0), (4, 3), (0, 3)), 2.0)]
+    interests = [Interest(((-5.5, -3), (5.5, -3), (5.5, 3), (-5.5, 3)), 1.0),
+                 Interest(((3.0, 1.0),), 2.0, 4.0)]
+    f = g.with_mud(mud).with_interests(interests)
+    return dataclasses.replace(f, boundary_m=((-20, -6), (-20, 6), (20, 6), (20, -6)))
+
+
+def test_field_files_are_valid_rfc7946(tmp_path, fieldgw_cmd):
+    out = tmp_path / "grid.geojson"
+    r = subprocess.run(fieldgw_cmd + ["field", "grid", "--rows", "3", "--cols", "2", "-o",
+                                      str(out)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    cli_doc = json.loads(out.read_text())
+    for doc in (cli_doc, _full_field().to_geojson(), grid_geojson(2, 2, origin=(-17.0, 180.0))):
+        assert _rfc7946_problems(doc) == {}
+        assert doc["fieldgw"]["origin"] == [pytest.approx(v) for v in doc["fieldgw"]["origin"]]
+    # ... and the validator does catch what was written before
+    old = json.loads(out.read_text())
+    old["properties"] = old.pop("fieldgw")
+    for ft in old["features"]:
+        ft["geometry"]["coordinates"][0].reverse()
+    probs = _rfc7946_problems(old)
+    assert "FeatureCollection has a 'properties' member" in probs
+    assert "invalid exterior_not_ccw" in probs
+
+
+def test_full_field_round_trips_through_geojson():
+    f = _full_field()
+    g = parse_field(f.to_geojson(), "full")
+    assert np.array_equal(g.src, f.src) and np.allclose(g.xy_m, f.xy_m, atol=1e-3)
+    assert len(g.mud) == 1 and len(g.interests) == 2 and len(g.boundary_m) == 4
+    assert np.array_equal(g.phi(), f.phi())
+
+
+def test_old_files_with_a_properties_origin_still_load():
+    doc = grid_geojson(2, 2, origin=(45.0, 7.0))
+    doc["properties"] = {"origin": [45.0001, 7.0001]}
+    del doc["fieldgw"]
+    f = parse_field(doc, "old")
+    assert (f.frame.lat0_deg, f.frame.lon0_deg) == (45.0001, 7.0001)
+
+
+# --------------------------------------------------------------------------------------------
+# unbounded inputs (issue #12): refused with one line before the memory goes
+
+
+def _one_line_exit_2(r):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr
+    return lines[0]
+
+
+def test_million_feature_file_is_refused_before_parsing(tmp_path, fieldgw_cmd):
+    from planner.field import MAX_FEATURES
+
+    p = tmp_path / "million.geojson"
+    feat = b'{"type":"Feature","properties":{"kind":"row"},"geometry":null}'
+    n = 1_000_000
+    with p.open("wb") as fh:
+        fh.write(b'{"type":"FeatureCollection","features":[')
+        fh.write(b",".join([feat] * n))
+        fh.write(b"]}")
+    assert p.stat().st_size < 128 * 1024 * 1024      # under the size limit: the count refuses
+    t0 = time.monotonic()
+    r = subprocess.run(fieldgw_cmd + ["field", "check", str(p)], capture_output=True,
+                       text=True, timeout=120)
+    elapsed = time.monotonic() - t0
+    rss_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss    # the largest child's
+    line = _one_line_exit_2(r)
+    assert f"{n} features" in line and str(MAX_FEATURES) in line and str(p) in line
+    assert elapsed < 30
+    assert rss_kb < 600_000, rss_kb          # KB: well under the 3.5 GB of the issue
+
+
+def test_huge_file_is_refused_by_size(tmp_path):
+    from planner.field import MAX_FIELD_FILE_BYTES
+
+    p = tmp_path / "huge.geojson"
+    with p.open("wb") as fh:              # sparse: no disk used
+        fh.truncate(MAX_FIELD_FILE_BYTES + 1)
+    with pytest.raises(FieldError, match="MiB a field file may have"):
+        load_field(p)
+
+
+def test_too_many_coordinates_and_deep_nesting_are_refused(tmp_path):
+    p = tmp_path / "verts.geojson"
+    ring = [[7.0 + 1e-6 * i, 45.0] for i in range(20_000)]
+    p.write_text(json.dumps(_doc([_row(SQ), {"type": "Feature",
+                                             "properties": {"kind": "boundary"},
+                                             "geometry": {"type": "Polygon",
+                                                          "coordinates": [ring]}}])))
+    with pytest.raises(FieldError, match="feature 1: 20000 vertices"):
+        load_field(p)
+    p.write_text("[" * 200_000 + "]" * 200_000)
+    with pytest.raises(FieldError, match="JSON arrays|nested too deeply"):
+        load_field(p)
+    p.write_text('{"type": "FeatureCollection", "features": ' + "[" * 100_000
+                 + "]" * 100_000 + "}")
+    with pytest.raises(FieldError, match="nested too deeply"):
+        load_field(p)
+
+
+def test_huge_grid_is_refused_before_allocating(fieldgw_cmd):
+    t0 = time.monotonic()
+    r = subprocess.run(fieldgw_cmd + ["field", "grid", "--rows", "100000", "--cols", "100000"],
+                       capture_output=True, text=True, timeout=60)
+    line = _one_line_exit_2(r)
+    assert "10000000000 boxes" in line and "100000" in line
+    assert time.monotonic() - t0 < 30
+    with pytest.raises(FieldError, match="boxes is more than"):
+        grid_field(317, 317)
