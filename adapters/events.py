@@ -10,7 +10,7 @@ from __future__ import annotations
 import msgspec
 
 __all__ = ["UavState", "ObstacleTrack", "ObstacleLost", "TerrainPatch", "RowBox", "Hotspot",
-           "LinkHealth", "UavEvent"]
+           "SurveyStatus", "LinkHealth", "UavEvent"]
 
 
 class UavState(msgspec.Struct, frozen=True, tag=True):
@@ -89,6 +89,20 @@ class Hotspot(msgspec.Struct, frozen=True, tag=True):
     weight: float
 
 
+class SurveyStatus(msgspec.Struct, frozen=True, tag=True):
+    """Progress of a row survey pass (FIELD_SURVEY_STATUS).
+
+    ``rows_total`` is 0 when the UAV does not know how many rows it will report; ``done``
+    says the pass is complete (the mission may start, docs/field-file.md).
+    """
+
+    survey_id: int
+    rows_total: int
+    rows_sent: int
+    done: bool
+    t_ns: int
+
+
 class LinkHealth(msgspec.Struct, frozen=True, tag=True):
     """The UAV link went up or down."""
 
@@ -97,4 +111,5 @@ class LinkHealth(msgspec.Struct, frozen=True, tag=True):
     reason: str = ""
 
 
-UavEvent = UavState | ObstacleTrack | ObstacleLost | TerrainPatch | RowBox | Hotspot | LinkHealth
+UavEvent = (UavState | ObstacleTrack | ObstacleLost | TerrainPatch | RowBox | Hotspot | SurveyStatus
+            | LinkHealth)

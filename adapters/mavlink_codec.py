@@ -47,7 +47,15 @@ from typing import Any
 import msgspec
 
 from adapters.errors import EncodeError
-from adapters.events import Hotspot, LinkHealth, ObstacleTrack, RowBox, TerrainPatch, UavState
+from adapters.events import (
+    Hotspot,
+    LinkHealth,
+    ObstacleTrack,
+    RowBox,
+    SurveyStatus,
+    TerrainPatch,
+    UavState,
+)
 from adapters.mavlink_dialect import (
     MSG_FIELD_HOTSPOT,
     MSG_FIELD_ROW_BOX,
@@ -61,7 +69,7 @@ from planner.geo import LocalFrame
 __all__ = ["MavlinkDecoder", "MavlinkEncoder", "RawFrame", "FastEnu", "REASONS",
            "field_bounds_of", "MSG_HEARTBEAT", "MSG_GLOBAL_POSITION_INT", "MSG_ADSB_VEHICLE",
            "MSG_CAMERA_TRACKING_GEO_STATUS", "MSG_FIELD_TERRAIN_PATCH", "MSG_FIELD_ROW_BOX",
-           "MSG_FIELD_HOTSPOT", "ADSB_EMITTER_SERVICE_SURFACE", "ADSB_EMITTER_POINT_OBSTACLE"]
+           "MSG_FIELD_HOTSPOT", "MSG_FIELD_SURVEY_STATUS", "ADSB_EMITTER_SERVICE_SURFACE", "ADSB_EMITTER_POINT_OBSTACLE"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +77,7 @@ MSG_HEARTBEAT = 0
 MSG_GLOBAL_POSITION_INT = 33
 MSG_ADSB_VEHICLE = 246
 MSG_CAMERA_TRACKING_GEO_STATUS = 276
+MSG_FIELD_SURVEY_STATUS = 52503      # adapters/dialect/field.xml (survey owner)
 
 ADSB_EMITTER_SERVICE_SURFACE = 18
 ADSB_EMITTER_POINT_OBSTACLE = 19
@@ -279,6 +288,7 @@ class MavlinkDecoder:
             MSG_FIELD_TERRAIN_PATCH: self._terrain_patch,
             MSG_FIELD_ROW_BOX: self._row_box,
             MSG_FIELD_HOTSPOT: self._hotspot,
+            MSG_FIELD_SURVEY_STATUS: self._survey_status,
         }
         # msgid -> (crc extra byte, unpack, payload size, handler or None)
         self._specs: dict[int, tuple[bytes, Any, int, Any]] = {}
@@ -611,6 +621,14 @@ class MavlinkDecoder:
             raise _Reject("outside_field", f"{what} at ({x:.0f}, {y:.0f}) m")
         return Hotspot(self._t_ns, hid, lat, lon, x, y, float(radius), float(weight))
 
+    def _survey_status(self, t: tuple[Any, ...], sysid: int, compid: int) -> SurveyStatus:
+        ix = self._idx[MSG_FIELD_SURVEY_STATUS]
+        done = t[ix["done"]]
+        total, sent = t[ix["rows_total"]], t[ix["rows_sent"]]
+        if done > 1:
+            raise _Reject("out_of_range", f"FIELD_SURVEY_STATUS {t[ix['survey_id']]}: done {done}")
+        return SurveyStatus(t[ix["survey_id"]], total, sent, bool(done), self._t_ns)
+
 
 def _flat_index(cls: Any) -> dict[str, int]:
     """Index of each field in the flat tuple the message's unpacker returns (wire order;
@@ -758,6 +776,16 @@ class MavlinkEncoder:
             int(row_id), [_dege7(c[0], _MAX_DEGE7_LAT, "corner lat") for c in corners_deg],
             [_dege7(c[1], _MAX_DEGE7_LON, "corner lon") for c in corners_deg],
             _finite(confidence, "confidence")))
+
+    def survey_status(self, survey_id: int, rows_total: int, rows_sent: int,
+                      done: bool) -> bytes:
+        """FIELD_SURVEY_STATUS (``rows_total`` 0: unknown)."""
+        for v, what in ((survey_id, "survey_id"), (rows_total, "rows_total"),
+                        (rows_sent, "rows_sent")):
+            if not 0 <= int(v) <= 0xFFFFFFFF:
+                raise EncodeError(f"{what} out of range: {v!r}")
+        return self.pack(self.dialect.MAVLink_field_survey_status_message(
+            int(survey_id), int(rows_total), int(rows_sent), 1 if done else 0))
 
     def hotspot(self, hotspot_id: int, lat_deg: float, lon_deg: float, radius_m: float,
                 weight: float) -> bytes:

@@ -3,7 +3,7 @@
   fieldgw field dialect: what a survey UAV reports about a crop field besides moving machinery
   (which travels as common ADSB_VEHICLE / CAMERA_TRACKING_GEO_STATUS).
 
-  Message ids 52500..52502: free in common.xml and ardupilotmega.xml (and in every dialect
+  Message ids 52500..52503: free in common.xml and ardupilotmega.xml (and in every dialect
   pymavlink 2.4.50 ships: csAirLink uses 52000-52001, cubepilot 50001-50005, storm32 60000+).
   Positions are WGS84 degE7; the gateway converts them to the field's ENU frame.
   Generate with pymavlink's mavgen (the gateway does it at first use and caches the result);
@@ -39,6 +39,13 @@
       <field type="int32_t" name="lon" units="degE7">Longitude of the centre.</field>
       <field type="float" name="radius" units="m">Radius of the disc.</field>
       <field type="float" name="weight">Weight (&gt; 0).</field>
+    </message>
+    <message id="52503" name="FIELD_SURVEY_STATUS">
+      <description>Progress of a row survey (the FIELD_ROW_BOX detections of one pass). Sent at least once a second while surveying and a few times with done = 1 at the end of the pass; a gateway building its field from the rows starts the mission on done (docs/field-file.md).</description>
+      <field type="uint32_t" name="survey_id">Survey pass id; a new pass (e.g. a second flight over missed rows) takes a new id.</field>
+      <field type="uint32_t" name="rows_total">Rows the UAV expects to report in this pass; 0 if unknown.</field>
+      <field type="uint32_t" name="rows_sent">FIELD_ROW_BOX messages sent so far in this pass.</field>
+      <field type="uint8_t" name="done">1 when the pass is complete (no more rows of this survey_id), else 0.</field>
     </message>
   </messages>
 </mavlink>
