@@ -10,6 +10,12 @@ liveliness subscriber with history on ``fieldgw/<field>/ugv/*/alive``.
 Every sample in and out is also given to ``tap(direction, key, payload, t_ns)`` (direction
 ``"in"`` or ``"out"``) for the recorder. Liveliness changes have no payload; they are tapped
 as ``{"t_ns": ..., "alive": true|false}`` on the token's key.
+
+The gateway holds its own liveliness token ``fieldgw/<field>/gateway/alive`` while the link is
+open: UGVs hold when it drops (:class:`UgvEndpoint`'s ``on_gateway``). Without authentication
+anyone may publish on a UGV's state key, so states that jump faster than the UGV can drive
+are rejected (:class:`JumpGuard`, ``rej_jump``), and a waypoint the UGV visibly did not take
+(it stands still elsewhere) is sent again (``tx_resend``). Key space and payloads: docs/zenoh.md.
 """
 
 from __future__ import annotations
@@ -18,12 +24,15 @@ import asyncio
 import concurrent.futures
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
+import msgspec
 import zenoh
 
 from adapters.errors import DecodeError, TransportError
@@ -44,6 +53,8 @@ from adapters.zenoh_payloads import (
     encode_state,
     encode_status,
     encode_waypoint,
+    gateway_alive_key,
+    is_known_status,
     parse_ugv_key,
     plan_key,
     state_key,
@@ -51,7 +62,7 @@ from adapters.zenoh_payloads import (
     waypoint_key,
 )
 
-__all__ = ["UgvLink", "UgvEndpoint", "Tap", "RateLimitedLog"]
+__all__ = ["UgvLink", "UgvEndpoint", "Tap", "RateLimitedLog", "JumpGuard"]
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +116,103 @@ class _Counters:
             return dict(self._c)
 
 
+_M_PER_DEG = 111_320.0
+
+
+def _ground_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    """Distance in metres between two WGS84 points (equirectangular; fine below ~10 km)."""
+    dlon = (lon2 - lon1 + 180.0) % 360.0 - 180.0
+    k = math.cos(math.radians(0.5 * (lat1 + lat2)))
+    return _M_PER_DEG * math.hypot(lat2 - lat1, dlon * k)
+
+
+@dataclass(frozen=True)
+class _Anchor:
+    t_ns: int          # the UGV's stamp
+    rx_ns: int         # our receive clock
+    lat: float
+    lon: float
+    x_m: float | None
+    y_m: float | None
+
+
+class JumpGuard:
+    """Rejects UGV states that move faster than a UGV can drive (sans-I/O, fake-time testable).
+
+    Each UGV has an anchor: its last accepted state. A new state is accepted when it is no
+    farther from the anchor than ``max_speed_mps * dt + slack_m``; ``dt`` is the time between
+    the two on *our* receive clock, plus at most ``stamp_credit_s`` more when the UGV's own
+    stamps say more time passed (samples delayed and delivered in a bunch). A state whose stamp
+    is not newer than the anchor's is ``stale``. Both lat/lon and, when both states carry
+    them, ``x_m``/``y_m`` are checked. When no state was accepted for ``reanchor_after_s`` (a
+    UGV carried elsewhere, a restarted clock) the next state becomes the anchor; so does the
+    first one, and the first after :meth:`forget` (the UGV left). An impostor that publishes
+    on a UGV's key while that UGV reports is thereby rejected; one that is alone on the key
+    is not (the secure profile stops that: docs/zenoh-field-setup.md).
+
+    Parameters
+    ----------
+    max_speed_mps : float
+        The fastest a UGV drives (``gateway.max_ugv_speed_mps``).
+    slack_m : float
+        Position noise allowed on top (GNSS jumps, rounding).
+    stamp_credit_s : float
+    reanchor_after_s : float
+
+    Examples
+    --------
+    >>> from adapters.zenoh_payloads import UgvState
+    >>> g = JumpGuard(max_speed_mps=5.0, slack_m=1.0)
+    >>> s0 = UgvState(t_ns=10**9, lat=45.0, lon=7.0, heading_deg=0, speed_mps=0, node=None,
+    ...               status="idle")
+    >>> g.check("u", s0, rx_ns=10**9) is None
+    True
+    >>> far = msgspec.structs.replace(s0, t_ns=2 * 10**9, lat=45.001)   # 111 m in 1 s
+    >>> g.check("u", far, rx_ns=2 * 10**9)
+    'jump'
+    """
+
+    def __init__(self, max_speed_mps: float = 5.0, slack_m: float = 3.0,
+                 stamp_credit_s: float = 1.0, reanchor_after_s: float = 3.0) -> None:
+        if not (math.isfinite(max_speed_mps) and max_speed_mps > 0):
+            raise ValueError(f"max_speed_mps must be > 0, not {max_speed_mps!r}")
+        self.max_speed_mps = float(max_speed_mps)
+        self.slack_m = float(slack_m)
+        self.stamp_credit_s = float(stamp_credit_s)
+        self.reanchor_after_s = float(reanchor_after_s)
+        self._anchor: dict[str, _Anchor] = {}
+        self._lock = threading.Lock()
+
+    def forget(self, ugv: str) -> None:
+        """Drop the anchor of ``ugv`` (its token dropped: it may come back elsewhere)."""
+        with self._lock:
+            self._anchor.pop(ugv, None)
+
+    def check(self, ugv: str, st: UgvState, rx_ns: int) -> str | None:
+        """None if ``st`` is accepted (it becomes the anchor), else the reason: ``"jump"`` or
+        ``"stale"``."""
+        new = _Anchor(st.t_ns, rx_ns, st.lat, st.lon, st.x_m, st.y_m)
+        with self._lock:
+            a = self._anchor.get(ugv)
+            if a is None or rx_ns - a.rx_ns > self.reanchor_after_s * 1e9:
+                self._anchor[ugv] = new
+                return None
+            if st.t_ns <= a.t_ns:
+                return "stale"
+            rx_dt = max(0.0, (rx_ns - a.rx_ns) / 1e9)
+            stamp_dt = (st.t_ns - a.t_ns) / 1e9
+            dt = max(rx_dt, min(stamp_dt, rx_dt + self.stamp_credit_s))
+            limit = self.max_speed_mps * dt + self.slack_m
+            d = _ground_m(a.lat, a.lon, st.lat, st.lon)
+            if (a.x_m is not None and a.y_m is not None and st.x_m is not None
+                    and st.y_m is not None):
+                d = max(d, math.hypot(st.x_m - a.x_m, st.y_m - a.y_m))
+            if d > limit:
+                return "jump"
+            self._anchor[ugv] = new
+            return None
+
+
 def _bytes(sample: zenoh.Sample) -> bytes:
     return sample.payload.to_bytes()
 
@@ -136,17 +244,28 @@ class UgvLink:
         thread-safe).
     clock : callable
         ``clock() -> int`` ns, the receive clock (default ``time.time_ns``).
+    max_ugv_speed_mps : float
+        States that jump faster than this are rejected (``rej_jump``; see :class:`JumpGuard`).
+        The mission config's ``gateway.max_ugv_speed_mps``.
+    resend_after_s : float or None
+        Send a UGV its last waypoint again (same ``seq``, new ``t_ns``; counted ``tx_resend``)
+        when, this long after it was sent, the UGV reports ``idle`` or ``holding`` on another
+        node: the waypoint was lost, or a forged one took its place. None: never.
 
     Attributes
     ----------
     counters : dict of str to int
-        A snapshot: ``rx_state``, ``tx_waypoint``, ``tx_plan``, ``status_queries`` and one
-        key per rejection reason (``rej_<reason>``).
+        A snapshot: ``rx_state``, ``tx_waypoint``, ``tx_resend``, ``tx_plan``,
+        ``status_queries``, ``unknown_status`` (states kept whose status is not one of
+        :data:`~adapters.zenoh_payloads.STATUSES`) and one key per rejection reason
+        (``rej_<reason>``, e.g. ``rej_jump``, ``rej_stale``, ``rej_bad_json``).
     """
 
     def __init__(self, session: zenoh.Session, field_id: str, ugv_ids: Iterable[str],
                  loop: asyncio.AbstractEventLoop, on_event: Callable[[UgvEvent], None],
-                 tap: Tap | None = None, clock: Callable[[], int] = time.time_ns) -> None:
+                 tap: Tap | None = None, clock: Callable[[], int] = time.time_ns,
+                 max_ugv_speed_mps: float = 5.0,
+                 resend_after_s: float | None = 3.0) -> None:
         self._session = session
         self.field_id = check_id(field_id, "field id")
         self.ugv_ids = tuple(check_id(u, "UGV id") for u in ugv_ids)
@@ -161,7 +280,11 @@ class UgvLink:
         self._wp_pubs: dict[str, zenoh.Publisher] = {}
         self._plan_pub: zenoh.Publisher | None = None
         self._status_q: Any = None
+        self._token: Any = None
         self._lock = threading.Lock()
+        self.guard = JumpGuard(max_ugv_speed_mps)
+        self._resend_ns = None if resend_after_s is None else int(resend_after_s * 1e9)
+        self._last_wp: dict[str, tuple[Waypoint, int]] = {}   # ugv -> (waypoint, sent at)
         try:
             for u in self.ugv_ids:
                 key = state_key(self.field_id, u)
@@ -173,6 +296,7 @@ class UgvLink:
                                                        encoding=zenoh.Encoding(ENCODING))
             self._decls.append(session.liveliness().declare_subscriber(
                 alive_wildcard(self.field_id), self._on_alive_sample, history=True))
+            self._token = session.liveliness().declare_token(gateway_alive_key(self.field_id))
         except zenoh.ZError as e:
             self.close()
             raise TransportError(f"zenoh: cannot declare the UGV link: {e}") from None
@@ -211,8 +335,39 @@ class UgvLink:
         except DecodeError as e:
             self._reject(key, e)
             return
+        why = self.guard.check(st.ugv, st, t_ns)
+        if why is not None:
+            self._reject(key, DecodeError(why, "state moves faster than max_ugv_speed_mps "
+                                          f"({self.guard.max_speed_mps:g} m/s) from the last "
+                                          "accepted one" if why == "jump" else
+                                          "stamp not newer than the last accepted state"))
+            return
+        if not is_known_status(st.status):
+            self._counters.add("unknown_status")
+            self._rlog.reject(key, DecodeError("unknown_status", f"status {st.status!r} is not "
+                                               "a known one; state kept"))
         self._counters.add("rx_state")
         self._deliver(st)
+        self._maybe_resend(st, t_ns)
+
+    def _maybe_resend(self, st: UgvState, t_ns: int) -> None:
+        if self._resend_ns is None or st.status not in ("idle", "holding"):
+            return
+        with self._lock:
+            last = self._last_wp.get(st.ugv)
+            if (last is None or last[0].hold or st.node == last[0].node
+                    or t_ns - last[1] < self._resend_ns):
+                return
+            wp = msgspec.structs.replace(last[0], t_ns=self._clock())
+            self._last_wp[st.ugv] = (wp, t_ns)
+            pub = self._wp_pubs.get(st.ugv)
+        if pub is None:
+            return
+        log.info("UGV %s stands still at node %s, not at its waypoint's node %d: sending it "
+                 "again", st.ugv, st.node, wp.node)
+        with contextlib.suppress(TransportError):
+            self._put(pub, waypoint_key(self.field_id, st.ugv), encode_waypoint(wp),
+                      "tx_resend")
 
     def _on_alive_sample(self, sample: zenoh.Sample) -> None:
         t_ns = self._clock()
@@ -226,6 +381,10 @@ class UgvLink:
             self._reject(key, DecodeError("unknown_ugv", f"UGV {ugv!r} is not in the mission"))
             return
         alive = sample.kind == zenoh.SampleKind.PUT
+        self.guard.forget(ugv)
+        if not alive:
+            with self._lock:       # where it is when it comes back is learnt again
+                self._last_wp.pop(ugv, None)
         if self._tap is not None:
             self._tap("in", key, _alive_payload(t_ns, alive), t_ns)
         self._counters.add("rx_joined" if alive else "rx_left")
@@ -259,6 +418,8 @@ class UgvLink:
         pub = self._wp_pubs[ugv]
         payload = encode_waypoint(wp)
         self._put(pub, waypoint_key(self.field_id, ugv), payload, "tx_waypoint")
+        with self._lock:
+            self._last_wp[ugv] = (wp, self._clock())
         return payload
 
     def publish_plan(self, plan: Plan) -> bytes:
@@ -310,12 +471,14 @@ class UgvLink:
         return fut.result(timeout=_STATUS_TIMEOUT_S)
 
     def close(self) -> None:
-        """Undeclare everything (the session stays open; its owner closes it)."""
+        """Undeclare everything, the gateway's token first (the UGVs hold at once); the
+        session stays open (its owner closes it)."""
         self._closed = True
         with self._lock:
-            objs: list[Any] = [*self._decls, *self._wp_pubs.values(), self._plan_pub,
-                               self._status_q]
+            objs: list[Any] = [self._token, *self._decls, *self._wp_pubs.values(),
+                               self._plan_pub, self._status_q]
             self._decls, self._wp_pubs, self._plan_pub, self._status_q = [], {}, None, None
+            self._token = None
         for o in objs:
             if o is None:
                 continue
@@ -324,9 +487,12 @@ class UgvLink:
 
 
 class UgvEndpoint:
-    """The UGV's side: liveliness token, waypoint subscriber, state publisher.
+    """The UGV's side: liveliness token, waypoint subscriber, state publisher, and a watch
+    on the gateway's liveliness token ``fieldgw/<field>/gateway/alive``.
 
-    Shared by the mock UGV and the MAVLink rover bridge.
+    Shared by the mock UGV and the MAVLink rover bridge. A UGV should hold when the gateway's
+    token drops (``on_gateway(False)``) and go on only with the next waypoint it receives
+    (docs/zenoh.md, "The gateway's liveliness token").
 
     Parameters
     ----------
@@ -341,15 +507,24 @@ class UgvEndpoint:
         As for :class:`UgvLink`.
     clock : callable
         ``clock() -> int`` ns.
+    on_gateway : callable, optional
+        ``on_gateway(alive)`` when the gateway's token appears (True: also at start if the
+        gateway is already up) or drops (False: the gateway closed its link, or it froze or
+        lost the network for longer than the lease *its* session announced); called on a
+        zenoh thread.
 
     Attributes
     ----------
     counters : dict of str to int
+        ``rx_waypoint``, ``tx_state``, ``gateway_up``, ``gateway_lost``, ``rej_<reason>``.
+    gateway_alive : bool or None
+        The gateway's token as last seen (None: never seen).
     """
 
     def __init__(self, session: zenoh.Session, field_id: str, ugv: str,
                  on_waypoint: Callable[[Waypoint], None], tap: Tap | None = None,
-                 clock: Callable[[], int] = time.time_ns) -> None:
+                 clock: Callable[[], int] = time.time_ns,
+                 on_gateway: Callable[[bool], None] | None = None) -> None:
         self.field_id = check_id(field_id, "field id")
         self.ugv = check_id(ugv, "UGV id")
         self._on_waypoint = on_waypoint
@@ -362,12 +537,17 @@ class UgvEndpoint:
         self._seq_lock = threading.Lock()
         self._state_key = state_key(self.field_id, self.ugv)
         self._closed = False
+        self._on_gateway = on_gateway
+        self.gateway_alive: bool | None = None
+        self._gw_sub: Any = None
         try:
             self._pub = session.declare_publisher(self._state_key,
                                                   encoding=zenoh.Encoding(ENCODING), express=True)
             self._sub = session.declare_subscriber(waypoint_key(self.field_id, self.ugv),
                                                    self._on_sample)
             self._token = session.liveliness().declare_token(alive_key(self.field_id, self.ugv))
+            self._gw_sub = session.liveliness().declare_subscriber(
+                gateway_alive_key(self.field_id), self._on_gateway_sample, history=True)
         except zenoh.ZError as e:
             raise TransportError(f"zenoh: cannot declare UGV {ugv}'s keys: {e}") from None
 
@@ -400,6 +580,26 @@ class UgvEndpoint:
         except Exception:  # the vehicle's handler must not kill zenoh's thread
             log.exception("waypoint handler failed")
 
+    def _on_gateway_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.gateway_alive = alive
+        self._counters.add("gateway_up" if alive else "gateway_lost")
+        if alive:
+            log.info("UGV %s: the gateway of field %s is up", self.ugv, self.field_id)
+        else:
+            log.warning("UGV %s: the gateway of field %s is gone (its liveliness token "
+                        "dropped)", self.ugv, self.field_id)
+        if self._tap is not None:
+            t_ns = self._clock()
+            self._tap("in", gateway_alive_key(self.field_id), _alive_payload(t_ns, alive), t_ns)
+        if self._on_gateway is not None:
+            try:
+                self._on_gateway(alive)
+            except Exception:  # the vehicle's handler must not kill zenoh's thread
+                log.exception("gateway presence handler failed")
+
     def publish_state(self, st: UgvState) -> bytes:
         """Publish one state sample; returns the payload sent.
 
@@ -427,6 +627,8 @@ class UgvEndpoint:
         if self._closed:
             return
         self._closed = True
-        for o in (self._token, self._sub, self._pub):
+        for o in (self._token, self._gw_sub, self._sub, self._pub):
+            if o is None:
+                continue
             with contextlib.suppress(zenoh.ZError):
                 o.undeclare()

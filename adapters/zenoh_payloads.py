@@ -1,10 +1,11 @@
-"""Zenoh key expressions and JSON payloads of the UGV link (DESIGN.md section 3), sans I/O.
+"""Zenoh key expressions and JSON payloads of the UGV link (docs/zenoh.md), sans I/O.
 
 Keys, with ``<field>`` the mission's field id and ``<ugv>`` a UGV id::
 
     fieldgw/<field>/ugv/<ugv>/waypoint   gateway -> UGV   Waypoint
     fieldgw/<field>/ugv/<ugv>/state      UGV -> gateway   UgvState
     fieldgw/<field>/ugv/<ugv>/alive      the UGV's liveliness token (no payload)
+    fieldgw/<field>/gateway/alive        the gateway's liveliness token (no payload)
     fieldgw/<field>/plan                 gateway          Plan
     fieldgw/<field>/status               queryable        Status
 
@@ -44,6 +45,8 @@ __all__ = [
     "encode_waypoint", "encode_state", "encode_plan", "encode_status",
     "decode_waypoint", "decode_state", "decode_plan", "decode_status",
     "payload_schema", "ENCODING", "MAX_PAYLOAD_BYTES", "MAX_FUTURE_NS", "STATUSES",
+    "MAX_STATUS_CHARS", "gateway_alive_key", "STATUS_WILDCARD", "parse_status_key",
+    "is_known_status",
 ]
 
 ENCODING = "application/json"
@@ -51,8 +54,10 @@ ENCODING = "application/json"
 MAX_PAYLOAD_BYTES = 64 * 1024
 #: A sample stamped further than this ahead of the receiver's clock is rejected (``future``).
 MAX_FUTURE_NS = 5_000_000_000
-#: The ``status`` values a UGV may report.
+#: The ``status`` values a UGV may report (docs/zenoh.md). Others are kept and counted.
 STATUSES = frozenset({"idle", "driving", "holding", "fault", "manual"})
+#: A longer ``status`` string is cut to this many characters.
+MAX_STATUS_CHARS = 64
 _MAX_SPEED_MPS = 100.0
 _MAX_PATH = 1000
 
@@ -115,7 +120,8 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
     node : int or None
         The node the UGV stands on (reached), else None.
     status : str
-        One of :data:`STATUSES`.
+        One of :data:`STATUSES` (``idle``, ``driving``, ``holding``, ``fault``, ``manual``).
+        Any other value is kept as given (the receiver counts it as ``unknown_status``).
     x_m, y_m : float or None
         Position in the field's ENU frame, if the UGV knows it.
     ugv : str
@@ -227,6 +233,12 @@ def alive_wildcard(field_id: str) -> str:
     return f"fieldgw/{check_id(field_id, 'field id')}/ugv/*/alive"
 
 
+def gateway_alive_key(field_id: str) -> str:
+    """``fieldgw/<field>/gateway/alive``: the gateway's liveliness token (UGVs hold when it
+    drops)."""
+    return f"fieldgw/{check_id(field_id, 'field id')}/gateway/alive"
+
+
 def plan_key(field_id: str) -> str:
     """``fieldgw/<field>/plan``."""
     return f"fieldgw/{check_id(field_id, 'field id')}/plan"
@@ -235,6 +247,30 @@ def plan_key(field_id: str) -> str:
 def status_key(field_id: str) -> str:
     """``fieldgw/<field>/status``."""
     return f"fieldgw/{check_id(field_id, 'field id')}/status"
+
+
+#: Every field's status queryable (what ``fieldgw status`` asks).
+STATUS_WILDCARD = "fieldgw/*/status"
+_STATUS_KEY_RE = re.compile(r"^fieldgw/([A-Za-z0-9][A-Za-z0-9_.-]{0,63})/status$")
+
+
+def parse_status_key(key: str) -> str | None:
+    """The ``<field>`` of a ``fieldgw/<field>/status`` key, else None.
+
+    Examples
+    --------
+    >>> parse_status_key("fieldgw/north-1/status")
+    'north-1'
+    >>> parse_status_key("fieldgw/a/b/status") is None
+    True
+    """
+    m = _STATUS_KEY_RE.match(str(key))
+    return m.group(1) if m else None
+
+
+def is_known_status(status: str) -> bool:
+    """True if ``status`` is one of :data:`STATUSES`."""
+    return status in STATUSES
 
 
 def parse_ugv_key(key: str) -> tuple[str, str, UgvKeyKind] | None:
@@ -378,7 +414,9 @@ def decode_state(key: str, payload: bytes, now_ns: int | None = None) -> UgvStat
     ------
     DecodeError
         ``bad_key``, ``bad_json``, ``not_object``, ``missing_field``, ``wrong_type``, ``nan``,
-        ``out_of_range``, ``bad_status``, ``key_mismatch``, ``future``, ``too_large``.
+        ``out_of_range``, ``key_mismatch``, ``future``, ``too_large``. A ``status`` outside
+        :data:`STATUSES` is *not* an error: the state is returned with the status as given
+        (cut to :data:`MAX_STATUS_CHARS`); test it with :func:`is_known_status`.
     """
     _fid, ugv = _check_key(key, "state")
     st: UgvState = _decode(_DEC_STATE, payload)
@@ -392,11 +430,11 @@ def decode_state(key: str, payload: bytes, now_ns: int | None = None) -> UgvStat
     _check_num("y_m", st.y_m, -1e7, 1e7)
     if st.node is not None and st.node < 0:
         raise DecodeError("out_of_range", f"node = {st.node} must be >= 0 or null")
-    if st.status not in STATUSES:
-        raise DecodeError("bad_status", f"status {st.status[:40]!r} not one of "
-                          f"{', '.join(sorted(STATUSES))}")
+    # An unknown status keeps the state (position and all), recorded as given: the receiver
+    # counts it (``unknown_status``, see :func:`is_known_status`). Only its length is bounded.
+    status = st.status if len(st.status) <= MAX_STATUS_CHARS else st.status[:MAX_STATUS_CHARS]
     heading = st.heading_deg % 360.0
-    return msgspec.structs.replace(st, ugv=ugv, heading_deg=heading)
+    return msgspec.structs.replace(st, ugv=ugv, heading_deg=heading, status=status)
 
 
 def decode_waypoint(key: str, payload: bytes, now_ns: int | None = None) -> Waypoint:

@@ -27,11 +27,16 @@ The table (TOML, or the same keys in a dict)::
 
 Relative file paths in ``tls`` and ``usrpwd`` are taken from ``base_dir`` (the mission
 config's folder). The lease matters for presence: a peer that freezes is noticed after the
-lease *it* announced, so UGVs should set a short one (1000 ms is noticed in 0.75-1.0 s).
+lease *it* announced, so UGVs should set a short one (1000 ms is noticed in 0.75-1.0 s), and
+so should the gateway, whose token the UGVs watch (docs/zenoh.md).
+
+The default profile (plain TCP, no authentication) is for loopback and trusted links:
+:func:`exposure_warning` says when a table reaches beyond that.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import re
 from collections.abc import Mapping
@@ -43,7 +48,8 @@ import zenoh
 from adapters.errors import TransportError
 from planner.errors import InputError
 
-__all__ = ["zenoh_config", "open_session", "settings_from_flags", "MODES"]
+__all__ = ["zenoh_config", "open_session", "settings_from_flags", "exposure_warning",
+           "endpoint_host", "MODES"]
 
 MODES = ("peer", "client", "router")
 _TLS_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key",
@@ -187,6 +193,96 @@ def zenoh_config(settings: Mapping[str, Any], base_dir: str | Path | None = None
     for k, v in raw.items():
         _insert(cfg, str(k), v, source, f"config.{k}")
     return cfg
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a ``proto/host:port[#...]`` endpoint (brackets of IPv6 removed); None
+    for a Unix socket.
+
+    Examples
+    --------
+    >>> endpoint_host("tcp/[::1]:7447"), endpoint_host("tls/192.168.1.10:7447#iface=eth0")
+    ('::1', '192.168.1.10')
+    """
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    if rest.startswith("["):
+        return rest[1:].split("]", 1)[0]
+    host, sep, _port = rest.rpartition(":")
+    return host if sep else rest
+
+
+def _is_loopback(host: str | None) -> bool:
+    if host is None:          # a Unix socket: this machine only
+        return True
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:        # a host name: it resolves who knows where
+        return False
+
+
+_ENABLE = ("enable the secure profile: tls/ endpoints with [zenoh.tls] certificates "
+           "(mutual TLS), [zenoh.usrpwd] user/password and [zenoh.access_control] rules "
+           "(docs/zenoh-field-setup.md; `fieldgw demo --secure` runs a working example)")
+
+
+def exposure_warning(settings: Mapping[str, Any]) -> str | None:
+    """A warning to log when a ``[zenoh]`` table reaches beyond loopback unprotected, else None.
+
+    Exposed: a listen or connect endpoint whose host is not loopback (``0.0.0.0``, ``[::]``,
+    a LAN address, a host name), or multicast scouting on. Protected: every such endpoint
+    is ``tls/`` or ``quic/`` with a ``[zenoh.tls]`` table, *and* ``[zenoh.usrpwd]`` holds a
+    user and password or a dictionary file. Without both, anyone who reaches the endpoint
+    can read every position and waypoint, publish states on any UGV's key, declare a UGV's
+    token, and send waypoints to the UGVs.
+
+    Parameters
+    ----------
+    settings : mapping
+        The ``[zenoh]`` table (as for :func:`zenoh_config`).
+
+    Returns
+    -------
+    str or None
+
+    Examples
+    --------
+    >>> exposure_warning({"mode": "peer", "listen": ["tcp/127.0.0.1:7447"]}) is None
+    True
+    >>> print(exposure_warning({"listen": ["tcp/0.0.0.0:7447"]}).split(":")[0])
+    zenoh
+    """
+    def eps(k: str) -> list[str]:
+        v = settings.get(k, [])
+        v = [v] if isinstance(v, str) else v
+        return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
+
+    exposed = [e for e in eps("listen") + eps("connect") if not _is_loopback(endpoint_host(e))]
+    mcast = settings.get("multicast_scouting", False) is True
+    if not exposed and not mcast:
+        return None
+    tls_v, up_v = settings.get("tls"), settings.get("usrpwd")
+    tls: Mapping[str, Any] = tls_v if isinstance(tls_v, Mapping) else {}
+    up: Mapping[str, Any] = up_v if isinstance(up_v, Mapping) else {}
+    tls_ok = bool(tls) and all(e.split("/", 1)[0] in ("tls", "quic") for e in exposed)
+    auth_ok = bool(up.get("dictionary_file")) or bool(up.get("user") and up.get("password"))
+    if tls_ok and auth_ok:
+        return None
+    where = []
+    if exposed:
+        where.append("endpoints " + ", ".join(exposed))
+    if mcast:
+        where.append("multicast scouting (any peer on the LAN finds this one)")
+    missing = " and ".join(m for m, ok in (("TLS", tls_ok), ("authentication", auth_ok))
+                           if not ok)
+    return (f"zenoh: reachable beyond loopback ({'; '.join(where)}) without {missing}: anyone "
+            "on that network can read every UGV's position and waypoint, publish states on "
+            "any UGV's key, declare a UGV's liveliness token and send the UGVs waypoints; "
+            f"{_ENABLE}")
 
 
 def settings_from_flags(mode: str | None = None, listen: list[str] | None = None,

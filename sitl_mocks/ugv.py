@@ -5,7 +5,15 @@ waypoint key and publishes its state at 10 Hz (:class:`adapters.ugv_link.UgvEndp
 waypoint (the next node, one edge away) is driven to along the straight line: the UGV first
 turns in place at ``turn_rate_dps`` until it faces the target, then drives at ``speed_mps``.
 On arrival it reports ``node`` = the waypoint's node and status ``idle``; ``hold=true`` stops
-it (status ``holding``). Positions are driven in the field's ENU frame when a field is known
+it (status ``holding``).
+
+It watches the gateway's liveliness token ``fieldgw/<field>/gateway/alive``: when it drops
+(the gateway closed its link, or froze or lost the network for longer than its lease), the
+UGV stops *at once*, where it is, even between nodes, and reports ``holding``. It does not
+finish its edge: the gateway alone watches the machinery and the UGVs' refuges, and an edge
+that was safe when sent may not be by the time the UGV reaches its end. It drives again only
+on the next waypoint it receives (a returning gateway sends one, or sends the last one
+again). See docs/zenoh.md. Positions are driven in the field's ENU frame when a field is known
 (so ``x_m``/``y_m`` are reported in the gateway's frame), else in a frame at the start point;
 targets are taken from the waypoint's lat/lon.
 
@@ -169,7 +177,7 @@ class MockUgv:
     faults: Faults = Faults()
     seed: int | None = None
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, init=False, repr=False)
-    _pending: list[Waypoint] = dataclasses.field(default_factory=list, init=False, repr=False)
+    _pending: list[Waypoint | None] = dataclasses.field(default_factory=list, init=False, repr=False)
     _stop: threading.Event = dataclasses.field(default_factory=threading.Event, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -180,6 +188,7 @@ class MockUgv:
         self.status = "idle"
         self.target_node: int | None = None
         self.waypoints_taken = 0
+        self.gateway_holds = 0
         self._rng = random.Random(self.seed)
 
     def on_waypoint(self, wp: Waypoint) -> None:
@@ -187,7 +196,20 @@ class MockUgv:
         with self._lock:
             self._pending.append(wp)
 
-    def _apply(self, wp: Waypoint) -> None:
+    def on_gateway(self, alive: bool) -> None:
+        """The gateway's token appeared or dropped (called on a zenoh thread): queue a hold
+        when it dropped."""
+        if not alive:
+            with self._lock:
+                self._pending.append(None)
+
+    def _apply(self, wp: Waypoint | None) -> None:
+        if wp is None:     # the gateway is gone: stop where we are
+            self.gateway_holds += 1
+            self.model.target = None
+            self.target_node = None
+            self.status = "holding"
+            return
         self.waypoints_taken += 1
         if wp.hold:
             self.model.target = None

@@ -14,6 +14,8 @@ from hypothesis import strategies as st
 from adapters.errors import DecodeError, EncodeError
 from adapters.zenoh_payloads import (
     MAX_FUTURE_NS,
+    MAX_STATUS_CHARS,
+    STATUSES,
     Plan,
     PlanUgv,
     UgvState,
@@ -28,6 +30,9 @@ from adapters.zenoh_payloads import (
     encode_state,
     encode_status,
     encode_waypoint,
+    gateway_alive_key,
+    is_known_status,
+    parse_status_key,
     parse_ugv_key,
     payload_schema,
     plan_key,
@@ -85,6 +90,26 @@ def test_waypoint_plan_status_round_trip() -> None:
     assert st_.counters == {"rx": 3} and st_.t_ns == NOW
 
 
+@pytest.mark.parametrize("status", ["moving", "", "FAULT", "x" * 200, "\u00e9tat"])
+def test_unknown_status_keeps_the_state(status: str) -> None:
+    """One bad field must not drop the whole state: position, node and all are kept."""
+    st = decode_state(KEY, enc({**GOOD, "status": status}), NOW)
+    assert (st.lat, st.lon, st.node, st.speed_mps) == (38.5, -121.7, 3, 1.0)
+    assert st.status == status[:MAX_STATUS_CHARS]
+    assert not is_known_status(st.status)
+    assert all(is_known_status(s) for s in STATUSES)
+    assert {"idle", "driving", "holding", "fault", "manual"} == STATUSES
+
+
+def test_gateway_and_status_keys() -> None:
+    assert gateway_alive_key("north") == "fieldgw/north/gateway/alive"
+    assert parse_status_key(status_key("f.2")) == "f.2"
+    for bad in ("fieldgw/*/status", "fieldgw/a/b/status", "fieldgw/a/plan", "x/a/status"):
+        assert parse_status_key(bad) is None
+    with pytest.raises(EncodeError):
+        gateway_alive_key("a/*")
+
+
 @pytest.mark.parametrize(("doc", "reason"), [
     ({k: v for k, v in GOOD.items() if k != "lat"}, "missing_field"),
     ({**GOOD, "lat": "38.5"}, "wrong_type"),
@@ -97,7 +122,6 @@ def test_waypoint_plan_status_round_trip() -> None:
     ({**GOOD, "node": -1}, "out_of_range"),
     ({**GOOD, "t_ns": 0}, "out_of_range"),
     ({**GOOD, "t_ns": NOW + MAX_FUTURE_NS + 1}, "future"),
-    ({**GOOD, "status": "flying"}, "bad_status"),
     ({**GOOD, "ugv": "ugv2"}, "key_mismatch"),
 ])
 def test_state_rejections(doc: dict, reason: str) -> None:
@@ -165,8 +189,8 @@ def test_fuzz_decode_state_only_decode_errors(raw: bytes) -> None:
     except DecodeError as e:
         assert e.reason
         return
-    assert s.ugv == "ugv1" and 0 <= s.heading_deg < 360 and s.status in {
-        "idle", "driving", "holding", "fault", "manual"}
+    assert s.ugv == "ugv1" and 0 <= s.heading_deg < 360
+    assert isinstance(s.status, str) and len(s.status) <= MAX_STATUS_CHARS
     assert math.isfinite(s.lat) and -90 <= s.lat <= 90 and s.speed_mps >= 0
     assert decode_state(KEY, encode_state(s), NOW) == s
 

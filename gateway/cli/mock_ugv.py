@@ -1,6 +1,8 @@
 """``fieldgw mock ugv``: run a mock UGV (a real Zenoh participant) until SIGTERM / Ctrl-C.
 
-Prints ``READY <id>`` on stdout once its token is declared and it publishes state.
+Prints ``READY <id>`` on stdout once its token is declared and it publishes state. It holds
+(stops where it is) when the gateway's liveliness token drops, and drives again on the next
+waypoint (docs/zenoh.md).
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     from adapters.ugv_link import UgvEndpoint
     from adapters.zenoh_payloads import check_id
-    from adapters.zenoh_session import open_session
+    from adapters.zenoh_session import exposure_warning, open_session
     from planner.geo import LocalFrame
     from sitl_mocks.ugv import Faults, MockUgv
 
@@ -121,10 +123,15 @@ def run(args: argparse.Namespace) -> int:
     faults = Faults(args.freeze_after, args.die_after, args.slow_factor, args.position_noise_m)
     mock = MockUgv(args.id, args.field_id, frame, xy, start_node, fld, args.speed_mps,
                    args.turn_rate_dps, args.rate_hz, faults, args.seed)
-    session = open_session(zenoh_settings_from_args(args), source="--zenoh-* flags")
+    settings = zenoh_settings_from_args(args)
+    warning = exposure_warning(settings)
+    if warning:
+        print(f"fieldgw mock ugv: warning: {warning}", file=sys.stderr, flush=True)
+    session = open_session(settings, source="--zenoh-* flags")
     endpoint = None
     try:
-        endpoint = UgvEndpoint(session, args.field_id, args.id, mock.on_waypoint)
+        endpoint = UgvEndpoint(session, args.field_id, args.id, mock.on_waypoint,
+                               on_gateway=mock.on_gateway)
         signal.signal(signal.SIGTERM, lambda *_: mock.stop())
         signal.signal(signal.SIGINT, lambda *_: mock.stop())
         endpoint.publish_state(mock.state(time.time_ns()))

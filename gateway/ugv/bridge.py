@@ -18,6 +18,10 @@ switches the mode itself), and ``hold=true`` sets AUTO.LOITER (``DO_SET_MODE`` w
 mode 4 in param2 and sub mode 3 in param3). The node reached is reported when the rover is within
 ``arrive_m`` of the waypoint. If the heartbeat stops for ``heartbeat_timeout_s`` the token is
 dropped (the gateway sees the UGV leave), and declared again when heartbeats return.
+
+When the gateway's liveliness token ``fieldgw/<field>/gateway/alive`` drops, the rover is put
+in HOLD (PX4: AUTO.LOITER) at once, as for a ``hold=true`` waypoint; it drives again on the
+next waypoint (docs/zenoh.md).
 """
 
 from __future__ import annotations
@@ -102,6 +106,12 @@ class RoverBridge:
         self.node: int | None = None
         self.holding = False
         self._frame: LocalFrame | None = None
+        self._gateway_lost = threading.Event()
+
+    def _on_gateway(self, alive: bool) -> None:
+        """The gateway's token (zenoh thread): a drop asks the main loop to hold the rover."""
+        if not alive:
+            self._gateway_lost.set()
 
     def stop(self) -> None:
         self._stop.set()
@@ -138,7 +148,7 @@ class RoverBridge:
             self.counters["rx_heartbeat"] += 1
             if self._endpoint is None:
                 self._endpoint = UgvEndpoint(self.session, self.opts.field_id, self.opts.ugv,
-                                             self._wps.put)
+                                             self._wps.put, on_gateway=self._on_gateway)
                 log.info("rover sysid %d heard: UGV %s is alive", self._sysid, self.opts.ugv)
                 if self.on_ready is not None:
                     self.on_ready()
@@ -269,6 +279,14 @@ class RoverBridge:
                     self._endpoint.close()
                     self._endpoint = None
                     self.counters["heartbeat_lost"] += 1
+                if self._gateway_lost.is_set():
+                    self._gateway_lost.clear()
+                    with self._wps.mutex:     # waypoints sent before it went are void
+                        self._wps.queue.clear()
+                    log.warning("gateway gone: holding the rover until the next waypoint")
+                    self.counters["gateway_lost_hold"] += 1
+                    self._apply(Waypoint(seq=0, t_ns=time.time_ns(), node=self.node or 0,
+                                         lat=0.0, lon=0.0, x_m=0.0, y_m=0.0, hold=True))
                 try:
                     wp = self._wps.get_nowait()
                 except queue.Empty:
