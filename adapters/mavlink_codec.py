@@ -30,8 +30,11 @@ Encoding (:class:`MavlinkEncoder`)
 
 Rejection reasons: ``garbage`` (bytes that are no frame), ``truncated`` (a datagram ends inside
 a frame), ``bad_crc``, ``unknown_msgid``, ``wrong_sysid``, ``unsigned``, ``bad_signature``,
-``replay``, ``nan``, ``out_of_range``, ``too_fast``, ``outside_field``, ``not_obstacle``
-(ADSB traffic of another emitter type), ``not_tracking`` (camera not in active tracking).
+``replay``, ``nan`` (a NaN or infinite value), ``out_of_range``, ``too_fast``,
+``outside_field``, ``not_obstacle`` (ADSB traffic of another emitter type), ``not_tracking``
+(camera not in active tracking), ``bad_radius`` (a disc of radius 0 or less),
+``too_large`` (a disc larger than the field's extent), ``bad_weight`` (a hotspot weight not in
+(0, :data:`MAX_HOTSPOT_WEIGHT`]). docs/mavlink.md lists them for integrators.
 """
 
 from __future__ import annotations
@@ -69,7 +72,11 @@ from planner.geo import LocalFrame
 __all__ = ["MavlinkDecoder", "MavlinkEncoder", "RawFrame", "FastEnu", "REASONS",
            "field_bounds_of", "MSG_HEARTBEAT", "MSG_GLOBAL_POSITION_INT", "MSG_ADSB_VEHICLE",
            "MSG_CAMERA_TRACKING_GEO_STATUS", "MSG_FIELD_TERRAIN_PATCH", "MSG_FIELD_ROW_BOX",
-           "MSG_FIELD_HOTSPOT", "MSG_FIELD_SURVEY_STATUS", "ADSB_EMITTER_SERVICE_SURFACE", "ADSB_EMITTER_POINT_OBSTACLE"]
+           "MSG_FIELD_HOTSPOT", "MSG_FIELD_SURVEY_STATUS", "ADSB_EMITTER_SERVICE_SURFACE",
+           "ADSB_EMITTER_POINT_OBSTACLE",
+           "MAX_HOTSPOT_WEIGHT", "field_extent_m", "encode_heartbeat", "HeartbeatEncoder",
+           "MAV_TYPE_GCS", "MAV_TYPE_ONBOARD_CONTROLLER", "MAV_AUTOPILOT_INVALID",
+           "GATEWAY_SYSID", "GATEWAY_COMPID"]
 
 log = logging.getLogger(__name__)
 
@@ -89,12 +96,15 @@ _CAMERA_TRACKING_STATUS_ACTIVE = 1
 
 REASONS = ("garbage", "truncated", "bad_crc", "unknown_msgid", "wrong_sysid", "unsigned",
            "bad_signature", "replay", "nan", "out_of_range", "too_fast", "outside_field",
-           "not_obstacle", "not_tracking")
+           "not_obstacle", "not_tracking", "bad_radius", "too_large", "bad_weight")
 
 _MAX_DEGE7_LAT = 900_000_000
 _MAX_DEGE7_LON = 1_800_000_000
 _MAX_SEVERITY = 50.0
-_MAX_RADIUS_M = 10_000.0
+_MAX_RADIUS_M = 10_000.0          # discs with no field bounds to measure them by
+#: The largest hotspot weight accepted (field interest weights are O(1); a weight of 1e30
+#: drowns every other node's phi in rounding, so the planner sees only that hotspot).
+MAX_HOTSPOT_WEIGHT = 1000.0
 _MAX_UAV_SPEED_MPS = 100.0
 _LOG_INTERVAL_S = 5.0
 
@@ -179,6 +189,15 @@ def field_bounds_of(xy_m: Any) -> tuple[float, float, float, float]:
     xs = [float(p[0]) for p in xy_m]
     ys = [float(p[1]) for p in xy_m]
     return (min(xs), min(ys), max(xs), max(ys))
+
+
+def field_extent_m(bounds: tuple[float, float, float, float] | None, margin_m: float) -> float:
+    """The largest disc radius that means anything for a field: the diagonal of its extent
+    grown by the margin on every side (a disc centred anywhere the decoder accepts, with this
+    radius, already covers every node). 10 km with no bounds."""
+    if bounds is None:
+        return _MAX_RADIUS_M
+    return math.hypot(bounds[2] - bounds[0] + 2 * margin_m, bounds[3] - bounds[1] + 2 * margin_m)
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,6 +288,8 @@ class MavlinkDecoder:
         self._verifier = SignatureVerifier(signing_key) if signing_key is not None else None
         self._bounds = field_bounds
         self._margin_m = float(field_margin_m)
+        #: The largest disc radius accepted (:func:`field_extent_m`); larger is ``too_large``.
+        self.max_radius_m = field_extent_m(field_bounds, self._margin_m)
         self._uav_range_m = float(uav_range_m)
         self._max_speed = float(max_obstacle_speed_mps)
         self.link = LinkMonitor(uav_timeout_s)
@@ -568,6 +589,15 @@ class MavlinkDecoder:
         return ObstacleTrack(self._t_ns, track_id, "camera", lat, lon, x, y, float(ve),
                              float(vn), 0)
 
+    def _radius(self, radius: float, what: str, polygon: bool = False) -> float:
+        """A disc radius: 0 only with a polygon, never more than the field's extent."""
+        if radius < 0 or (radius == 0 and not polygon):
+            raise _Reject("bad_radius", f"{what}: radius {radius} m")
+        if radius > self.max_radius_m:
+            raise _Reject("too_large", f"{what}: radius {radius:g} m, larger than the field's "
+                          f"extent ({self.max_radius_m:.0f} m)")
+        return float(radius)
+
     def _terrain_patch(self, t: tuple[Any, ...], sysid: int, compid: int) -> TerrainPatch:
         ix = self._idx[MSG_FIELD_TERRAIN_PATCH]
         pid = t[ix["patch_id"]]
@@ -576,10 +606,9 @@ class MavlinkDecoder:
         if not (math.isfinite(radius) and math.isfinite(severity)):
             raise _Reject("nan", f"{what}: radius {radius}, severity {severity}")
         nv = t[ix["vertex_count"]]
-        if not (0 <= severity <= _MAX_SEVERITY and 0 <= radius <= _MAX_RADIUS_M) \
-                or nv > 8 or 0 < nv < 3 or (nv == 0 and radius <= 0):
-            raise _Reject("out_of_range", f"{what}: radius {radius} m, severity {severity}, "
-                          f"{nv} vertices")
+        if not 0 <= severity <= _MAX_SEVERITY or nv > 8 or 0 < nv < 3:
+            raise _Reject("out_of_range", f"{what}: severity {severity}, {nv} vertices")
+        radius = self._radius(radius, what, polygon=nv > 0)
         lat, lon = self._latlon(t[ix["lat"]], t[ix["lon"]], what)
         x, y = self._enu.xy(lat, lon)
         if self._outside(x, y, self._margin_m + radius):
@@ -587,8 +616,10 @@ class MavlinkDecoder:
         la0, lo0 = ix["vertex_lat"], ix["vertex_lon"]
         verts = tuple(self._enu.xy(*self._latlon(t[la0 + k], t[lo0 + k], what))
                       for k in range(nv))
-        return TerrainPatch(self._t_ns, pid, float(severity), lat, lon, x, y, float(radius),
-                            verts)
+        if any(self._outside(vx, vy, self._margin_m) for vx, vy in verts):
+            raise _Reject("outside_field", f"{what}: a vertex is more than "
+                          f"{self._margin_m:g} m off the field")
+        return TerrainPatch(self._t_ns, pid, float(severity), lat, lon, x, y, radius, verts)
 
     def _row_box(self, t: tuple[Any, ...], sysid: int, compid: int) -> RowBox:
         ix = self._idx[MSG_FIELD_ROW_BOX]
@@ -613,13 +644,15 @@ class MavlinkDecoder:
         what = f"FIELD_HOTSPOT {hid}"
         if not (math.isfinite(radius) and math.isfinite(weight)):
             raise _Reject("nan", f"{what}: radius {radius}, weight {weight}")
-        if not (0 < radius <= _MAX_RADIUS_M and weight > 0):
-            raise _Reject("out_of_range", f"{what}: radius {radius} m, weight {weight}")
+        if not 0 < weight <= MAX_HOTSPOT_WEIGHT:
+            raise _Reject("bad_weight", f"{what}: weight {weight:g} (accepted: above 0, up "
+                          f"to {MAX_HOTSPOT_WEIGHT:g})")
+        radius = self._radius(radius, what)
         lat, lon = self._latlon(t[ix["lat"]], t[ix["lon"]], what)
         x, y = self._enu.xy(lat, lon)
         if self._outside(x, y, self._margin_m + radius):
             raise _Reject("outside_field", f"{what} at ({x:.0f}, {y:.0f}) m")
-        return Hotspot(self._t_ns, hid, lat, lon, x, y, float(radius), float(weight))
+        return Hotspot(self._t_ns, hid, lat, lon, x, y, radius, float(weight))
 
     def _survey_status(self, t: tuple[Any, ...], sysid: int, compid: int) -> SurveyStatus:
         ix = self._idx[MSG_FIELD_SURVEY_STATUS]
@@ -794,3 +827,84 @@ class MavlinkEncoder:
             int(hotspot_id), _dege7(lat_deg, _MAX_DEGE7_LAT, "lat"),
             _dege7(lon_deg, _MAX_DEGE7_LON, "lon"), _finite(radius_m, "radius"),
             _finite(weight, "weight")))
+
+
+# --------------------------------------------------------------------------------------------
+# the gateway's own HEARTBEAT
+
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+#: The gateway's own identity by default (``[mavlink] sysid`` / ``compid``):
+#: MAV_COMP_ID_ONBOARD_COMPUTER.
+GATEWAY_SYSID, GATEWAY_COMPID = 250, 191
+
+
+def _check_id(v: int, what: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+        raise EncodeError(f"{what} must be an integer 1..255, not {v!r}")
+    return v
+
+
+def encode_heartbeat(sysid: int = GATEWAY_SYSID, compid: int = GATEWAY_COMPID,
+                     mav_type: int = MAV_TYPE_ONBOARD_CONTROLLER, seq: int = 0,
+                     system_status: int = MAV_STATE_ACTIVE, autopilot: int = MAV_AUTOPILOT_INVALID,
+                     base_mode: int = 0, custom_mode: int = 0) -> bytes:
+    """One MAVLink 2 HEARTBEAT frame of a component that is no autopilot (pure).
+
+    Parameters
+    ----------
+    sysid, compid : int
+        The sender's system and component id (1..255).
+    mav_type : int
+        ``MAV_TYPE_ONBOARD_CONTROLLER`` (18) by default; ``MAV_TYPE_GCS`` (6) for a ground
+        station.
+    seq : int
+        The frame's sequence number (0..255); :class:`HeartbeatEncoder` advances it.
+    system_status, autopilot, base_mode, custom_mode : int
+        HEARTBEAT fields (``MAV_STATE_ACTIVE``, ``MAV_AUTOPILOT_INVALID``: not a vehicle).
+
+    Raises
+    ------
+    EncodeError
+        An id outside 1..255.
+
+    Examples
+    --------
+    >>> from planner.geo import LocalFrame
+    >>> frame = encode_heartbeat(250, 191)
+    >>> frame[0], frame[5], frame[6]                 # MAVLink 2, sysid, compid
+    (253, 250, 191)
+    >>> dec = MavlinkDecoder(LocalFrame(38.5, -121.7), uav_sysid=250)
+    >>> [type(e).__name__ for e in dec.receive_datagram(frame, 0)]
+    ['RawFrame', 'LinkHealth']
+    """
+    mav = load_dialect().MAVLink(None, _check_id(sysid, "sysid"), _check_id(compid, "compid"))
+    mav.seq = int(seq) & 0xFF
+    return bytes(mav.heartbeat_encode(mav_type, autopilot, base_mode, custom_mode,
+                                      system_status).pack(mav))
+
+
+class HeartbeatEncoder:
+    """Successive HEARTBEAT frames of one component (sequence numbers advance; signed with
+    ``signing_key`` when given). Call it for the next frame.
+
+    Examples
+    --------
+    >>> hb = HeartbeatEncoder(250, 191)
+    >>> [hb()[4] for _ in range(3)]                    # the sequence byte
+    [0, 1, 2]
+    """
+
+    def __init__(self, sysid: int = GATEWAY_SYSID, compid: int = GATEWAY_COMPID,
+                 mav_type: int = MAV_TYPE_ONBOARD_CONTROLLER,
+                 signing_key: bytes | None = None) -> None:
+        self.enc = MavlinkEncoder(_check_id(sysid, "sysid"), _check_id(compid, "compid"),
+                                  signing_key)
+        self.mav_type = mav_type
+        self.sent = 0
+
+    def __call__(self) -> bytes:
+        self.sent += 1
+        return self.enc.heartbeat(self.mav_type, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)

@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import errno
 import logging
+import math
 import os
 import socket
 import time
@@ -33,7 +34,7 @@ from typing import Any
 
 from adapters.errors import TransportError
 
-__all__ = ["MavlinkTransport", "LinkUrl", "parse_url", "open_mavlink"]
+__all__ = ["MavlinkTransport", "LinkUrl", "parse_url", "open_mavlink", "heartbeat_loop"]
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +160,9 @@ class MavlinkTransport:
         self.peer: Any = None
         self.datagrams = 0
         self.errors = 0
+        #: Sends done / refused for want of a peer (udpin before anyone spoke, tcpin alone).
+        self.sent = 0
+        self.unsent = 0
         self._dgram: asyncio.DatagramTransport | None = None
         self._stream: asyncio.Transport | None = None
         self._server: asyncio.base_events.Server | None = None
@@ -257,22 +261,35 @@ class MavlinkTransport:
         loop.add_reader(ser.fileno(), readable)
 
     def send(self, data: bytes) -> bool:
-        """Send bytes (one datagram for UDP); False if there is no peer to send to yet."""
-        if self._dgram is not None:
-            if self.scheme == "udpout":
-                self._dgram.sendto(data)
-                return True
-            if self.peer is None:
+        """Send bytes: one datagram for UDP (``udpout`` to its target, ``udpin`` to the last
+        peer it heard from), a write for TCP and serial.
+
+        Returns False, sending nothing, if there is no peer yet (``udpin`` before the first
+        datagram, ``tcpin`` without a client) or the link is closed. A failed write (a
+        serial port gone) is counted in :attr:`errors` and logged, never raised.
+        """
+        try:
+            if self._dgram is not None:
+                if self.scheme == "udpout":
+                    self._dgram.sendto(data)
+                elif self.peer is None:
+                    self.unsent += 1
+                    return False
+                else:
+                    self._dgram.sendto(data, self.peer)
+            elif self._stream is not None:
+                self._stream.write(data)
+            elif self._serial is not None:
+                self._serial.write(data)
+            else:
+                self.unsent += 1
                 return False
-            self._dgram.sendto(data, self.peer)
-            return True
-        if self._stream is not None:
-            self._stream.write(data)
-            return True
-        if self._serial is not None:
-            self._serial.write(data)
-            return True
-        return False
+        except Exception as e:  # noqa: BLE001 - a send must not take the caller down
+            self.errors += 1
+            log.warning("%s: send failed: %s", self.url, e)
+            return False
+        self.sent += 1
+        return True
 
     async def close(self) -> None:
         """Close the link (idempotent)."""
@@ -297,6 +314,48 @@ class MavlinkTransport:
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
+
+
+async def heartbeat_loop(transport: MavlinkTransport, encoder: Callable[[], bytes],
+                         hz: float = 1.0) -> None:
+    """Send ``encoder()`` (a HEARTBEAT frame) on ``transport`` ``hz`` times a second, until
+    cancelled; the first at once.
+
+    Parameters
+    ----------
+    transport : MavlinkTransport
+        An open link (a ``udpin`` link answers the last peer heard; before anyone spoke the
+        frame is not sent and counted in :attr:`MavlinkTransport.unsent`).
+    encoder : callable
+        Returns the next frame, e.g. :class:`adapters.mavlink_codec.HeartbeatEncoder`.
+    hz : float
+        Rate (``[mavlink] heartbeat_hz``), > 0.
+
+    Examples
+    --------
+    ::
+
+        hb = HeartbeatEncoder(cfg.mavlink.sysid, cfg.mavlink.compid)
+        task = asyncio.create_task(heartbeat_loop(transport, hb, cfg.mavlink.heartbeat_hz))
+        ...
+        task.cancel()
+    """
+    if not (hz > 0 and math.isfinite(hz)):
+        raise ValueError(f"heartbeat rate must be > 0 Hz, not {hz!r}")
+    period = 1.0 / hz
+    loop = asyncio.get_running_loop()
+    next_t = loop.time()
+    while True:
+        try:
+            transport.send(encoder())
+        except Exception as e:  # noqa: BLE001 - the loop outlives one bad frame
+            transport.errors += 1
+            log.warning("%s: heartbeat not sent: %s", transport.url, e)
+        next_t += period
+        now = loop.time()
+        if next_t <= now:                # late (a busy loop): no burst to catch up
+            next_t = now + period
+        await asyncio.sleep(next_t - now)
 
 
 def _big_rcvbuf(sock: socket.socket) -> None:

@@ -1,52 +1,188 @@
 """Obstacle tracks and UAV link health over time (pure: the caller passes the clock).
 
-:class:`TrackTable` keeps the newest report of every obstacle track and expires a track not
-refreshed within ``ttl_s``. :class:`LinkMonitor` says when the UAV link is lost (no HEARTBEAT
+:class:`TrackTable` keeps the newest report of every obstacle track, at most ``max_tracks``
+of them (the nearest to the field), and expires a track not refreshed within ``ttl_s``. :class:`LinkMonitor` says when the UAV link is lost (no HEARTBEAT
 for ``timeout_s``) and when it is back (the next HEARTBEAT).
 """
 
 from __future__ import annotations
 
+import logging
+import math
+
 from adapters.events import LinkHealth, ObstacleLost, ObstacleTrack
 from planner.model import Obstacle
 
-__all__ = ["TrackTable", "LinkMonitor"]
+__all__ = ["TrackTable", "LinkMonitor", "DEFAULT_MAX_TRACKS"]
+
+log = logging.getLogger(__name__)
+
+#: ``gateway.max_tracks`` by default.
+DEFAULT_MAX_TRACKS = 64
+_LOG_INTERVAL_NS = 5_000_000_000
 
 
 class TrackTable:
-    """The obstacle tracks currently alive.
+    """The obstacle tracks currently alive, at most ``max_tracks`` of them.
 
     Parameters
     ----------
     ttl_s : float
         A track whose newest report is older than this expires.
+    max_tracks : int
+        The most tracks held (``gateway.max_tracks``, 64 by default), so that the work a
+        planning step does is bounded whatever the UAV link carries.
+    field_bounds : (xmin, ymin, xmax, ymax), optional
+        The field's extent in ENU metres; a track's distance to it decides who is kept when
+        the table is full. None: every track counts as on the field.
+
+    Notes
+    -----
+    When a report of a new track arrives and the table is full, the tracks not refreshed
+    within ``ttl_s`` are dropped first (they would expire at the next :meth:`expire`). If it is
+    still full, the track **nearest to the field** is kept: the newcomer replaces the held
+    track farthest from the field if it is strictly nearer, and is dropped otherwise. At
+    equal distance (on the field, for instance) the tracks already held win: a flood of new
+    track ids cannot push out a machine that is being tracked. Each newcomer dropped is
+    counted in :attr:`dropped_by_cap`, each held track replaced in :attr:`evicted_by_cap`; a
+    warning is logged at most every 5 s of report time. Replaced and dropped-as-stale tracks
+    are handed out by :meth:`take_lost`.
 
     Examples
     --------
     >>> t = TrackTable(ttl_s=3.0)
     >>> t.update(ObstacleTrack(0, 7, "adsb", 0.0, 0.0, 1.0, 2.0, 0.5, 0.0))
+    True
     >>> [o.track_id for o in t.current()]
     [7]
     >>> [e.track_id for e in t.expire(3_000_000_001)]
     [7]
     >>> t.current()
     []
+    >>> t = TrackTable(max_tracks=1)
+    >>> t.update(ObstacleTrack(0, 1, "adsb", 0.0, 0.0, 1.0, 2.0, 0.0, 0.0))
+    True
+    >>> t.update(ObstacleTrack(1, 2, "adsb", 0.0, 0.0, 3.0, 2.0, 0.0, 0.0))
+    False
+    >>> t.dropped_by_cap
+    1
     """
 
-    def __init__(self, ttl_s: float = 3.0) -> None:
+    def __init__(self, ttl_s: float = 3.0, max_tracks: int = DEFAULT_MAX_TRACKS,
+                 field_bounds: tuple[float, float, float, float] | None = None) -> None:
         if not ttl_s > 0:
             raise ValueError("ttl_s must be > 0")
+        if isinstance(max_tracks, bool) or not isinstance(max_tracks, int) or max_tracks < 1:
+            raise ValueError(f"max_tracks must be an integer >= 1, not {max_tracks!r}")
         self.ttl_ns = int(ttl_s * 1e9)
+        self.max_tracks = max_tracks
+        self._bounds = field_bounds
         self._tracks: dict[int, ObstacleTrack] = {}
+        self._dist: dict[int, float] = {}
+        self._lost: list[ObstacleLost] = []
+        #: Reports of new tracks dropped because the table was full of nearer tracks.
+        self.dropped_by_cap = 0
+        #: Held tracks replaced by a nearer newcomer.
+        self.evicted_by_cap = 0
+        #: Held tracks dropped (as stale) to make room for a newcomer.
+        self.dropped_stale = 0
+        self._last_log_ns: int | None = None
+        self._unlogged = 0
+        # (oldest report time, the held track to replace first), valid until the table changes
+        self._full_cache: tuple[int, int] | None = None
 
     def __len__(self) -> int:
         return len(self._tracks)
 
-    def update(self, track: ObstacleTrack) -> None:
-        """Record a report; an older report than the one held is ignored."""
-        old = self._tracks.get(track.track_id)
-        if old is None or track.t_ns >= old.t_ns:
-            self._tracks[track.track_id] = track
+    def distance_to_field_m(self, x_m: float, y_m: float) -> float:
+        """How far a point lies outside the field's extent (0 on it, or with no bounds)."""
+        bb = self._bounds
+        if bb is None:
+            return 0.0
+        dx = max(bb[0] - x_m, 0.0, x_m - bb[2])
+        dy = max(bb[1] - y_m, 0.0, y_m - bb[3])
+        return math.hypot(dx, dy)
+
+    def update(self, track: ObstacleTrack) -> bool:
+        """Record a report; True if the track is now held with this report.
+
+        False if an older report than the one held (ignored) or a new track dropped by the
+        cap (see the class notes).
+        """
+        tid = track.track_id
+        old = self._tracks.get(tid)
+        if old is not None:
+            if track.t_ns < old.t_ns:
+                return False
+            self._tracks[tid] = track
+            self._dist[tid] = self.distance_to_field_m(track.x_m, track.y_m)
+            self._full_cache = None
+            return True
+        d = self.distance_to_field_m(track.x_m, track.y_m)
+        # O(1) per dropped newcomer while the table does not change (a flood)
+        if len(self._tracks) >= self.max_tracks and track.t_ns - self._full()[0] > self.ttl_ns:
+            self._drop_stale(track.t_ns)
+        if len(self._tracks) >= self.max_tracks:
+            worst = self._full()[1]
+            if d < self._dist[worst]:
+                what = f"track {worst} ({self._dist_text(worst)}) replaced by the nearer {tid}"
+                self._remove(worst, track.t_ns)
+                self.evicted_by_cap += 1
+                self._note_cap(track, what)
+            else:
+                self.dropped_by_cap += 1
+                self._note_cap(track, f"new track {tid} dropped")
+                return False
+        self._tracks[tid] = track
+        self._dist[tid] = d
+        self._full_cache = None
+        return True
+
+    def _full(self) -> tuple[int, int]:
+        """(oldest report time, the held track to replace first: farthest, then stalest)."""
+        if self._full_cache is None:
+            self._full_cache = (
+                min(tr.t_ns for tr in self._tracks.values()),
+                max(self._dist, key=lambda k: (self._dist[k], -self._tracks[k].t_ns)))
+        return self._full_cache
+
+    def _dist_text(self, tid: int) -> str:
+        d = self._dist[tid]
+        return "on the field" if d == 0 else f"{d:.0f} m off the field"
+
+    def _drop_stale(self, now_ns: int) -> None:
+        for tid in [k for k, tr in self._tracks.items() if now_ns - tr.t_ns > self.ttl_ns]:
+            self._remove(tid, now_ns)
+            self.dropped_stale += 1
+
+    def _remove(self, tid: int, now_ns: int) -> None:
+        del self._tracks[tid]
+        del self._dist[tid]
+        self._full_cache = None
+        self._lost.append(ObstacleLost(now_ns, tid))
+
+    def _note_cap(self, track: ObstacleTrack, what: str) -> None:
+        now = track.t_ns
+        if self._last_log_ns is not None and now - self._last_log_ns < _LOG_INTERVAL_NS:
+            self._unlogged += 1
+            return
+        more, self._unlogged = self._unlogged, 0
+        self._last_log_ns = now
+        log.warning("obstacle track table full (max_tracks = %d): %s%s; %d dropped, %d "
+                    "replaced so far", self.max_tracks, what,
+                    f" (+{more} more since the last line)" if more else "",
+                    self.dropped_by_cap, self.evicted_by_cap)
+
+    def take_lost(self) -> list[ObstacleLost]:
+        """The tracks :meth:`update` removed since the last call (replaced by a nearer
+        track or dropped as stale to make room), as :class:`ObstacleLost` events."""
+        out, self._lost = self._lost, []
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """``tracks``, ``dropped_by_cap``, ``evicted_by_cap`` and ``dropped_stale``."""
+        return {"tracks": len(self._tracks), "dropped_by_cap": self.dropped_by_cap,
+                "evicted_by_cap": self.evicted_by_cap, "dropped_stale": self.dropped_stale}
 
     def expire(self, now_ns: int) -> list[ObstacleLost]:
         """Drop the tracks not refreshed within the TTL; one :class:`ObstacleLost` each."""
@@ -54,6 +190,9 @@ class TrackTable:
                 if now_ns - tr.t_ns > self.ttl_ns]
         for e in lost:
             del self._tracks[e.track_id]
+            del self._dist[e.track_id]
+        if lost:
+            self._full_cache = None
         return lost
 
     def tracks(self) -> list[ObstacleTrack]:

@@ -29,6 +29,14 @@ def add_parser(subparsers: Any) -> None:
                    help="pymavlink URL of the rover, e.g. udpin:127.0.0.1:14551, "
                         "tcp:127.0.0.1:5760, /dev/ttyUSB0")
     p.add_argument("--sysid", type=int, default=0, help="rover's system id (0: first heard)")
+    p.add_argument("--source-sysid", type=int, default=250,
+                   help="the bridge's own MAVLink system id (its HEARTBEAT and commands)")
+    p.add_argument("--source-compid", type=int, default=192,
+                   help="the bridge's own component id (192, MAV_COMP_ID_ONBOARD_COMPUTER2; "
+                        "the gateway uses 191)")
+    p.add_argument("--heartbeat-hz", type=float, default=1.0,
+                   help="rate of the bridge's own HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER); "
+                        "0 sends none")
     p.add_argument("--use-reposition", action="store_true",
                    help="ArduPilot: send MAV_CMD_DO_REPOSITION instead of MISSION_ITEM_INT "
                         "current=2 (a PX4 rover, known by its HEARTBEAT, always gets it)")
@@ -50,11 +58,18 @@ def run(args: argparse.Namespace) -> int:
 
     check_id(args.ugv, "--ugv")
     check_id(args.field_id, "--field-id")
-    if args.retries < 1 or args.ack_timeout_s <= 0 or args.heartbeat_timeout_s <= 0:
+    if args.retries < 1 or not (args.ack_timeout_s > 0 and args.heartbeat_timeout_s > 0):
         raise UsageError("--retries must be >= 1, timeouts > 0")
+    for flag, v in (("--sysid", args.sysid), ("--source-sysid", args.source_sysid),
+                    ("--source-compid", args.source_compid)):
+        if not (0 if flag == "--sysid" else 1) <= v <= 255:
+            raise UsageError(f"{flag} must be {'0' if flag == '--sysid' else '1'}..255, not {v}")
+    if not 0 <= args.heartbeat_hz <= 50:
+        raise UsageError(f"--heartbeat-hz must be 0..50, not {args.heartbeat_hz}")
     opts = BridgeOptions(args.ugv, args.field_id, args.mavlink, args.sysid, args.use_reposition,
                          args.ack_timeout_s, args.retries, args.heartbeat_timeout_s,
-                         args.arrive_m)
+                         args.arrive_m, source_system=args.source_sysid,
+                         source_component=args.source_compid, heartbeat_hz=args.heartbeat_hz)
     session = open_session(zenoh_settings_from_args(args), source="--zenoh-* flags")
     try:
         bridge = RoverBridge(session, opts,

@@ -12,6 +12,12 @@ GLOBAL_POSITION_INT as the UGV's state, and drives the rover to each waypoint it
 Each step is retried (``retries`` times, ``ack_timeout_s`` apart) when no answer comes.
 ``hold=true`` sets HOLD mode (4).
 
+The bridge is a MAVLink component of its own: it sends a HEARTBEAT (``MAV_TYPE_ONBOARD_CONTROLLER``,
+``MAV_AUTOPILOT_INVALID``; system 250, component 192 by default) at ``heartbeat_hz``, so MAVProxy,
+mavlink-router and MAVSDK list and route to it and the rover's GCS-loss failsafe sees a peer;
+heartbeats of ground stations and other companions are not taken for the rover's
+(docs/mavlink.md).
+
 A PX4 rover (HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``) is driven the PX4 way, which has no
 GUIDED mode and no guided mission item: each waypoint is a ``MAV_CMD_DO_REPOSITION`` (which
 switches the mode itself), and ``hold=true`` sets AUTO.LOITER (``DO_SET_MODE`` with main
@@ -69,6 +75,8 @@ class BridgeOptions:
     heartbeat_timeout_s: float = 3.0
     arrive_m: float = 0.5
     source_system: int = 250
+    source_component: int = 192      # MAV_COMP_ID_ONBOARD_COMPUTER2 (the gateway is 191)
+    heartbeat_hz: float = 1.0        # our own HEARTBEAT toward the rover (0: none)
 
 
 class RoverBridge:
@@ -91,7 +99,7 @@ class RoverBridge:
         try:
             self.mav = mavutil.mavlink_connection(opts.mavlink_url,
                                                   source_system=opts.source_system,
-                                                  source_component=190)
+                                                  source_component=opts.source_component)
         except OSError as e:
             raise TransportError(f"mavlink: cannot open {opts.mavlink_url}: {e}") from None
         self.counters: Counter[str] = Counter()
@@ -100,6 +108,7 @@ class RoverBridge:
         self._endpoint: UgvEndpoint | None = None
         self._sysid = opts.target_sysid
         self._last_hb = 0.0
+        self._next_own_hb = 0.0
         self.mode: int | None = None
         self.px4 = False
         self.target: Waypoint | None = None
@@ -118,8 +127,27 @@ class RoverBridge:
 
     # -- MAVLink in ------------------------------------------------------------------------
 
+    def _send_heartbeat(self) -> None:
+        """Our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) at ``heartbeat_hz``: routers and MAVSDK
+        see the bridge, and an autopilot's GCS-loss failsafe knows someone is there. Sent
+        from :meth:`_recv`, so also while a command waits for its answer."""
+        hz = self.opts.heartbeat_hz
+        now = time.monotonic()
+        if hz <= 0 or now < self._next_own_hb:
+            return
+        self._next_own_hb = max(self._next_own_hb + 1.0 / hz, now)
+        mv = mavutil.mavlink
+        try:
+            self.mav.mav.heartbeat_send(mv.MAV_TYPE_ONBOARD_CONTROLLER, mv.MAV_AUTOPILOT_INVALID,
+                                        0, 0, mv.MAV_STATE_ACTIVE)
+            self.counters["tx_heartbeat"] += 1
+        except OSError as e:           # udpin before the rover spoke, a serial port gone
+            self.counters["tx_heartbeat_failed"] += 1
+            log.debug("heartbeat not sent: %s", e)
+
     def _recv(self, timeout_s: float) -> Any:
-        msg = self.mav.recv_match(blocking=True, timeout=timeout_s)
+        self._send_heartbeat()
+        msg = self.mav.recv_match(blocking=True, timeout=min(timeout_s, 0.2))
         if msg is None or msg.get_type() == "BAD_DATA":
             return None
         if self._sysid and msg.get_srcSystem() != self._sysid:
@@ -131,8 +159,10 @@ class RoverBridge:
     def _dispatch(self, msg: Any) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT":
-            if msg.type == mavutil.mavlink.MAV_TYPE_GCS:
-                return
+            if (msg.type in (mavutil.mavlink.MAV_TYPE_GCS,
+                             mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
+                    or msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID):
+                return                 # a ground station or a companion (another bridge)
             if not self._sysid:
                 self._sysid = msg.get_srcSystem()
             self.mav.target_system = self._sysid
