@@ -7,7 +7,14 @@ It flies a lawnmower survey over the field at a set altitude and reports, throug
 - every detected obstacle of the scenario as ADSB_VEHICLE at 5 Hz (ICAO address = track id,
   the scenario's emitter type), from its detection time on;
 - each mud patch (FIELD_TERRAIN_PATCH) and hotspot (FIELD_HOTSPOT) three times, a second
-  apart, from its detection time on; every row box (FIELD_ROW_BOX) at start if asked.
+  apart, from its detection time on; every row box (FIELD_ROW_BOX) at start if asked;
+- with ``survey`` on, a row survey as a detector reports it (:func:`survey_schedule`):
+  every row as FIELD_ROW_BOX in lawnmower order with corner jitter, duplicates from
+  overlapping passes (under the same or a new row id), low-confidence false boxes, and a
+  share of rows missed on the first pass; FIELD_SURVEY_STATUS once a second and, three times,
+  ``done`` at the end of the pass. The missed rows are found on a second pass (survey id 2)
+  that starts ``survey_repass_s`` after the first ends, with its own ``done``; with
+  ``survey_repass_s = 0`` they are never reported. Seeded: the same seed, the same survey.
 
 Scenario time runs ``time_scale`` times faster than wall time; rates and fault windows are in
 wall seconds. Fault switches: drop or corrupt a share of frames, pause the link, send from a
@@ -30,7 +37,7 @@ from adapters.mavlink_codec import MavlinkEncoder
 from planner.field import Field
 from planner.scenario import ResolvedScenario
 
-__all__ = ["MockUavConfig", "MockUav", "survey_path"]
+__all__ = ["MockUavConfig", "MockUav", "survey_path", "survey_schedule", "SurveyItem"]
 
 _HEARTBEAT_S = 1.0
 _POSITION_S = 0.1
@@ -62,6 +69,121 @@ class MockUavConfig:
     survey_speed_mps: float = 5.0
     swath_m: float = 10.0
     seed: int = 0
+    survey: bool = False
+    survey_jitter_m: float = 0.1
+    survey_miss: float = 0.1
+    survey_dup: float = 0.3
+    survey_false: float = 0.1
+    survey_rows_per_s: float = 20.0
+    survey_start_s: float = 1.0
+    survey_repass_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class SurveyItem:
+    """One report of the mock's survey: a row box or a status, at a wall time."""
+
+    wall_s: float
+    kind: str                                   # "row" or "status"
+    row_id: int = 0
+    corners_m: tuple[tuple[float, float], ...] = ()
+    confidence: float = 0.0
+    true_row: int | None = None                 # the field's row it shows (None: a false box)
+    survey_id: int = 1
+    rows_total: int = 0
+    rows_sent: int = 0
+    done: bool = False
+
+
+_STATUS_S = 1.0
+_DONE_REPEATS = 3
+_DONE_GAP_S = 0.3
+_DUP_ID_OFFSET = 100_000
+_FALSE_ID_OFFSET = 200_000
+
+
+def _lawnmower_order(f: Field) -> list[int]:
+    """Box indices as a UAV flying east-west passes meets them (top first)."""
+    c = np.array([np.mean(b.corners_m, axis=0) for b in f.boxes])
+    rows: list[list[int]] = []
+    for i in np.argsort(-c[:, 1], kind="stable"):
+        if rows and abs(c[rows[-1][0], 1] - c[i, 1]) < 0.5:
+            rows[-1].append(int(i))
+        else:
+            rows.append([int(i)])
+    out: list[int] = []
+    for k, r in enumerate(rows):
+        r.sort(key=lambda i: c[i, 0], reverse=bool(k % 2))
+        out += r
+    return out
+
+
+def survey_schedule(f: Field, cfg: MockUavConfig) -> list[SurveyItem]:
+    """The mock's whole survey, in wall-time order (pure: seeded by ``cfg.seed``).
+
+    Pass 1 reports every row not missed (share ``survey_miss``), each with probability
+    ``survey_dup`` once more (half of those under a new row id, as a detector that numbers
+    each image afresh) and with probability ``survey_false`` a false box of confidence
+    0.05..0.45 near it. Pass 2 (``survey_repass_s`` > 0) reports the missed rows.
+    """
+    rng = random.Random(cfg.seed * 7919 + 1)
+    dt = 1.0 / cfg.survey_rows_per_s
+    items: list[SurveyItem] = []
+
+    def jitter(corners: tuple[tuple[float, float], ...]) -> tuple[tuple[float, float], ...]:
+        j = cfg.survey_jitter_m
+        pts = [(x + rng.gauss(0.0, j), y + rng.gauss(0.0, j)) for x, y in corners]
+        k = rng.randrange(4)                       # detectors start the ring anywhere
+        return tuple(pts[k:] + pts[:k])
+
+    def false_box(near: tuple[tuple[float, float], ...]) -> tuple[tuple[float, float], ...]:
+        cx, cy = np.mean(near, axis=0)
+        cx += rng.uniform(-6.0, 6.0)
+        cy += rng.uniform(-2.0, 2.0)
+        L, W, a = rng.uniform(1.0, 8.0), rng.uniform(0.5, 2.5), rng.uniform(0.0, math.pi)
+        u = (math.cos(a) * L / 2, math.sin(a) * L / 2)
+        v = (-math.sin(a) * W / 2, math.cos(a) * W / 2)
+        return ((cx + u[0] + v[0], cy + u[1] + v[1]), (cx - u[0] + v[0], cy - u[1] + v[1]),
+                (cx - u[0] - v[0], cy - u[1] - v[1]), (cx + u[0] - v[0], cy + u[1] - v[1]))
+
+    def run_pass(survey_id: int, boxes: list[int], t: float, first: bool) -> float:
+        sent = 0
+        next_status = t
+        total = 0 if first else len(boxes)
+        for i in boxes:
+            b = f.boxes[i]
+            reports = [(b.row_id, b.corners_m, i)]
+            if first and rng.random() < cfg.survey_dup:
+                rid = b.row_id if rng.random() < 0.5 else _DUP_ID_OFFSET + b.row_id
+                reports.append((rid, b.corners_m, i))
+            for rid, corners, true_row in reports:
+                items.append(SurveyItem(t, "row", rid, jitter(corners),
+                                        round(rng.uniform(0.6, 1.0), 3), true_row, survey_id))
+                sent += 1
+                t += dt
+            if first and rng.random() < cfg.survey_false:
+                items.append(SurveyItem(t, "row", _FALSE_ID_OFFSET + len(items),
+                                        false_box(b.corners_m), round(rng.uniform(0.05, 0.45), 3),
+                                        None, survey_id))
+                sent += 1
+                t += dt
+            if t >= next_status:
+                items.append(SurveyItem(t, "status", survey_id=survey_id, rows_total=total,
+                                        rows_sent=sent))
+                next_status = t + _STATUS_S
+        for k in range(_DONE_REPEATS):
+            items.append(SurveyItem(t + k * _DONE_GAP_S, "status", survey_id=survey_id,
+                                    rows_total=total, rows_sent=sent, done=True))
+        return t + _DONE_REPEATS * _DONE_GAP_S
+
+    order = _lawnmower_order(f)
+    missed = [i for i in order if rng.random() < cfg.survey_miss]
+    seen = [i for i in order if i not in set(missed)]
+    end = run_pass(1, seen, cfg.survey_start_s, True)
+    if missed and cfg.survey_repass_s > 0:
+        run_pass(2, missed, end + cfg.survey_repass_s, False)
+    items.sort(key=lambda it: it.wall_s)
+    return items
 
 
 def survey_path(f: Field, swath_m: float = 10.0) -> np.ndarray:
@@ -108,6 +230,8 @@ class MockUav:
         self._next_hot = [0.0] * len(scenario.hotspots)
         self._rows_rounds = 0
         self._next_rows = 0.0
+        self.survey = survey_schedule(field, cfg) if cfg.survey else []
+        self._survey_next = 0
         self.sent = 0
         self.dropped = 0
 
@@ -152,6 +276,10 @@ class MockUav:
                                             1.0))
             self._rows_rounds += 1
             self._next_rows += _REPEAT_S
+        while self._survey_next < len(self.survey) and \
+                self.survey[self._survey_next].wall_s <= wall_s:
+            out.append(self._survey_frame(self.survey[self._survey_next]))
+            self._survey_next += 1
         if wall_s >= nx["pos"]:
             x, y, vx, vy = self.uav_state(t_s)
             vx, vy = vx * c.time_scale, vy * c.time_scale
@@ -187,6 +315,12 @@ class MockUav:
                 self._sent_hot[i] += 1
                 self._next_hot[i] = wall_s + _REPEAT_S
         return out
+
+    def _survey_frame(self, it: SurveyItem) -> bytes:
+        if it.kind == "status":
+            return self.enc.survey_status(it.survey_id, it.rows_total, it.rows_sent, it.done)
+        return self.enc.row_box(it.row_id, [self._geo(x, y) for x, y in it.corners_m],
+                                it.confidence)
 
     def _patch_frame(self, pid: int, poly: tuple[tuple[float, float], ...],
                      severity: float) -> bytes:

@@ -31,6 +31,16 @@ def _positive(v: str) -> float:
     return x
 
 
+def _nonneg(v: str) -> float:
+    try:
+        x = float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{v!r} is not a number") from None
+    if not (x >= 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, not {v}")
+    return x
+
+
 def _sysid(v: str) -> int:
     if not v.isdigit() or not 1 <= int(v) <= 255:
         raise argparse.ArgumentTypeError(f"a system id is 1..255, not {v}")
@@ -61,6 +71,25 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--altitude-m", type=_positive, default=30.0, help="survey height (30)")
     p.add_argument("--rows-at-start", action="store_true",
                    help="send a FIELD_ROW_BOX for every box at start")
+    sv = p.add_argument_group(
+        "survey", "report the field's rows as a detector would (FIELD_ROW_BOX with noise, "
+        "FIELD_SURVEY_STATUS); rows missed on the first pass come on a second pass "
+        "--survey-repass-s after it (0: never)")
+    sv.add_argument("--survey", action="store_true",
+                    help="survey the rows (for a gateway with mission.rows_from_uav = true)")
+    sv.add_argument("--survey-jitter-m", type=_nonneg, default=0.1, metavar="M",
+                    help="corner jitter, standard deviation in m (0.1)")
+    sv.add_argument("--survey-miss", type=_share, default=0.1, metavar="FRAC",
+                    help="share of rows missed on the first pass (0.1)")
+    sv.add_argument("--survey-dup", type=_share, default=0.3, metavar="FRAC",
+                    help="share of rows reported twice, overlapping passes (0.3)")
+    sv.add_argument("--survey-false", type=_share, default=0.1, metavar="FRAC",
+                    help="false low-confidence boxes per row (0.1)")
+    sv.add_argument("--survey-rate", type=_positive, default=20.0, metavar="HZ",
+                    help="row reports per wall second (20)")
+    sv.add_argument("--survey-repass-s", type=_nonneg, default=5.0, metavar="S",
+                    help="second pass over the missed rows this long after the first (5; "
+                         "0: missed rows are never reported)")
     p.add_argument("--time-scale", type=_positive, default=1.0, metavar="K",
                    help="scenario time runs K times faster than wall time (1)")
     p.add_argument("--speed-mps", type=_positive, default=5.0, help="survey speed (5)")
@@ -77,7 +106,8 @@ def add_parser(subparsers: Any) -> None:
                         help="send from system id N instead")
     faults.add_argument("--unsigned", action="store_true",
                         help="send unsigned frames even with a key file")
-    faults.add_argument("--seed", type=int, default=0, help="seed of the fault dice (0)")
+    faults.add_argument("--seed", type=int, default=0,
+                        help="seed of the fault and survey dice (0)")
     p.set_defaults(func=run)
 
 
@@ -120,5 +150,9 @@ def run(args: argparse.Namespace) -> int:
                         drop_share=args.drop_share, corrupt_share=args.corrupt_share,
                         pause_at_s=args.pause_at, pause_for_s=args.pause_for,
                         wrong_sysid=args.wrong_sysid, unsigned=args.unsigned,
-                        survey_speed_mps=args.speed_mps, seed=args.seed)
+                        survey_speed_mps=args.speed_mps, seed=args.seed,
+                        survey=args.survey, survey_jitter_m=args.survey_jitter_m,
+                        survey_miss=args.survey_miss, survey_dup=args.survey_dup,
+                        survey_false=args.survey_false, survey_rows_per_s=args.survey_rate,
+                        survey_repass_s=args.survey_repass_s)
     return MockUav(field, scenario, cfg).run()
