@@ -66,7 +66,8 @@ def mission_toml(path: Path, field: Path, field_id: str, ugvs: list[str], starts
                  mav_port: int, z_port: int, record_dir: Path, speed_mps: float,
                  scenario: str = "", gateway_extra: dict[str, float] | None = None) -> Path:
     """Write a mission config for a loopback run; returns its path."""
-    g = {"ugv_speed_mps": speed_mps, "max_duration_s": 0.0}
+    g = {"ugv_speed_mps": speed_mps, "max_ugv_speed_mps": max(5.0, 2 * speed_mps),
+         "max_duration_s": 0.0}
     g.update(gateway_extra or {})
     gl = "\n".join(f"{k} = {v}" for k, v in g.items())
     path.write_text(f"""[mission]

@@ -100,7 +100,8 @@ class FaultRig:
         self.z_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.speed_mps = speedup
         self.turn_dps = 90.0 * speedup
-        g = {"ugv_speed_mps": self.speed_mps, "ugv_turn_rate_dps": self.turn_dps,
+        g = {"ugv_speed_mps": self.speed_mps, "max_ugv_speed_mps": 5.0 * speedup,
+             "ugv_turn_rate_dps": self.turn_dps,
              "max_duration_s": max_duration_s, "obstacle_ttl_s": max(3.0 / speedup, 0.6),
              "max_obstacle_speed_mps": 15.0 * speedup, "replan_period_s": 0.2,
              "status_period_s": 0.5, **(gateway or {})}

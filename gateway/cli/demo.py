@@ -172,13 +172,13 @@ field = "field.geojson"
 ugvs = ["ugv1", "ugv2", "ugv3"]
 starts = {_STARTS}
 mode = "complete"
-scenario = "{sc.name}"
 
 [planner]
 v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock
 
 [gateway]
 ugv_speed_mps = {speed}
+max_ugv_speed_mps = {5.0 * args.speedup}
 ugv_turn_rate_dps = {90.0 * args.speedup}
 max_duration_s = {args.timeout}
 obstacle_ttl_s = {max(3.0 / args.speedup, 0.6)}

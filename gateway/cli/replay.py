@@ -59,10 +59,11 @@ def _mission(rec: Any, path: Path) -> tuple[Any, Params]:
                     origin)  # type: ignore[arg-type]
     import tomllib
 
+    from gateway.config import params_from_recording
+
     cfg = tomllib.loads(att["mission.toml"].decode()) if "mission.toml" in att else {}
-    pl = dict(cfg.get("planner", {}))
-    pl["mode"] = cfg.get("mission", {}).get("mode", meta.get("mode", "complete"))
-    return f, Params.from_mapping(pl, f"{path} (mission.toml)")
+    return f, params_from_recording(cfg, f"{path} (mission.toml)",
+                                    str(meta.get("mode", "complete")))
 
 
 def run(args: argparse.Namespace) -> int:
