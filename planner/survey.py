@@ -74,7 +74,8 @@ class MergeParams:
     Attributes
     ----------
     merge_iou : float
-        A detection whose IoU with a held row is above this is that row (0 < merge_iou < 1).
+        A detection whose IoU with a held row is above this is that row (0..1; 1: only the
+        same row id merges).
     min_confidence : float
         Detections below this confidence are counted and ignored.
     max_link_m : float
@@ -101,8 +102,8 @@ class MergeParams:
     seed_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.merge_iou < 1.0:
-            raise InputError("survey", "row_merge_iou", f"must be in (0, 1), not {self.merge_iou}")
+        if not 0.0 <= self.merge_iou <= 1.0:
+            raise InputError("survey", "row_merge_iou", f"must be in 0..1, not {self.merge_iou}")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise InputError("survey", "min_row_confidence",
                              f"must be in 0..1, not {self.min_confidence}")
