@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from adapters.events import ObstacleTrack
 from adapters.zenoh_payloads import UgvState
 from gateway.core.mission import Mission
+from gateway.core.planning import PlanJob, Solver
 from planner.fast import FastPlanner
 from planner.field import grid_field, grid_geojson, parse_field
 from planner.fleet import FleetState, Reason
@@ -103,12 +104,13 @@ def test_the_sudden_incident_is_not_repeated():
     now = t0 + 170_000_000
     (o,) = m.obstacles(now)
     assert o.x_m < X_END and o.vx_mps < 0
-    inp, res, _, _ = m.plan(now)
-    w = m.last_weights
-    assert w is not None
+    free, held = m.ready()
+    out = Solver(F, m.p).solve(PlanJob(1, m.inputs(now, free), tuple(held)))
+    w = m.current_weights(now)
+    assert out.weights_key == w.key
     lane_edge = F.edge_index(19, 18)
     assert w.blocked[lane_edge] and w.danger[19]
-    move = res.decisions[2].move
+    move = out.decisions[2][1]
     assert move != 18
     if move is not None:
         assert not w.blocked[F.edge_index(19, move)] and not w.danger[move]
@@ -180,7 +182,8 @@ def test_mission_sends_back_only_who_gains_by_it():
     assert w.blocked[F.edge_index(17, 16)] and w.blocked[F.edge_index(18, 19)]
     # ugv1 is 6.2 m on its way to the row end: on. ugv2 is 1 m out of 18 heading straight
     # for the machine: back.
-    assert m.unsafe_in_transit(w) == [1]
+    job = PlanJob(1, m.inputs(t0, []), (), tuple(m.in_transit()), m.cfg.turn_back_s)
+    assert Solver(F, PT).solve(job).send_back == (1,)
 
 
 def test_a_ugv_in_danger_may_take_the_node_another_is_leaving():
@@ -290,11 +293,12 @@ def test_a_held_ugv_in_a_ghosts_way_is_planned_and_evades():
     now = t0 + 2_200_000_000
     w = m.current_weights(now)
     assert w.danger[19] and not w.danger[8] and not w.danger[13]
-    assert m.ready() == []                           # all within 15 m of the ghost: held
-    assert m.ready(w) == [2]                         # but ugv3 stands in its way
-    _, res, _, _ = m.plan(now, m.ready(w))
-    d = res.decisions[2]
-    assert d.reason == Reason.EVADE and d.move is not None and not w.danger[d.move]
+    free, held = m.ready()
+    assert free == [] and held == [0, 1, 2]          # all within 15 m of the ghost: held
+    out = Solver(F, m.p).solve(PlanJob(1, m.inputs(now, free), tuple(held)))
+    assert out.inputs.plan == (2,)                   # but ugv3 stands in its way
+    k, move, reason = out.decisions[2]
+    assert reason == Reason.EVADE and move is not None and not w.danger[move]
 
 
 

@@ -1,125 +1,114 @@
-"""The mission's logic, without I/O: who is where, what is known, when to plan, what to send.
+"""The mission core: every input in, every decision made here, what to do out as data.
 
-The asyncio runner (:mod:`gateway.runtime.runner`) feeds it events with their receive times and
-carries out what it returns; ``fieldgw replay --check`` re-runs its planning steps from
-the recorded inputs. Planning is event-driven: a UGV is planned when it reaches its node
-(or joins), and every UGV standing at a node is re-planned when the weights change.
+``Mission.handle(event, now_ns) -> list[Action]`` is the one entry point (h11's shape): the
+runner (:mod:`gateway.runtime.runner`) turns I/O into :mod:`gateway.core.events` and carries
+out the :mod:`gateway.core.actions`; ``fieldgw replay --check`` feeds the recorded inputs
+through the same object and compares what comes out; the unit tests drive it with fake
+time. No sockets, no clock, no threads in here.
+
+Following one ADSB detection from the datagram to the waypoint, all in this file:
+
+1. :meth:`Mission.handle` gets :class:`MavlinkIn`; :meth:`_datagram` decodes it with the
+   sans-I/O :class:`adapters.mavlink_codec.MavlinkDecoder` into an ``ObstacleTrack``;
+2. :meth:`_uav_event` records it, updates the track table and, if the planner would see it
+   differently (new, another edge, another speed), marks a plan as needed;
+3. :meth:`_maybe_plan` (end of every ``handle``) snapshots the state into a
+   :class:`gateway.core.planning.PlanJob` and returns :class:`RequestPlan`;
+4. the planner worker runs :func:`gateway.core.planning.solve` (the planner:
+   :mod:`planner.fast`) and the runner hands back :class:`PlanDone`;
+5. :meth:`_plan_done` applies the decisions: :class:`SendWaypoint` per UGV that moves,
+   :class:`Record` of the step on ``/planner/step``.
+
+Planning is event-driven: a UGV is planned when it reaches its node (or joins), every UGV
+standing at a node when what the planner sees changes, and all of them every
+``replan_period_s`` (:class:`Tick`). One job is in flight at a time; what happens meanwhile
+is planned next.
+
+Phases: the core starts in :attr:`Mission.phase` ``"running"``, or ``"surveying"`` (no
+planning, the UGVs hold) until :meth:`start_running` is called; see docs/architecture.md.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from adapters.events import Hotspot, ObstacleLost, ObstacleTrack, TerrainPatch
-from adapters.tracks import TrackTable
-from adapters.zenoh_payloads import UgvState, Waypoint
-from planner.fast import FastPlanner
-from planner.field import Field
-from planner.fleet import FleetState, Reason, StepResult
-from planner.model import Interest, MudPatch, Obstacle, Params
-from planner.safety import turn_back
-from planner.weights import (
-    EdgeWeights,
-    MudCache,
-    edge_weights,
-    predict_obstacle,
-    route_edges,
-    snap_edge,
+from adapters.events import (
+    Hotspot,
+    LinkHealth,
+    ObstacleLost,
+    ObstacleTrack,
+    RowBox,
+    TerrainPatch,
+    UavState,
 )
+from adapters.mavlink_codec import MavlinkDecoder, RawFrame, field_bounds_of
+from adapters.topics import (
+    TOPIC_HOTSPOTS,
+    TOPIC_OBSTACLES,
+    TOPIC_PLANNER_ROUTES,
+    TOPIC_PLANNER_STEP,
+    TOPIC_ROWS,
+    TOPIC_TERRAIN,
+    TOPIC_UAV_STATE,
+)
+from adapters.tracks import TrackTable
+from adapters.zenoh_payloads import Plan, PlanUgv, UgvState
+from planner.field import Field
+from planner.fleet import Reason
+from planner.model import Interest, MudPatch, Params
 
-__all__ = ["Mission", "UgvSlot", "StepInputs", "run_step"]
+from .actions import (
+    Action,
+    Finish,
+    Log,
+    PublishPlan,
+    Record,
+    RecordVizObstacles,
+    RecordVizUgv,
+    RequestPlan,
+    RequestRoutes,
+    SendWaypoint,
+)
+from .events import (
+    Joined,
+    Left,
+    MavlinkIn,
+    PlanDone,
+    RecordingFailed,
+    RoutesDone,
+    StateIn,
+    Stop,
+    Tick,
+    WorkerDied,
+)
+from .planning import PlanJob, PlanOutcome, RouteJob, StepInputs, phi_for, run_step
+from .state import NODE_SNAP_M, MissionState, Settings, UgvSlot
 
-log = logging.getLogger("fieldgw.mission")
+__all__ = ["Mission", "UgvSlot", "StepInputs", "Settings", "run_step", "phi_for",
+           "RUNNING", "SURVEYING", "FINISHED"]
 
-_NODE_SNAP_M = 2.5
+INFO, WARNING, ERROR = logging.INFO, logging.WARNING, logging.ERROR
+RUNNING, SURVEYING, FINISHED = "running", "surveying", "finished"
+
+
+def _metres(d: float) -> float | None:
+    return None if math.isinf(d) else round(d, 3)
 
 
 @dataclass
-class UgvSlot:
-    """What the gateway knows of one UGV."""
-
-    name: str
-    index: int
-    present: bool = False
-    node: int | None = None          # node it stands on / last reached
-    target: int | None = None        # node it was sent to (None: none pending)
-    seq: int = 0
-    x_m: float = math.nan
-    y_m: float = math.nan
-    last_t_ns: int = 0
-    holding: bool = False
-    reason: str = ""
-    left_before: bool = False      # it left once: it is told to hold when it comes back
-    relocate: bool = False         # a waypoint to its nearest node is due
+class _Pending:
+    job: PlanJob
+    sent_ns: int
 
 
-@dataclass(frozen=True)
-class StepInputs:
-    """Everything a planning step depends on (recorded, so replay can re-run it)."""
-
-    obstacles: tuple[Obstacle, ...]
-    mud: tuple[MudPatch, ...]
-    hotspots: tuple[Interest, ...]
-    positions: tuple[int, ...]
-    active: tuple[bool, ...]
-    visited: tuple[int, ...]
-    goals: tuple[int | None, ...]
-    crossing: tuple[tuple[int, int] | None, ...]
-    plan: tuple[int, ...]
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "obstacles": [[o.track_id, o.x_m, o.y_m, o.vx_mps, o.vy_mps] for o in self.obstacles],
-            "mud": [{"id": m.patch_id, "severity": m.severity, "polygon_m": m.polygon_m}
-                    for m in self.mud],
-            "hotspots": [{"center_m": h.polygon_m[0], "radius_m": h.radius_m, "weight": h.weight}
-                         for h in self.hotspots],
-            "positions": list(self.positions), "active": list(self.active),
-            "visited": list(self.visited), "goals": list(self.goals),
-            "crossing": [list(c) if c else None for c in self.crossing], "plan": list(self.plan),
-        }
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> StepInputs:
-        return cls(
-            tuple(Obstacle(int(o[0]), *map(float, o[1:5])) for o in d["obstacles"]),
-            tuple(MudPatch(int(m["id"]), tuple(tuple(p) for p in m["polygon_m"]),
-                           float(m["severity"])) for m in d["mud"]),
-            tuple(Interest((tuple(h["center_m"]),), float(h["weight"]), float(h["radius_m"]))
-                  for h in d.get("hotspots", [])),
-            tuple(d["positions"]), tuple(bool(a) for a in d["active"]), tuple(d["visited"]),
-            tuple(d["goals"]), tuple(tuple(c) if c else None for c in d["crossing"]),
-            tuple(d["plan"]))
-
-
-def phi_for(f: Field, hotspots: Sequence[Interest]) -> np.ndarray:
-    """phi from the field's interest areas, plus hotspots from the UAV if any."""
-    if not hotspots:
-        return f.phi()
-    return f.with_interests(tuple(f.interests) + tuple(hotspots)).phi()
-
-
-def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,
-             mud_cache: MudCache | None = None) -> tuple[StepResult, EdgeWeights]:
-    """One planning step from its recorded inputs (the runner and replay both use this)."""
-    cache = mud_cache if mud_cache is not None else MudCache(f, p)
-    w = edge_weights(f, inp.obstacles, cache.penalty(list(f.mud) + list(inp.mud)), p)
-    visited = np.zeros(f.n_nodes, dtype=bool)
-    visited[list(inp.visited)] = True
-    state = FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing)
-    phi = phi_for(f, inp.hotspots)
-    return planner.step(w, phi, state, plan=list(inp.plan)), w
-
-
-class Mission:
-    """The gateway's mission state.
+class Mission(MissionState):
+    """The mission core (see module docstring).
 
     Parameters
     ----------
@@ -127,107 +116,150 @@ class Mission:
     ugvs : sequence of str
         UGV ids, in planning order.
     p : Params
+        Planner parameters (with the gateway's safety horizon and UGV speed).
     starts : sequence of int, optional
         Start nodes; else each UGV's first reported position snaps to the nearest node.
-    obstacle_ttl_s, hold_radius_m : float
-        Track lifetime; radius around a lost obstacle inside which UGVs hold while the UAV
-        link is down.
-    uav_timeout_s : float
-        UAV link timeout (for the ghosts of its last tracks).
-    turn_back_s : float
-        Seconds a UGV needs to turn round (180 degrees), for the choice between driving on
-        and turning back when its way becomes unsafe.
+    settings : Settings
+        Timeouts, periods, the MAVLink decoder's settings.
+    phase : str
+        ``"running"`` (default) or ``"surveying"``.
+    route_planner : callable, optional
+        ``route_planner(job) -> bool``: whether routes are wanted (mode "complete" with
+        ``planner.routes`` available); None: never.
     """
 
-    def __init__(self, f: Field, ugvs: Sequence[str], p: Params,
-                 starts: Sequence[int] = (), obstacle_ttl_s: float = 3.0,
-                 hold_radius_m: float = 15.0, uav_timeout_s: float = 5.0,
-                 turn_back_s: float = 0.0) -> None:
-        self.f, self.p = f, p
-        self.turn_back_s = turn_back_s
-        self.slots = [UgvSlot(u, i) for i, u in enumerate(ugvs)]
-        self.by_name = {s.name: s for s in self.slots}
-        self.starts = list(starts)
-        self.planner = FastPlanner(f, p)
-        self.tracks = TrackTable(obstacle_ttl_s)
-        self.mud: dict[int, MudPatch] = {}
-        self.hotspots: dict[int, Interest] = {}
-        self.visited = np.zeros(f.n_nodes, dtype=bool)
-        self.phi = phi_for(f, ())
-        self.goals: list[int | None] = [None] * len(self.slots)
-        self.step_no = 0
-        self.hold_radius_m = hold_radius_m
-        self.link_up = True
-        self.ghosts: dict[int, Obstacle] = {}       # last known obstacles while the link is down
-        self.last_H = math.nan
-        self.weights_key: bytes | None = None
-        self.last_weights: EdgeWeights | None = None
-        self._mud_cache = MudCache(f, p)
-        self.distance_m = [0.0] * len(self.slots)
-        self.min_obstacle_distance_m = math.inf        # once seen for the reaction time
-        self.min_obstacle_distance_any_m = math.inf    # including the moment of first sight
-        self.first_seen_ns: dict[int, int] = {}
-        self.uav_heard_ns = 0
-        self.decision_times_s: list[float] = []
-        self.cells: dict[str, int] = {}
-        self._track_sig: dict[int, tuple[int, float]] = {}
-        self.last_seen: dict[int, ObstacleTrack] = {}
-        self.uav_timeout_ns = int(uav_timeout_s * 1e9)
+    def __init__(self, f: Field, ugvs: Sequence[str], p: Params, starts: Sequence[int] = (),
+                 settings: Settings | None = None, phase: str = RUNNING, **legacy: Any) -> None:
+        cfg = settings or Settings(**{k: v for k, v in legacy.items()
+                                      if k in Settings.__dataclass_fields__})
+        super().__init__(f, p, cfg, [UgvSlot(u, i) for i, u in enumerate(ugvs)], list(starts))
+        bounds = field_bounds_of(f.xy_m)
+        self.tracks = TrackTable(cfg.obstacle_ttl_s, max_tracks=cfg.max_tracks,
+                                 field_bounds=bounds)
+        self.decoder = MavlinkDecoder(
+            f.frame, cfg.uav_sysid, cfg.signing_key, field_bounds=bounds,
+            field_margin_m=cfg.field_margin_m, max_obstacle_speed_mps=cfg.max_obstacle_speed_mps,
+            uav_timeout_s=cfg.uav_timeout_s, emit_raw=False)
+        self.phase = phase
+        self._accepted = 0
+        self.plan_needed = True
+        self.pending: _Pending | None = None
+        self._job_no = 0
+        self._next_status_ns: int | None = None
+        self._started_ns: int | None = None
+        self._last_cov = -1.0
+        self.recording_error = ""
+        self.routes: Any = None                   # planner.routes.RoutePlan, mode "complete"
+        self.routes_wanted = cfg.mode == "complete" and _routes_available()
+        self.routes_pending: RouteJob | None = None
+        self._route_job_no = 0
+        self._routes_dirty = self.routes_wanted
+        self.result: dict[str, Any] = {}
+        self._out: list[Action] = []
 
-    # -- progress -------------------------------------------------------------------------
+    # =====================================================================================
+    # The entry point
 
-    @property
-    def todo(self) -> np.ndarray:
-        return self.phi > 0
+    def handle(self, ev: Any, now_ns: int) -> list[Action]:
+        """Take one input that happened at ``now_ns``; return what to do, in order."""
+        out: list[Action] = []
+        self._out = out
+        if self.phase == FINISHED:
+            return out
+        if self._started_ns is None:
+            self._started_ns = now_ns
+        if isinstance(ev, MavlinkIn):
+            self._datagram(ev.data, now_ns)
+        elif isinstance(ev, StateIn):
+            self._ugv_state(ev.state, now_ns)
+        elif isinstance(ev, Tick):
+            self._tick(now_ns)
+        elif isinstance(ev, PlanDone):
+            self._plan_done(ev, now_ns)
+        elif isinstance(ev, Joined):
+            self._joined(ev.ugv, now_ns)
+        elif isinstance(ev, Left):
+            self._left(ev.ugv)
+        elif isinstance(ev, RoutesDone):
+            self._routes_done(ev, now_ns)
+        elif isinstance(ev, WorkerDied):
+            self.fail(f"{ev.what} died ({ev.detail})", now_ns)
+        elif isinstance(ev, RecordingFailed):
+            self._recording_failed(ev.error, now_ns)
+        elif isinstance(ev, Stop):
+            self.finish(ev.reason, now_ns, 0)
+        else:
+            raise TypeError(f"the mission core cannot handle {type(ev).__name__}")
+        if self.phase == RUNNING:
+            self._maybe_plan(now_ns)
+        return out
 
-    def covered_fraction(self) -> float:
-        t = self.todo
-        return float(self.visited[t].mean()) if t.any() else 1.0
+    def _log(self, level: int, text: str) -> None:
+        self._out.append(Log(level, text))
 
-    def done(self) -> bool:
-        return bool(np.all(self.visited[self.todo]))
+    def _send(self, s: UgvSlot, node: int, now_ns: int, hold: bool) -> None:
+        self._out.append(SendWaypoint(s.name, self.waypoint(s, node, now_ns, hold)))
 
-    def restore(self, visited: Sequence[int], positions: dict[str, int]) -> None:
-        """Resume: nodes already visited and last known nodes of the UGVs."""
-        self.visited[list(visited)] = True
-        for name, node in positions.items():
-            if name in self.by_name:
-                self.by_name[name].node = node
+    # =====================================================================================
+    # MAVLink: datagram -> domain events -> the world model
 
-    # -- events ---------------------------------------------------------------------------
+    def _datagram(self, data: bytes, now_ns: int) -> None:
+        dec = self.decoder
+        recv = dec.receive_stream if self.cfg.mavlink_stream else dec.receive_datagram
+        events = recv(data, now_ns)
+        accepted = sum(dec.accepted.values())
+        if accepted != self._accepted:       # any valid frame from the UAV, HEARTBEAT too
+            self._accepted = accepted
+            self.uav_heard_ns = max(self.uav_heard_ns, now_ns)
+        for ev in events:
+            self._uav_event(ev, now_ns)
+        self._lost(self.tracks.take_lost(), now_ns, "replaced")
 
-    def on_track(self, tr: ObstacleTrack) -> bool:
-        """A track report; True if it changes what the planner sees: a new track, another
-        edge, another direction or a speed change of more than 10 %."""
-        self.tracks.update(tr)
-        self.last_seen[tr.track_id] = tr
-        self.first_seen_ns.setdefault(tr.track_id, tr.t_ns)
-        o = Obstacle(tr.track_id, tr.x_m, tr.y_m, tr.vx_mps, tr.vy_mps)
-        sig = (snap_edge(self.f, o, self.p), o.speed_mps)
-        old = self._track_sig.get(tr.track_id)
-        self._track_sig[tr.track_id] = sig
-        return old is None or old[0] != sig[0] or abs(old[1] - sig[1]) > 0.1 * max(old[1], 0.1)
+    def _uav_event(self, ev: Any, t_ns: int) -> None:
+        if not isinstance(ev, LinkHealth):
+            self.uav_heard_ns = max(self.uav_heard_ns, t_ns)
+        if isinstance(ev, ObstacleTrack):
+            self._track(ev, t_ns)
+        elif isinstance(ev, TerrainPatch):
+            fresh = ev.patch_id not in self.mud
+            self._patch(ev)
+            self._out.append(Record(TOPIC_TERRAIN, ev, t_ns))
+            if fresh:
+                self._log(INFO, f"mud patch {ev.patch_id} reported, severity {ev.severity:.1f}")
+                self.plan_needed = True
+        elif isinstance(ev, Hotspot):
+            new = Interest(((ev.x_m, ev.y_m),), ev.weight, ev.radius_m)
+            self._out.append(Record(TOPIC_HOTSPOTS, ev, t_ns))
+            if self.hotspots.get(ev.hotspot_id) != new:
+                fresh = ev.hotspot_id not in self.hotspots
+                self.hotspots[ev.hotspot_id] = new
+                self.phi = phi_for(self.f, list(self.hotspots.values()))
+                self.todo = self.phi > 0
+                if fresh:
+                    self._routes_dirty = self.routes_wanted
+        elif isinstance(ev, RowBox):
+            self._out.append(Record(TOPIC_ROWS, ev, t_ns))
+        elif isinstance(ev, UavState):
+            self._out.append(Record(TOPIC_UAV_STATE, ev, t_ns))
+        elif isinstance(ev, LinkHealth):
+            self._link(ev, t_ns)
+        elif isinstance(ev, RawFrame):
+            pass
 
-    def on_uav_heard(self, t_ns: int) -> None:
-        """Any valid message from the UAV (its tracks expire only while it talks)."""
-        self.uav_heard_ns = max(self.uav_heard_ns, t_ns)
+    def _track(self, tr: ObstacleTrack, t_ns: int) -> None:
+        self._out.append(Record(TOPIC_OBSTACLES, tr, t_ns))
+        got = self.update_track(tr)
+        if got is None:                     # older than the report held, or over the cap
+            return
+        new, changed = got
+        if new:
+            self._log(INFO, f"machinery {tr.track_id} seen at ({tr.x_m:.1f}, {tr.y_m:.1f}) m, "
+                            f"{math.hypot(tr.vx_mps, tr.vy_mps):.1f} m/s")
+        # a refresh that keeps it on the same edge at the same speed waits for the period
+        if changed:
+            self.plan_needed = True
 
-    def expire_tracks(self, now_ns: int) -> list[ObstacleLost]:
-        """Drop the tracks the UAV stopped reporting (one :class:`ObstacleLost` each).
-
-        A track expires after ``obstacle_ttl_s`` without a report while the UAV itself
-        is heard (the machine left its view). While the UAV is silent its tracks are kept,
-        predicted along their lanes, until the link is declared lost and they become
-        ghosts; a silent UAV must not make the machinery vanish.
-        """
-        if self.link_up and now_ns - self.uav_heard_ns > self.tracks.ttl_ns:
-            return []
-        lost = self.tracks.expire(now_ns)
-        for e in lost:
-            self.first_seen_ns.pop(e.track_id, None)
-        return lost
-
-    def on_patch(self, tp: TerrainPatch) -> None:
+    def _patch(self, tp: TerrainPatch) -> None:
         if tp.vertices_m:
             poly = tuple(tp.vertices_m)
         else:
@@ -235,65 +267,81 @@ class Mission:
                          for a in np.linspace(0, 2 * math.pi, 8, endpoint=False))
         self.mud[tp.patch_id] = MudPatch(10_000 + tp.patch_id, poly, tp.severity)
 
-    def on_hotspot(self, h: Hotspot) -> None:
-        new = Interest(((h.x_m, h.y_m),), h.weight, h.radius_m)
-        if self.hotspots.get(h.hotspot_id) != new:
-            self.hotspots[h.hotspot_id] = new
-            self.phi = phi_for(self.f, list(self.hotspots.values()))
-
-    def on_link(self, up: bool, t_ns: int | None = None) -> None:
-        """The UAV link went up or down.
-
-        When it goes down, every track reported within the link timeout plus the track
-        TTL before the loss becomes a *ghost*: the machine as last seen, at its last
-        reported position with its last velocity. Its way from there is closed to the UGVs
-        (:meth:`ghost_obstacles`), and UGVs within ``hold_radius_m`` of its last known
-        position hold (unless they stand in its way: they move off it), until the link
-        returns.
-        """
-        if up:
-            self.ghosts.clear()
+    def _link(self, ev: LinkHealth, t_ns: int) -> None:
+        self.set_link(ev.up, t_ns)
+        self._out.append(Record(TOPIC_UAV_STATE, ev, t_ns))
+        if ev.up:
+            self._log(INFO, "UAV link up")
         else:
-            now = t_ns if t_ns is not None else max(
-                [t.t_ns for t in self.last_seen.values()] + [0])
+            self._log(WARNING, f"UAV link lost ({ev.reason}); UGVs within "
+                               f"{self.hold_radius_m:.0f} m of the last known machinery hold")
+        self.plan_needed = True
+
+    def _lost(self, lost: list[ObstacleLost], now_ns: int, why: str = "") -> None:
+        for e in lost:
+            self.first_seen_ns.pop(e.track_id, None)
+            self._track_sig.pop(e.track_id, None)
+            if why:
+                self._log(INFO, f"machinery track {e.track_id} {why} (track table full)")
+            else:
+                self._log(INFO, f"machinery {e.track_id} not seen for "
+                                f"{self.tracks.ttl_ns / 1e9:.0f} s: track dropped")
+            self._out.append(Record(TOPIC_OBSTACLES, e, e.t_ns))
+            self.plan_needed = True
+
+    def _expire(self, now_ns: int) -> None:
+        """Expired tracks, the UAV link timeout, and last-seen reports too old to become
+        ghosts (so nothing grows with every track ever heard)."""
+        self._lost(self.expire_tracks(now_ns), now_ns)
+        for ev in self.decoder.tick(now_ns):
+            self._link(ev, now_ns)
+        if self.link_up and len(self.last_seen) > len(self.tracks):
             window = self.uav_timeout_ns + self.tracks.ttl_ns
-            self.ghosts = {}
-            for tid, tr in self.last_seen.items():
-                if now - tr.t_ns <= window:
-                    self.ghosts[tid] = Obstacle(tid, tr.x_m, tr.y_m, tr.vx_mps, tr.vy_mps)
-        self.link_up = up
+            for tid in [k for k, tr in self.last_seen.items() if now_ns - tr.t_ns > window]:
+                del self.last_seen[tid]
 
-    def on_joined(self, name: str) -> bool:
+    # =====================================================================================
+    # UGVs: presence and states
+
+    def _joined(self, name: str, now_ns: int) -> None:
         s = self.by_name.get(name)
         if s is None:
-            return False
+            return
+        back = s.left_before
         s.present = True
-        return True
+        self._log(INFO, f"{name} {'is back: told to hold, then rejoins' if back else 'joined'}")
+        if back and not math.isnan(s.x_m):
+            self._send(s, self.f.nearest_node(s.x_m, s.y_m), now_ns, True)
+        self._routes_dirty = self.routes_wanted
+        self.plan_needed = True
 
-    def on_left(self, name: str) -> bool:
+    def _left(self, name: str) -> None:
         s = self.by_name.get(name)
         if s is None:
-            return False
+            return
         s.present = False
         s.target = None
         s.node = None            # where it is when it comes back is learnt again
         s.left_before = True
         self.goals[s.index] = None
-        return True
+        self._log(WARNING, f"{name} left (lost); its cell is shared among the others")
+        self._routes_dirty = self.routes_wanted
+        self.plan_needed = True
 
-    def on_state(self, name: str, st: UgvState, t_ns: int) -> bool:
-        """A UGV state; returns True if the UGV now needs a plan (reached its node)."""
-        s = self.by_name.get(name)
+    def _ugv_state(self, st: UgvState, now_ns: int) -> None:
+        s = self.by_name.get(st.ugv)
         if s is None:
-            return False
-        s.last_t_ns = t_ns
-        if st.x_m is not None and st.y_m is not None:
-            s.x_m, s.y_m = st.x_m, st.y_m
-        else:
-            x, y = self.f.frame.to_enu(st.lat, st.lon)
-            s.x_m, s.y_m = float(x), float(y)
-        if not s.present:
-            s.present = True
+            return
+        s.last_t_ns = now_ns
+        self.position_of(s, st)
+        s.present = True
+        if self._arrived(s, st, now_ns):
+            self.plan_needed = True
+        self.note_clearance(s, now_ns)
+        self._out.append(RecordVizUgv(s.name, st.lat, st.lon, st.heading_deg, now_ns))
+
+    def _arrived(self, s: UgvSlot, st: UgvState, now_ns: int) -> bool:
+        """Where the UGV stands now; True if it reached a node (it needs a plan)."""
         node = st.node
         if node is not None and not 0 <= node < self.f.n_nodes:
             node = None
@@ -301,15 +349,15 @@ class Mission:
             # first fix: the configured start, else the nearest node
             if node is None:
                 near = self.f.nearest_node(s.x_m, s.y_m)
-                if math.hypot(*(self.f.xy_m[near] - (s.x_m, s.y_m))) <= _NODE_SNAP_M:
+                if math.hypot(*(self.f.xy_m[near] - (s.x_m, s.y_m))) <= NODE_SNAP_M:
                     node = near
             if node is None:
-                if not s.left_before:
-                    return False
-                # back from a freeze or a restart between nodes: drive to the nearest node
-                near = self.f.nearest_node(s.x_m, s.y_m)
-                s.node = s.target = near
-                s.relocate = True
+                if s.left_before:
+                    # back from a freeze or a restart between nodes: to the nearest node first
+                    near = self.f.nearest_node(s.x_m, s.y_m)
+                    s.node = s.target = near
+                    self._log(INFO, f"{s.name} is between nodes: sent to node {near} first")
+                    self._send(s, near, now_ns, False)
                 return False
             s.node = node
             self.visited[node] = True
@@ -327,229 +375,297 @@ class Mission:
             return True
         return False
 
-    def note_clearance(self, s: UgvSlot, t_ns: int) -> None:
-        """Measure the UGV's distance to every machine, predicted to ``t_ns``.
+    # =====================================================================================
+    # Timers
 
-        Two minima: over all time, and counting only machines seen for at least the
-        reaction time (``safety_horizon_s``: a machine first seen next to a UGV cannot be
-        avoided, the UAV saw it too late).
-        """
-        if math.isnan(s.x_m) or math.isnan(s.y_m):
+    def _tick(self, now_ns: int) -> None:
+        self.plan_needed = True
+        self._expire(now_ns)
+        if self._next_status_ns is None or now_ns >= self._next_status_ns:
+            self._next_status_ns = now_ns + int(self.cfg.status_period_s * 1e9)
+            cov = self.covered_fraction()
+            if cov != self._last_cov:
+                self._last_cov = cov
+                self._log(INFO, f"progress: {100 * cov:.0f}% of {int(self.todo.sum())} nodes "
+                                f"covered, step {self.step_no}, {len(self.tracks)} machinery "
+                                f"tracks, UAV link {'up' if self.link_up else 'LOST'}")
+            self._out.append(RecordVizObstacles(self.obstacles_geojson(), now_ns))
+        maxd = self.cfg.max_duration_s
+        if maxd > 0 and self._started_ns is not None and (
+                now_ns - self._started_ns) / 1e9 > maxd:
+            self._log(ERROR, f"mission did not finish within max_duration_s = {maxd:.0f} s")
+            self.finish("timeout", now_ns, 1)
+
+    # =====================================================================================
+    # Planning
+
+    def _maybe_plan(self, now_ns: int) -> None:
+        """Ask for a plan if one is needed and none is in flight."""
+        if self.routes_wanted and self._routes_dirty and self.routes_pending is None:
+            self._request_routes(now_ns)
+        if self.pending is not None or not self.plan_needed:
             return
-        react_ns = int(self.p.safety_horizon_s * 1e9)
-        for tr in self.tracks.tracks():
-            dt_s = max(0.0, (t_ns - tr.t_ns) / 1e9)
-            # along its lane the machine is at most speed * dt from where it was reported:
-            # skip the prediction (run for every UGV state) when it cannot set a new minimum
-            near_m = math.hypot(tr.x_m - s.x_m, tr.y_m - s.y_m) - math.hypot(
-                tr.vx_mps, tr.vy_mps) * dt_s
-            if near_m >= self.min_obstacle_distance_any_m and (
-                    near_m >= self.min_obstacle_distance_m
-                    or t_ns - self.first_seen_ns.get(tr.track_id, tr.t_ns) < react_ns):
-                continue
-            o = self.predicted(tr, dt_s)
-            d = math.hypot(o.x_m - s.x_m, o.y_m - s.y_m)
-            self.min_obstacle_distance_any_m = min(self.min_obstacle_distance_any_m, d)
-            if t_ns - self.first_seen_ns.get(tr.track_id, tr.t_ns) >= react_ns:
-                self.min_obstacle_distance_m = min(self.min_obstacle_distance_m, d)
+        self.plan_needed = False
+        self._expire(now_ns)
+        if self._finished_by_coverage(now_ns):
+            return
+        free, held = self.ready()
+        transit = self.in_transit()
+        if not (free or held or transit):
+            return
+        self._job_no += 1
+        job = PlanJob(self._job_no, self.inputs(now_ns, free), tuple(held), tuple(transit),
+                      self.cfg.turn_back_s, self.routes)
+        self.pending = _Pending(job, now_ns)
+        self._out.append(RequestPlan(job))
 
-    # -- planning -------------------------------------------------------------------------
+    def _finished_by_coverage(self, now_ns: int) -> bool:
+        """Every node visited, or every one left blocked past ``blocked_timeout_s``."""
+        if self.done():
+            self.finish("covered", now_ns, 0)
+            return True
+        left = self.left_to_visit()
+        tmo = int(self.cfg.blocked_timeout_s * 1e9)
+        for v, t in self.blocked_since_ns.items():
+            if now_ns - t >= tmo and v not in self.given_up:
+                self.given_up[v] = self.blocked.get(v, "blocked")
+                self._log(ERROR, f"node {v} given up: blocked for {self.cfg.blocked_timeout_s:.0f}"
+                                 f" s ({self.given_up[v]})")
+        if left and all(v in self.given_up for v in left):
+            self.finish("covered except blocked nodes", now_ns, 1)
+            return True
+        return False
 
-    def predicted(self, tr: ObstacleTrack, dt_s: float) -> Obstacle:
-        """A track ``dt_s`` seconds after its report, moved along the lanes
-        (:func:`planner.weights.predict_obstacle`: it turns round at the end of a row)."""
-        return predict_obstacle(self.f, Obstacle(tr.track_id, tr.x_m, tr.y_m, tr.vx_mps,
-                                                 tr.vy_mps), dt_s, self.p)
-
-    def obstacles(self, now_ns: int) -> list[Obstacle]:
-        """Known obstacles, predicted to ``now_ns`` along the lanes by their last velocity;
-        while the UAV link is down, the ghosts of the tracks it can no longer report
-        (:meth:`ghost_obstacles`)."""
-        out = []
-        live = set()
-        for tr in self.tracks.tracks():
-            live.add(tr.track_id)
-            out.append(self.predicted(tr, max(0.0, (now_ns - tr.t_ns) / 1e9)))
-        if not self.link_up:
-            for tid, g in sorted(self.ghosts.items()):
-                if tid not in live:
-                    out += self.ghost_obstacles(g, now_ns)
-        return out
-
-    def ghost_obstacles(self, g: Obstacle, now_ns: int) -> list[Obstacle]:
-        """A machine not seen since the link went down, as standing obstacles: where it was
-        last seen, and every edge of its way from there that it could have reached since
-        (its last speed over the time since it was seen, plus the safety horizon; round at
-        the row end), as one standing obstacle in the middle of each edge of that way. Its
-        lane is closed to the UGVs until the UAV sees it again."""
-        seen = self.last_seen.get(g.track_id)
-        age_s = 0.0 if seen is None else max(0.0, (now_ns - seen.t_ns) / 1e9)
-        reach_m = g.speed_mps * (age_s + self.p.safety_horizon_s)
-        out = [Obstacle(g.track_id, g.x_m, g.y_m)]
-        for e in route_edges(self.f, g, reach_m, self.p):     # one at each edge's middle
-            x, y = (self.f.xy_m[self.f.src[e]] + self.f.xy_m[self.f.dst[e]]) / 2
-            out.append(Obstacle(g.track_id, float(x), float(y)))
-        return out
-
-    def inputs(self, now_ns: int, plan: Sequence[int]) -> StepInputs:
-        n = len(self.slots)
-        pos: list[int] = []
-        active: list[bool] = []
-        crossing: list[tuple[int, int] | None] = []
-        visited = self.visited.copy()
-        for s in self.slots:
-            ok = s.present and s.node is not None
-            active.append(ok)
-            if not ok:
-                pos.append(0)
-                crossing.append(None)
-                continue
-            assert s.node is not None
-            if s.target is not None and s.target != s.node:
-                pos.append(s.target)
-                crossing.append((s.node, s.target))
-                visited[s.target] = True
-            else:
-                pos.append(s.node)
-                crossing.append(None)
-        # inactive UGVs park on a node no one else uses (they own nothing, block nothing)
-        used = {pos[k] for k in range(n) if active[k]}
-        spare = (v for v in range(self.f.n_nodes) if v not in used)
-        for k in range(n):
-            if not active[k]:
-                pos[k] = next(spare)
-        return StepInputs(tuple(self.obstacles(now_ns)), tuple(self.mud.values()),
-                          tuple(self.hotspots.values()), tuple(pos), tuple(active),
-                          tuple(int(v) for v in np.nonzero(visited)[0]), tuple(self.goals),
-                          tuple(crossing), tuple(plan))
-
-    def ready(self, w: EdgeWeights | None = None) -> list[int]:
-        """UGVs standing at a node with nothing pending, and allowed to move.
-
-        While the UAV link is down, UGVs near a ghost hold, except those standing on a
-        danger node of ``w`` (this moment's weights): they are planned, so that they move
-        off the machine's way (evade) if they can.
-        """
-        out = []
-        for s in self.slots:
-            if s.present and s.node is not None and s.target is None:
-                if not self.link_up and self._near_ghost(s) and not (
-                        w is not None and w.danger[s.node]):
+    def _plan_done(self, ev: PlanDone, now_ns: int) -> None:
+        pend = self.pending
+        if pend is None or ev.job != pend.job.job:
+            return                                   # a stale answer (never in practice)
+        self.pending = None
+        out: PlanOutcome = ev.outcome
+        changed = out.weights_key != self.weights_key
+        self.weights_key = out.weights_key
+        moves: list[Action] = []
+        if out.stepped:
+            self.step_no += 1
+            self.last_H = out.H
+            self.decision_times.add(ev.decision_time_s)
+            self.goals = list(out.goals)
+            for k, move, reason in out.decisions:
+                s = self.slots[k]
+                if reason == Reason.IDLE or s.node is None:
                     continue
-                out.append(s.index)
-        return out
+                s.reason = reason
+                if move is not None:
+                    s.target = move
+                    s.holding = False
+                    moves.append(SendWaypoint(s.name, self.waypoint(s, move, now_ns, False)))
+                elif not s.holding:
+                    s.holding = True
+                    moves.append(SendWaypoint(s.name, self.waypoint(s, s.node, now_ns, True)))
+        on_edge = {k: (u, v) for k, u, v, _d in pend.job.transit}
+        for k in out.send_back:
+            s = self.slots[k]
+            if s.node is None or (s.node, s.target) != on_edge.get(k):
+                continue                             # it arrived or left meanwhile
+            s.target = s.node
+            self._log(WARNING, f"{s.name} sent back to node {s.node}: machinery ahead on its way")
+            moves.append(SendWaypoint(s.name, self.waypoint(s, s.node, now_ns, False)))
+        if not out.stepped:
+            self._out += moves
+            return
+        names = [s.name for s in self.slots]
+        self.cells = {names[k]: c for k, c in enumerate(out.cells)}
+        self._note_blocked(dict(out.blocked), now_ns)
+        if out.needs_routes:
+            self._routes_dirty = self.routes_wanted
+        step = {
+            "step": self.step_no, "t_ns": now_ns, "mode": self.p.mode,
+            "weights_changed": changed, "H": out.H, "H_after": out.H_after,
+            "moves": list(out.moves), "reasons": [r for _k, _m, r in out.decisions],
+            "goals": list(out.goals), "decision_time_s": ev.decision_time_s,
+            "cells": dict(self.cells), "inputs": out.inputs.to_json(),
+        }
+        if out.blocked:
+            step["blocked"] = {str(v): c for v, c in out.blocked}
+        self._out.append(Record(TOPIC_PLANNER_STEP, step, now_ns))
+        text = ", ".join(f"{names[k]}->{m}" if m is not None else f"{names[k]} {r}"
+                         for k, m, r in out.decisions if r != Reason.IDLE)
+        self._log(INFO, f"step {self.step_no}: H {out.H:.1f}, {text} "
+                        f"({ev.decision_time_s * 1e3:.1f} ms), "
+                        f"{100 * self.covered_fraction():.0f}% covered")
+        self._out += moves
+        ugvs = tuple(PlanUgv(s.name, s.node, self.cells.get(s.name, 0),
+                             float(self.f.xy_m[s.node][0]) if s.node is not None else None,
+                             float(self.f.xy_m[s.node][1]) if s.node is not None else None,
+                             s.target) for s in self.slots)
+        self._out.append(PublishPlan(Plan(self.step_no, now_ns, float(out.H), self.p.mode,
+                                          ugvs)))
 
-    def _near_ghost(self, s: UgvSlot) -> bool:
-        if s.node is None:
-            return False
-        x, y = self.f.xy_m[s.node]
-        return any(math.hypot(g.x_m - x, g.y_m - y) <= self.hold_radius_m
-                   for g in self.ghosts.values())
+    def _note_blocked(self, blocked: dict[int, str], now_ns: int) -> None:
+        """Nodes no safe path reaches, with their cause (as the planner reports them)."""
+        for v, cause in blocked.items():
+            if v not in self.blocked_since_ns:
+                self.blocked_since_ns[v] = now_ns
+                self._log(WARNING, f"node {v} blocked: {cause}")
+        for v in [v for v in self.blocked_since_ns if v not in blocked]:
+            del self.blocked_since_ns[v]
+            self.given_up.pop(v, None)
+            self._log(INFO, f"node {v} reachable again")
+        self.blocked = dict(blocked)
 
-    def held_by_link(self) -> list[str]:
-        return [s.name for s in self.slots if s.present and not self.link_up
-                and self._near_ghost(s)]
+    # -- routes (mode "complete") ----------------------------------------------------------
 
-    def plan(self, now_ns: int, plan: Sequence[int] | None = None
-             ) -> tuple[StepInputs, StepResult, float, bool]:
-        """Run one planning step for ``plan`` (default: every ready UGV).
+    def _request_routes(self, now_ns: int) -> None:
+        self._routes_dirty = False
+        free, held = self.ready()
+        inp = self.inputs(now_ns, sorted(free + held))
+        if not any(inp.active):
+            self._routes_dirty = True
+            return
+        self._route_job_no += 1
+        job = RouteJob(self._route_job_no, inp, (), self.cfg.route_budget_s, self.cfg.coverage)
+        self.routes_pending = job
+        self._out.append(RequestRoutes(job))
 
-        Returns the inputs, the result, the decision time in seconds and whether the
-        weights changed since the last step.
-        """
-        todo = self.ready() if plan is None else list(plan)
-        return self.solve(self.inputs(now_ns, todo))
+    def _routes_done(self, ev: RoutesDone, now_ns: int) -> None:
+        if self.routes_pending is None or ev.job != self.routes_pending.job:
+            return
+        self.routes_pending = None
+        self._out.append(Record(TOPIC_PLANNER_ROUTES, {"job": ev.job, "routes": ev.routes,
+                                                       "error": ev.error}, now_ns))
+        if ev.routes is None:
+            self._log(WARNING, f"route plan {ev.job} failed ({ev.error}): the greedy rule "
+                               "serves")
+            return
+        from planner.routes import RoutePlan  # type: ignore[import-not-found]
 
-    def solve(self, inp: StepInputs) -> tuple[StepInputs, StepResult, float, bool]:
-        """Run one planning step on a snapshot of the inputs (:meth:`inputs`).
+        self.routes = RoutePlan.from_json(ev.routes)
+        self._log(INFO, f"route plan {ev.job} ready: "
+                        f"{', '.join(str(len(r)) for r in self.routes.routes)} nodes per UGV")
+        self.plan_needed = True
 
-        The runner takes the snapshot on the event loop and solves it in a worker thread,
-        so the thread never reads state the loop is changing.
-        """
-        t0 = time.perf_counter()
-        res, w = run_step(self.planner, self.f, self.p, inp, self._mud_cache)
-        dt = time.perf_counter() - t0
-        changed = w.key != self.weights_key
-        self.weights_key = w.key
-        self.last_weights = w
-        self.step_no += 1
-        self.last_H = res.H
-        self.decision_times_s.append(dt)
-        return inp, res, dt, changed
+    # =====================================================================================
+    # Ending
 
-    def apply(self, res: StepResult, now_ns: int) -> list[tuple[str, Waypoint]]:
-        """Carry out a step: the waypoints to send (moves, and holds for newly held UGVs)."""
-        out = []
-        self.goals = list(res.goals)
-        for d in res.decisions:
-            s = self.slots[d.ugv]
-            if d.reason == Reason.IDLE or s.node is None:
-                continue
-            s.reason = d.reason
-            if d.move is not None:
-                s.target = d.move
-                s.holding = False
-                out.append((s.name, self.waypoint(s, d.move, now_ns, False)))
-            elif not s.holding:
-                s.holding = True
-                out.append((s.name, self.waypoint(s, s.node, now_ns, True)))
-        return out
+    def _recording_failed(self, error: str, now_ns: int) -> None:
+        first = not self.recording_error
+        self.recording_error = error
+        if not first:
+            return
+        if self.cfg.record_on_error == "continue":
+            self._log(ERROR, f"recording failed: {error}; the mission goes on "
+                             "(record.on_error = \"continue\"), exit code 1 at the end")
+            return
+        self._log(ERROR, f"recording failed: {error}; the UGVs hold "
+                         "(record.on_error = \"hold\")")
+        self.finish("recording failed", now_ns, 1, error)
 
-    def hold_all(self, now_ns: int) -> list[tuple[str, Waypoint]]:
-        out = []
+    def fail(self, error: str, now_ns: int) -> None:
+        """A fault ends the mission: every UGV holds, exit 1."""
+        self._log(ERROR, f"mission stopped: {error}")
+        self.finish("error", now_ns, 1, error)
+
+    def finish(self, reason: str, now_ns: int, exit_code: int, error: str = "") -> None:
+        """Hold every UGV and end the mission with ``exit_code``."""
+        if self.phase == FINISHED:
+            return
+        self.phase = FINISHED
+        self.hold_all(now_ns)
+        if self.recording_error and exit_code == 0:
+            exit_code = 1
+        given_up = dict(sorted(self.given_up.items()))
+        if given_up and exit_code == 0:
+            exit_code = 1
+        self.result = {
+            "reason": reason, "covered_fraction": self.covered_fraction(),
+            "distance_m": round(sum(self.distance_m), 2), "steps": self.step_no,
+            "min_obstacle_distance_m": _metres(self.min_obstacle_distance_m),
+            "min_obstacle_distance_first_sight_m": _metres(self.min_obstacle_distance_any_m),
+            "blocked_nodes": {str(v): c for v, c in given_up.items()},
+        }
+        if error:
+            self.result["error"] = error
+        if given_up:
+            self._log(ERROR, "nodes left blocked: " + ", ".join(
+                f"{v} ({c})" for v, c in given_up.items()))
+        self._log(INFO, f"mission {reason}: {100 * self.covered_fraction():.0f}% covered, "
+                        f"{sum(self.distance_m):.0f} m driven, {self.step_no} steps")
+        self._out.append(Finish(reason, exit_code, self.result, error))
+
+    def hold_all(self, now_ns: int) -> list[SendWaypoint]:
+        """Tell every present UGV to hold (also returned, for the runner's crash path)."""
+        acts: list[SendWaypoint] = []
         for s in self.slots:
             if s.present:
                 node = s.node if s.node is not None else 0
                 s.holding = True
-                out.append((s.name, self.waypoint(s, node, now_ns, True)))
+                acts.append(SendWaypoint(s.name, self.waypoint(s, node, now_ns, True)))
+        self._out += acts
+        return acts
+
+    # =====================================================================================
+    # Phases
+
+    def start_running(self, now_ns: int) -> None:
+        """Leave the survey phase: planning starts with the next input."""
+        if self.phase == SURVEYING:
+            self.phase = RUNNING
+            self.plan_needed = True
+
+    # -- queries (no state change) ---------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """``progress`` of the status, plus the phase and the recording's health."""
+        out = self.summary()
+        out["phase"] = self.phase
+        if self.recording_error:
+            out["recording_error"] = self.recording_error
+        if self.given_up:
+            out["blocked_given_up"] = sorted(self.given_up)
         return out
 
-    def waypoint(self, s: UgvSlot, node: int, now_ns: int, hold: bool) -> Waypoint:
-        s.seq += 1
-        x, y = self.f.xy_m[node]
-        lat, lon = self.f.frame.to_geodetic(x, y)
-        g = self.goals[s.index]
-        return Waypoint(s.seq, now_ns, int(node), float(lat), float(lon), float(x), float(y),
-                        hold, (int(g),) if g is not None and g != node else ())
+    # -- compatibility for tests that drive the world model directly -----------------------
 
-    def current_weights(self, now_ns: int) -> EdgeWeights:
-        """This moment's weights and safety sets (for checking UGVs in transit)."""
-        mud = self._mud_cache.penalty(list(self.f.mud) + list(self.mud.values()))
-        return edge_weights(self.f, self.obstacles(now_ns), mud, self.p)
+    def on_track(self, tr: ObstacleTrack) -> bool:
+        self._out = []
+        had = self.plan_needed
+        self.plan_needed = False
+        self._track(tr, tr.t_ns)
+        changed = self.plan_needed
+        self.plan_needed = had or changed
+        return changed
 
-    def unsafe_in_transit(self, w: EdgeWeights) -> list[int]:
-        """UGVs between nodes whose way on became unsafe and that do better to turn back
-        (:func:`planner.safety.turn_back`); they are sent back."""
-        out = []
-        for s in self.slots:
-            if s.present and s.node is not None and s.target is not None and s.target != s.node:
-                a, b = self.f.xy_m[s.node], self.f.xy_m[s.target]
-                ab = b - a
-                L2 = float(ab @ ab)
-                done = 0.0
-                if L2 > 0 and not (math.isnan(s.x_m) or math.isnan(s.y_m)):
-                    t = float((np.array([s.x_m, s.y_m]) - a) @ ab) / L2
-                    done = min(max(t, 0.0), 1.0) * math.sqrt(L2)
-                if turn_back(self.f, w, s.node, s.target, done, self.p, self.turn_back_s):
-                    out.append(s.index)
-        return out
+    def on_uav_heard(self, t_ns: int) -> None:
+        self.uav_heard_ns = max(self.uav_heard_ns, t_ns)
 
-    def send_back(self, k: int, now_ns: int) -> tuple[str, Waypoint]:
-        s = self.slots[k]
-        assert s.node is not None
-        s.target = s.node
-        return s.name, self.waypoint(s, s.node, now_ns, False)
+    def on_link(self, up: bool, t_ns: int) -> None:
+        self.set_link(up, t_ns)
 
-    def summary(self) -> dict[str, Any]:
-        return {
-            "step": self.step_no, "H": self.last_H, "covered_fraction": self.covered_fraction(),
-            "visited": int(self.visited[self.todo].sum()), "to_visit": int(self.todo.sum()),
-            "ugvs": {s.name: {"present": s.present, "node": s.node, "target": s.target,
-                              "reason": s.reason, "distance_m": round(self.distance_m[s.index], 2),
-                              "cell_size": self.cells.get(s.name)}
-                     for s in self.slots},
-            "obstacles": len(self.tracks), "uav_link_up": self.link_up,
-            "held_by_link": self.held_by_link(),
-        }
+    def on_joined(self, name: str) -> bool:
+        self._out = []
+        self._joined(name, 0)
+        return name in self.by_name
+
+    def on_state(self, name: str, st: UgvState, t_ns: int) -> bool:
+        self._out = []
+        s = self.by_name.get(name)
+        if s is None:
+            return False
+        self.position_of(s, st)
+        s.present = True
+        return self._arrived(s, st, t_ns)
 
 
+def _routes_available() -> bool:
+    try:
+        import planner.routes  # type: ignore[import-not-found]  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def step_solver_for(f: Field, p: Params) -> Callable[[PlanJob], PlanOutcome]:
+    """A synchronous solver (replay, tests): ``solver(job) -> PlanOutcome``."""
+    from .planning import Solver
+
+    return Solver(f, p).solve

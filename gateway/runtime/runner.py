@@ -1,9 +1,23 @@
-"""The gateway process: MAVLink in, planner, Zenoh out, MCAP recording, in one asyncio loop.
+"""The gateway process: a thin loop around the mission core.
 
-The planner runs in a worker thread (``asyncio.to_thread``), one step at a time, so the
-transports never wait on it. Every datagram in and every Zenoh sample in and out is
-recorded, with the planner's steps and their inputs (``/planner/step``), so that
-``fieldgw replay --check`` can re-run them.
+It turns I/O into :mod:`gateway.core.events` (MAVLink datagrams, UGV states and presence,
+timer ticks, the planner worker's answers, signals) and carries out the core's
+:mod:`gateway.core.actions` (waypoints and plans over Zenoh, MCAP records, log lines, jobs
+for the planner process). It decides nothing: every decision is in
+:class:`gateway.core.mission.Mission`.
+
+Every input is recorded before the core sees it: datagrams on ``/mavlink/in``, everything
+else on ``/gateway/events`` (with its place in the input order and its time), so that
+``fieldgw replay --check`` can feed the same inputs through the same core.
+
+Supervision: the loops run in one :class:`asyncio.TaskGroup`. A crash anywhere (a loop
+raising, a callback raising, the planner worker dying) ends them all and runs one clean-up:
+the traceback is logged, every UGV is told to hold, the recording is closed with the error
+in its ``result`` metadata, and the process exits 1.
+
+Hidden fault hooks for the supervision tests (``FIELDGW_FAULT``): ``tick-raise`` (the timer
+loop raises after its 20th tick), ``handle-raise`` (a callback raises on the 50th datagram),
+``planner-exit`` (the worker process exits, see :mod:`gateway.runtime.planner_worker`).
 """
 
 from __future__ import annotations
@@ -12,57 +26,69 @@ import asyncio
 import contextlib
 import json
 import logging
-import math
+import os
 import signal
 import threading
 import time
+import traceback
+from collections.abc import Iterable
 from dataclasses import replace
 from typing import Any
 
-from adapters.events import (
-    Hotspot,
-    LinkHealth,
-    ObstacleLost,
-    ObstacleTrack,
-    RowBox,
-    TerrainPatch,
-    UavState,
-)
-from adapters.mavlink_codec import MavlinkDecoder, RawFrame, field_bounds_of
+import msgspec
+
+from adapters.errors import AdapterError, RecordingError
 from adapters.mavlink_transport import MavlinkTransport
 from adapters.mcap_record import Recorder
-from adapters.zenoh_payloads import Plan, PlanUgv, UgvJoined, UgvLeft, UgvState
+from adapters.topics import TOPIC_GATEWAY_EVENTS, TOPIC_PLANNER_STEP
+from adapters.zenoh_payloads import UgvJoined, UgvLeft, UgvState
 from gateway.config import MissionConfig, render_config
+from gateway.core import params_from, settings_from
+from gateway.core.actions import (
+    Action,
+    Finish,
+    Log,
+    PublishPlan,
+    Record,
+    RecordVizObstacles,
+    RecordVizUgv,
+    RequestPlan,
+    RequestRoutes,
+    SendWaypoint,
+)
+from gateway.core.events import (
+    Joined,
+    Left,
+    MavlinkIn,
+    PlanDone,
+    RecordingFailed,
+    RoutesDone,
+    StateIn,
+    Stop,
+    Tick,
+    WorkerDied,
+    record_of,
+)
 from gateway.core.mission import Mission
 from planner.field import Field
 from planner.model import Params
-from planner.weights import EdgeWeights
 
-__all__ = ["Gateway", "run_gateway"]
+__all__ = ["Gateway", "run_gateway", "safety_params"]
 
 log = logging.getLogger("fieldgw.gateway")
 
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+_WORKER_START_S = 120.0
 
-def _metres(d: float) -> float | None:
-    return None if math.isinf(d) else round(d, 3)
 
-
-def safety_params(cfg: MissionConfig, field: Field) -> Params:
-    """The planner parameters with the safety horizon the UGVs need.
-
-    A UGV sent onto a node must be able to reach it, wait for its next plan and leave it
-    again before the machinery gets there. The planner times each edge at the UGV's speed;
-    the fixed part is two half turns at its turn rate and two planning periods.
-    ``gateway.safety_horizon_s`` > 0 overrides the fixed part.
-    """
-    g = cfg.gateway
-    v = max(float(g["ugv_speed_mps"]), 1e-3)
-    h = float(g["safety_horizon_s"])
-    if h <= 0:
-        turn = 180.0 / max(float(g["ugv_turn_rate_dps"]), 1e-3)
-        h = 2 * turn + 2 * float(g["replan_period_s"])
+def safety_params(cfg: MissionConfig, field: Field | None = None) -> Params:
+    """The planner parameters with the safety horizon (see :func:`gateway.core.params_from`)."""
     del field
-    return replace(cfg.params, safety_horizon_s=h, ugv_speed_mps=v)
+    return params_from(cfg)
+
+
+class _Crash(Exception):
+    """A fault reported from a callback or a thread, raised inside the task group."""
 
 
 class Gateway:
@@ -73,301 +99,241 @@ class Gateway:
         self.cfg = cfg
         self.f = field
         self.field_text = field_text
-        g = cfg.gateway
-        self.params = safety_params(cfg, field)
-        self.mission = Mission(field, cfg.ugvs, self.params, cfg.starts,
-                               obstacle_ttl_s=float(g["obstacle_ttl_s"]),
-                               hold_radius_m=float(g["hold_radius_m"]),
-                               uav_timeout_s=float(cfg.mavlink["uav_timeout_s"]),
-                               turn_back_s=180.0 / max(float(g["ugv_turn_rate_dps"]), 1e-3))
+        self.params = params_from(cfg)
         self.resume = resume
         self.rec: Recorder | None = None
         self.link: Any = None
         self.session: Any = None
         self.mav: MavlinkTransport | None = None
-        self.decoder: MavlinkDecoder | None = None
-        self._plan_needed = asyncio.Event()
-        self._planning = False
-        self._stop = asyncio.Event()
-        self.exit_code = 0
+        self.worker: Any = None
+        self.route_worker: Any = None
+        self.core: Mission | None = None
         self.counters: dict[str, int] = {"datagrams": 0, "zenoh_in": 0, "zenoh_out": 0,
-                                         "steps": 0, "waypoints": 0}
-        self.started_ns = time.time_ns()
+                                         "steps": 0, "waypoints": 0, "send_errors": 0}
         self.result: dict[str, Any] = {}
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self.exit_code = 0
         self.console: Any = None
         self.live: Any = None
         self.foxglove_port: int | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread = 0
+        self._seq = 0
+        self._stop = asyncio.Event()
+        self._crash: asyncio.Future[None] | None = None
+        self._fault = os.environ.get("FIELDGW_FAULT", "")
+        self._recording_failed = False
+        self._route_jobs: dict[int, Any] = {}
 
-    # -- recording helpers ----------------------------------------------------------------
+    # =====================================================================================
+    # I/O -> events
+
+    def feed(self, ev: Any, now_ns: int | None = None) -> None:
+        """Record one input, hand it to the core, carry out what it returns.
+
+        Called on the loop thread only. An exception here is a crash (see module docstring).
+        """
+        core = self.core
+        if core is None or self._stop.is_set():
+            return
+        t = time.time_ns() if now_ns is None else now_ns
+        try:
+            if isinstance(ev, MavlinkIn):
+                self.counters["datagrams"] += 1
+                if self._fault == "handle-raise" and self.counters["datagrams"] == 50:
+                    raise RuntimeError("injected fault: handle-raise")
+                self._write(lambda r: r.write_mavlink(ev.data, t))
+            else:
+                self._write(lambda r: r.write_event(TOPIC_GATEWAY_EVENTS,
+                                                    record_of(self._seq, t, ev), t))
+            self._seq += 1
+            self.execute(core.handle(ev, t), t)
+        except Exception as e:  # noqa: BLE001 - supervision: one clean-up path
+            self._fail(e)
+
+    def _fail(self, e: BaseException) -> None:
+        if self._crash is not None and not self._crash.done():
+            self._crash.set_exception(_Crash("".join(traceback.format_exception(e))))
+
+    def _on_datagram(self, data: bytes, t_ns: int) -> None:
+        self.feed(MavlinkIn(bytes(data)), t_ns)
+
+    def _on_ugv_event(self, ev: Any) -> None:
+        if isinstance(ev, UgvState):
+            self.feed(StateIn(ev))
+        elif isinstance(ev, UgvJoined):
+            self.feed(Joined(ev.ugv))
+        elif isinstance(ev, UgvLeft):
+            self.feed(Left(ev.ugv))
 
     def _tap_any_thread(self, direction: str, key: str, payload: bytes, t_ns: int) -> None:
         """The UGV link calls this on zenoh's threads too: hop onto the loop."""
         if self._loop is not None and threading.get_ident() != self._loop_thread:
-            self._loop.call_soon_threadsafe(self._tap, direction, key, bytes(payload), t_ns)
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._tap, direction, key, bytes(payload), t_ns)
         else:
             self._tap(direction, key, payload, t_ns)
 
     def _tap(self, direction: str, key: str, payload: bytes, t_ns: int) -> None:
         self.counters["zenoh_in" if direction == "in" else "zenoh_out"] += 1
-        if self.rec is not None:
-            self.rec.write_zenoh(direction, key, payload, t_ns)
+        self._write(lambda r: r.write_zenoh(direction, key, payload, t_ns))
 
-    # -- MAVLink side ---------------------------------------------------------------------
+    def _from_thread(self, fn: Any, *args: Any) -> None:
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):        # the loop is closed: shutting down
+                self._loop.call_soon_threadsafe(fn, *args)
 
-    def _on_datagram(self, data: bytes, t_ns: int) -> None:
-        self.counters["datagrams"] += 1
-        if self.rec is not None:
-            self.rec.write_mavlink(bytes(data), t_ns)
-        assert self.decoder is not None
-        recv = (self.decoder.receive_datagram if self.mav is None or self.mav.kind == "datagram"
-                else self.decoder.receive_stream)
-        for ev in recv(data, t_ns):
-            self._on_uav_event(ev, t_ns)
-
-    def _on_uav_event(self, ev: Any, t_ns: int) -> None:
-        m = self.mission
-        rec = self.rec
-        if not isinstance(ev, LinkHealth):
-            m.on_uav_heard(t_ns)
-        if isinstance(ev, RawFrame):
+    def _plan_done(self, job_no: int, out: Any, wall_s: float) -> None:
+        if isinstance(out, str):
+            self.feed(WorkerDied("planner worker", f"job {job_no} raised:\n{out}"))
             return
-        if isinstance(ev, ObstacleTrack):
-            new = ev.track_id not in {t.track_id for t in m.tracks.tracks()}
-            changed = m.on_track(ev)
-            if rec:
-                rec.write_event("/obstacles", ev, t_ns)
-            if new:
-                log.info("machinery %d seen at (%.1f, %.1f) m, %.1f m/s", ev.track_id, ev.x_m,
-                         ev.y_m, math.hypot(ev.vx_mps, ev.vy_mps))
-            if changed:      # a refresh that keeps it on the same edge waits for the period
-                self._plan_needed.set()
-        elif isinstance(ev, TerrainPatch):
-            fresh = ev.patch_id not in m.mud
-            m.on_patch(ev)
-            if rec:
-                rec.write_event("/terrain", ev, t_ns)
-            if fresh:
-                log.info("mud patch %d reported, severity %.1f", ev.patch_id, ev.severity)
-                self._plan_needed.set()
-        elif isinstance(ev, Hotspot):
-            m.on_hotspot(ev)
-            if rec:
-                rec.write_event("/hotspots", ev, t_ns)
-        elif isinstance(ev, RowBox):
-            if rec:
-                rec.write_event("/rows", ev, t_ns)
-        elif isinstance(ev, UavState):
-            if rec:
-                rec.write_event("/uav/state", ev, t_ns)
-        elif isinstance(ev, LinkHealth):
-            self._on_link(ev, t_ns)
+        self.feed(PlanDone(job_no, float(out.decision_time_s), out))
 
-    def _on_link(self, ev: LinkHealth, t_ns: int) -> None:
-        self.mission.on_link(ev.up, t_ns)
-        if self.rec:
-            self.rec.write_event("/uav/state", ev, t_ns)
-        if ev.up:
-            log.info("UAV link up")
-        else:
-            log.warning("UAV link lost (%s); UGVs within %.0f m of the last known machinery hold",
-                        ev.reason, self.mission.hold_radius_m)
-        self._plan_needed.set()
+    def _routes_done(self, job_no: int, out: Any, wall_s: float) -> None:
+        if isinstance(out, str):
+            self.feed(RoutesDone(job_no, None, out.strip().splitlines()[-1]))
+            return
+        routes, err = out
+        self.feed(RoutesDone(job_no, routes, err))
 
-    # -- UGV side -------------------------------------------------------------------------
+    def _worker_died(self, what: str, detail: str) -> None:
+        self.feed(WorkerDied(what, detail))
 
-    def _on_ugv_event(self, ev: Any) -> None:
-        m = self.mission
-        t_ns = time.time_ns()
-        if isinstance(ev, UgvJoined):
-            s = m.by_name.get(ev.ugv)
-            back = s is not None and s.left_before
-            if m.on_joined(ev.ugv):
-                log.info("%s %s", ev.ugv, "is back: told to hold, then rejoins" if back
-                         else "joined")
-                if back and s is not None and not math.isnan(s.x_m):
-                    near = m.f.nearest_node(s.x_m, s.y_m)
-                    self._send([(s.name, m.waypoint(s, near, t_ns, True))])
-                self._plan_needed.set()
-        elif isinstance(ev, UgvLeft):
-            if m.on_left(ev.ugv):
-                log.warning("%s left (lost); its cell is shared among the others", ev.ugv)
-                self._plan_needed.set()
-        elif isinstance(ev, UgvState):
-            if m.on_state(ev.ugv, ev, t_ns):
-                self._plan_needed.set()
-            s = m.by_name.get(ev.ugv)
-            if s is not None and s.relocate and s.node is not None:
-                s.relocate = False
-                log.info("%s is between nodes: sent to node %d first", s.name, s.node)
-                self._send([(s.name, m.waypoint(s, s.node, t_ns, False))])
-            if s is not None:
-                m.note_clearance(s, t_ns)
-            if self.rec is not None and s is not None:
-                self.rec.write_viz_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
+    # =====================================================================================
+    # actions -> I/O
+
+    def execute(self, actions: Iterable[Action], now_ns: int) -> None:
+        """Carry out the core's actions, in order."""
+        for a in actions:
+            if isinstance(a, SendWaypoint):
+                self.counters["waypoints"] += 1
+                try:
+                    self.link.publish_waypoint(a.ugv, a.wp)
+                except AdapterError as e:
+                    self.counters["send_errors"] += 1
+                    log.warning("waypoint to %s not sent: %s", a.ugv, e)
+            elif isinstance(a, Record):
+                if a.topic == TOPIC_PLANNER_STEP:
+                    self.counters["steps"] += 1
+                self._write(lambda r, a=a: r.write_event(a.topic, a.payload, a.t_ns))
+            elif isinstance(a, Log):
+                log.log(a.level, "%s", a.text)
+            elif isinstance(a, RequestPlan):
+                self.worker.submit(a.job.job, a.job)
+            elif isinstance(a, RecordVizUgv):
+                self._write(lambda r, a=a: r.write_viz_ugv(a.ugv, a.lat, a.lon, 0.0, a.t_ns,
+                                                           a.heading_deg))
                 if self.live is not None:
                     with contextlib.suppress(Exception):
-                        self.live.log_ugv(ev.ugv, ev.lat, ev.lon, 0.0, t_ns, ev.heading_deg)
+                        self.live.log_ugv(a.ugv, a.lat, a.lon, 0.0, a.t_ns, a.heading_deg)
+            elif isinstance(a, RecordVizObstacles):
+                self._write(lambda r, a=a: r.write_viz_obstacles(a.geojson, a.t_ns))
+                if self.live is not None:
+                    with contextlib.suppress(Exception):
+                        self.live.log_obstacles(a.geojson, a.t_ns)
+            elif isinstance(a, PublishPlan):
+                with contextlib.suppress(Exception):
+                    self.link.publish_plan(a.plan)
+            elif isinstance(a, RequestRoutes):
+                if self.route_worker is None:
+                    self._start_route_worker()
+                self.route_worker.submit(a.job.job, a.job)
+            elif isinstance(a, Finish):
+                self.result = {**a.result, "reason": a.reason}
+                self.exit_code = a.exit_code
+                self._stop.set()
+            else:  # pragma: no cover - a new action type without its I/O
+                raise TypeError(f"no I/O for {type(a).__name__}")
 
-    def _send(self, cmds: list[tuple[str, Any]]) -> None:
-        for name, wp in cmds:
-            self.counters["waypoints"] += 1
-            self.link.publish_waypoint(name, wp)
-
-    # -- planning loop --------------------------------------------------------------------
-
-    async def _planning_loop(self) -> None:
-        m = self.mission
-        period = float(self.cfg.gateway["replan_period_s"])
-        while not self._stop.is_set():
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._plan_needed.wait(), timeout=period)
-            self._plan_needed.clear()
-            now = time.time_ns()
-            for lost in m.expire_tracks(now):
-                self._record_lost(lost)
-            if self.decoder is not None:
-                for ev in self.decoder.tick(now):
-                    self._on_link(ev, now)
-            if m.done():
-                await self._finish("covered")
-                return
-            w_now = None if m.link_up else m.current_weights(now)   # ghosts: who must evade
-            todo = m.ready(w_now)
-            if not todo:
-                self._check_in_transit(now, w_now)
-                continue
-            snapshot = m.inputs(now, todo)        # on the loop: the thread only reads it
-            inp, res, dt, changed = await asyncio.to_thread(m.solve, snapshot)
-            now = time.time_ns()
-            cmds = m.apply(res, now)
-            if m.last_weights is not None:
-                cmds += self._send_back(m.unsafe_in_transit(m.last_weights), now)
-            w_inputs = inp.to_json()
-            self.counters["steps"] += 1
-            step = {
-                "step": m.step_no, "t_ns": now, "mode": self.params.mode,
-                "weights_changed": changed, "H": res.H, "H_after": res.H_after,
-                "moves": list(res.moves), "reasons": [d.reason for d in res.decisions],
-                "goals": list(res.goals), "decision_time_s": dt,
-                "cells": {m.slots[k].name: int((res.owner == k).sum())
-                          for k in range(len(m.slots))},
-                "inputs": w_inputs,
-            }
-            if self.rec is not None:
-                self.rec.write_event("/planner/step", step, now)
-            moves = ", ".join(f"{m.slots[d.ugv].name}->{d.move}" if d.move is not None else
-                              f"{m.slots[d.ugv].name} {d.reason}"
-                              for d in res.decisions if d.reason != "idle")
-            log.info("step %d: H %.1f, %s (%.1f ms), %.0f%% covered", m.step_no, res.H, moves,
-                     dt * 1e3, 100 * m.covered_fraction())
-            m.cells = {m.slots[k].name: int((res.owner == k).sum()) for k in range(len(m.slots))}
-            self._send(cmds)
-            self._publish_plan(res, now)
-
-    def _send_back(self, ugvs: list[int], now: int) -> list[tuple[str, Any]]:
-        out = []
-        for k in ugvs:
-            name, wp = self.mission.send_back(k, now)
-            log.warning("%s sent back to node %d: machinery ahead on its way", name, wp.node)
-            out.append((name, wp))
-        return out
-
-    def _check_in_transit(self, now: int, w: EdgeWeights | None = None) -> None:
-        m = self.mission
-        if not any(s.target is not None and s.target != s.node for s in m.slots):
+    def _write(self, fn: Any) -> None:
+        """One recorder call; its first failure becomes a :class:`RecordingFailed` input."""
+        if self.rec is None or self._recording_failed:
             return
-        if w is None:
-            w = m.current_weights(now)
-        self._send(self._send_back(m.unsafe_in_transit(w), now))
+        try:
+            fn(self.rec)
+        except RecordingError as e:
+            self._recording_failed = True
+            log.error("%s", e)
+            if self.console is not None:
+                with contextlib.suppress(Exception):
+                    self.console.note(f"RECORDING FAILED: {e}")
+            self._from_thread(self.feed, RecordingFailed(str(e)))
 
-    def _record_lost(self, lost: ObstacleLost) -> None:
-        log.info("machinery %d not seen for %.0f s: track dropped", lost.track_id,
-                 self.mission.tracks.ttl_ns / 1e9)
-        if self.rec:
-            self.rec.write_event("/obstacles", lost, lost.t_ns)
-        self._plan_needed.set()
+    # =====================================================================================
+    # the loops
 
-    def _publish_plan(self, res: Any, now: int) -> None:
-        m = self.mission
-        ugvs = tuple(PlanUgv(s.name, s.node, int((res.owner == s.index).sum()),
-                             float(m.f.xy_m[s.node][0]) if s.node is not None else None,
-                             float(m.f.xy_m[s.node][1]) if s.node is not None else None,
-                             s.target) for s in m.slots)
-        with contextlib.suppress(Exception):
-            self.link.publish_plan(Plan(m.step_no, now, float(res.H), self.params.mode, ugvs))
+    async def _tick_loop(self) -> None:
+        period = float(self.cfg.gateway["replan_period_s"])
+        n = 0
+        while not self._stop.is_set():
+            await asyncio.sleep(period)
+            n += 1
+            if self._fault == "tick-raise" and n == 20:
+                raise RuntimeError("injected fault: tick-raise")
+            self.feed(Tick())
+            self._write(lambda r: r.maybe_flush())    # a failed flush is noticed here
+
+    async def _status_loop(self) -> None:
+        period = float(self.cfg.gateway["status_period_s"])
+        while not self._stop.is_set():
+            await asyncio.sleep(period)
+            if self.console is not None:
+                self.console.update(self.status())
+
+    async def _heartbeat_loop(self) -> None:
+        """The gateway's own HEARTBEAT on the UAV link (MAV_TYPE_ONBOARD_CONTROLLER)."""
+        enc = _heartbeat_encoder(self.cfg)
+        if enc is None:
+            return
+        hz = float(_cfg(self.cfg.mavlink, "heartbeat_hz", 1.0))
+        while not self._stop.is_set():
+            if self.mav is not None:
+                with contextlib.suppress(OSError, AdapterError):
+                    self.mav.send(enc())
+            await asyncio.sleep(1.0 / hz)
+
+    async def _until_stopped(self) -> None:
+        assert self._crash is not None
+        stop: asyncio.Future[Any] = asyncio.ensure_future(self._stop.wait())
+        crash: asyncio.Future[Any] = self._crash
+        try:
+            await asyncio.wait([stop, crash], return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+        if self._crash.done():
+            self._crash.result()        # raises the crash inside the task group
+        raise _Stopped
+
+    # =====================================================================================
+    # status (a query: no state change)
 
     def status(self) -> dict[str, Any]:
-        m = self.mission
+        m = self.core
+        assert m is not None
         return {"t_ns": time.time_ns(),
                 "links": {"uav": "up" if m.link_up else "lost",
                           "ugvs": {s.name: s.present for s in m.slots}},
                 "counters": {**self.counters, **self._link_counters()},
-                "progress": m.summary()}
+                "progress": m.status()}
 
     def _link_counters(self) -> dict[str, int]:
-        """``mavlink_accepted``, ``mavlink_rejected_<reason>`` and the UGV link's own
-        counters as ``zenoh_<name>`` (``zenoh_rej_<reason>`` are its rejections)."""
+        """``mavlink_accepted``, ``mavlink_rejected_<reason>``, the track table's counters
+        and the UGV link's as ``zenoh_<name>``."""
         out: dict[str, int] = {}
-        if self.decoder is not None:
-            for k, v in self.decoder.counters().items():
+        m = self.core
+        if m is not None:
+            for k, v in m.decoder.counters().items():
                 out["mavlink_accepted" if k == "accepted" else f"mavlink_rejected_{k}"] = v
+            counters = getattr(m.tracks, "counters", None)
+            if callable(counters):
+                for k, v in counters().items():
+                    if k != "tracks":
+                        out[f"tracks_{k}"] = int(v)
         for k, v in (getattr(self.link, "counters", {}) or {}).items():
             out[f"zenoh_{k}"] = v
         return out
 
-    async def _status_loop(self) -> None:
-        period = float(self.cfg.gateway["status_period_s"])
-        last = -1.0
-        while not self._stop.is_set():
-            await asyncio.sleep(period)
-            m = self.mission
-            cov = m.covered_fraction()
-            if cov != last:
-                last = cov
-                log.info("progress: %.0f%% of %d nodes covered, step %d, %d machinery tracks, "
-                         "UAV link %s", 100 * cov, int(m.todo.sum()), m.step_no, len(m.tracks),
-                         "up" if m.link_up else "LOST")
-            if self.rec is not None:
-                self.rec.write_viz_obstacles(self._obstacles_geojson(), time.time_ns())
-            if self.live is not None:
-                with contextlib.suppress(Exception):
-                    self.live.log_obstacles(self._obstacles_geojson(), time.time_ns())
-            if self.console is not None:
-                self.console.update(self.status())
-            maxd = float(self.cfg.gateway["max_duration_s"])
-            if maxd > 0 and (time.time_ns() - self.started_ns) / 1e9 > maxd:
-                log.error("mission did not finish within max_duration_s = %.0f s", maxd)
-                self.exit_code = 1
-                await self._finish("timeout")
-
-    def _obstacles_geojson(self) -> dict[str, Any]:
-        feats = []
-        for tr in self.mission.tracks.tracks():
-            feats.append({"type": "Feature", "properties": {"track_id": tr.track_id},
-                          "geometry": {"type": "Point", "coordinates": [tr.lon_deg, tr.lat_deg]}})
-        return {"type": "FeatureCollection", "features": feats}
-
-    async def _finish(self, reason: str) -> None:
-        if self._stop.is_set():
-            return
-        m = self.mission
-        now = time.time_ns()
-        if self.link is not None:
-            self._send(m.hold_all(now))
-        self.result = {"reason": reason, "covered_fraction": m.covered_fraction(),
-                       "distance_m": round(sum(m.distance_m), 2), "steps": m.step_no,
-                       "min_obstacle_distance_m": _metres(m.min_obstacle_distance_m),
-                       "min_obstacle_distance_first_sight_m":
-                           _metres(m.min_obstacle_distance_any_m),
-                       "recording": str(self.rec.path) if self.rec else None,
-                       "counters": {**self.counters, **self._link_counters()}}
-        log.info("mission %s: %.0f%% covered, %.0f m driven, %d steps", reason,
-                 100 * m.covered_fraction(), sum(m.distance_m), m.step_no)
-        self._stop.set()
-
-    # -- lifecycle ------------------------------------------------------------------------
+    # =====================================================================================
+    # lifecycle
 
     def _start_views(self) -> None:
         """The live console (on a terminal) and the Foxglove WebSocket view (--foxglove)."""
@@ -388,92 +354,230 @@ class Gateway:
             log.info("Foxglove live view on ws://127.0.0.1:%d (open it with Foxglove's "
                      "'Open connection', Foxglove WebSocket)", self.live.port)
 
-    async def run(self) -> int:
+    def _start_worker(self) -> None:
+        from gateway.runtime.planner_worker import PlannerWorker
+
+        self.worker = PlannerWorker(
+            self.f, self.params,
+            lambda j, out, dt: self._from_thread(self._plan_done, j, out, dt),
+            lambda why: self._from_thread(self._worker_died, "planner worker", why))
+
+    def _start_route_worker(self) -> None:
+        from gateway.runtime.planner_worker import PlannerWorker
+
+        self.route_worker = PlannerWorker(
+            self.f, self.params,
+            lambda j, out, dt: self._from_thread(self._routes_done, j, out, dt),
+            lambda why: self._from_thread(self._worker_died, "route worker", why),
+            kind="routes")
+
+    def _install_signals(self) -> None:
+        """SIGINT / SIGTERM stop the mission.
+
+        Not ``loop.add_signal_handler``: that shares asyncio's self-pipe with
+        ``call_soon_threadsafe``, which zenoh's threads fill under a flood of samples; the
+        signal's wake-up byte is then dropped (``BlockingIOError``) and the signal lost.
+        A plain Python handler is run by the interpreter whatever the pipe holds.
+        """
+        def handler(signum: int, _frame: Any) -> None:
+            name = signal.Signals(signum).name
+            self._from_thread(self.feed, Stop(f"stopped by operator ({name})"))
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, handler)
+        with contextlib.suppress(ValueError, OSError):
+            signal.set_wakeup_fd(-1)
+
+    async def _setup(self) -> None:
+        """Everything up to READY; a failure here propagates (the CLI maps it)."""
         from adapters.ugv_link import UgvLink
         from adapters.zenoh_session import open_session
 
         cfg = self.cfg
         loop = asyncio.get_running_loop()
-        self._loop, self._loop_thread = loop, threading.get_ident()
-        meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
-                "config": render_config(replace(cfg, params=self.params)), "field": cfg.field,
-                "origin": f"{self.f.frame.lat0_deg},{self.f.frame.lon0_deg}",
-                "versions": _versions()}
-        self.rec = Recorder.open(cfg.record_dir, meta, [
-            ("field.geojson", "application/geo+json", self.field_text.encode()),
-            ("mission.toml", "application/toml",
-             render_config(replace(cfg, params=self.params)).encode())])
-        self.rec.start_autoflush(loop)
-        self.rec.declare_topic("/planner/step", dict)
-        if self.resume:
-            self.rec.link_previous(self.resume["path"], self.resume.get("last_t_ns"))
-            self.mission.restore(self.resume["visited"], self.resume["positions"])
-            log.info("resumed from %s: %d nodes already visited", self.resume["path"],
-                     len(self.resume["visited"]))
-        self.rec.write_viz_field(self.f.to_geojson(), time.time_ns())
-        log.info("recording to %s", self.rec.path)
         key = None
         if cfg.mavlink["signing_key_file"]:
             from adapters.mavlink_signing import load_signing_key
 
             key = load_signing_key(str(cfg.path(cfg.mavlink["signing_key_file"])))
-        g = cfg.gateway
-        self.decoder = MavlinkDecoder(self.f.frame, cfg.mavlink["uav_sysid"], key,
-                                      field_bounds=field_bounds_of(self.f.xy_m),
-                                      field_margin_m=float(g["outside_margin_m"]),
-                                      max_obstacle_speed_mps=float(g["max_obstacle_speed_mps"]),
-                                      uav_timeout_s=float(cfg.mavlink["uav_timeout_s"]),
-                                      emit_raw=False)
+        self.core = Mission(self.f, cfg.ugvs, self.params, cfg.starts, settings_from(cfg, key))
+        self._start_worker()       # builds its planner while the links open
+        rendered = render_config(replace(cfg, params=self.params))
+        meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
+                "config": rendered, "field": cfg.field,
+                "origin": f"{self.f.frame.lat0_deg},{self.f.frame.lon0_deg}",
+                "versions": _versions(), "replay": "whole-gateway",
+                "graph_hash": _graph_hash(self.f)}      # run --resume refuses another field
+        self.rec = Recorder.open(cfg.record_dir, meta, [
+            ("field.geojson", "application/geo+json", self.field_text.encode()),
+            ("mission.toml", "application/toml", rendered.encode())])
+        self.rec.declare_topic(TOPIC_PLANNER_STEP, dict)
+        if self.resume:
+            self.rec.link_previous(self.resume["path"], self.resume.get("last_t_ns"))
+            self.core.restore(self.resume["visited"], self.resume["positions"])
+            log.info("resumed from %s: %d nodes already visited", self.resume["path"],
+                     len(self.resume["visited"]))
+        self.rec.write_viz_field(self.f.to_geojson(), time.time_ns())
+        log.info("recording to %s", self.rec.path)
+        self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
+        self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
+        self._warn_exposure()
+        self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
+                            self._on_ugv_event, tap=self._tap_any_thread, **_link_kwargs(cfg))
+        self.link.serve_status(self.status)
+        ok = await asyncio.to_thread(self.worker.wait_ready, _WORKER_START_S)
+        if not ok or not self.worker.alive:
+            raise RuntimeError("the planner worker did not start")
+        log.info("gateway up: MAVLink %s, Zenoh %s %s, field %s (%d nodes), UGVs %s",
+                 cfg.mavlink["url"], cfg.zenoh.get("mode"), cfg.zenoh.get("listen"),
+                 self.f.name, self.f.n_nodes, ", ".join(cfg.ugvs))
+        print(f"READY gateway {json.dumps({'mavlink': self.mav.local_address})}", flush=True)
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        self._loop, self._loop_thread = loop, threading.get_ident()
+        self._crash = loop.create_future()
         try:
-            self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
-            self.session = open_session(cfg.zenoh, cfg.base_dir)
-            self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
-                                self._on_ugv_event, tap=self._tap_any_thread)
-            self.link.serve_status(self.status)
-            log.info("gateway up: MAVLink %s, Zenoh %s %s, field %s (%d nodes), UGVs %s",
-                     cfg.mavlink["url"], cfg.zenoh.get("mode"), cfg.zenoh.get("listen"),
-                     self.f.name, self.f.n_nodes, ", ".join(cfg.ugvs))
-            print(f"READY gateway {json.dumps({'mavlink': self.mav.local_address})}", flush=True)
+            await self._setup()
+        except BaseException:
+            await self._close()
+            raise
+        error = ""
+        try:
             self._start_views()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(NotImplementedError, RuntimeError):
-                    loop.add_signal_handler(sig, lambda: asyncio.ensure_future(
-                        self._finish("stopped by operator")))
-            tasks = [asyncio.create_task(self._planning_loop()),
-                     asyncio.create_task(self._status_loop())]
-            await self._stop.wait()
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await t
+            self._install_signals()
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._tick_loop())
+                tg.create_task(self._status_loop())
+                tg.create_task(self._heartbeat_loop())
+                tg.create_task(self._until_stopped())
+        except* _Stopped:
+            pass
+        except* Exception as eg:
+            error = "\n".join(str(e) if isinstance(e, _Crash)
+                              else "".join(traceback.format_exception(e))
+                              for e in eg.exceptions)
+        if error:
+            self._crashed(error)
+        elif self.result:
             await asyncio.sleep(0.2)   # let the hold waypoints go out
-        finally:
-            if self.console is not None:
-                self.console.stop()
-            if self.live is not None:
-                with contextlib.suppress(Exception):
-                    self.live.stop()
-            if self.link is not None:
-                with contextlib.suppress(Exception):
-                    self.link.close()
-            if self.session is not None:
-                with contextlib.suppress(Exception):
-                    self.session.close()
-            if self.mav is not None:
-                await self.mav.close()
-            await asyncio.sleep(0.05)      # samples handed over from zenoh's threads
-            if self.result:
-                # counted after the links closed, so they match what was recorded
-                self.result["counters"] = {**self.counters, **self._link_counters()}
-            if self.rec is not None:
-                if self.result:
-                    with contextlib.suppress(Exception):
-                        self.rec.add_metadata("result", {k: json.dumps(v)
-                                                         for k, v in self.result.items()})
-                self.rec.close()
+        await self._close()
         print("RESULT " + json.dumps(self.result), flush=True)
         return self.exit_code
+
+    def _crashed(self, error: str) -> None:
+        """The one clean-up of a crash: log, every UGV holds, the error goes in the result."""
+        text = error.strip()
+        log.error("gateway failed, every UGV told to hold:\n%s", text)
+        last = text.splitlines()[-1] if text else "error"
+        self.exit_code = 1
+        self._stop.set()
+        core = self.core
+        if core is not None and self.link is not None:
+            try:
+                acts = core.hold_all(time.time_ns())
+            except Exception:  # noqa: BLE001 - the core itself may be what failed
+                acts = []
+            for a in acts:
+                with contextlib.suppress(Exception):
+                    self.link.publish_waypoint(a.ugv, a.wp)
+        base = dict(core.result) if core is not None and core.result else {}
+        if core is not None and not base:
+            with contextlib.suppress(Exception):
+                base = {"covered_fraction": core.covered_fraction(),
+                        "distance_m": round(sum(core.distance_m), 2), "steps": core.step_no}
+        self.result = {**base, "reason": "error", "error": last, "traceback": text[-4000:]}
+
+    async def _close(self) -> None:
+        if self.console is not None:
+            with contextlib.suppress(Exception):
+                self.console.stop()
+        if self.live is not None:
+            with contextlib.suppress(Exception):
+                self.live.stop()
+        if self.link is not None:
+            with contextlib.suppress(Exception):
+                self.link.close()
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.close()
+        if self.mav is not None:
+            with contextlib.suppress(Exception):
+                await self.mav.close()
+        for w in (self.worker, self.route_worker):
+            if w is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(w.close)
+        await asyncio.sleep(0.05)      # samples handed over from zenoh's threads
+        if self.result:
+            # counted after the links closed, so they match what was recorded
+            self.result["counters"] = {**self.counters, **self._link_counters()}
+        if self.rec is not None:
+            try:
+                if self.result and not self._recording_failed:
+                    self.rec.add_metadata("result", {k: json.dumps(v)
+                                                     for k, v in self.result.items()})
+                self.rec.close()
+            except RecordingError as e:
+                log.error("%s", e)
+                self.exit_code = 1
+            if self.result:
+                self.result.setdefault("recording", str(self.rec.path))
+        if self.result and self.rec is not None:
+            self.result["recording"] = str(self.rec.path)
+
+    def _warn_exposure(self) -> None:
+        try:
+            from adapters.zenoh_session import exposure_warning
+        except ImportError:
+            return
+        with contextlib.suppress(Exception):
+            text = exposure_warning(_zenoh_table(self.cfg))
+            if text:
+                log.warning("%s", text)
+
+
+class _Stopped(Exception):
+    """The mission ended normally: leaves the task group."""
+
+
+def _cfg(section: Any, key: str, default: Any) -> Any:
+    try:
+        return section[key]
+    except (KeyError, TypeError, AttributeError):
+        return getattr(section, key, default)
+
+
+def _zenoh_table(cfg: MissionConfig) -> dict[str, Any]:
+    z: Any = cfg.zenoh
+    return dict(z) if isinstance(z, dict) else dict(msgspec.to_builtins(z))
+
+
+def _link_kwargs(cfg: MissionConfig) -> dict[str, Any]:
+    """``max_ugv_speed_mps`` for a UGV link that takes it."""
+    import inspect
+
+    from adapters.ugv_link import UgvLink
+
+    params = inspect.signature(UgvLink).parameters
+    out: dict[str, Any] = {}
+    v = _cfg(cfg.gateway, "max_ugv_speed_mps", None)
+    if v is not None and "max_ugv_speed_mps" in params:
+        out["max_ugv_speed_mps"] = float(v)
+    return out
+
+
+def _heartbeat_encoder(cfg: MissionConfig) -> Any:
+    """``() -> bytes``: the next HEARTBEAT frame with the gateway's identity."""
+    from adapters import mavlink_codec
+
+    sysid = int(_cfg(cfg.mavlink, "sysid", 250))
+    compid = int(_cfg(cfg.mavlink, "compid", 191))
+    fn = getattr(mavlink_codec, "encode_heartbeat", None)
+    if fn is not None:
+        return lambda: fn(sysid, compid, MAV_TYPE_ONBOARD_CONTROLLER)
+    enc = mavlink_codec.MavlinkEncoder(sysid=sysid, compid=compid)
+    return lambda: enc.heartbeat(mav_type=MAV_TYPE_ONBOARD_CONTROLLER, autopilot=8)
 
 
 def _versions() -> str:
@@ -496,3 +600,7 @@ def run_gateway(cfg: MissionConfig, field: Field, field_text: str,
     return asyncio.run(gw.run())
 
 
+def _graph_hash(f: Field) -> str:
+    from gateway.recordings.contents import graph_hash
+
+    return graph_hash(f)

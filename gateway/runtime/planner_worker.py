@@ -1,0 +1,180 @@
+"""The planner in its own process, so that planning never holds the I/O loop's GIL.
+
+:class:`PlannerWorker` starts one process (``spawn`` start method: nothing of the gateway's
+threads or sockets is inherited) that builds its :class:`gateway.core.planning.Solver` (the
+field's :class:`planner.fast.FastPlanner` and mud cache) once, then answers
+:class:`~gateway.core.planning.PlanJob` snapshots with
+:class:`~gateway.core.planning.PlanOutcome` over a pipe, one at a time. A reader thread in
+the gateway hands each answer to the event loop (``on_done``) and reports the process's
+death (``on_died``: EOF on the pipe, with its exit code).
+
+The same class runs route jobs (``kind="routes"``): ``planner.routes.plan_routes``, slow
+and time-budgeted, in a second process so that a step never waits for a route plan.
+
+Hidden fault hook for the supervision tests: ``FIELDGW_FAULT=planner-exit`` makes the
+worker exit (code 3) on its third job.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing as mp
+import os
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from multiprocessing.connection import Connection
+from typing import Any
+
+from planner.field import Field
+from planner.model import Params
+
+__all__ = ["PlannerWorker", "solve_routes"]
+
+log = logging.getLogger("fieldgw.planner_worker")
+
+_READY = "ready"
+
+
+def solve_routes(f: Field, p: Params, job: Any) -> tuple[Any, str]:
+    """One route job: ``(RoutePlan.to_json(), "")``, or ``(None, why)``."""
+    try:
+        from gateway.core.planning import _state  # noqa: PLC0415
+        from planner.routes import plan_routes  # type: ignore[import-not-found]
+        from planner.weights import MudCache, edge_weights
+
+        inp = job.inputs
+        cache = MudCache(f, p)
+        w = edge_weights(f, inp.obstacles, cache.penalty(list(f.mud) + list(inp.mud)), p)
+        from gateway.core.planning import phi_for
+
+        phi = phi_for(f, inp.hotspots)
+        state = _state(f, inp)
+        owner = job.owner if job.owner else None
+        plan = plan_routes(f, w if phi is None else w, state, owner, p, job.budget_s,
+                           coverage=job.coverage)
+        return plan.to_json(), ""
+    except Exception as e:  # noqa: BLE001 - a failed route plan: the greedy rule serves
+        return None, f"{type(e).__name__}: {e}"
+
+
+def _main(conn: Connection, f: Field, p: Params, kind: str) -> None:
+    """The worker process: build once, then answer jobs until the pipe closes."""
+    fault = os.environ.get("FIELDGW_FAULT", "")
+    solver: Any = None
+    if kind == "steps":
+        from gateway.core.planning import Solver
+
+        solver = Solver(f, p)
+    conn.send(_READY)
+    n = 0
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        job_no, job = msg
+        n += 1
+        if fault == "planner-exit" and n >= 3:
+            os._exit(3)
+        try:
+            if kind == "steps":
+                out: Any = solver.solve(job)
+            else:
+                out = solve_routes(f, p, job)
+        except Exception:  # noqa: BLE001 - reported to the gateway, which stops safely
+            conn.send((job_no, False, traceback.format_exc()))
+            continue
+        conn.send((job_no, True, out))
+
+
+class PlannerWorker:
+    """One planner process and the thread that reads its answers (see module docstring).
+
+    Parameters
+    ----------
+    f, p : Field, Params
+        The field and the planner parameters (sent to the process once).
+    on_done : callable
+        ``on_done(job_no, result, wall_s)`` on the reader thread for each answer:
+        ``result`` the outcome, or an exception text (str) when the job raised.
+    on_died : callable
+        ``on_died(detail)`` on the reader thread when the process is gone.
+    kind : str
+        ``"steps"`` (planner steps) or ``"routes"``.
+    """
+
+    def __init__(self, f: Field, p: Params, on_done: Callable[[int, Any, float], None],
+                 on_died: Callable[[str], None], kind: str = "steps") -> None:
+        self.kind = kind
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_main, args=(child, f, p, kind),
+                                name=f"fieldgw-{kind}", daemon=True)
+        self._on_done = on_done
+        self._on_died = on_died
+        self._closing = False
+        self._sent: dict[int, float] = {}
+        self._lock = threading.Lock()
+        self.proc.start()
+        child.close()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._read, name=f"fieldgw-{kind}-reader",
+                                        daemon=True)
+        self._thread.start()
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Block until the process has built its planner (or died); True if ready."""
+        return self._ready.wait(timeout_s)
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
+
+    def submit(self, job_no: int, job: Any) -> None:
+        """Send one job (the answer comes through ``on_done``)."""
+        with self._lock:
+            self._sent[job_no] = time.perf_counter()
+        try:
+            self._conn.send((job_no, job))
+        except (OSError, ValueError) as e:
+            if not self._closing:
+                self._on_died(f"cannot send a job: {e}")
+
+    def _read(self) -> None:
+        try:
+            msg = self._conn.recv()
+            if msg == _READY:
+                self._ready.set()
+            while True:
+                job_no, ok, out = self._conn.recv()
+                with self._lock:
+                    t0 = self._sent.pop(job_no, time.perf_counter())
+                self._on_done(job_no, out if ok else str(out), time.perf_counter() - t0)
+        except (EOFError, OSError):
+            pass
+        self._ready.set()
+        if self._closing:
+            return
+        self.proc.join(timeout=2.0)
+        code = self.proc.exitcode
+        self._on_died(f"exit code {code}" if code is not None else "pipe closed")
+
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Stop the process (asks it, then terminates it) and join the reader."""
+        self._closing = True
+        with contextlib.suppress(OSError, ValueError):
+            self._conn.send(None)
+        self.proc.join(timeout_s)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(timeout_s)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout_s)
+        self._conn.close()
+        self._thread.join(timeout_s)
