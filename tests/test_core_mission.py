@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 
 import pytest
+from core_rig import MS, CoreRig, S
 
 from adapters.events import LinkHealth, ObstacleTrack
 from adapters.topics import TOPIC_OBSTACLES, TOPIC_PLANNER_STEP, TOPIC_UAV_STATE
-from core_rig import MS, S, CoreRig
 from gateway.core.actions import Finish, RequestPlan, SendWaypoint
 from gateway.core.events import (
     Joined,
