@@ -424,6 +424,14 @@ class Recorder:
             raise EncodeError(f"{topic}: cannot encode {type(event).__name__}: {e}") from e
         self._add(cid, t_ns, data)
 
+    def write_encoded(self, topic: str, data: bytes, t_ns: int) -> None:
+        """Record an already-encoded JSON payload, byte for byte, on ``topic``'s generic
+        channel (the one a dict goes to); for copying recordings and for tests."""
+        cid = self._event_channels.get((topic, dict))
+        if cid is None:
+            cid = self._event_channel(topic, dict)
+        self._add(cid, t_ns, bytes(data))
+
     def write_zenoh(self, direction: str, key: str, payload: bytes, t_ns: int) -> None:
         """Record a Zenoh sample received (``"in"``) or sent (``"out"``), payload exactly as sent,
         on ``/zenoh/<direction>/<key>``."""

@@ -36,7 +36,7 @@ def add_parser(subparsers: Any) -> None:
 def _parse_list(text: str) -> list[str]:
     try:
         value = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):
         return [s.strip() for s in text.split(",") if s.strip()]
     return [str(v) for v in value] if isinstance(value, list) else [str(value)]
 
@@ -45,12 +45,20 @@ def _parse_config(text: str) -> dict[str, Any]:
     try:
         value = json.loads(text)
         return value if isinstance(value, dict) else {}
-    except ValueError:
+    except (ValueError, RecursionError):
         pass
     try:
         return tomllib.loads(text)
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError):
         return {}
+
+
+def _int_or_none(text: str) -> int | None:
+    return int(text) if text.isascii() and text.isdigit() and len(text) <= 20 else None
+
+
+def _short(value: Any, n: int = 200) -> str | None:
+    return None if value is None else str(value)[:n]
 
 
 def mission_summary(meta: dict[str, str]) -> dict[str, Any]:
@@ -62,12 +70,14 @@ def mission_summary(meta: dict[str, str]) -> dict[str, Any]:
     ugvs: Any = meta.get("ugvs")
     ugv_list = _parse_list(ugvs) if isinstance(ugvs, str) else mission.get("ugvs")
     mode = meta.get("mode") or mission.get("mode")
+    if ugv_list is not None and not isinstance(ugv_list, list):
+        ugv_list = [ugv_list]
     return {
-        "field_id": None if field_id is None else str(field_id),
-        "ugvs": None if ugv_list is None else [str(u) for u in ugv_list],
-        "mode": None if mode is None else str(mode),
-        "fieldgw_version": meta.get("fieldgw_version"),
-        "start_t_ns": int(meta["start_t_ns"]) if meta.get("start_t_ns", "").isdigit() else None,
+        "field_id": _short(field_id),
+        "ugvs": None if ugv_list is None else [str(u)[:200] for u in ugv_list[:1000]],
+        "mode": _short(mode),
+        "fieldgw_version": _short(meta.get("fieldgw_version")),
+        "start_t_ns": _int_or_none(meta.get("start_t_ns", "")),
     }
 
 
@@ -98,7 +108,7 @@ def describe(rec: Recording) -> dict[str, Any]:
         "messages": sum(counts.values()),
         "channels": channels,
         "mission": mission_summary(meta["mission"]) if "mission" in meta else None,
-        "resumed_from": meta.get("resumed_from", {}).get("path"),
+        "resumed_from": _short(meta.get("resumed_from", {}).get("path"), 4096),
         "attachments": [{"name": a.name, "media_type": a.media_type, "bytes": len(a.data)}
                         for a in rec.attachments()],
     }

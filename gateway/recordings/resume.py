@@ -1,65 +1,168 @@
-"""Restart a mission from its recording: visited nodes and last known positions."""
+"""Restart a mission from its recording: visited nodes and last known positions.
+
+Everything read goes through the validated readers of :mod:`gateway.recordings.contents`; a
+recording of another field (its ``graph_hash`` metadata differs from the mission's field, or,
+for recordings made before the hash existed, it names nodes the field does not have) is refused
+with one line. See docs/mcap.md.
+"""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from adapters.errors import RecordingError
-from adapters.mcap_read import open_recording
-from adapters.topics import TOPIC_PLANNER_STEP, ZENOH_IN_PREFIX
-from planner.errors import InputError
+import msgspec
 
-__all__ = ["resume_state", "planner_steps"]
+from adapters.errors import BadRecordError
+from adapters.mcap_read import Recording, open_recording
+from adapters.topics import ZENOH_IN_PREFIX, parse_ugv_key
+from gateway.recordings.contents import (
+    GRAPH_HASH_KEY,
+    MAX_NODE,
+    RecordedStep,
+    check_steps,
+    describe_graph,
+    graph_hash,
+    mission_meta,
+    read_steps,
+    recorded_field,
+    recorded_params,
+)
+from planner.field import Field
+
+__all__ = ["resume_state", "planner_steps", "load_steps"]
 
 
-def planner_steps(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], Any]:
-    """The recorded ``/planner/step`` messages (log time, decoded JSON) and the recording."""
+class _StateNode(msgspec.Struct):
+    node: Annotated[int, msgspec.Meta(ge=0, le=MAX_NODE)] | None = None
+
+
+_STATE = msgspec.json.Decoder(_StateNode)
+
+
+def load_steps(rec: Recording, *, with_field: bool = True,
+               require_decisions: bool = False) -> list[RecordedStep]:
+    """The validated ``/planner/step`` records of an open recording.
+
+    With ``with_field`` and a ``field.geojson`` attachment, the field, the origin and the
+    ``mission.toml`` planner table are validated too, and every node a step names must exist
+    in that field. ``require_decisions``: every step must carry ``moves`` and ``reasons``.
+
+    Raises
+    ------
+    BadRecordError
+        One line naming the channel, the record and the problem.
+    """
+    steps = read_steps(rec, require_decisions=require_decisions)
+    if with_field:
+        meta = mission_meta(rec)
+        f = recorded_field(rec, meta)
+        if f is not None:
+            recorded_params(rec, meta)
+            check_steps(steps, f.n_nodes, str(rec.path))
+    return steps
+
+
+def planner_steps(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], Recording]:
+    """The recorded ``/planner/step`` messages (log time, decoded JSON) and the recording,
+    validated (see :func:`load_steps`; every step must carry its decisions), for
+    ``replay --check``. The caller closes the recording.
+
+    Raises
+    ------
+    RecordingError
+        The file cannot be opened as MCAP (one line, the path once).
+    BadRecordError
+        A step, the field attachment, the metadata or the planner config is unusable.
+    """
+    rec = open_recording(path, verify=True)
     try:
-        rec = open_recording(path)
-    except RecordingError as e:
-        raise InputError(str(path), "", str(e)) from None
-    out = []
-    for _topic, t_ns, data in rec.messages([TOPIC_PLANNER_STEP]):
-        try:
-            out.append((t_ns, json.loads(data)))
-        except ValueError:
-            continue
-    return out, rec
+        steps = load_steps(rec, require_decisions=True)
+    except BaseException:
+        rec.close()
+        raise
+    return [(s.t_ns, s.raw) for s in steps], rec
 
 
-def resume_state(path: Path, ugvs: list[str]) -> dict[str, Any]:
+def _check_same_field(rec: Recording, field: Field, steps: list[RecordedStep]) -> None:
+    path = str(rec.path)
+    meta = mission_meta(rec)
+    want = graph_hash(field)
+    if meta.graph_hash is not None:
+        if meta.graph_hash != want:
+            other = recorded_field(rec, meta)
+            them = f" ({describe_graph(other)})" if other is not None else ""
+            raise BadRecordError(path, "metadata mission",
+                                 f"recorded on another field: {GRAPH_HASH_KEY} "
+                                 f"{meta.graph_hash} is not this field's {want} "
+                                 f"({describe_graph(field)}){them}; resume needs the same field")
+        return
+    # Recorded before the hash existed: at least every node named must exist here.
+    other = recorded_field(rec, meta)
+    if other is not None and graph_hash(other) != want:
+        raise BadRecordError(path, "attachment field.geojson",
+                             f"recorded on another field ({describe_graph(other)}, this one has"
+                             f" {describe_graph(field)}); resume needs the same field")
+    check_steps(steps, field.n_nodes, path)
+
+
+def resume_state(path: Path, ugvs: list[str], field: Field | None = None) -> dict[str, Any]:
     """Visited nodes and last known positions.
 
     Visited: every node a UGV reported reaching, and every node a step saw visited except
     the nodes UGVs were then driving to (a step counts a UGV's target as visited so that no
     one else heads there; a UGV killed or sent back on its way never reached it). The steps
     carry what an earlier run of a resumed mission covered.
+
+    Parameters
+    ----------
+    path : Path
+        The recording.
+    ugvs : list of str
+        The mission's UGV ids, in planning order.
+    field : Field, optional
+        The mission's field: the recording must be of the same graph (see
+        :func:`~gateway.recordings.contents.graph_hash`), and states naming nodes outside it
+        are ignored.
+
+    Raises
+    ------
+    RecordingError
+        The file cannot be opened as MCAP.
+    BadRecordError
+        A record is unusable, or the recording is of another field.
     """
-    steps, rec = planner_steps(path)
-    visited: set[int] = set()
-    positions: dict[str, int] = {}
-    last_t = None
-    for t_ns, st in steps:
-        inp = st["inputs"]
-        heading_for = {int(c[1]) for c in inp.get("crossing", []) if c}
-        visited.update(int(v) for v in inp["visited"] if int(v) not in heading_for)
-        for k, (pos, act) in enumerate(zip(inp["positions"], inp["active"], strict=False)):
-            if act and k < len(ugvs):
-                positions[ugvs[k]] = pos
-        last_t = t_ns
-    topics = [c.topic for c in rec.channels() if c.topic.startswith(ZENOH_IN_PREFIX)
-              and c.topic.endswith("/state")]
-    for topic, _t, data in rec.messages(topics) if topics else []:
-        try:
-            node = json.loads(data).get("node")
-        except (ValueError, AttributeError):
-            continue
-        if isinstance(node, int):
+    with open_recording(path, verify=True) as rec:
+        steps = load_steps(rec, with_field=field is None)
+        if field is not None:
+            _check_same_field(rec, field, steps)
+        n_nodes = field.n_nodes if field is not None else MAX_NODE + 1
+        visited: set[int] = set()
+        positions: dict[str, int] = {}
+        last_t = None
+        for s in steps:
+            inp = s.record.inputs
+            heading_for = {c[1] for c in inp.crossing if c}
+            visited.update(v for v in inp.visited if v not in heading_for)
+            for k, (pos, act) in enumerate(zip(inp.positions, inp.active, strict=True)):
+                if act and k < len(ugvs):
+                    positions[ugvs[k]] = pos
+            last_t = s.t_ns
+        topics = {c.topic: c for c in rec.channels() if c.topic.startswith(ZENOH_IN_PREFIX)
+                  and c.topic.endswith("/state")}
+        for topic, _t, data in rec.messages(list(topics)) if topics else []:
+            try:
+                node = _STATE.decode(data).node    # as received: a bad one was ignored live
+            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+                continue
+            if node is None or node >= n_nodes:
+                continue
             visited.add(node)
-            ugv = str(topic).split("/")[-2]
+            key = topics[topic].metadata.get("zenoh_key") or topic[len(ZENOH_IN_PREFIX):]
+            parsed = parse_ugv_key(key)
+            ugv = parsed[1] if parsed else str(topic).split("/")[-2]
             if ugv in ugvs:
                 positions[ugv] = node
+        end = rec.end_state.describe()
     return {"path": str(path), "visited": sorted(visited), "positions": positions,
-            "last_t_ns": last_t, "end": rec.end_state.describe()}
+            "last_t_ns": last_t, "end": end}

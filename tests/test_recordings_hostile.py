@@ -1,0 +1,256 @@
+"""Hostile recordings: every damaged payload gives exit 2 and one line naming the channel, the
+record and the problem, from ``replay --check``, ``plot`` and ``inspect``; never a traceback.
+
+The recordings are real: a short mission planned by the gateway's planner code and written
+through the Recorder (tests/recording_rig.py), with payloads then rewritten."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+sys.path.insert(0, str(Path(__file__).parent))
+from recording_rig import record_mission  # noqa: E402
+
+from gateway.cli import main  # noqa: E402
+
+
+def _replay_argv(path: Path) -> list[str]:
+    import gateway.cli.replay as rp
+
+    src = Path(rp.__file__).read_text()
+    extra = ["--planner-only"] if "--planner-only" in src else []
+    return ["replay", str(path), "--check", *extra]
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, list[str], str]:
+    """Run the CLI in-process: an uncaught exception (a traceback) fails the test."""
+    capsys.readouterr()
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, [ln for ln in err.splitlines() if ln.strip()], out
+
+
+def _one_error_line(rc: int, err: list[str], *must: str) -> None:
+    assert rc == 2, (rc, err)
+    errors = [ln for ln in err if ln.startswith("fieldgw: error:")]
+    assert len(errors) == 1 and len(err) == 1, err
+    for m in must:
+        assert m in errors[0], (m, errors[0])
+
+
+DEEP = b"[" * 100_000 + b"]" * 100_000
+BAD_STEPS: list[tuple[bytes, str]] = [
+    (b"{}", "inputs"),
+    (b"[1,2,3]", "Expected `object`"),
+    (b'{"inputs": ' + DEEP + b"}", "$.inputs"),
+    (b'{"extra": ' + DEEP + b', "inputs": {}}', "nested too deeply"),
+    (b"not json at all", "malformed"),
+    (json.dumps({"step": 1, "moves": [None], "reasons": ["x"], "H": "HUGE",
+                 "inputs": {"positions": [0], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None]}}).encode()
+     .replace(b'"HUGE"', b"1e400"), "out of range"),
+    (json.dumps({"step": 1, "moves": [None], "reasons": ["x"], "H": float("inf"),
+                 "inputs": {"positions": [0], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None]}}).encode(), "malformed"),
+    (json.dumps({"step": 1, "moves": [None], "reasons": ["x"], "H": 1.0,
+                 "inputs": {"positions": [10**30], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None]}}).encode(), "positions"),
+    (json.dumps({"step": 1, "moves": [None], "reasons": ["x"], "H": 1.0,
+                 "inputs": {"positions": [0], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None],
+                            "obstacles": [[1, 1e300, 0.0, 0.0, 0.0]]}}).encode(), "obstacles"),
+    (json.dumps({"step": 1, "moves": [None], "reasons": ["x"], "H": 1.0,
+                 "inputs": {"positions": [0, 1], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None]}}).encode(), "one per UGV"),
+    (json.dumps({"step": 1, "moves": [5000], "reasons": ["x"], "H": 1.0,
+                 "inputs": {"positions": [0], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None]}}).encode(), "node 5000"),
+    (json.dumps({"step": 1, "H": 1.0,
+                 "inputs": {"positions": [0], "active": [True], "visited": [0],
+                            "goals": [None], "crossing": [None]}}).encode(), "moves"),
+]
+
+
+@pytest.mark.parametrize(("payload", "what"), BAD_STEPS,
+                         ids=["empty", "list", "deep", "deep-unknown-key", "garbage", "huge-H", "Infinity-H", "huge-node",
+                              "huge-coord", "ugv-count", "node-outside", "no-moves"])
+def test_bad_step_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                     payload: bytes, what: str) -> None:
+    m = record_mission(tmp_path, step_override={2: payload})
+    for argv in (_replay_argv(m.path), ["plot", str(m.path), "-o", str(tmp_path / "p")]):
+        if argv[0] == "plot" and what == "moves":
+            continue                      # plot does not need the decisions
+        rc, err, _ = _run(argv, capsys)
+        _one_error_line(rc, err, str(m.path), "/planner/step", "record 2", "log time", what)
+        assert err[0].count(str(m.path)) == 1
+    rc, _err, out = _run(["inspect", str(m.path)], capsys)
+    assert rc == 0 and "/planner/step" in out
+
+
+BAD_FIELDS = [
+    (b"\x00\xffgarbage", "attachment field.geojson"),
+    (b'{"type": "FeatureCollection", "features": [{"type": "Feature", "properties": '
+     b'{"kind": "row"}, "geometry": {"type": "Polygon", "coordinates": '
+     b'[[[NaN, 47.0], [8.001, 47.0], [8.001, 47.0001], [8.0, 47.0]]]}}]}', "field.geojson"),
+    (b'{"type": "FeatureCollection", "features": [{"type": "Feature", "properties": '
+     b'{"kind": "row"}, "geometry": {"type": "Polygon", "coordinates": '
+     b'[[[1e999, 47.0], [8.001, 47.0], [8.001, 47.0001], [8.0, 47.0]]]}}]}', "field.geojson"),
+    (b'[1, 2, 3]', "FeatureCollection"),
+    (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+    (b'{"type": "FeatureCollection", "features": [{"type": "Feature", "geometry": 7}]}',
+     "field.geojson"),
+]
+
+
+@pytest.mark.parametrize(("data", "what"), BAD_FIELDS,
+                         ids=["binary", "nan", "inf", "list", "deep", "bad-geometry"])
+def test_bad_field_attachment_is_one_line_exit_2(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str],
+                                                 data: bytes, what: str) -> None:
+    m = record_mission(tmp_path, field_bytes=data)
+    for argv in (_replay_argv(m.path), ["plot", str(m.path), "-o", str(tmp_path / "p")]):
+        rc, err, _ = _run(argv, capsys)
+        _one_error_line(rc, err, str(m.path), "attachment field.geojson", what)
+
+
+@pytest.mark.parametrize(("meta", "what"), [
+    ({"origin": "north,south"}, "origin"),
+    ({"origin": "nan,8"}, "origin"),
+    ({"origin": "95,8"}, "origin"),
+    ({"mode": "x" * 1000}, "metadata mission"),
+])
+def test_bad_mission_metadata_is_one_line_exit_2(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str],
+                                                 meta: dict[str, str], what: str) -> None:
+    m = record_mission(tmp_path, meta_override=meta)
+    for argv in (_replay_argv(m.path), ["plot", str(m.path), "-o", str(tmp_path / "p")]):
+        rc, err, _ = _run(argv, capsys)
+        _one_error_line(rc, err, str(m.path), "metadata mission", what)
+
+
+def test_garbage_metadata_does_not_break_inspect(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    deep = "[" * 100_000 + "]" * 100_000
+    m = record_mission(tmp_path, meta_override={"config": deep, "ugvs": deep,
+                                                "start_t_ns": "9" * 10_000})
+    rc, err, out = _run(["inspect", str(m.path)], capsys)
+    assert rc == 0 and not err and "mission:" in out
+
+
+def test_not_mcap_names_the_path_once(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"hello, not an mcap file at all")
+    for argv in (_replay_argv(bad), ["plot", str(bad), "-o", str(tmp_path)],
+                 ["inspect", str(bad)]):
+        rc, err, _ = _run(argv, capsys)
+        _one_error_line(rc, err, "not an MCAP file")
+        assert err[0].count(str(bad)) == 1, err
+
+
+def test_good_recording_passes_all_three(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    m = record_mission(tmp_path)
+    rc, err, out = _run(_replay_argv(m.path), capsys)
+    assert rc == 0, (out, err)
+    rc, err, out = _run(["plot", str(m.path), "-o", str(tmp_path / "p")], capsys)
+    assert rc == 0 and len(list((tmp_path / "p").glob("*.png"))) == 2
+    rc, err, out = _run(["inspect", str(m.path)], capsys)
+    assert rc == 0 and not err
+
+
+# ------------------------------------------------------------------------------------------
+# Property test: rewrite the payloads of a real recording at random.
+
+_LEAF = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+    st.sampled_from([-1, 0, 1, 2, 35, 36, 10**9, 1e308, -1e308, 2**63, "", "0"]))
+_VALUE = st.recursive(_LEAF, lambda c: st.lists(c, max_size=4)
+                      | st.dictionaries(st.text(max_size=6), c, max_size=4), max_leaves=12)
+
+
+def _paths(doc: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    out = [prefix]
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            out += _paths(v, (*prefix, i))
+    return out
+
+
+def _replace(doc: Any, path: tuple[Any, ...], value: Any) -> Any:
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(doc, dict):
+        return {**doc, head: _replace(doc[head], rest, value)}
+    out = list(doc)
+    out[head] = _replace(doc[head], rest, value)
+    return out
+
+
+@st.composite
+def _mutation(draw: st.DrawFn, steps: list[dict[str, Any]]) -> tuple[int, bytes]:
+    k = draw(st.integers(0, len(steps) - 1))
+    kind = draw(st.sampled_from(["subtree", "subtree", "subtree", "drop", "bytes", "deep"]))
+    doc = steps[k]
+    if kind == "bytes":
+        return k, draw(st.binary(max_size=64))
+    if kind == "deep":
+        depth = draw(st.integers(1000, 100_000))
+        return k, b'{"inputs": {"positions": ' + b"[" * depth + b"]" * depth + b"}}"
+    paths = _paths(doc)
+    path = draw(st.sampled_from(paths))
+    if kind == "drop" and path:
+        parent = path[:-1]
+        node: Any = doc
+        for p in parent:
+            node = node[p]
+        if isinstance(node, dict):
+            node = {kk: vv for kk, vv in node.items() if kk != path[-1]}
+        else:
+            node = [vv for i, vv in enumerate(node) if i != path[-1]]
+        new = _replace(doc, parent, node)
+    else:
+        new = _replace(doc, path, draw(_VALUE))
+    return k, json.dumps(new, allow_nan=True).encode()   # NaN / Infinity, as a sender may
+
+
+_BASE: dict[str, Any] = {}
+
+
+def _base_steps(tmp: Path) -> list[dict[str, Any]]:
+    if "steps" not in _BASE:
+        _BASE["steps"] = record_mission(tmp / "base").steps
+    return _BASE["steps"]
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=st.data())
+def test_random_rewrites_never_crash(tmp_path_factory: pytest.TempPathFactory,
+                                     capsys: pytest.CaptureFixture[str],
+                                     data: st.DataObject) -> None:
+    tmp = tmp_path_factory.mktemp("rw")
+    steps = _base_steps(tmp)
+    k, payload = data.draw(_mutation(steps))
+    m = record_mission(tmp, step_override={k: payload})
+    commands = [_replay_argv(m.path), ["inspect", str(m.path)]]
+    if data.draw(st.integers(0, 3)) == 0:         # plot is slower: a quarter of the examples
+        commands.append(["plot", str(m.path), "-o", str(tmp / "p")])
+    for argv in commands:
+        rc, err, out = _run(argv, capsys)
+        assert rc in (0, 1, 2), (argv, rc, err)
+        if rc == 2:
+            _one_error_line(rc, err, str(m.path), "/planner/step", f"record {k}")
+        elif rc == 1:
+            assert "differs" in out + "\n".join(err), (out, err)
