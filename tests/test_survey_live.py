@@ -171,3 +171,32 @@ def test_mock_uav_process_surveys_over_udp(fieldgw_cmd):
     finally:
         stop(p)
         rx.close()
+
+
+def test_carry_state_onto_a_rebuilt_field():
+    from gateway.core.survey import carry_state
+    from planner.survey import RowMerger
+
+    truth = _truth(3, 3)
+    m = RowMerger()
+    for b in truth.boxes:
+        if b.row_id not in (3, 4, 5):
+            m.add_box(b.row_id, b.corners_m, 0.9)
+    old = m.field(truth.frame)
+    for b in truth.boxes[3:6]:
+        m.add_box(b.row_id, b.corners_m, 0.9)
+    new = m.field(truth.frame)
+    visited = np.zeros(old.n_nodes, dtype=bool)
+    visited[[0, 7, 12, 23]] = True
+    far = RowMerger()
+    far.add_box(0, truth.boxes[8].corners_m, 0.9)
+    cs = carry_state(old, new, visited, {"a": 12, "b": None, "c": 23})
+    assert cs.visited.sum() == 4 and not cs.lost_visited and not cs.relocated
+    for v in (0, 7, 12, 23):
+        assert cs.visited[new.nearest_node(*old.xy_m[v])]
+    assert np.allclose(new.xy_m[cs.nodes["a"]], old.xy_m[12]) and cs.nodes["b"] is None
+    # a field that lost the UGV's row: it is relocated to the nearest node
+    small = far.field(truth.frame)
+    cs2 = carry_state(old, small, visited, {"a": 0})
+    assert cs2.relocated == ["a"] and cs2.nodes["a"] == small.nearest_node(*old.xy_m[0])
+    assert len(cs2.lost_visited) >= 3

@@ -34,7 +34,7 @@ from planner.field import Field
 from planner.geo import LocalFrame, mean_origin
 from planner.survey import MergeParams, RowMerger
 
-__all__ = ["SurveyPhase", "SurveyField", "build_field"]
+__all__ = ["SurveyPhase", "SurveyField", "build_field", "carry_state", "CarriedState"]
 
 
 @dataclass(frozen=True)
@@ -194,3 +194,52 @@ class SurveyPhase:
                                      "done": v.done} for k, v in sorted(self.surveys.items())},
                 "origin": [self.frame.lat0_deg, self.frame.lon0_deg] if self.frame else None,
                 "build_error": self.build_error, **self.merger.summary()}
+
+
+@dataclass(frozen=True)
+class CarriedState:
+    """The mission's graph state carried from an old field onto a rebuilt one.
+
+    Attributes
+    ----------
+    visited : ndarray of bool, shape (V_new,)
+        Nodes of the new field at a visited node's position.
+    nodes : dict
+        Each UGV's node on the new field (None stays None).
+    lost_visited : list of int
+        Old visited nodes with no new node within ``max_move_m`` (their row went or moved).
+    relocated : list of str
+        UGVs whose node has no new node within ``max_move_m``: they are given the nearest
+        node and must be sent to it.
+    """
+
+    visited: np.ndarray
+    nodes: dict[str, int | None]
+    lost_visited: list[int]
+    relocated: list[str]
+
+
+def carry_state(old: Field, new: Field, visited: np.ndarray,
+                nodes: dict[str, int | None], max_move_m: float = 1.0) -> CarriedState:
+    """Map the visited nodes and the UGVs' nodes of ``old`` onto ``new`` by position
+    (node numbers change in a rebuild; :func:`planner.survey.carry_nodes`)."""
+    from planner.survey import carry_nodes
+
+    vis_old = np.nonzero(np.asarray(visited, dtype=bool))[0]
+    mapping, lost = carry_nodes(old.xy_m, new.xy_m, vis_old, max_move_m)
+    vis_new = np.zeros(new.n_nodes, dtype=bool)
+    vis_new[list(mapping.values())] = True
+    out_nodes: dict[str, int | None] = {}
+    relocated: list[str] = []
+    for name, v in nodes.items():
+        if v is None:
+            out_nodes[name] = None
+            continue
+        m, miss = carry_nodes(old.xy_m, new.xy_m, [v], max_move_m)
+        if miss:
+            x, y = old.xy_m[v]
+            out_nodes[name] = new.nearest_node(float(x), float(y))
+            relocated.append(name)
+        else:
+            out_nodes[name] = m[v]
+    return CarriedState(vis_new, out_nodes, lost, relocated)
