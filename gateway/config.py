@@ -22,6 +22,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import math
+import os
 import re
 import tomllib
 from collections.abc import Iterator, Mapping
@@ -681,7 +682,7 @@ def _build(cf: ConfigFile, source: str, base_dir: Path, check_files: bool) -> Mi
     if mv.sysid == mv.uav_sysid:
         raise bad("mavlink.sysid", f"must differ from mavlink.uav_sysid ({mv.uav_sysid}): it "
                   "is the gateway's own system id")
-    _check_mavlink_url(mv.url, bad)
+    _check_mavlink_url(mv.url, bad, check_files)
     if mv.signing_key_file and check_files:
         from adapters.mavlink_signing import SigningKeyError, load_signing_key
 
@@ -696,6 +697,12 @@ def _build(cf: ConfigFile, source: str, base_dir: Path, check_files: bool) -> Mi
     rdir = _rel(rec.dir, base_dir)
     if rdir.exists() and not rdir.is_dir():
         raise bad("record.dir", f"{rdir} exists and is not a folder")
+    if check_files:
+        probe = rdir
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+            raise bad("record.dir", f"{probe} is not a folder this user can write to")
     params = _params(cf, source)
     for k in _DERIVED:
         given = getattr(cf.planner, k)
@@ -772,7 +779,7 @@ def _host_port(text: str) -> tuple[str, str] | None:
     return host, port
 
 
-def _check_mavlink_url(url: str, bad: Any) -> None:
+def _check_mavlink_url(url: str, bad: Any, check_files: bool = True) -> None:
     from adapters.errors import TransportError
     from adapters.mavlink_transport import parse_url
 
@@ -785,6 +792,8 @@ def _check_mavlink_url(url: str, bad: Any) -> None:
     if lu.scheme == "serial":
         if not 50 <= lu.baud <= 20_000_000:
             raise bad(key, f"{url!r}: baud rate {lu.baud} is not 50..20000000")
+        if check_files and lu.device.startswith("/") and not Path(lu.device).exists():
+            raise bad(key, f"{url!r}: no serial device {lu.device} (is the radio plugged in?)")
         return
     hp = _host_port(u.partition(":")[2])
     if hp is None or not _host_ok(hp[0]):
@@ -864,7 +873,20 @@ def _check_zenoh(z: ZenohSection, base_dir: Path, source: str, check_files: bool
 
     # Builds the zenoh.Config (mode rules, file paths, credentials, access control, raw keys
     # as zenoh itself reads them) without opening a session.
-    zenoh_config(_zenoh_settings(z), base_dir, source)
+    try:
+        zenoh_config(_zenoh_settings(z), base_dir, source)
+    except InputError as e:
+        raise InputError(e.source, e.where, _tidy_zenoh(e.problem)) from None
+
+
+def _tidy_zenoh(problem: str) -> str:
+    """zenoh's JSON5 errors without their Rust debug wrapping."""
+    m = re.search(r'msg: "((?:[^"\\]|\\.)*)"', problem) or re.search(
+        r'Str\("((?:[^"\\]|\\.)*)"\)', problem)
+    if m is None:
+        return problem
+    head = problem.split(": Json5Err", 1)[0].split(": Str(", 1)[0]
+    return f"{head}: {m.group(1).encode().decode('unicode_escape')}"
 
 
 def _zenoh_settings(z: ZenohSection) -> dict[str, Any]:

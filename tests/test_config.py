@@ -92,6 +92,8 @@ BAD: list[tuple[str, str]] = [
     ('[mavlink]\nurl = "udpin::::14550"', "mavlink.url"),
     ('[mavlink]\nurl = "tcp:127.0.0.1"', "mavlink.url"),
     ('[mavlink]\nurl = "serial:/dev/ttyUSB0:fast"', "mavlink.url"),
+    ('[mavlink]\nurl = "/dev/ttyNOPE0:57600"', "mavlink.url"),
+    ('[mavlink]\nurl = "serial:/dev/null:10"', "mavlink.url"),
     ('[mavlink]\nsigning_key_file = "missing.key"', "mavlink.signing_key_file"),
     ('[mavlink]\nsigning_key_file = "empty.key"', "mavlink.signing_key_file"),
     ('[mavlink]\nsigning_key_file = "two_lines.key"', "mavlink.signing_key_file"),
@@ -166,6 +168,20 @@ def test_problems_say_what_is_allowed(tmp_path):
         "must be one of 'complete', 'greedy', 'paper', not 'fast'"
     assert problem("[mission]\nbogus = 1").startswith("unknown key (known: field_id, field,")
     assert "belongs in [gateway]" in problem("[planner]\nreplan_period_s = 1")
+    # zenoh's own complaints, without their Rust debug wrapping
+    assert problem('[zenoh.access_control]\nenabled = "x"').endswith(
+        'invalid type: string "x", expected a boolean')
+    assert problem('[zenoh.config]\n"no/such" = 1').endswith(": unknown key")
+
+
+def test_record_dir_must_be_writable(tmp_path, monkeypatch):
+    import os
+
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, m: False if Path(p) == tmp_path else real(p, m))
+    with pytest.raises(InputError, match="record.dir"):
+        parse_config({"record": {"dir": "runs/deeper"}}, "m", tmp_path)
+    assert not (tmp_path / "runs").exists()
 
 
 def test_defaults_round_trip_through_render_and_parse(tmp_path):
@@ -227,10 +243,10 @@ def test_derived_planner_values_follow_the_gateway(tmp_path):
     # the printed config carries them and parses back unchanged
     again = parse_config(tomllib.loads(render_config(cfg)), "printed", tmp_path)
     assert again.params == cfg.params
-    # and the runner's own derivation agrees
-    from gateway.runtime.runner import safety_params
+    # and the mission core's own derivation agrees
+    from gateway.core import params_from
 
-    assert safety_params(cfg, None) == cfg.params  # type: ignore[arg-type]
+    assert params_from(cfg) == cfg.params
 
 
 def test_planner_aliases_and_modes(tmp_path):
@@ -517,7 +533,7 @@ def test_random_text_loads_or_raises_input_error(tmp_path_factory, text):
     try:
         load_config(p)
     except InputError as e:
-        assert "\n" not in str(e).rstrip("\n") or "not valid TOML" in str(e)
+        assert "\n" not in str(e) and str(e).startswith(f"{p}: ")
 
 
 def _valid_value(sec: str, key: str) -> st.SearchStrategy[Any]:
