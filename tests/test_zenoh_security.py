@@ -1,4 +1,5 @@
-"""Security of the Zenoh field setup (examples/secure, docs/zenoh-field-setup.md), on loopback.
+"""Security of the Zenoh field setup (the secure profile shipped in gateway/data/secure, which
+examples/secure points to; docs/zenoh-field-setup.md), on loopback.
 
 A router process with the shipped settings (mutual TLS + user/password + access control) and
 certificates written by ``make-certs.sh``; clients opened here. Every refusal is asserted by
@@ -20,11 +21,17 @@ import pytest
 import zenoh
 
 from adapters.errors import TransportError
-from adapters.zenoh_payloads import alive_key, alive_wildcard, state_key, waypoint_key
+from adapters.zenoh_payloads import (
+    alive_key,
+    alive_wildcard,
+    gateway_alive_key,
+    state_key,
+    waypoint_key,
+)
 from adapters.zenoh_session import open_session, settings_from_flags
 from tests.procs import free_tcp_port, start, stop, wait_for
 
-SECURE = Path(__file__).resolve().parent.parent / "examples" / "secure"
+SECURE = Path(__file__).resolve().parent.parent / "gateway" / "data" / "secure"
 F = "demo"   # the field id the shipped ACL is written for
 
 
@@ -205,3 +212,31 @@ def test_acl_liveliness_own_token_only(secure: Secure) -> None:
     own.undeclare()
     fake.undeclare()
     del sub
+
+
+def test_acl_ugvs_see_the_gateway_token_come_and_go(secure: Secure) -> None:
+    """Under access control each UGV may watch ``fieldgw/demo/gateway/alive`` (it must, to hold
+    when the gateway goes), and only the gateway may declare it."""
+    from adapters.ugv_link import UgvEndpoint
+
+    u1 = secure.open("ugv1")
+    seen: list[bool] = []
+    ep = UgvEndpoint(u1, F, "ugv1", lambda wp: None, on_gateway=seen.append)
+    fake = secure.open("ugv2").liveliness().declare_token(gateway_alive_key(F))
+    time.sleep(0.5)
+    assert seen == []                              # a UGV cannot pose as the gateway
+    gw = secure.open("gateway")
+    token = gw.liveliness().declare_token(gateway_alive_key(F))
+    assert wait_for(lambda: seen == [True], 5), seen
+    token.undeclare()
+    assert wait_for(lambda: seen == [True, False], 5), seen
+    late = secure.open("ugv2")                     # history: a UGV that starts later sees it
+    token = gw.liveliness().declare_token(gateway_alive_key(F))
+    assert wait_for(lambda: seen == [True, False, True], 5), seen
+    seen2: list[bool] = []
+    ep2 = UgvEndpoint(late, F, "ugv2", lambda wp: None, on_gateway=seen2.append)
+    assert wait_for(lambda: seen2 == [True], 5), seen2
+    ep.close()
+    ep2.close()
+    token.undeclare()
+    fake.undeclare()

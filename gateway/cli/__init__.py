@@ -19,7 +19,7 @@ from planner.errors import InputError
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-_TOP = ["demo", "run", "simulate", "replay", "inspect", "plot", "field", "bridge"]
+_TOP = ["demo", "run", "simulate", "replay", "inspect", "plot", "field", "bridge", "status"]
 _MOCK = ["mock_uav", "mock_ugv"]
 
 

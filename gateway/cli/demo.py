@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.resources
 import json
 import os
 import queue
@@ -33,7 +34,9 @@ from planner.field import DEFAULT_ORIGIN, grid_field
 from planner.scenario import builtin_scenarios, load_scenario
 
 _STARTS = [0, 24, 56]
-_SECURE_EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "secure"
+# The secure profile ships inside the package (gateway/data/secure; examples/secure points
+# there), so an installed wheel has it too.
+_SECURE_EXAMPLE = Path(str(importlib.resources.files("gateway") / "data" / "secure"))
 _UGVS = [f"ugv{i + 1}" for i in range(len(_STARTS))]
 
 
