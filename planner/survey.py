@@ -278,6 +278,18 @@ class RowMerger:
         hit = (b[:, 0] <= bb[2]) & (b[:, 2] >= bb[0]) & (b[:, 1] <= bb[3]) & (b[:, 3] >= bb[1])
         return [int(i) for i in np.nonzero(hit)[0]]
 
+    def corners(self) -> list[np.ndarray]:
+        """The held rows' corners (copies), before overlaps are resolved."""
+        return [r.corners.copy() for r in self._rows]
+
+    def transform(self, fn: Any) -> None:
+        """Move every held row into another frame: ``fn((4, 2) metres) -> (4, 2) metres``
+        (e.g. from a provisional frame to the field's final one, before the first build)."""
+        for k, r in enumerate(self._rows):
+            r.corners = _ccw(np.asarray(fn(r.corners), dtype=float))
+            self._bounds[k] = Polygon(r.corners).bounds
+        self.version += 1
+
     # ------------------------------------------------------------------ output
 
     def resolved_boxes(self) -> list[Box]:

@@ -200,3 +200,17 @@ def test_carry_state_onto_a_rebuilt_field():
     cs2 = carry_state(old, small, visited, {"a": 0})
     assert cs2.relocated == ["a"] and cs2.nodes["a"] == small.nearest_node(*old.xy_m[0])
     assert len(cs2.lost_visited) >= 3
+
+
+def test_surveyed_field_is_anchored_at_its_centre():
+    truth = _truth(3, 3)            # a grid is centred on its origin
+    cfg = MockUavConfig(survey=True, survey_jitter_m=0.0, survey_miss=0.0, seed=2)
+    ph = SurveyPhase(rows_wait_s=30)
+    sf = None
+    for t_ns, ev in _events(truth, cfg):
+        (ph.on_row if isinstance(ev, RowBox) else ph.on_status)(ev, t_ns)
+        sf = sf or ph.poll(t_ns)
+    assert sf is not None
+    x, y = sf.field.frame.to_enu(truth.frame.lat0_deg, truth.frame.lon0_deg)
+    assert float(np.hypot(x, y)) < 0.02
+    assert np.abs(np.sort(sf.field.xy_m, axis=0) - np.sort(truth.xy_m, axis=0)).max() < 0.02

@@ -15,7 +15,9 @@ events with their receive times and asks it, on its own timer, whether the field
   (:func:`planner.survey.carry_nodes`), so that a planning step never waits for a rebuild.
 
 The rows' corners are converted from WGS84 into the phase's frame: a field file's frame if the
-rows refine one, else the configured origin, else the centre of the first row reported.
+rows refine one, else the configured origin, else (fixed when the mission starts) the centre of
+the rows held then (:func:`planner.geo.mean_origin`), so that the surveyed field is anchored
+as its field file would be; until then a provisional frame at the first row reported.
 docs/field-file.md describes the rules and the config keys.
 """
 
@@ -100,6 +102,7 @@ class SurveyPhase:
         self.base = base
         self.frame: LocalFrame | None = base.frame if base is not None else (
             LocalFrame(*origin) if origin is not None else None)
+        self._provisional = self.frame is None      # re-anchored at the rows' centre at start
         if base is not None:
             self.merger.seed(base)
         self.rows_wait_ns = int(rows_wait_s * 1e9)
@@ -163,6 +166,8 @@ class SurveyPhase:
         if not why:
             return None
         assert self.frame is not None
+        if self._provisional:
+            self._anchor()
         try:
             sf = build_field(self.merger, self.frame, self.base, self.version + 1, why)
         except FieldError as e:
@@ -173,6 +178,23 @@ class SurveyPhase:
         self._done_pending = False
         self._built_rows_version = self.merger.rows_version
         return sf
+
+    def _anchor(self) -> None:
+        """Move the rows from the provisional frame to one at their centre (once)."""
+        assert self.frame is not None
+        old = self.frame
+        pts = np.concatenate(self.merger.corners())
+        lat, lon = old.to_geodetic(pts[:, 0], pts[:, 1])
+        new = LocalFrame(*mean_origin(lat, lon))
+
+        def move(c: np.ndarray) -> np.ndarray:
+            la, lo = old.to_geodetic(c[:, 0], c[:, 1])
+            x, y = new.to_enu(la, lo)
+            return np.c_[x, y]
+
+        self.merger.transform(move)
+        self.frame = new
+        self._provisional = False
 
     def rebuild_due(self) -> bool:
         """After the start: rows were added since the field in use was built."""
