@@ -29,12 +29,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno as _errno
 import logging
 import math
 import os
 import sys
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import IO, Any
@@ -43,7 +44,7 @@ import msgspec
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from adapters import events
-from adapters.errors import EncodeError, RecordingError
+from adapters.errors import EncodeError, RecordingError, RecordWriteError
 from adapters.topics import (
     METADATA_MISSION,
     METADATA_RESUMED_FROM,
@@ -205,6 +206,48 @@ def _type_name(tp: Any) -> str:
     return str(tp.__name__)
 
 
+class _CheckedFile:
+    """The recording's file, unbuffered: every ``write`` reaches the OS completely or raises
+    (a short write, as a nearly full disk gives, is retried; ENOSPC and every other error
+    propagates at once), and ``tell`` counts the bytes the OS accepted. The mcap Writer
+    already buffers in memory and writes whole records."""
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._pos = 0
+        self.closed = False
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        mv = memoryview(data).cast("B")
+        total = len(mv)
+        while mv:
+            n = os.write(self._fd, mv)
+            if n <= 0:
+                raise OSError(_errno.ENOSPC, os.strerror(_errno.ENOSPC))
+            self._pos += n
+            mv = mv[n:]
+        return total
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        """Nothing is buffered here."""
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def truncate(self, size: int) -> None:
+        os.ftruncate(self._fd, size)
+        self._pos = min(self._pos, size)
+        os.lseek(self._fd, self._pos, os.SEEK_SET)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            os.close(self._fd)
+
+
 def _create_exclusive(folder: Path, start_t_ns: int) -> tuple[Path, IO[bytes]]:
     for suffix in range(_MAX_SUFFIX):
         path = folder / recording_name(start_t_ns, suffix)
@@ -215,7 +258,7 @@ def _create_exclusive(folder: Path, start_t_ns: int) -> tuple[Path, IO[bytes]]:
             continue
         except OSError as e:
             raise RecordingError(f"{path}: cannot create recording: {e.strerror}") from e
-        return path, os.fdopen(fd, "wb", buffering=256 * 1024)
+        return path, _CheckedFile(fd)  # type: ignore[return-value]
     raise RecordingError(f"{folder}: {_MAX_SUFFIX} recordings already named for this second")
 
 
@@ -223,8 +266,16 @@ class Recorder:
     """Writes one run to one MCAP file. Open with :meth:`Recorder.open`.
 
     Single-threaded: call every method from one thread (the gateway's asyncio loop thread).
-    A write after :meth:`close`, or after a write failed (disk full), is dropped and counted in
-    :attr:`dropped`; the failing write itself raises :class:`~adapters.errors.RecordingError`.
+
+    Write failures (disk full): the first failed write, flush or fsync, on whichever path
+    finds it (a ``write_*`` call, :meth:`flush`, the autoflush timer, the periodic fsync,
+    :meth:`close`), makes the recorder *failed*: :attr:`failed` holds the
+    :class:`~adapters.errors.RecordWriteError`, ``on_error`` (if set) is called once with it
+    on the loop thread, and the file is cut back to the end of the last complete flush so that
+    everything flushed before stays readable (no footer: readers report it as cut there). The
+    call that found the failure raises the error too (the timer and fsync paths have no
+    caller). Every later write is dropped and counted in :attr:`dropped`, as are writes after
+    :meth:`close`.
     """
 
     def __init__(self, path: Path, stream: IO[bytes], writer: Writer, *,
@@ -238,6 +289,10 @@ class Recorder:
         self._last_fsync = time.monotonic()
         self._open = True
         self._failed = False
+        self._error: RecordWriteError | None = None
+        self._good_bytes = 0                    # file size at the last complete flush
+        self.on_error: Callable[[RecordWriteError], None] | None = None
+        """Called once, on the loop thread, with the first write failure."""
         self.dropped = 0
         """Messages dropped because the recorder was closed or had failed."""
         self._topics: list[str] = [""]          # by channel id (ids start at 1)
@@ -391,14 +446,36 @@ class Recorder:
         try:
             self._writer.add_message(cid, t_ns, data, t_ns, seq)
         except OSError as e:
-            self._fail(e)
+            raise self._fail(e) from e
         self._counts[cid] = seq + 1
         if time.monotonic() >= self._next_flush:
             self.flush()
 
-    def _fail(self, e: OSError) -> None:
+    def _fail(self, e: OSError, what: str = "write") -> RecordWriteError:
+        """Record the first failure (cut the file back, tell ``on_error``); return the error
+        for the caller to raise."""
+        if self._error is not None:
+            return self._error
         self._failed = True
-        raise RecordingError(f"{self.path}: write failed, recording stopped: {e.strerror}") from e
+        reason = e.strerror or str(e)
+        err = RecordWriteError(f"{self.path}: {what} failed, recording stopped: {reason} "
+                               f"(readable up to byte {self._good_bytes})", e.errno)
+        err.__cause__ = e
+        self._error = err
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            self._stream.truncate(self._good_bytes)   # a half-written record would follow
+        log.error("%s", err)
+        if self.on_error is not None:
+            try:
+                self.on_error(err)
+            except Exception:  # noqa: BLE001 - a broken callback must not hide the failure
+                log.exception("%s: on_error callback failed", self.path)
+        return err
+
+    @property
+    def failed(self) -> RecordWriteError | None:
+        """The first write failure (disk full...), or None while writing works."""
+        return self._error
 
     def write_mavlink(self, frame: bytes, t_ns: int) -> None:
         """Record one received MAVLink frame (raw bytes) on ``/mavlink/in``; ``t_ns`` = receive time.
@@ -470,7 +547,7 @@ class Recorder:
             self._writer.add_metadata(name, {str(k): _metadata_value(str(k), v)
                                              for k, v in data.items()})
         except OSError as e:
-            self._fail(e)
+            raise self._fail(e) from e
 
     def link_previous(self, path: str | os.PathLike[str],
                       last_log_time_ns: int | None = None) -> None:
@@ -497,14 +574,17 @@ class Recorder:
         try:
             self._writer.flush()
         except OSError as e:
-            self._fail(e)
+            raise self._fail(e, "flush") from e
+        self._good_bytes = self._stream.tell()
 
     def sync(self) -> None:
         """Flush, then fsync the file (blocks until the disk has it)."""
         self.flush()
-        if self._open:
-            with contextlib.suppress(OSError):
+        if self._open and not self._failed:
+            try:
                 os.fsync(self._stream.fileno())
+            except OSError as e:
+                raise self._fail(e, "fsync") from e
             self._last_fsync = time.monotonic()
 
     def start_autoflush(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
@@ -520,16 +600,22 @@ class Recorder:
             return
         try:
             self.flush()
-        except RecordingError as e:
-            log.error("%s", e)
-            return
+        except RecordingError:
+            return              # reported by _fail (log, on_error)
         now = time.monotonic()
         if (self._fsync_interval_s is not None and self._loop is not None
                 and now - self._last_fsync >= self._fsync_interval_s):
             self._last_fsync = now
-            self._loop.run_in_executor(None, _fsync_quietly, self._stream.fileno())
+            fut = self._loop.run_in_executor(None, _fsync_checked, self._stream.fileno())
+            fut.add_done_callback(self._fsync_done)
         if self._loop is not None and not self._failed:
             self._timer = self._loop.call_later(self._flush_interval_s, self._tick)
+
+    def _fsync_done(self, fut: asyncio.Future[OSError | None]) -> None:
+        # On the loop thread; an fsync can be the first to see a full disk (delayed writes).
+        e = None if fut.cancelled() else fut.result()
+        if e is not None and self._open and not self._failed:
+            self._fail(e, "fsync")
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:
@@ -539,16 +625,15 @@ class Recorder:
             self._timer = None
         if not self._open:
             return
-        self._open = False
         try:
             if not self._failed:
                 self._writer.finish()
                 self._stream.flush()
                 os.fsync(self._stream.fileno())
         except OSError as e:
-            self._failed = True
-            raise RecordingError(f"{self.path}: cannot finish recording: {e.strerror}") from e
+            raise self._fail(e, "finishing the recording") from e
         finally:
+            self._open = False
             with contextlib.suppress(OSError):
                 self._stream.close()
 
@@ -571,7 +656,11 @@ class Recorder:
         return out
 
 
-def _fsync_quietly(fd: int) -> None:
-    # Runs in an executor thread; the file may have been closed meanwhile.
-    with contextlib.suppress(OSError):
+def _fsync_checked(fd: int) -> OSError | None:
+    # Runs in an executor thread; the file may have been closed meanwhile (EBADF: not a
+    # write failure).
+    try:
         os.fsync(fd)
+    except OSError as e:
+        return None if e.errno == _errno.EBADF else e
+    return None
