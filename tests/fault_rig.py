@@ -124,17 +124,22 @@ class FaultRig:
 
     # -- processes ------------------------------------------------------------------------
 
-    def _start(self, cmd: list[str], ready: str = "READY", timeout: float = 30.0) -> Proc:
-        p = start(cmd, ready, timeout)
+    def _start(self, cmd: list[str], ready: str = "READY", timeout: float = 30.0,
+               env: Mapping[str, str] | None = None) -> Proc:
+        p = start(cmd, ready, timeout, env=None if env is None else {**os.environ, **env})
         self.procs.append(p)
         return p
 
-    def start_gateway(self, resume: Path | None = None) -> Proc:
-        """Start ``fieldgw run --config mission.toml [--resume FILE]``; waits for READY."""
-        cmd = CMD + ["run", "--config", str(self.config_path)]
+    def start_gateway(self, resume: Path | None = None, env: Mapping[str, str] | None = None,
+                      prefix: Sequence[str] = ()) -> Proc:
+        """Start ``fieldgw run --config mission.toml [--resume FILE]``; waits for READY.
+
+        ``env``: extra environment variables; ``prefix``: the command that runs ``fieldgw``
+        instead of ``python -m gateway`` (it gets ``run --config ...`` as arguments)."""
+        cmd = [*(prefix or CMD), "run", "--config", str(self.config_path)]
         if resume is not None:
             cmd += ["--resume", str(resume)]
-        self.gateway = self._start(cmd, r"^READY gateway")
+        self.gateway = self._start(cmd, r"^READY gateway", 60.0, env)
         return self.gateway
 
     def ugv_cmd(self, name: str, start_node: int | None = None,

@@ -3,7 +3,9 @@
 Each sub-command lives in its own ``gateway.cli.<command>`` module that exposes
 ``add_parser(subparsers)``; the parser it adds sets ``func(args) -> int``.
 
-Exit codes: 0 done, 1 mission or check failed, 2 bad input (one line on stderr).
+Exit codes: 0 done, 1 mission or check failed or a runtime failure (a recording that cannot
+be written, an encoding bug), 2 bad input: a bad flag, config, field file or recording, or a
+link the config names that cannot be opened (one line on stderr).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from adapters import errors as aerr
 from adapters.errors import AdapterError
 from planner.errors import InputError
 
@@ -96,12 +99,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except AdapterError as e:
         print(f"fieldgw: error: {e}", file=sys.stderr)
-        return 2
+        return 1 if _runtime_failure(e) else 2
     except KeyboardInterrupt:
         print("fieldgw: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+
+
+def _runtime_failure(e: AdapterError) -> bool:
+    """Ours or the machine's fault (exit 1), not the input's (exit 2): a failed recording
+    write (disk full), a recording that cannot be created, a message we failed to encode."""
+    write_error = getattr(aerr, "RecordWriteError", None)
+    if write_error is not None and isinstance(e, write_error):
+        return True
+    if isinstance(e, aerr.EncodeError):
+        return True
+    return isinstance(e, aerr.RecordingError) and "cannot create recording" in str(e)
 
 
 if __name__ == "__main__":  # pragma: no cover

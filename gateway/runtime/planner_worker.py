@@ -12,7 +12,7 @@ The same class runs route jobs (``kind="routes"``): ``planner.routes.plan_routes
 and time-budgeted, in a second process so that a step never waits for a route plan.
 
 Hidden fault hook for the supervision tests: ``FIELDGW_FAULT=planner-exit`` makes the
-worker exit (code 3) on its third job.
+worker exit (code 3) on its 12th job.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def _main(conn: Connection, f: Field, p: Params, kind: str) -> None:
             return
         job_no, job = msg
         n += 1
-        if fault == "planner-exit" and n >= 3:
+        if fault == "planner-exit" and n >= 12:
             os._exit(3)
         try:
             if kind == "steps":

@@ -1,0 +1,114 @@
+"""Supervision end to end: a crash anywhere does the same four things.
+
+Each fault is injected into a real gateway process (hidden hook ``FIELDGW_FAULT``, see
+gateway/runtime/runner.py) during a mission with mock UGVs and a mock UAV on loopback:
+
+1. the traceback is logged;
+2. every UGV is told to hold (its last waypoint in the recording is a hold);
+3. the recording is closed, readable, with the error in its ``result`` metadata;
+4. the process exits 1.
+
+A recording that cannot be written (the file size limit standing in for a full disk) is a
+fault of the same kind: noticed at the first failed write, logged, the UGVs hold, what was
+written stays readable, exit 1.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.fault_rig import FaultRig, Rec
+
+_FAULTS = {
+    "tick-raise": "injected fault: tick-raise",
+    "handle-raise": "injected fault: handle-raise",
+    "planner-exit": "planner worker died",
+}
+
+
+def _last_waypoints(rec: Rec, ugvs: tuple[str, ...]) -> dict[str, dict[str, object]]:
+    out = {}
+    for u in ugvs:
+        wps = rec.waypoints(u)
+        assert wps, f"{u} got no waypoint"
+        out[u] = wps[-1][1]
+    return out
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("fault", sorted(_FAULTS))
+def test_a_crash_holds_every_ugv_closes_the_recording_and_exits_1(tmp_path: Path,
+                                                                  fault: str) -> None:
+    with FaultRig(tmp_path, scenario="regular", max_duration_s=120) as rig:
+        gw = rig.start_gateway(env={"FIELDGW_FAULT": fault})
+        rig.start_ugvs()
+        rig.start_uav()
+        res = rig.result(timeout=120)
+        err = gw.stderr_text()
+    assert res["exit_code"] == 1, err[-3000:]
+    assert res["reason"] == "error" and _FAULTS[fault] in json.dumps(res), res
+    assert "Traceback" in err or "died" in err, err[-3000:]
+    assert "every UGV told to hold" in err or "mission stopped" in err
+    rec = Rec(rig.recordings()[-1])
+    assert "complete" in rec.end, rec.end
+    result = {k: json.loads(v) for k, v in rec.metadata["result"].items()}
+    assert result["reason"] == "error" and _FAULTS[fault] in json.dumps(result)
+    for u, wp in _last_waypoints(rec, rig.ugvs).items():
+        assert wp["hold"] is True, (u, wp)
+
+
+@pytest.mark.timeout(180)
+def test_a_recording_that_cannot_be_written_holds_the_ugvs_and_exits_1(tmp_path: Path) -> None:
+    """RLIMIT_FSIZE: a write past 120 kB fails with EFBIG, as a full disk fails with ENOSPC
+    (Python ignores SIGXFSZ, so the write returns an error instead of killing the process)."""
+    limit = 120_000
+    wrap = [sys.executable, "-c",
+            "import resource, runpy, sys; "
+            f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); "
+            "sys.argv = ['fieldgw'] + sys.argv[1:]; "
+            "runpy.run_module('gateway', run_name='__main__', alter_sys=True)"]
+    with FaultRig(tmp_path, scenario="regular", max_duration_s=120) as rig:
+        gw = rig.start_gateway(prefix=wrap)
+        rig.start_ugvs()
+        rig.start_uav()
+        res = rig.result(timeout=120)
+        err = gw.stderr_text()
+    assert res["exit_code"] == 1, err[-3000:]
+    assert res["reason"] == "recording failed", res
+    assert "recording failed" in err and "hold" in err
+    path = rig.recordings()[-1]
+    assert path.stat().st_size <= limit
+    rec = Rec(path)                      # what was written reads (it ends early)
+    assert rec.msgs
+    # the UGVs were told to hold (sent after the recording stopped: counted, not recorded)
+    assert res["counters"]["waypoints"] > sum(len(rec.waypoints(u)) for u in rig.ugvs)
+
+
+def test_runtime_failures_exit_1_bad_input_exits_2(monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """The CLI maps errors by whose fault they are, not by package."""
+    from adapters import errors
+    from gateway import cli
+
+    cases: list[tuple[Exception, int]] = [
+        (errors.EncodeError("bad waypoint"), 1),
+        (errors.RecordingError("runs/x.mcap: cannot create recording: Permission denied"), 1),
+        (errors.TransportError("udpin:127.0.0.1:9: address in use"), 2),
+        (errors.DecodeError("garbage", "not a recording"), 2),
+        (errors.RecordingError("x.mcap: not an MCAP file"), 2),
+    ]
+    write_error = getattr(errors, "RecordWriteError", None)
+    if write_error is not None:
+        cases.append((write_error("x.mcap: write failed: No space left on device"), 1))
+    for exc, code in cases:
+        def boom(_args: object, exc: Exception = exc) -> int:
+            raise exc
+
+        monkeypatch.setattr("gateway.cli.run.run", boom)    # read when the parser is built
+        assert cli.main(["run"]) == code, exc
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and str(exc) in lines[0]
