@@ -20,6 +20,7 @@ from gateway.config import (
     DEFAULTS,
     MAX_CONFIG_BYTES,
     SECTIONS,
+    SUBSECTIONS,
     MissionConfig,
     key_reference,
     load_config,
@@ -484,6 +485,18 @@ def test_docs_list_every_key_with_its_default():
             assert row in text, f"docs/config.md lacks the row of {sec}.{key}: {row}"
 
 
+def test_every_key_is_read_by_something():
+    """No key that nothing reads (the old mission.scenario, gateway.ugv_join_timeout_s)."""
+    import re
+
+    texts = [p.read_text(encoding="utf-8") for d in ("gateway", "adapters", "planner")
+             for p in (ROOT / d).rglob("*.py") if ROOT / "gateway" / "config" not in p.parents]
+    for sec, cls in {**SECTIONS, **SUBSECTIONS}.items():
+        for key in cls.__struct_fields__:
+            pat = re.compile(rf"\b{re.escape(key)}\b")
+            assert any(pat.search(t) for t in texts), f"nothing reads {sec}.{key}"
+
+
 # -- property tests ---------------------------------------------------------------------------
 
 _KEYS = {sec: list(cls.__struct_fields__) + ["N", "lambda", "x"] for sec, cls in SECTIONS.items()}
@@ -538,10 +551,10 @@ def test_random_text_loads_or_raises_input_error(tmp_path_factory, text):
 
 def _valid_value(sec: str, key: str) -> st.SearchStrategy[Any]:
     """Values the schema allows, drawn from its own bounds."""
-    from gateway.config import _metas, _strip
+    from gateway.config.schema import strip_type, type_meta
 
     tp = get_type_hints(SECTIONS[sec], include_extras=True)[key]
-    base, metas = _strip(tp), _metas(tp)
+    base, metas = strip_type(tp), type_meta(tp)
 
     def bound(a: str) -> Any:
         return next((getattr(m, a) for m in metas if getattr(m, a) is not None), None)
@@ -576,7 +589,7 @@ def test_valid_random_values_round_trip_exactly(tmp_path_factory, data):
 
 
 def test_toml_strings_round_trip():
-    from gateway.config import _value as toml_value
+    from gateway.config.toml_out import toml_value
 
     for s in ["plain", 'quo"te', "back\\slash", "tab\tnew\nline", "\x7f\x00\x1f", "é ✓ 🚜",
               "", "'"]:
