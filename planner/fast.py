@@ -63,7 +63,9 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
+from planner.routes import BUSY_ITEMS, FAR_FACTOR, RoutePlan, follow, pending_items
 from planner.safety import plan_order, refuge_forbidden
+from planner.swaths import swath_box
 from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
@@ -81,6 +83,32 @@ _Entry = tuple[np.ndarray, np.ndarray]
 
 def _better(a: float, b: float, tol: float) -> bool:
     return a < b - tol * abs(b) - 1e-12
+
+
+def _has_route(routes: RoutePlan | None, k: int) -> bool:
+    """Whether the plan has a route for UGV k (it was active when planned)."""
+    return (routes is not None and k < len(routes.routes)
+            and (not routes.active or bool(routes.active[k])))
+
+
+def _far(f: Field, here: int, target: int, cost: float, scale: float) -> bool:
+    """A leg much dearer than the straight line (a long detour): the plan is far from
+    the state, a new one is wanted."""
+    d = float(np.hypot(*(f.xy_m[target] - f.xy_m[here])))
+    return cost > FAR_FACTOR * d * math.sqrt(2) + 2 * scale
+
+
+def _busy(f: Field, routes: RoutePlan | None, state: FleetState, visited: np.ndarray,
+          rows_done: set[int]) -> bool:
+    """Whether some active UGV still has at least ``BUSY_ITEMS`` items of work on its route
+    (asked when another has finished its own: the work can be shared anew)."""
+    assert routes is not None
+    return any(pending_items(f, routes, k, visited, rows_done) >= BUSY_ITEMS
+               for k in range(min(len(routes.routes), len(state.active))) if state.active[k])
+
+
+def _causes(nodes: np.ndarray, w: EdgeWeights) -> dict[int, str]:
+    return {int(v): ("machinery" if w.danger[v] else "no safe path") for v in nodes}
 
 
 class FastPlanner:
@@ -123,6 +151,10 @@ class FastPlanner:
         self._slack = float(np.max(f.length_m, initial=0.0)) + 2.0 * p.lam
         # certificate slack of candidate searches (tuning only; any value >= 0 is exact)
         self._cand_slack = self._slack
+        self._hop_cost = math.inf
+        self._route_key: int | None = None
+        self._route_ref: RoutePlan | None = None
+        self._route_mask = np.zeros(0, dtype=bool)
         self.stats = {"full_searches": 0, "bounded_searches": 0, "goal_searches": 0,
                       "cache_hits": 0, "multi_searches": 0, "refreshes": 0}
 
@@ -399,7 +431,7 @@ class FastPlanner:
         """
         p = self.p
         tol = p.tol_rel
-        pen = {int(self.f.dst[e]): (float(self._w.penalty[e]) if p.mode == "complete" else 0.0)
+        pen = {int(self.f.dst[e]): (float(self._w.penalty[e]) if p.completes else 0.0)
                for e in cand_edges}
         mu, ml = self._min_of(others)
         lb_s: dict[int, float] = {}
@@ -591,8 +623,10 @@ class FastPlanner:
                 if best_u is None or _better(cost, best, tol):
                     best_u, best = int(f.dst[e]), cost
             if best_u is not None and (best * (1 + 10 * tol) + 1e-9 < limit or np.isinf(limit)):
+                self._hop_cost = best
                 return best_u
             if np.isinf(limit):
+                self._hop_cost = math.inf
                 return None
             limit = limit * 4 if limit < 1e12 else np.inf
 
@@ -602,8 +636,21 @@ class FastPlanner:
     # -- the step -----------------------------------------------------------------------
 
     def step(self, w: EdgeWeights, phi0: np.ndarray, state: FleetState,
-             plan: Sequence[int] | None = None) -> StepResult:
-        """One planning step; identical decisions to :func:`planner.oracle.oracle_step`."""
+             plan: Sequence[int] | None = None, routes: RoutePlan | None = None) -> StepResult:
+        """One planning step; identical decisions to :func:`planner.oracle.oracle_step`.
+
+        Parameters
+        ----------
+        w : EdgeWeights
+        phi0 : ndarray (V,)
+            Density before visits.
+        state : FleetState
+        plan : sequence of int, optional
+            The UGVs to plan (default: every active UGV).
+        routes : RoutePlan, optional
+            Mode ``complete``: the routes to follow (:mod:`planner.routes`); without one
+            (or for a UGV it has no route for) the greedy rule serves.
+        """
         f, p = self.f, self.p
         tol = p.tol_rel
         self._set_weights(w)
@@ -619,6 +666,13 @@ class FastPlanner:
         phi = phi0 * ~visited
         need = phi > 0
         scale = 4.0 * float(np.median(f.length_m)) + 4 * p.lam + 1.0
+        following = p.mode == "complete" and routes is not None
+        rows_done = set(state.rows_done)
+        sbox = swath_box(f)
+        swaths: list[int] = []
+        blocked: dict[int, str] = {}
+        far = False
+        idle_route = False
 
         act = [k for k in range(n) if active[k]]
         fleet = [pos[k] for k in act]
@@ -635,8 +689,8 @@ class FastPlanner:
             here = pos[k]
             fleet = [pos[j] for j in act]
             others = [pos[j] for j in act if j != k]
-            m_all, _ = self._exact_min(fleet, need, fleet)
-            H_cur = self._dot(phi, m_all, need)
+            on_route = following and _has_route(routes, k)
+            escape = bool(w.danger[here]) or k in must_yield
             reserved = set(others)
             if not w.danger[here]:  # a UGV in danger may take a node another is leaving
                 reserved |= {c[0] for j, c in enumerate(state.crossing)
@@ -651,49 +705,96 @@ class FastPlanner:
                                   or (here, int(f.dst[e])) in head_on)]
             cands = [int(f.dst[e]) for e in cand_edges]
             best_u, best_s = None, math.inf
-            if cands:
+            H_cur = math.nan
+            if cands and (escape or not on_route):
+                if not on_route:
+                    m_all, _ = self._exact_min(fleet, need, fleet)
+                    H_cur = self._dot(phi, m_all, need)
                 scored = self._scores(here, cand_edges, cands, others, need, fleet, phi)
                 for u in cands:
                     if u in scored and (best_u is None or _better(scored[u], best_s, tol)):
                         best_u, best_s = u, scored[u]
+            elif not on_route:
+                m_all, _ = self._exact_min(fleet, need, fleet)
+                H_cur = self._dot(phi, m_all, need)
 
             move: int | None = None
             reason = Reason.HOLD
-            if (w.danger[here] or k in must_yield) and best_u is not None:
+            if escape and best_u is not None:
                 move, reason = best_u, Reason.EVADE if w.danger[here] else Reason.YIELD
+            elif on_route:
+                assert routes is not None
+                masked = self._masked(self._unsafe_edges(w, reserved, head_on))
+                direct = set(cands)
+                hops: dict[int, tuple[int | None, float]] = {}
+
+                def hop(g: int, masked: tuple[sp.csr_matrix, sp.csr_matrix] = masked,
+                        here: int = here, cand_edges: list[int] = cand_edges,
+                        hops: dict[int, tuple[int | None, float]] = hops) -> int | None:
+                    u = self._next_hop(masked[1], here, g, cand_edges, scale)
+                    hops[g] = (u, self._hop_cost)
+                    return u
+
+                def box_of(a: int, b: int) -> int:
+                    return int(sbox[f.edge_index(a, b)])
+
+                def direct_ok(v: int, direct: set[int] = direct) -> bool:
+                    return v in direct
+
+                mv, target, bl, left = follow(routes.routes[k], routes.coverage, here,
+                                              visited, rows_done, box_of, w.danger,
+                                              direct_ok, hop)
+                blocked.update(bl)
+                if bl:
+                    far = True          # work pushed back: a new order may do better
+                if mv is not None:
+                    move, reason = mv, Reason.ROUTE
+                    goals[k] = target
+                    if target in hops and _far(f, here, target, hops[target][1], scale):
+                        far = True
+                else:
+                    goals[k] = None
+                    reason = Reason.BLOCKED if left else Reason.HOLD
+                    idle_route = idle_route or not left
             else:
                 g = goals[k]
-                if p.mode == "complete" and g is not None and (visited[g] or phi0[g] <= 0):
+                if p.completes and g is not None and (visited[g] or phi0[g] <= 0):
                     g = goals[k] = None
-                masked: tuple[sp.csr_matrix, sp.csr_matrix] | None = None
-                if p.mode == "complete" and g is not None:
-                    masked = self._masked(self._unsafe_edges(w, reserved, head_on))
-                    hop = self._next_hop(masked[1], here, g, cand_edges, scale)
-                    if hop is not None:
-                        move, reason = hop, Reason.GOAL
+                masked2: tuple[sp.csr_matrix, sp.csr_matrix] | None = None
+                if p.completes and g is not None:
+                    masked2 = self._masked(self._unsafe_edges(w, reserved, head_on))
+                    hop2 = self._next_hop(masked2[1], here, g, cand_edges, scale)
+                    if hop2 is not None:
+                        move, reason = hop2, Reason.GOAL
                     else:
                         goals[k] = None
-                if move is None and p.mode == "complete" and goals[k] is None and (
+                if move is None and p.completes and goals[k] is None and (
                         best_u is None or not _better(best_s, H_cur, tol)):
                     open_ = (~visited) & (phi0 > 0)
                     if open_.any():
-                        if masked is None:
-                            masked = self._masked(self._unsafe_edges(w, reserved, head_on))
+                        if masked2 is None:
+                            masked2 = self._masked(self._unsafe_edges(w, reserved, head_on))
                         qs = [pos[j] if active[j] else None for j in range(n)]
                         owner, _ = self._exact_partition(qs, open_, fleet)
                         mine = open_ & (owner == k)
                         pools = [mine, open_] if mine.any() else [open_]
-                        g = self._nearest_goal(masked[0], here, pools, scale)
-                        hop = None if g is None else self._next_hop(masked[1], here, g,
-                                                                    cand_edges, scale)
-                        if g is not None and hop is not None:
+                        g = self._nearest_goal(masked2[0], here, pools, scale)
+                        hop2 = None if g is None else self._next_hop(masked2[1], here, g,
+                                                                     cand_edges, scale)
+                        if g is not None and hop2 is not None:
                             goals[k] = g
-                            move, reason = hop, Reason.GOAL
+                            move, reason = hop2, Reason.GOAL
                         else:
                             reason = Reason.BLOCKED
+                            if g is None:
+                                blocked.update(_causes(np.flatnonzero(open_), w))
                 elif move is None and best_u is not None and _better(best_s, H_cur, tol):
                     move, reason = best_u, Reason.DESCENT
             if move is not None:
+                e = f.edge_index(here, move)
+                if e >= 0 and sbox[e] >= 0:
+                    swaths.append(int(sbox[e]))
+                    rows_done.add(int(sbox[e]))
                 pos[k] = move
                 self._ensure(move, [pos[j] for j in act])
                 visited[move] = True
@@ -708,8 +809,54 @@ class FastPlanner:
         qs = [pos[k] if active[k] else None for k in range(n)]
         owner, m = self._exact_partition(qs, np.ones(f.n_nodes, dtype=bool), fleet)
         H_after = self._dot(phi, m, need)
+        for v in list(blocked):
+            if visited[v]:
+                del blocked[v]
+        needs = p.mode == "complete" and (
+            routes is None or far
+            or (idle_route and _busy(f, routes, state, visited, rows_done))
+            or self._uncovered(routes, state, visited, phi0, rows_done, owner, blocked))
         return StepResult(tuple(moves), tuple(d for d in decisions if d is not None),
-                          tuple(goals), H_start, H_after, owner)
+                          tuple(goals), H_start, H_after, owner, blocked, needs,
+                          tuple(dict.fromkeys(swaths)))
+
+    def _uncovered(self, routes: RoutePlan | None, state: FleetState, visited: np.ndarray,
+                   phi0: np.ndarray, rows_done: set[int], owner: np.ndarray,
+                   blocked: dict[int, str]) -> bool:
+        """Whether the plan misses something: a UGV left or joined, or open work (reached
+        by some UGV) is on no active UGV's route."""
+        assert routes is not None
+        n = len(state.positions)
+        if len(routes.routes) != n or (routes.active and tuple(routes.active) != state.active):
+            return True
+        key = id(routes)
+        if self._route_key != key:
+            self._route_key = key
+            self._route_ref = routes
+            mask = np.zeros(self.f.n_nodes if routes.coverage == "nodes"
+                            else len(self.f.boxes), dtype=bool)
+            sbox = swath_box(self.f)
+            for k, r in enumerate(routes.routes):
+                if not state.active[k] or not r:
+                    continue
+                if routes.coverage == "nodes":
+                    mask[np.asarray(r, dtype=np.int64)] = True
+                else:
+                    for a, b in routes.swaths(k):
+                        bx = int(sbox[self.f.edge_index(a, b)])
+                        if bx >= 0:
+                            mask[bx] = True
+            self._route_mask = mask
+        mask = self._route_mask
+        if routes.coverage == "nodes":
+            open_ = (~visited) & (phi0 > 0) & (owner >= 0) & ~mask
+            if blocked:
+                open_[list(blocked)] = False
+            return bool(open_.any())
+        left = np.ones(len(self.f.boxes), dtype=bool)
+        if rows_done:
+            left[list(rows_done)] = False
+        return bool((left & ~mask).any())
 
     # -- helpers ------------------------------------------------------------------------
 

@@ -15,10 +15,11 @@ class Reason:
     """Why a UGV got the move it got (strings, for logs and the recording)."""
 
     DESCENT = "descent"     # the move lowers H (Algorithm 1)
-    GOAL = "goal"           # complete mode: following the turn-aware path to its goal
+    GOAL = "goal"           # greedy rule: following the turn-aware path to its goal
+    ROUTE = "route"         # complete mode: driving to the next node of its route
     EVADE = "evade"         # standing on an obstacle's predicted path: moving off it
     YIELD = "yield"         # making way for a UGV in an obstacle's path
-    HOLD = "hold"           # no move lowers H (paper mode) / nothing left to do
+    HOLD = "hold"           # no move lowers H (paper mode) / nothing left to do / route done
     BLOCKED = "blocked"     # a move was wanted but none is safe
     IDLE = "idle"           # not planned this step (in transit, or inactive)
 
@@ -39,6 +40,8 @@ class FleetState:
         Complete mode: the goal each UGV has committed to.
     crossing : tuple of (tuple[int, int] or None)
         Edges UGVs are driving on now (from, to); no one is sent head-on along them.
+    rows_done : frozenset of int
+        Row coverage: the boxes one of whose long sides has been driven end to end.
     """
 
     positions: tuple[int, ...]
@@ -46,6 +49,7 @@ class FleetState:
     active: tuple[bool, ...] = ()
     goals: tuple[int | None, ...] = ()
     crossing: tuple[tuple[int, int] | None, ...] = ()
+    rows_done: frozenset[int] = frozenset()
 
     def __post_init__(self) -> None:
         n = len(self.positions)
@@ -78,7 +82,8 @@ class FleetState:
                 visited[m] = True
         goals = tuple(None if g is not None and visited[g] else g for g in result.goals)
         return replace(self, positions=pos, visited=visited, goals=goals,
-                       crossing=(None,) * len(pos))
+                       crossing=(None,) * len(pos),
+                       rows_done=self.rows_done | frozenset(result.swaths))
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,16 @@ class StepResult:
         Coverage cost with every move done.
     owner : ndarray of int (V,)
         The Voronoi-like partition after the moves (-1: no active UGV reaches the node).
+    blocked : dict of int to str
+        Nodes (work still to do) that no safe path reaches this step, and why:
+        ``"machinery"`` (a machine is on or next to the node, or will be within the
+        look-ahead) or ``"no safe path"`` (every way there is closed).
+    needs_routes : bool
+        Mode ``complete``: a new route plan is wanted (none yet, a UGV left or joined, work
+        that no route covers, or a UGV far from its plan); the old plan or the greedy
+        rule serves until it is ready.
+    swaths : tuple of int
+        Boxes whose long side one of this step's moves drives (row coverage).
     """
 
     moves: tuple[int | None, ...]
@@ -116,6 +131,9 @@ class StepResult:
     H: float
     H_after: float
     owner: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
+    blocked: dict[int, str] = field(default_factory=dict)
+    needs_routes: bool = False
+    swaths: tuple[int, ...] = ()
 
     def same_decisions(self, other: StepResult, rel: float = 1e-7) -> bool:
         """True if both steps move the same UGVs to the same nodes for the same reasons."""

@@ -9,7 +9,10 @@ import numpy as np
 
 from planner.errors import InputError
 
-__all__ = ["Params", "Obstacle", "MudPatch", "Interest", "Box", "PARAM_KEYS"]
+__all__ = ["Params", "Obstacle", "MudPatch", "Interest", "Box", "PARAM_KEYS", "MODES"]
+
+#: planner modes: route following (default), the greedy completing rule, the paper's rule
+MODES = ("complete", "greedy", "paper")
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,9 @@ class Params:
     clearance_m : float
         Safety: nodes closer than this to an obstacle's predicted path are not entered.
     mode : str
-        ``"complete"`` (default) or ``"paper"``.
+        ``"complete"`` (default: follow the route plan, :mod:`planner.routes`; the greedy
+        rule where there is none), ``"greedy"`` (the nearest-goal rule that completes
+        coverage without routes) or ``"paper"`` (Algorithm 1 as written).
     tol_rel : float
         Relative tolerance of "H strictly falls" and of ties.
     """
@@ -71,9 +76,9 @@ class Params:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name == "mode":
-                if v not in ("complete", "paper"):
+                if v not in MODES:
                     raise InputError("planner parameters", "mode",
-                                     f"must be 'complete' or 'paper', not {v!r}")
+                                     f"must be 'complete', 'greedy' or 'paper', not {v!r}")
                 continue
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
                 raise InputError("planner parameters", f.name, f"must be a finite number, not {v!r}")
@@ -100,6 +105,11 @@ class Params:
             return cls(**kw)
         except InputError as e:
             raise InputError(source, f"key planner.{e.where}", e.problem) from None
+
+    @property
+    def completes(self) -> bool:
+        """Whether the mode completes coverage (``complete`` or ``greedy``)."""
+        return self.mode != "paper"
 
     def with_mode(self, mode: str) -> Params:
         """A copy with another planner mode."""

@@ -24,9 +24,21 @@ moved (and their new nodes visited):
 4. ``complete`` mode, with a committed goal still unvisited and reachable by safe edges:
    take the first edge of the turn-aware path there (GOAL).
 5. If the best score is below H (relative tolerance ``tol_rel``): move there (DESCENT).
-6. ``complete`` mode: commit to the unvisited phi-node of k's own cell (else of the whole
-   field) nearest by the safe turn-aware cost, and take the first edge toward it (GOAL);
-   if no goal is reachable, hold (BLOCKED). Paper mode: hold (HOLD).
+6. ``greedy`` mode (and ``complete`` mode without a route for k): commit to the unvisited
+   phi-node of k's own cell (else of the whole field) nearest by the safe turn-aware cost,
+   and take the first edge toward it (GOAL); if no goal is reachable, hold (BLOCKED) and
+   report every open node (cause "machinery" on a danger node, else "no safe path").
+   Paper mode: hold (HOLD).
+
+4b. ``complete`` mode with a route for k (:class:`planner.routes.RoutePlan`), instead of
+   4-6 (after 3): :func:`planner.routes.follow`: the first route item (node not visited,
+   or swath whose box is not done) that is not a danger node and that a safe path
+   reaches is the target; k takes the first edge of the least safe turn-aware path there
+   (ROUTE; a swath it stands at the end of is driven along its edge, if that edge is a
+   safe candidate). Items before it are pushed back (kept, reported as blocked). No
+   target: BLOCKED if work is left on the route, else HOLD. ``needs_routes``: no plan,
+   a UGV left or joined, open work (reached by some UGV, not blocked) on no active
+   route, or a leg dearer than ``FAR_FACTOR`` x the straight line x sqrt(2) + 2 scale.
 
 Ties: candidates whose scores are equal within ``tol_rel`` go to the lowest node id; a node
 whose J from two UGVs is equal within ``tol_rel`` goes to the lower UGV index.
@@ -43,7 +55,9 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
+from planner.routes import BUSY_ITEMS, FAR_FACTOR, RoutePlan, follow, pending_items
 from planner.safety import plan_order, refuge_forbidden
+from planner.swaths import swath_box
 from planner.weights import EdgeWeights
 
 __all__ = ["oracle_step", "turn_graph", "j_from", "partition", "coverage_cost", "is_turn",
@@ -156,7 +170,8 @@ def next_hop(f: Field, T: nx.DiGraph, p_node: int, goal: int, first_edges: Seque
 
 
 def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p: Params,
-                plan: Sequence[int] | None = None) -> StepResult:
+                plan: Sequence[int] | None = None, routes: RoutePlan | None = None
+                ) -> StepResult:
     """One planning step, computed the plain way (see the module docstring for the rule).
 
     Parameters
@@ -170,6 +185,8 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
     p : Params
     plan : sequence of int, optional
         The UGVs to plan (default: every active UGV).
+    routes : RoutePlan, optional
+        Mode ``complete``: the routes to follow (rule 4b of the module docstring).
     """
     n = len(state.positions)
     tol = p.tol_rel
@@ -179,6 +196,14 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
     goals = list(state.goals)
     active = state.active
     todo = set(range(n) if plan is None else plan)
+    following = p.mode == "complete" and routes is not None
+    rows_done = set(state.rows_done)
+    sbox = swath_box(f)
+    swaths: list[int] = []
+    blocked: dict[int, str] = {}
+    far = False
+    idle_route = False
+    scale = 4.0 * float(np.median(f.length_m)) + 4 * p.lam + 1.0
 
     def Js_for(positions: Sequence[int]) -> list[np.ndarray | None]:
         return [j_from(f, T, positions[k]) if active[k] else None for k in range(n)]
@@ -216,7 +241,7 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             trial = list(pos)
             trial[k] = u
             s = H_of(trial)
-            if p.mode == "complete":
+            if p.completes:
                 s += float(w.penalty[e])
             scores.append((s, u))
         best_u, best_s = None, math.inf
@@ -226,22 +251,58 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
 
         move: int | None = None
         reason = Reason.HOLD
+        on_route = following and routes is not None and k < len(routes.routes) and (
+            not routes.active or bool(routes.active[k]))
         if (w.danger[here] or k in must_yield) and best_u is not None:
             move, reason = best_u, Reason.EVADE if w.danger[here] else Reason.YIELD
+        elif on_route:
+            assert routes is not None
+            unsafe = [e for e in range(f.n_edges) if not safe(e)]
+            Tr = turn_graph(f, w.c, p, unsafe)
+            hops: dict[int, float] = {}
+            direct = {int(f.dst[e]) for e in cand_edges}
+
+            def route_hop(g: int, Tr: nx.DiGraph = Tr, here: int = here,
+                          cand_edges: list[int] = cand_edges, hops: dict[int, float] = hops
+                          ) -> int | None:
+                u, c = next_hop(f, Tr, here, g, cand_edges, tol)
+                hops[g] = c
+                return u
+
+            def box_of(a: int, b: int) -> int:
+                return int(sbox[f.edge_index(a, b)])
+
+            def direct_ok(v: int, direct: set[int] = direct) -> bool:
+                return v in direct
+
+            mv, target, bl, left = follow(routes.routes[k], routes.coverage, here, visited,
+                                          rows_done, box_of, w.danger, direct_ok, route_hop)
+            blocked.update(bl)
+            far |= bool(bl)
+            if mv is not None:
+                move, reason = mv, Reason.ROUTE
+                goals[k] = target
+                if target in hops:
+                    dd = float(np.hypot(*(f.xy_m[target] - f.xy_m[here])))
+                    far |= hops[target] > FAR_FACTOR * dd * math.sqrt(2) + 2 * scale
+            else:
+                goals[k] = None
+                reason = Reason.BLOCKED if left else Reason.HOLD
+                idle_route |= not left
         else:
             g = goals[k]
-            if p.mode == "complete" and g is not None and (visited[g] or phi0[g] <= 0):
+            if p.completes and g is not None and (visited[g] or phi0[g] <= 0):
                 g = goals[k] = None
             unsafe = [e for e in range(f.n_edges) if not safe(e)]
             Tm = None
-            if p.mode == "complete" and g is not None:
+            if p.completes and g is not None:
                 Tm = turn_graph(f, w.c, p, unsafe)
                 hop, _ = next_hop(f, Tm, here, g, cand_edges, tol)
                 if hop is not None:
                     move, reason = hop, Reason.GOAL
                 else:
                     goals[k] = None
-            if move is None and p.mode == "complete" and goals[k] is None and (
+            if move is None and p.completes and goals[k] is None and (
                     best_u is None or not _better(best_s, H_cur, tol)):
                 Tm = Tm or turn_graph(f, w.c, p, unsafe)
                 Jm = j_from(f, Tm, here)
@@ -262,9 +323,15 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
                         reason = Reason.BLOCKED
                 elif (~visited & (phi0 > 0)).any():
                     reason = Reason.BLOCKED
+                    for v in np.flatnonzero(~visited & (phi0 > 0)):
+                        blocked[int(v)] = "machinery" if w.danger[v] else "no safe path"
             elif move is None and best_u is not None and _better(best_s, H_cur, tol):
                 move, reason = best_u, Reason.DESCENT
         if move is not None:
+            e = f.edge_index(here, move)
+            if e >= 0 and sbox[e] >= 0:
+                swaths.append(int(sbox[e]))
+                rows_done.add(int(sbox[e]))
             pos[k] = move
             visited[move] = True
             moves[k] = move
@@ -274,4 +341,27 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
     Js = Js_for(pos)
     owner = partition(Js, tol)
     H_after = coverage_cost(Js, phi0 * ~visited, tol)
-    return StepResult(tuple(moves), tuple(d for d in decisions if d is not None), tuple(goals), H_start, H_after, owner)
+    blocked = {v: c for v, c in blocked.items() if not visited[v]}
+    needs = p.mode == "complete" and (
+        routes is None or far
+        or (idle_route and any(pending_items(f, routes, k, visited, rows_done) >= BUSY_ITEMS
+                               for k in range(min(n, len(routes.routes))) if active[k]))
+        or _uncovered(f, routes, state, visited, phi0, rows_done, owner, blocked, sbox))
+    return StepResult(tuple(moves), tuple(d for d in decisions if d is not None), tuple(goals),
+                      H_start, H_after, owner, blocked, needs, tuple(dict.fromkeys(swaths)))
+
+
+def _uncovered(f: Field, routes: RoutePlan, state: FleetState, visited: np.ndarray,
+               phi0: np.ndarray, rows_done: set[int], owner: np.ndarray,
+               blocked: dict[int, str], sbox: np.ndarray) -> bool:
+    """A UGV left or joined, or open work that some UGV reaches is on no active route."""
+    n = len(state.positions)
+    if len(routes.routes) != n or (routes.active and tuple(routes.active) != state.active):
+        return True
+    if routes.coverage == "nodes":
+        on = {v for k, r in enumerate(routes.routes) if state.active[k] for v in r}
+        return any(not visited[v] and phi0[v] > 0 and owner[v] >= 0 and v not in on
+                   and v not in blocked for v in range(f.n_nodes))
+    on_b = {int(sbox[f.edge_index(a, b)]) for k in range(n) if state.active[k]
+            for a, b in routes.swaths(k)}
+    return any(b not in rows_done and b not in on_b for b in range(len(f.boxes)))

@@ -7,8 +7,8 @@ the obstacles really are (detected or not), sampled along each step.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from dataclasses import field as dc_field
 from typing import Any
 
@@ -19,8 +19,9 @@ from planner.fast import FastPlanner
 from planner.field import Field
 from planner.fleet import FleetState, StepResult
 from planner.model import Params
+from planner.routes import COVERAGES, RoutePlan, plan_routes
 from planner.scenario import ResolvedScenario
-from planner.weights import MudCache, edge_weights
+from planner.weights import EdgeWeights, MudCache, edge_weights
 
 __all__ = ["SimResult", "simulate", "default_starts", "lawnmower"]
 
@@ -51,9 +52,16 @@ class SimResult:
     obstacles: list[list[list[float]]] = dc_field(default_factory=list)  # per step: [id, x, y]
     cells: list[int] = dc_field(default_factory=list)
     reasons: list[list[str]] = dc_field(default_factory=list)
+    coverage: str = "nodes"
+    rows_covered: int | None = None
+    blocked: dict[int, str] = dc_field(default_factory=dict)   # at the last step
+    replans: int = 0
+    plan_time_s: list[float] = dc_field(default_factory=list)
+    ugv_steps: list[int] = dc_field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         d = dict(self.__dict__)
+        d["blocked"] = {str(k): v for k, v in self.blocked.items()}
         d["min_obstacle_distance_m"] = _r(self.min_obstacle_distance_m)
         d["min_ugv_distance_m"] = _r(self.min_ugv_distance_m)
         d["min_detected_obstacle_distance_m"] = _r(self.min_detected_obstacle_distance_m)
@@ -128,7 +136,10 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
              max_steps: int = 1000, stall_steps: int = 30,
              clock: Callable[[], float] | None = None,
              on_step: Callable[[int, StepResult], None] | None = None,
-             step_fn: Callable[..., StepResult] | None = None) -> SimResult:
+             step_fn: Callable[..., StepResult] | None = None, *,
+             coverage: str = "nodes", route_budget_s: float = 2.0,
+             route_solution_limit: int | None = None, replan_every: int = 5,
+             leave: Mapping[int, int] | None = None) -> SimResult:
     """Run the adaptive planner on a scenario until coverage, a stall or ``max_steps``.
 
     Parameters
@@ -146,38 +157,81 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
     on_step : callable, optional
         Called with (step, result) after each step (progress display).
     step_fn : callable, optional
-        ``step_fn(f, w, phi, state, p) -> StepResult`` instead of the fast planner (the
-        oracle, in tests).
+        ``step_fn(f, w, phi, state, p[, routes]) -> StepResult`` instead of the fast planner
+        (the oracle, in tests; ``routes`` is passed in mode ``complete`` only).
+    coverage : str
+        ``"nodes"`` (phi-nodes visited) or ``"rows"`` (a long side of every box driven).
+    route_budget_s : float
+        Mode ``complete``: OR-tools time budget of each route plan.
+    route_solution_limit : int, optional
+        Mode ``complete``: OR-tools solution limit instead (reproducible runs).
+    replan_every : int
+        Mode ``complete``: a re-plan the step asks for (``needs_routes``) is made at most
+        every this many steps (at once when a UGV leaves). Here the plan is made between
+        steps; the gateway makes it in the background while the old plan serves.
+    leave : mapping of int to int, optional
+        UGV index -> step at which it leaves the fleet (becomes inactive).
     """
+    if coverage not in COVERAGES:
+        raise PlanningError(f"coverage must be one of {COVERAGES}, not {coverage!r}")
     phi = f.phi()
     if sc.hotspots:
         phi = f.with_interests(sc.hotspots).phi()
     todo = phi > 0
+    n_boxes = len(f.boxes)
     res = SimResult("adaptive", p.mode, sc.scenario.name, f.name, f.n_nodes)
+    res.coverage = coverage
     state = FleetState.start(list(starts), f.n_nodes)
     res.positions.append(list(state.positions))
     planner = FastPlanner(f, p) if step_fn is None else None
+    tg = planner.tg if planner is not None else None
     step_s = sc.scenario.step_s
     tracker = _Tracker(f, sc, p.clearance_m)
     dist = np.zeros(len(starts))
+    ugv_steps = np.zeros(len(starts), dtype=np.int64)
     mud_cache = MudCache(f, p)
     dynamic = any(r.speed_mps > 0 for r in sc.routes)
     last_detect = max([r.detect_s for r in sc.routes] + list(sc.mud_detect_s) + [0.0])
+    leaving = dict(leave or {})
     idle = 0
+    routes: RoutePlan | None = None
+    last_plan = -10**9
     res.reason = "max_steps"
+
+    def done(st: FleetState) -> bool:
+        if coverage == "rows":
+            return len(st.rows_done) >= n_boxes
+        return bool(np.all(st.visited[todo]))
+
+    def replan(st: FleetState, w: EdgeWeights, owner: np.ndarray | None) -> RoutePlan:
+        t0 = clock() if clock else 0.0
+        rp = plan_routes(f, w, st, owner, p, route_budget_s, coverage, phi=phi,
+                         solution_limit=route_solution_limit, tg=tg)
+        res.plan_time_s.append(round((clock() - t0) if clock else 0.0, 4))
+        res.replans += 1
+        return rp
+
     for i in range(max_steps):
-        if np.all(state.visited[todo]):
+        if done(state):
             res.reason = "covered"
             break
+        left_now = [k for k, s_ in leaving.items() if s_ == i and state.active[k]]
+        if left_now:
+            act = tuple(a and k not in left_now for k, a in enumerate(state.active))
+            state = replace(state, active=act)
         t_s = i * step_s
         mud = list(f.mud) + sc.mud_at(t_s)
         w = edge_weights(f, sc.obstacles_at(t_s), mud_cache.penalty(mud), p)
+        replanned = False
+        if p.mode == "complete" and (routes is None or left_now):
+            routes, last_plan, replanned = replan(state, w, None), i, True
         t0 = clock() if clock else 0.0
         if planner is not None:
-            r = planner.step(w, phi, state)
+            r = planner.step(w, phi, state, routes=routes)
         else:
             assert step_fn is not None
-            r = step_fn(f, w, phi, state, p)
+            r = (step_fn(f, w, phi, state, p) if p.mode != "complete"
+                 else step_fn(f, w, phi, state, p, routes=routes))
         res.step_time_s.append(round((clock() - t0) if clock else 0.0, 6))
         if i == 0:
             res.cells = [int(x) for x in r.owner]
@@ -186,33 +240,50 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
             if m is not None:
                 e = f.edge_index(state.positions[k], m)
                 dist[k] += float(f.length_m[e])
+                ugv_steps[k] += 1
         tracker.step(t_s, step_s, state.positions, new.positions)
         res.obstacles.append([[o.track_id, round(o.x_m, 3), round(o.y_m, 3)]
                               for o in sc.true_obstacles_at(t_s)])
         res.H.append(float(r.H))
         res.reasons.append([d.reason for d in r.decisions])
+        res.blocked = {int(v): c for v, c in r.blocked.items()}
         state = new
         res.positions.append(list(state.positions))
         res.steps = i + 1
         if on_step:
             on_step(i, r)
+        if (p.mode == "complete" and r.needs_routes and not done(state)
+                and i + 1 - last_plan >= replan_every):
+            routes, last_plan, replanned = replan(state, w, r.owner), i + 1, True
         moved = any(m is not None for m in r.moves)
-        idle = 0 if moved else idle + 1
-        if not moved and ((not dynamic and t_s >= last_detect) or idle >= stall_steps):
+        idle = 0 if moved or replanned else idle + 1
+        if not moved and not replanned and (
+                (not dynamic and t_s >= last_detect) or idle >= stall_steps):
+            if p.mode == "complete" and r.needs_routes and idle < stall_steps:
+                continue            # a re-plan is due within replan_every steps
             res.reason = "stalled"
             break
     else:
-        if np.all(state.visited[todo]):
+        if done(state):
             res.reason = "covered"
-    _finish(res, state.visited, todo, dist, tracker)
+    if coverage == "rows":
+        res.rows_covered = len(state.rows_done)
+    _finish(res, state.visited, todo, dist, tracker, ugv_steps,
+            None if coverage == "nodes" else len(state.rows_done) / max(n_boxes, 1))
     return res
 
 
 def _finish(res: SimResult, visited: np.ndarray, todo: np.ndarray, dist: np.ndarray,
-            tracker: _Tracker) -> None:
-    res.covered_fraction = round(float(np.mean(visited[todo])) if todo.any() else 1.0, 6)
+            tracker: _Tracker, ugv_steps: np.ndarray | None = None,
+            rows_fraction: float | None = None) -> None:
+    if rows_fraction is not None:
+        res.covered_fraction = round(rows_fraction, 6)
+    else:
+        res.covered_fraction = round(float(np.mean(visited[todo])) if todo.any() else 1.0, 6)
     res.distance_m = {"total": round(float(dist.sum()), 3),
                       "per_ugv": [round(float(d), 3) for d in dist]}
+    if ugv_steps is not None:
+        res.ugv_steps = [int(x) for x in ugv_steps]
     res.min_obstacle_distance_m = None if np.isinf(tracker.min_obs) else tracker.min_obs
     res.min_ugv_distance_m = None if np.isinf(tracker.min_ugv) else tracker.min_ugv
     res.min_detected_obstacle_distance_m = (None if np.isinf(tracker.min_seen)

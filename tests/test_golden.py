@@ -1,6 +1,8 @@
 """Golden scenarios of the paper on the 4x4-box field (10 m x 2 m boxes, 1 m gaps), 3 UGVs
 from nodes 0, 24, 56, Gaussian phi. Numbers pinned from the literal rule (paper mode) and
-from the product's complete mode; see README "Planner modes"."""
+from the greedy rule (``mode = "greedy"``, the complete mode before route plans); see README
+"Planner modes". Mode ``complete`` (routes) is pinned by what it must achieve, not by a walk:
+OR-tools results depend on the solver's search, so they are run with a solution limit."""
 
 import numpy as np
 import pytest
@@ -17,6 +19,8 @@ SCENARIOS = ["none", "regular", "headon", "sudden", "mud"]
 
 
 def run(name, mode, **kw):
+    if mode == "complete":
+        kw.setdefault("route_solution_limit", 30)
     return simulate(F, resolve(load_scenario(name), F), Params(mode=mode), STARTS,
                     max_steps=400, **kw)
 
@@ -43,9 +47,10 @@ def test_paper_mode_stalls_before_full_coverage(name):
     assert r.reason in ("stalled", "max_steps")
 
 
+@pytest.mark.parametrize("mode", ["greedy", "complete"])
 @pytest.mark.parametrize("name", SCENARIOS)
-def test_complete_mode_covers_everything_safely(name):
-    r = run(name, "complete")
+def test_completing_modes_cover_everything_safely(name, mode):
+    r = run(name, mode)
     assert r.reason == "covered" and r.covered_fraction == 1.0
     for step in r.positions:
         assert len(set(step)) == len(step), "two UGVs on one node"
@@ -56,9 +61,23 @@ def test_complete_mode_covers_everything_safely(name):
         assert r.obstacle_conflicts == 0
 
 
-def test_complete_none_matches_the_measured_walk():
-    r = run("none", "complete")
+def test_greedy_none_matches_the_measured_walk():
+    r = run("none", "greedy")
     assert r.steps == 41 and r.distance_m["total"] == pytest.approx(352.0)
+
+
+def test_complete_none_drives_half_the_greedy_walk_and_is_reproducible():
+    a, b = run("none", "complete"), run("none", "complete")
+    assert a.positions == b.positions                       # solution limit: same routes
+    assert a.reason == "covered" and a.distance_m["total"] <= 0.6 * 352.0
+    assert a.steps < 41 and a.replans == 1
+    assert set(a.reasons[0]) == {"route"}
+
+
+@pytest.mark.parametrize("name", ["regular", "headon", "sudden", "mud"])
+def test_complete_dynamic_costs_at_most_1_3x_its_static_plan(name):
+    static = run("none", "complete").distance_m["total"]
+    assert run(name, "complete").distance_m["total"] <= 1.3 * static
 
 
 def test_lawnmower_meets_the_machine_the_adaptive_planner_avoids():
@@ -67,8 +86,9 @@ def test_lawnmower_meets_the_machine_the_adaptive_planner_avoids():
         lm = lawnmower(F, sc, STARTS)
         assert lm.covered_fraction == 1.0
         assert lm.min_obstacle_distance_m < 1.0 and lm.obstacle_conflicts > 0
-        ad = run(name, "complete")
-        assert ad.min_obstacle_distance_m >= 1.0 - 1e-6
+        for mode in ("greedy", "complete"):
+            ad = run(name, mode)
+            assert ad.min_obstacle_distance_m >= 1.0 - 1e-6
 
 
 def test_oracle_reproduces_the_paper_stall():
@@ -79,7 +99,7 @@ def test_oracle_reproduces_the_paper_stall():
 
 
 def test_mud_makes_paths_avoid_the_patch():
-    none, mud = run("none", "complete"), run("mud", "complete")
+    none, mud = run("none", "greedy"), run("mud", "greedy")
     sc = resolve(load_scenario("mud"), F)
     from planner.weights import mud_penalty
 

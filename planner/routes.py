@@ -1,0 +1,823 @@
+"""Route plans: a visiting order per UGV over the open work of its cell, by OR-tools.
+
+``complete`` mode drives what a route optimiser drives. :func:`plan_routes` (slow, pure, run
+in the background) gives every active UGV a route over the work left in its cell:
+
+- **Work.** ``coverage = "nodes"``: the unvisited nodes with phi > 0 (the paper's
+  objective). ``coverage = "rows"``: the boxes none of whose long sides has been driven;
+  a box is done by driving one long side end to end, either way (a swath, as in
+  Fields2Cover), so each box offers four directed swaths and the route takes one of them
+  (a generalised TSP: one OR-tools disjunction per box).
+- **Cells.** Eq. 6 decides who covers what: a node goes to the UGV with the least J, a box
+  to the owner of most of its corners. Where that leaves one UGV much more work (an
+  estimate of each cell's route length above 1.10x the mean), the cell boundaries are
+  moved: each node goes to the least ``J_k + b_k``, with offsets ``b_k`` raised for the
+  UGVs with too much work and lowered for the others (a few cheap rounds on the estimate,
+  then one round on the solved routes if the longest is still above 1.15x the mean).
+- **Leg costs.** J (metres under the current weights, Eq. 1-3, plus lambda per turn)
+  between every pair of a cell's work nodes: one vectorised scipy Dijkstra on the
+  turn-aware sub-graph around the cell (paths may leave the cell by a margin); from the UGV
+  to its work, the exact J of a full search. A leg's cost does not see the turn between
+  two legs (OR-tools' arc costs depend on two nodes only).
+- **Solver.** OR-tools' routing library, one vehicle per cell, from the UGV's node with a
+  free end (a dummy end node every node reaches for 0): path-cheapest-arc, then guided
+  local search for the cell's share of ``budget_s``. Cells bigger than ``_CHUNK`` work
+  items are cut into chunks by recursive halving across their longer extent, visited
+  nearer half first, and solved one after the other (each from the end of the last), so
+  the matrix stays small (a 20k-node field with 10 UGVs plans in a few seconds).
+  With ``solution_limit`` the result depends only on the input (tests); the time
+  limit is the production cap and makes results depend on the machine's load.
+
+The plan is a frozen :class:`RoutePlan` (JSON round trip, so a recording can carry it and a
+replay feed it back instead of re-solving). Following it is the step's job
+(:meth:`planner.fast.FastPlanner.step`, :func:`follow`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.sparse.csgraph import dijkstra
+
+from planner.errors import PlanningError
+from planner.field import Field
+from planner.fleet import FleetState
+from planner.model import Params
+from planner.swaths import long_sides, swath_box
+from planner.turns import TurnGraph
+from planner.weights import EdgeWeights
+
+__all__ = ["RoutePlan", "plan_routes", "follow", "COVERAGES", "route_cost", "check_plan",
+           "FAR_FACTOR", "BUSY_ITEMS", "pending_items"]
+
+COVERAGES = ("nodes", "rows")
+_SCALE = 1000.0          # OR-tools integer arc costs: millimetres
+_CHUNK = 700             # work items per OR-tools sub-problem
+_BIG = 10**9             # arc cost standing for "no path" (mm)
+_EST_TOL = 0.10          # move boundaries when the estimated longest cell is above this
+_BAL_TOL = 0.15          # ... and once more when the solved longest route is above this
+_JOINT_MAX = 1100        # work items up to which the fleet's routes are also solved jointly
+_SPAN_COEF = 2.0         # joint solve: cost of the longest route, per metre and UGV, on top
+                         # of the sum (balance: the longest route counts as much as 2 means)
+_MAX_SKIP = 4            # route items tried per step before a UGV holds
+#: a leg dearer than this times the straight line (times sqrt 2) plus twice the step's
+#: search scale means the plan is far from the state (StepResult.needs_routes)
+FAR_FACTOR = 2.0
+#: a UGV whose route is done asks for a new plan while another has this many items left
+BUSY_ITEMS = 4
+
+
+@dataclass(frozen=True)
+class RoutePlan:
+    """A route per UGV, as planned.
+
+    Attributes
+    ----------
+    routes : tuple of tuple of int
+        Per UGV index: the nodes to visit, in order (inactive UGVs: empty). Row coverage:
+        swaths, flattened: ``(start0, end0, start1, end1, ...)``, each pair a long side of
+        a box driven from start to end.
+    coverage : str
+        ``"nodes"`` or ``"rows"``.
+    starts : tuple of int
+        The UGVs' nodes it was planned from.
+    active : tuple of bool
+        The UGVs that were active.
+    cost_m : tuple of float
+        Each route's planned cost (J: metres under the weights of the time, plus turns).
+    """
+
+    routes: tuple[tuple[int, ...], ...]
+    coverage: str = "nodes"
+    starts: tuple[int, ...] = ()
+    active: tuple[bool, ...] = ()
+    cost_m: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.coverage not in COVERAGES:
+            raise PlanningError(f"route plan: coverage must be one of {COVERAGES}, "
+                                f"not {self.coverage!r}")
+        n = len(self.routes)
+        for name in ("starts", "active", "cost_m"):
+            v = getattr(self, name)
+            if v and len(v) != n:
+                raise PlanningError(f"route plan: {name} has {len(v)} entries for {n} routes")
+        if self.coverage == "rows" and any(len(r) % 2 for r in self.routes):
+            raise PlanningError("route plan: a rows route must hold (start, end) pairs")
+
+    def swaths(self, k: int) -> list[tuple[int, int]]:
+        """UGV k's swaths as (start, end) node pairs (row coverage)."""
+        r = self.routes[k]
+        return [(r[i], r[i + 1]) for i in range(0, len(r), 2)]
+
+    def to_json(self) -> str:
+        """The plan as one JSON object (the ``/planner/routes`` channel's payload)."""
+        return json.dumps({"coverage": self.coverage, "routes": [list(r) for r in self.routes],
+                           "starts": list(self.starts), "active": list(self.active),
+                           "cost_m": [round(c, 4) for c in self.cost_m]},
+                          separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> RoutePlan:
+        """Parse :meth:`to_json`'s output.
+
+        Raises
+        ------
+        PlanningError
+            On anything that is not such a document (node ids are checked against a field
+            by :func:`check_plan`).
+        """
+        try:
+            d = json.loads(text)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise PlanningError(f"route plan: not JSON ({e})") from None
+        if not isinstance(d, dict) or not isinstance(d.get("routes"), list):
+            raise PlanningError("route plan: expected an object with a 'routes' list")
+
+        def ints(v: Any, what: str) -> tuple[int, ...]:
+            if not isinstance(v, list) or not all(
+                    isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v):
+                raise PlanningError(f"route plan: {what} must be a list of node ids")
+            return tuple(v)
+
+        routes = tuple(ints(r, "each route") for r in d["routes"])
+        starts = ints(d.get("starts", []), "starts")
+        active = d.get("active", [])
+        if not isinstance(active, list) or not all(isinstance(a, bool) for a in active):
+            raise PlanningError("route plan: active must be a list of booleans")
+        cost = d.get("cost_m", [])
+        if not isinstance(cost, list) or not all(
+                isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(c)
+                for c in cost):
+            raise PlanningError("route plan: cost_m must be a list of finite numbers")
+        cov = d.get("coverage", "nodes")
+        if not isinstance(cov, str):
+            raise PlanningError("route plan: coverage must be a string")
+        return cls(routes, cov, starts, tuple(active), tuple(float(c) for c in cost))
+
+
+def check_plan(plan: RoutePlan, f: Field, n_ugvs: int) -> None:
+    """Raise :class:`PlanningError` unless every id of ``plan`` exists on ``f`` (and, for
+    rows, every pair is an edge) and it has a route per UGV."""
+    if len(plan.routes) != n_ugvs:
+        raise PlanningError(f"route plan: {len(plan.routes)} routes for {n_ugvs} UGVs")
+    for r in plan.routes + (plan.starts,):
+        if any(v >= f.n_nodes for v in r):
+            raise PlanningError(f"route plan: node id beyond the field's {f.n_nodes} nodes")
+    if plan.coverage == "rows":
+        for k in range(len(plan.routes)):
+            for a, b in plan.swaths(k):
+                if f.edge_index(a, b) < 0:
+                    raise PlanningError(f"route plan: swath {a}->{b} is no edge of the field")
+
+
+def route_cost(f: Field, c: np.ndarray, start: int, route: Sequence[int]) -> float:
+    """Metres of shortest paths (weights ``c``) from ``start`` through ``route``."""
+    import scipy.sparse as sp
+
+    A = sp.csr_matrix((c, (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
+    pts = [int(start)] + [int(v) for v in route]
+    if len(pts) < 2:
+        return 0.0
+    D = dijkstra(A, indices=np.unique(pts[:-1]))
+    row = {int(v): i for i, v in enumerate(np.unique(pts[:-1]))}
+    return float(sum(D[row[a], b] for a, b in zip(pts, pts[1:], strict=False)))
+
+
+# --------------------------------------------------------------------------------------
+# planning
+
+
+def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np.ndarray | None,
+                params: Params, budget_s: float, coverage: str = "nodes", *,
+                phi: np.ndarray | None = None, solution_limit: int | None = None,
+                tg: TurnGraph | None = None) -> RoutePlan:
+    """A route per active UGV over the open work of its cell (module docstring).
+
+    Parameters
+    ----------
+    field : Field
+    weights : EdgeWeights
+        The weights of the time (leg costs are J under them).
+    state : FleetState
+        Positions, visited nodes, active UGVs, ``rows_done``.
+    owner : ndarray of int (V,) or None
+        The Eq. 6 partition (``StepResult.owner``); None: computed here.
+    params : Params
+    budget_s : float
+        OR-tools time budget for the whole plan (0: first solutions only).
+    coverage : str
+        ``"nodes"`` or ``"rows"``.
+    phi : ndarray (V,), optional
+        Density (default ``field.phi()``); nodes mode covers its positive nodes.
+    solution_limit : int, optional
+        Stop each OR-tools search after this many solutions (reproducible results).
+    tg : TurnGraph, optional
+        The field's turn-aware graph, if one exists already.
+
+    Returns
+    -------
+    RoutePlan
+    """
+    if coverage not in COVERAGES:
+        raise PlanningError(f"coverage must be one of {COVERAGES}, not {coverage!r}")
+    if not (math.isfinite(budget_s) and budget_s >= 0):
+        raise PlanningError(f"route budget must be a finite number >= 0, not {budget_s!r}")
+    f, p = field, params
+    n = len(state.positions)
+    act = [k for k in range(n) if state.active[k]]
+    empty = tuple(() for _ in range(n))
+    if not act:
+        return RoutePlan(empty, coverage, tuple(state.positions), tuple(state.active),
+                         (0.0,) * n)
+    tg = tg if tg is not None else TurnGraph(f, p.turn_deg)
+    data = tg.data(weights.c, p.lam)
+    pos = np.array([state.positions[k] for k in act], dtype=np.int64)
+    d = dijkstra(tg.matrix(data), directed=True, indices=np.asarray(tg.start_state(pos)))
+    Jk = np.atleast_2d(tg.node_min(d))
+    Jk[np.arange(len(act)), pos] = 0.0
+    if owner is None:
+        owner = _partition(Jk, act, f.n_nodes, p.tol_rel)
+    items, item_nodes = _work(f, state, coverage, phi)
+    solver = _Solver(f, tg, data, weights.c, p, solution_limit)
+    if not items:
+        return RoutePlan(empty, coverage, tuple(state.positions), tuple(state.active),
+                         (0.0,) * n)
+    # J of each active UGV to each item, and the Eq. 6 owner of each item
+    if coverage == "nodes":
+        idx = np.asarray(items, dtype=np.int64)
+        Jitem, ow = Jk[:, idx], owner[idx]
+    else:
+        Jitem = np.stack([Jk[:, nodes].min(axis=1) for nodes in item_nodes], axis=1)
+        ow = np.array([_item_owner(owner, nodes, n) for nodes in item_nodes])
+    slot = {k: i for i, k in enumerate(act)}
+    assign = np.array([slot.get(int(o), -1) for o in ow])
+    reach = np.isfinite(Jitem).any(axis=0)
+    assign[(assign < 0) & reach] = np.argmin(Jitem[:, (assign < 0) & reach], axis=0)
+    keep = assign >= 0                   # items no active UGV reaches are left out
+    est = solver.estimate(items, item_nodes, coverage)
+    assign = _balance(assign, Jitem, est, keep, len(act))
+    total_items = max(int(keep.sum()), 1)
+
+    def solve_all(assign: np.ndarray, share: float) -> tuple[list[tuple[int, ...]], list[float]]:
+        rs, cs = [], []
+        for i, k in enumerate(act):
+            mine = [j for j in range(len(items)) if keep[j] and assign[j] == i]
+            b = budget_s * share * len(mine) / total_items
+            r, c = solver.route(int(state.positions[k]), Jk[i], [items[j] for j in mine],
+                                [item_nodes[j] for j in mine], coverage, b)
+            rs.append(r)
+            cs.append(c)
+        return rs, cs
+
+    joint = len(act) > 1 and int(keep.sum()) <= _JOINT_MAX
+    routes, costs = solve_all(assign, 0.3 if joint else 0.7)
+    mean = float(np.mean(costs))
+    if len(act) > 1 and mean > 0 and max(costs) > (1 + _BAL_TOL) * mean:
+        # one more round on the solved lengths
+        est2 = est.copy()
+        for i in range(len(act)):
+            cell = keep & (assign == i)
+            if cell.any() and costs[i] > 0:
+                est2[cell] *= costs[i] / max(float(est[cell].sum()), 1e-9)
+        assign2 = _balance(assign, Jitem, est2, keep, len(act))
+        if not np.array_equal(assign2, assign):
+            r2, c2 = solve_all(assign2, 0.1 if joint else 0.3)
+            if max(c2) < max(costs):
+                routes, costs = r2, c2
+    if joint:
+        # small enough for one problem over the whole fleet: OR-tools moves work across
+        # cell boundaries, from the cells' routes, under a span cost on the longest route
+        starts = [int(state.positions[k]) for k in act]
+        routes, costs = solver.joint(starts, Jk, routes, costs, coverage,
+                                     [items[j] for j in range(len(items)) if keep[j]],
+                                     budget_s * 0.6)
+    out: list[tuple[int, ...]] = list(empty)
+    cost_m = [0.0] * n
+    for i, k in enumerate(act):
+        out[k] = routes[i]
+        cost_m[k] = round(float(costs[i]), 4)
+    return RoutePlan(tuple(out), coverage, tuple(int(v) for v in state.positions),
+                     tuple(state.active), tuple(cost_m))
+
+
+def _partition(Jk: np.ndarray, act: Sequence[int], V: int, tol: float) -> np.ndarray:
+    m = Jk.min(axis=0)
+    thr = m + tol * np.abs(m) + 1e-12
+    owner = np.full(V, -1, dtype=np.int64)
+    for i in range(len(act) - 1, -1, -1):
+        owner[Jk[i] <= thr] = act[i]
+    owner[np.isinf(m)] = -1
+    return owner
+
+
+def _item_owner(owner: np.ndarray, nodes: np.ndarray, n: int) -> int:
+    o = owner[nodes]
+    o = o[o >= 0]
+    if o.size == 0:
+        return -1
+    return int(np.argmax(np.bincount(o, minlength=n)))
+
+
+def _work(f: Field, state: FleetState, coverage: str, phi: np.ndarray | None
+          ) -> tuple[list[Any], list[np.ndarray]]:
+    """The work items and the nodes each is reached at: nodes (one each), or boxes (their
+    long sides' corners)."""
+    if coverage == "nodes":
+        ph = f.phi() if phi is None else phi
+        todo = np.flatnonzero((ph > 0) & ~state.visited)
+        return [int(v) for v in todo], [np.array([v]) for v in todo]
+    sides = long_sides(f)
+    items: list[Any] = []
+    nodes: list[np.ndarray] = []
+    for b in range(len(sides)):
+        if b in state.rows_done:
+            continue
+        items.append(b)
+        nodes.append(np.unique(sides[b].ravel()))
+    return items, nodes
+
+
+def _balance(assign: np.ndarray, Jitem: np.ndarray, est: np.ndarray, keep: np.ndarray,
+             n: int) -> np.ndarray:
+    """Move cell boundaries (offsets b_k on J) until no cell's estimated work is above
+    ``_EST_TOL`` over the mean; the given assignment when it already is (or nothing
+    better is found)."""
+    if n < 2 or not keep.any():
+        return assign
+
+    def work(a: np.ndarray) -> np.ndarray:
+        return np.bincount(a[keep], weights=est[keep], minlength=n)
+
+    W = work(assign)
+    if W.max() <= (1 + _EST_TOL) * W.mean():
+        return assign
+    J = np.where(np.isfinite(Jitem), Jitem, 1e18)
+    scale = float(np.median(J.min(axis=0)[keep])) + 1.0
+    b = np.zeros(n)
+    a = np.argmin(J, axis=0)
+    a[~keep] = -1
+    Wb = work(a)
+    best, best_r = (assign, W.max() / W.mean())
+    cur_r = Wb.max() / Wb.mean()
+    if cur_r < best_r:
+        best, best_r = a, cur_r
+    step = 0.25 * scale
+    for _ in range(120):
+        if best_r <= 1 + _EST_TOL / 2 or step < 1e-3:
+            break
+        nb = b + step * (Wb - Wb.mean()) / Wb.mean()
+        a = np.argmin(J + nb[:, None], axis=0)
+        a[~keep] = -1
+        W = work(a)
+        r = W.max() / W.mean()
+        if r < best_r - 1e-9:
+            best, best_r = a, r
+        if r <= cur_r:
+            b, Wb, cur_r = nb, W, r
+        else:
+            step *= 0.5
+    return best
+
+
+class _Solver:
+    """Cell routes with OR-tools; leg costs from the turn-aware graph."""
+
+    def __init__(self, f: Field, tg: TurnGraph, data: np.ndarray, c: np.ndarray, p: Params,
+                 solution_limit: int | None) -> None:
+        self.f, self.tg, self.data, self.c, self.p = f, tg, data, c, p
+        self.solution_limit = solution_limit
+        emax = float(np.max(f.length_m, initial=1.0))
+        self.margin_m = emax + 1.0
+        #: legs longer than this are not searched: their cost is estimated (below)
+        self.reach_m = 4.0 * emax + 4.0 * p.lam + 1.0
+
+    # -- estimates of work ----------------------------------------------------------
+
+    def estimate(self, items: Sequence[Any], item_nodes: Sequence[np.ndarray],
+                 coverage: str) -> np.ndarray:
+        """A route-length share per item: nodes, the cheapest edge to another open node
+        (else the cheapest edge); rows, the swath plus the cheapest edge off its end."""
+        f = self.f
+        if coverage == "nodes":
+            open_ = np.zeros(f.n_nodes, dtype=bool)
+            open_[np.asarray(items, dtype=np.int64)] = True
+            c = np.where(open_[f.dst], self.c, np.inf)
+            out = np.full(f.n_nodes, np.inf)
+            np.minimum.at(out, f.src, c)
+            fallback = np.full(f.n_nodes, np.inf)
+            np.minimum.at(fallback, f.src, self.c)
+            out = np.where(np.isfinite(out), out, fallback)
+            return out[np.asarray(items, dtype=np.int64)]
+        sides = long_sides(f)
+        est = []
+        for b in items:
+            a, e = sides[b][0]
+            est.append(float(np.hypot(*(f.xy_m[e] - f.xy_m[a]))) + float(f.exit_m[e]))
+        return np.array(est)
+
+    # -- leg costs ------------------------------------------------------------------
+
+    def _j_block(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """J from each source (rows) to each target (columns), on the sub-graph of the
+        nodes within the margin of the sources' bounding box, up to ``reach_m`` (inf
+        beyond).
+
+        Legs beyond the reach (or the region) get an estimate instead (:meth:`_fill`): a
+        route planner needs only the short legs exactly; a long leg is at the end of a
+        chunk or between chunks, and the follower drives the real shortest path anyway.
+        Within the reach, values are costs of real paths.
+        """
+        f, tg = self.f, self.tg
+        xy = f.xy_m[np.concatenate([sources, targets])]
+        lo, hi = xy.min(axis=0) - self.margin_m, xy.max(axis=0) + self.margin_m
+        region = np.all((f.xy_m >= lo) & (f.xy_m <= hi), axis=1)
+        region[sources] = True
+        region[targets] = True
+        lim = self.reach_m
+        if region.mean() > 0.6:
+            d = dijkstra(tg.matrix(self.data), directed=True,
+                         indices=np.asarray(tg.start_state(sources)), limit=lim)
+            nodes = np.arange(f.n_nodes)
+            ne = f.n_edges
+            d = np.atleast_2d(d)[:, :ne]
+        else:
+            sub, nodes, ne_a = tg.sub_matrix(region, self.data, sources)
+            ne = int(ne_a[0])
+            d = dijkstra(sub, directed=True, indices=ne + np.arange(len(sources)), limit=lim)
+            d = np.atleast_2d(d)[:, :ne]
+        cnt = tg.node_count[nodes]
+        Jr = np.minimum.reduceat(d, np.cumsum(cnt) - cnt, axis=1)   # per region node
+        J = Jr[:, np.searchsorted(nodes, targets)]
+        J[sources[:, None] == targets[None, :]] = 0.0
+        return J
+
+    def _fill(self, J: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Unsearched legs a[i] -> b[j] of ``J`` (inf) estimated (see :meth:`_j_block`)."""
+        bad = ~np.isfinite(J)
+        if bad.any():
+            xy = self.f.xy_m
+            ii, jj = np.nonzero(bad)
+            J = J.copy()
+            J[ii, jj] = np.hypot(*(xy[a[ii]] - xy[b[jj]]).T) * math.sqrt(2) + self.reach_m
+        return J
+
+    # -- one cell ---------------------------------------------------------------------
+
+    def route(self, start: int, J_start: np.ndarray, items: list[Any],
+              item_nodes: list[np.ndarray], coverage: str, budget_s: float
+              ) -> tuple[tuple[int, ...], float]:
+        """The route of one UGV from ``start`` over ``items``, and its planned cost."""
+        if not items:
+            return (), 0.0
+        chunks = self._chunks(start, items, item_nodes)
+        out: list[int] = []
+        total = 0.0
+        here = start
+        J_here: np.ndarray | None = J_start
+        for ch in chunks:
+            its = [items[j] for j in ch]
+            b = budget_s * len(ch) / len(items)
+            if coverage == "nodes":
+                r, cost = self._nodes_path(here, J_here, np.asarray(its, dtype=np.int64), b)
+            else:
+                r, cost = self._rows_path(here, J_here, its, b)
+            out.extend(r)
+            total += cost
+            if r:
+                here = r[-1]
+                J_here = None
+        return tuple(out), total
+
+    def _chunks(self, start: int, items: list[Any], item_nodes: list[np.ndarray]
+                ) -> list[list[int]]:
+        """Items cut into chunks of at most ``_CHUNK`` by recursive halving across the
+        longer extent, in visiting order (the half nearer the current point first)."""
+        xy = np.array([self.f.xy_m[nd].mean(axis=0) for nd in item_nodes])
+        out: list[list[int]] = []
+
+        def rec(idx: np.ndarray, at: np.ndarray) -> np.ndarray:
+            if len(idx) <= _CHUNK:
+                out.append([int(i) for i in idx])
+                return xy[idx].mean(axis=0) if len(idx) else at
+            pts = xy[idx]
+            ax = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+            order = idx[np.argsort(pts[:, ax], kind="stable")]
+            h = len(order) // 2
+            a, b = order[:h], order[h:]
+            da = float(np.min(np.hypot(*(xy[a] - at).T)))
+            db = float(np.min(np.hypot(*(xy[b] - at).T)))
+            first, second = (a, b) if da <= db else (b, a)
+            # end the first half on the side of the second
+            end = rec(first, at)
+            return rec(second, end)
+
+        rec(np.arange(len(items)), self.f.xy_m[start])
+        return [c for c in out if c]
+
+    def _nodes_path(self, start: int, J_start: np.ndarray | None, nodes: np.ndarray,
+                    budget_s: float) -> tuple[list[int], float]:
+        if J_start is None:
+            src = np.append(nodes, start)
+            Jb = self._fill(self._j_block(src, nodes), src, nodes)
+            J, row = Jb[:-1], Jb[-1]
+        else:
+            J = self._fill(self._j_block(nodes, nodes), nodes, nodes)
+            row = self._fill(J_start[nodes][None, :], np.array([start]), nodes)[0]
+        m = len(nodes)
+        M = np.zeros((m + 2, m + 2))
+        M[0, 1:m + 1] = row
+        M[1:m + 1, 1:m + 1] = J
+        order, cost = self._solve(M, None, budget_s)
+        return [int(nodes[i]) for i in order], cost
+
+    def _rows_path(self, start: int, J_start: np.ndarray | None, boxes: list[int],
+                   budget_s: float) -> tuple[list[int], float]:
+        sw, groups = self._swath_list(boxes)      # (start, end, cost of the swath)
+        ends = np.unique([x for s_, t_, _ in sw for x in (s_, t_)])
+        col = {int(v): i for i, v in enumerate(ends)}
+        if J_start is None:
+            src = np.append(ends, start)
+            Jb = self._fill(self._j_block(src, ends), src, ends)
+            J, row = Jb[:-1], Jb[-1]
+        else:
+            J = self._fill(self._j_block(ends, ends), ends, ends)
+            row = self._fill(J_start[ends][None, :], np.array([start]), ends)[0]
+        m = len(sw)
+        s_idx = np.array([col[s_] for s_, _, _ in sw])
+        e_idx = np.array([col[t_] for _, t_, _ in sw])
+        L = np.array([x for _, _, x in sw])
+        M = np.zeros((m + 2, m + 2))
+        M[0, 1:m + 1] = row[s_idx] + L
+        M[1:m + 1, 1:m + 1] = J[e_idx][:, s_idx] + L[None, :]
+        order, cost = self._solve(M, [[i + 1 for i in g] for g in groups if g], budget_s)
+        out: list[int] = []
+        for i in order:
+            out += [sw[i][0], sw[i][1]]
+        return out, cost
+
+    def _swath_list(self, boxes: Sequence[int]) -> tuple[list[tuple[int, int, float]],
+                                                          list[list[int]]]:
+        f = self.f
+        sides = long_sides(f)
+        sw: list[tuple[int, int, float]] = []
+        groups: list[list[int]] = []
+        for b in boxes:
+            g = []
+            for a, e in sides[b]:
+                for s_, t_ in ((int(a), int(e)), (int(e), int(a))):
+                    ei = f.edge_index(s_, t_)
+                    if ei < 0:
+                        continue
+                    g.append(len(sw))
+                    sw.append((s_, t_, float(self.c[ei])))
+            groups.append(g)
+        return sw, groups
+
+    def joint(self, starts: list[int], Jk: np.ndarray, routes: list[tuple[int, ...]],
+              costs: list[float], coverage: str, items: list[Any], budget_s: float,
+              span_coef: float | None = None) -> tuple[list[tuple[int, ...]], list[float]]:
+        """One OR-tools problem over every UGV (a vehicle each, from its node, free end),
+        started from ``routes``; keeps ``routes`` unless the result is better by the
+        same objective (sum + ``span_coef`` x longest)."""
+        from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+
+        nv = len(starts)
+        coef = int(round(_SPAN_COEF * nv)) if span_coef is None else int(round(span_coef))
+        if coverage == "nodes":
+            nodes = np.asarray(items, dtype=np.int64)
+            J = self._fill(self._j_block(nodes, nodes), nodes, nodes)
+            rowJ = np.stack([self._fill(Jk[i][nodes][None, :], np.array([starts[i]]),
+                                        nodes)[0] for i in range(nv)])
+            groups = None
+            m = len(nodes)
+            Mmid = J
+            Mstart = rowJ
+            index_of = {int(v): i for i, v in enumerate(nodes)}
+            init = [[index_of[v] for v in r] for r in routes]
+        else:
+            sw, groups_ = self._swath_list(items)
+            ends = np.unique([x for s_, t_, _ in sw for x in (s_, t_)])
+            col = {int(v): i for i, v in enumerate(ends)}
+            J = self._fill(self._j_block(ends, ends), ends, ends)
+            s_idx = np.array([col[s_] for s_, _, _ in sw])
+            e_idx = np.array([col[t_] for _, t_, _ in sw])
+            L = np.array([x for _, _, x in sw])
+            m = len(sw)
+            Mmid = J[e_idx][:, s_idx] + L[None, :]
+            Mstart = np.stack([self._fill(Jk[i][ends][None, :], np.array([starts[i]]), ends)[0]
+                               [s_idx] + L for i in range(nv)])
+            groups = groups_
+            index_of_sw = {(s_, t_): i for i, (s_, t_, _) in enumerate(sw)}
+            init = [[index_of_sw[(r[j], r[j + 1])] for j in range(0, len(r), 2)] for r in routes]
+        if m == 0:
+            return routes, costs
+        N = m + 2 * nv
+        M = np.full((N, N), np.inf)
+        M[:m, :m] = Mmid
+        for i in range(nv):
+            M[m + i, :m] = Mstart[i]
+        M[:, m + nv:] = 0.0
+        Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
+        np.fill_diagonal(Mi, 0)
+        man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
+                                           [m + nv + i for i in range(nv)])
+        rm = pywrapcp.RoutingModel(man)
+        cb = rm.RegisterTransitMatrix(Mi.tolist())
+        rm.SetArcCostEvaluatorOfAllVehicles(cb)
+        rm.AddDimension(cb, 0, 10**15, True, "cost")
+        dim = rm.GetDimensionOrDie("cost")
+        dim.SetGlobalSpanCostCoefficient(coef)
+        if groups is not None:
+            pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
+            for g in groups:
+                if g:
+                    rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
+        prm = pywrapcp.DefaultRoutingSearchParameters()
+        prm.local_search_metaheuristic = (
+            routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
+        if self.solution_limit is not None:
+            prm.solution_limit = int(self.solution_limit)
+            prm.time_limit.FromSeconds(3600)
+        elif budget_s > 1e-3:
+            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
+        else:
+            return routes, costs
+        rm.CloseModelWithParameters(prm)
+        a0 = rm.ReadAssignmentFromRoutes(init, True)
+        if a0 is None:
+            return routes, costs
+        sol = rm.SolveFromAssignmentWithParameters(a0, prm)
+        if sol is None:
+            return routes, costs
+
+        def objective(cs: Sequence[float]) -> float:
+            return float(sum(cs)) + coef * float(max(cs, default=0.0))
+
+        new_r: list[tuple[int, ...]] = []
+        new_c: list[float] = []
+        for v in range(nv):
+            i = rm.Start(v)
+            out: list[int] = []
+            c = 0.0
+            while not rm.IsEnd(i):
+                j = sol.Value(rm.NextVar(i))
+                a, b = man.IndexToNode(i), man.IndexToNode(j)
+                if b < m:
+                    c += float(M[a, b])
+                    if coverage == "nodes":
+                        out.append(int(nodes[b]))
+                    else:
+                        out += [sw[b][0], sw[b][1]]
+                i = j
+            new_r.append(tuple(out))
+            new_c.append(c)
+        if objective(new_c) < objective(costs) - 1e-6:
+            return new_r, new_c
+        return routes, costs
+
+    def _solve(self, M: np.ndarray, groups: list[list[int]] | None, budget_s: float
+               ) -> tuple[list[int], float]:
+        """An open path 0 -> ... -> last (dummy end, reached for 0) over the middle
+        nodes of the cost matrix ``M`` (metres); ``groups``: visit exactly one node of
+        each (the others are dropped). Returns the middle nodes' order (0-based) and the
+        path's cost."""
+        from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+
+        n = M.shape[0]
+        m = n - 2
+        Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
+        Mi[:, -1] = 0
+        Mi[-1, :] = 0
+        np.fill_diagonal(Mi, 0)
+        if m == 1 and groups is None:
+            return [0], float(M[0, 1])
+        man = pywrapcp.RoutingIndexManager(n, 1, [0], [n - 1])
+        rm = pywrapcp.RoutingModel(man)
+        cb = rm.RegisterTransitMatrix(Mi.tolist())
+        rm.SetArcCostEvaluatorOfAllVehicles(cb)
+        if groups is not None:
+            pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
+            for g in groups:
+                rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
+        prm = pywrapcp.DefaultRoutingSearchParameters()
+        prm.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
+        if self.solution_limit is not None:
+            prm.local_search_metaheuristic = (
+                routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
+            prm.solution_limit = int(self.solution_limit)
+            prm.time_limit.FromSeconds(3600)
+        elif budget_s > 1e-3:
+            prm.local_search_metaheuristic = (
+                routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
+            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
+        else:
+            prm.solution_limit = 1
+        sol = rm.SolveWithParameters(prm)
+        if sol is None and self.solution_limit is None:
+            # the time ran out before a first solution: take the first one, unlimited
+            prm = pywrapcp.DefaultRoutingSearchParameters()
+            prm.first_solution_strategy = (
+                routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC)
+            prm.solution_limit = 1
+            sol = rm.SolveWithParameters(prm)
+        if sol is None:
+            raise PlanningError(f"OR-tools found no route over {m} items")
+        order: list[int] = []
+        i = rm.Start(0)
+        cost = 0.0
+        while not rm.IsEnd(i):
+            j = sol.Value(rm.NextVar(i))
+            a, b = man.IndexToNode(i), man.IndexToNode(j)
+            if b != n - 1:
+                order.append(b - 1)
+                cost += float(M[a, b])
+            i = j
+        return order, cost
+
+
+def pending_items(f: Field, routes: RoutePlan, k: int, visited: np.ndarray,
+                  rows_done: frozenset[int] | set[int]) -> int:
+    """Items of UGV k's route still to do (nodes not visited / swaths of boxes not done)."""
+    r = routes.routes[k]
+    if routes.coverage == "nodes":
+        return int(np.count_nonzero(~visited[np.asarray(r, dtype=np.int64)])) if r else 0
+    sbox = swath_box(f)
+    return sum(1 for a, b in routes.swaths(k) if int(sbox[f.edge_index(a, b)]) not in rows_done)
+
+
+def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
+           rows_done: frozenset[int] | set[int], box_of: Callable[[int, int], int],
+           danger: np.ndarray, direct: Callable[[int], bool],
+           hop: Callable[[int], int | None]) -> tuple[int | None, int | None, dict[int, str],
+                                                      bool]:
+    """The route-following rule for one UGV (shared by the fast planner and the oracle).
+
+    Work left: the route's nodes not visited (nodes), or its swaths whose box is not done
+    (rows). The first item a safe path reaches now is the target; items before it that
+    none reaches are *pushed back* (kept, in order, for the next steps) and reported.
+    At most ``_MAX_SKIP`` items are tried in a step.
+
+    Parameters
+    ----------
+    route, coverage : the UGV's route and the plan's coverage
+    here : its node
+    visited, rows_done : what is done
+    box_of : ``box_of(a, b)`` the box whose long side a -> b is, or -1
+    danger : nodes in danger this step
+    direct : ``direct(v)``: the edge here -> v may be taken now (a safe candidate)
+    hop : ``hop(goal)``: first node of the least safe path to ``goal``, or None
+
+    Returns
+    -------
+    (move, target, blocked, left) : move (or None), the item's node driven to, the nodes
+    no safe path reaches with their cause, and whether any work is left on the route.
+    """
+    blocked: dict[int, str] = {}
+    tried = 0
+    if coverage == "nodes":
+        pending = (int(v) for v in route if not visited[v])
+        left = False
+        for v in pending:
+            left = True
+            if tried >= _MAX_SKIP:
+                break
+            tried += 1
+            if danger[v]:
+                blocked[v] = "machinery"
+                continue
+            u = hop(v)
+            if u is not None:
+                return u, v, blocked, True
+            blocked[v] = "no safe path"
+        return None, None, blocked, left
+    left = False
+    for i in range(0, len(route), 2):
+        s, e = int(route[i]), int(route[i + 1])
+        if box_of(s, e) in rows_done:
+            continue
+        left = True
+        if tried >= _MAX_SKIP:
+            break
+        tried += 1
+        if here in (s, e):
+            other = e if here == s else s
+            if not danger[other] and direct(other):
+                return other, other, blocked, True
+            blocked[other] = "machinery" if danger[other] else "no safe path"
+            continue
+        for entry in (s, e):
+            if danger[entry]:
+                blocked[entry] = "machinery"
+                continue
+            u = hop(entry)
+            if u is not None:
+                blocked.pop(s, None)
+                return u, entry, blocked, True
+            blocked[entry] = "no safe path"
+    return None, None, blocked, left
