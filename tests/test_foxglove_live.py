@@ -156,3 +156,67 @@ def test_stop_closes_the_port() -> None:
             return
         time.sleep(0.05)
     pytest.fail("server still accepting after stop()")
+
+
+def _advertised(client: WsClient, topics: set[str], deadline_s: float) -> dict[str, int]:
+    ids: dict[str, int] = {}
+    for op, data in client.frames(deadline_s):
+        if op == 1:
+            msg = json.loads(data)
+            if msg["op"] == "advertise":
+                ids.update({c["topic"]: c["id"] for c in msg["channels"]})
+        if topics <= set(ids):
+            break
+    return ids
+
+
+def _data_on(client: WsClient, sub_id: int, deadline_s: float) -> tuple[int, bytes] | None:
+    for op, data in client.frames(deadline_s):
+        if op == 2 and data[0] == 1:
+            got_sub, log_time = struct.unpack_from("<IQ", data, 1)
+            if got_sub == sub_id:
+                return log_time, data[13:]
+    return None
+
+
+@pytest.mark.timeout(60)
+def test_a_client_connecting_late_gets_the_field(view: LiveView) -> None:
+    """/viz/field is logged once at start-up; a client that connects (and subscribes) later
+    still gets it, as does a second one, without the gateway logging it again."""
+    field = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"kind": "row"},
+         "geometry": {"type": "Polygon", "coordinates": [[[8.0, 47.0], [8.001, 47.0],
+                                                          [8.001, 47.0001], [8.0, 47.0]]]}}]}
+    view.log_field(field, 1_111)                 # start-up, nobody connected
+    view.log_obstacles({"type": "FeatureCollection", "features": []}, 2_222)
+    time.sleep(0.3)                              # well after start-up
+    for n, sub_id in enumerate((11, 12), start=1):
+        client = WsClient(view.port, timeout_s=0.3)
+        try:
+            ids = _advertised(client, {"/viz/field", "/viz/obstacles"}, 10.0)
+            client.send_json({"op": "subscribe", "subscriptions": [
+                {"id": sub_id, "channelId": ids["/viz/field"]},
+                {"id": sub_id + 100, "channelId": ids["/viz/obstacles"]}]})
+            got = _data_on(client, sub_id, 10.0)
+            assert got is not None, f"client {n}: no /viz/field within 10 s"
+            log_time, payload = got
+            assert log_time == 1_111
+            assert json.loads(json.loads(payload)["geojson"]) == field
+        finally:
+            client.close()
+    assert view.resent >= 2
+
+
+@pytest.mark.timeout(60)
+def test_no_field_yet_means_nothing_to_resend(view: LiveView) -> None:
+    client = WsClient(view.port, timeout_s=0.3)
+    try:
+        ids = _advertised(client, {"/viz/field"}, 10.0)
+        client.send_json({"op": "subscribe", "subscriptions": [
+            {"id": 5, "channelId": ids["/viz/field"]}]})
+        assert _data_on(client, 5, 1.0) is None
+        view.log_field(FIELD, 9)                 # the field arrives: sent to the subscriber
+        got = _data_on(client, 5, 10.0)
+        assert got is not None and got[0] == 9
+    finally:
+        client.close()
