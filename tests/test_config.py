@@ -476,13 +476,13 @@ def test_params_from_recordings_old_and_new():
         params_from_recording({"planner": {"alpha": -1}}, "rec")
 
 
-def test_docs_list_every_key_with_its_default():
+def test_docs_list_every_key_with_its_default_unit_and_bounds():
     text = (ROOT / "docs" / "config.md").read_text(encoding="utf-8")
-    for sec in SECTIONS:
+    for sec in [*SECTIONS, *SUBSECTIONS]:
         assert f"[{sec}]" in text, sec
-        for key, default, _unit, _bounds, _doc in key_reference(sec):
-            row = f"| `{key}` | `{default}` |"
-            assert row in text, f"docs/config.md lacks the row of {sec}.{key}: {row}"
+        for key, default, unit, bounds, doc in key_reference(sec):
+            row = f"| `{key}` | `{default}` | {unit or '-'} | {bounds} | {doc} |"
+            assert row in text, f"docs/config.md: the row of {sec}.{key} should read {row}"
 
 
 def test_every_key_is_read_by_something():
@@ -597,3 +597,20 @@ def test_toml_strings_round_trip():
     for v in [1e-9, 5.0, 1e300, -0.0, 123456789.125, [1, 2.5, "x"], {"a b": {"c": [True]}},
               dt.date(2020, 1, 1).isoformat()]:
         assert tomllib.loads(f"k = {toml_value(v)}")["k"] == v
+
+
+_plain = st.recursive(
+    st.one_of(st.text(), st.booleans(), st.integers(-(2 ** 63), 2 ** 63 - 1),
+              st.floats(allow_nan=False, allow_infinity=False)),
+    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=8), c, max_size=3),
+    max_leaves=10)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=10), _plain, max_size=4))
+def test_toml_writer_round_trips_any_plain_table(table):
+    """The hand-written writer against tomllib: any keys, any strings, any finite float."""
+    from gateway.config.toml_out import toml_table
+
+    text = "\n".join(toml_table("t", table))
+    assert tomllib.loads(text)["t"] == table
