@@ -125,12 +125,16 @@ def _generate(files: list[Path], dest: Path) -> None:
         try:
             with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
                 ok = mavgen.mavgen(opts, [str(src / files[0].name)])
-        except SystemExit:
+        except SystemExit as e:          # mavgen's schema check (lxml) exits with the reason
             ok = False
+            if isinstance(e.code, str):
+                log.write(" ".join(e.code.split()) + "\n")
         if ok is False or not (out / f"{_DIALECT}.py").is_file():
             last = [ln for ln in log.getvalue().splitlines() if "ERROR" in ln or "rror" in ln]
-            raise DialectError(f"mavgen failed on {files[0]}: "
-                               f"{last[-1] if last else 'no output written'}")
+            why = last[-1] if last else "no output written"
+            for f in files:              # name the files, not their temporary copies
+                why = why.replace(str(src / f.name), str(f))
+            raise DialectError(f"mavgen failed on {files[0]}: {why}")
         (out / "SOURCE").write_text("\n".join(str(f) for f in files) + "\n")
         try:
             os.rename(out, dest)

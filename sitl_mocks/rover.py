@@ -11,7 +11,9 @@ accepts from whoever talks back:
 - ``COMMAND_INT`` ``MAV_CMD_DO_REPOSITION``, acknowledged with ``COMMAND_ACK``.
 
 In GUIDED it drives straight toward its target at ``--speed-mps``. ``--ignore-first N`` drops
-the first N commands unanswered (to test the bridge's retries). Prints ``READY rover``.
+the first N commands unanswered (to test the bridge's retries). Prints ``READY rover``, and
+``PEER <sysid> <compid> type=<MAV_TYPE>`` the first time it hears a component's HEARTBEAT
+(the bridge's, for instance).
 
 ``--autopilot px4`` speaks PX4's dialect instead: HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``
 and custom modes as main mode << 16 | sub mode << 24; ``DO_SET_MODE`` takes the main mode in
@@ -69,6 +71,8 @@ class MockRover:
         self.ignore_left = ignore_first
         self.stop = threading.Event()
         self.t0 = time.monotonic()
+        #: (sysid, compid) -> MAV_TYPE of every component heard by its HEARTBEAT
+        self.peers: dict[tuple[int, int], int] = {}
 
     def _ignored(self) -> bool:
         if self.ignore_left > 0:
@@ -80,6 +84,12 @@ class MockRover:
         """React to one received message."""
         t = msg.get_type()  # type: ignore[attr-defined]
         mv = mavutil.mavlink
+        if t == "HEARTBEAT":
+            peer = (msg.get_srcSystem(), msg.get_srcComponent())  # type: ignore[attr-defined]
+            if peer not in self.peers:
+                self.peers[peer] = int(msg.type)  # type: ignore[attr-defined]
+                print(f"PEER {peer[0]} {peer[1]} type={self.peers[peer]}", flush=True)
+            return
         if t in ("SET_MODE", "COMMAND_LONG", "MISSION_ITEM_INT", "COMMAND_INT") and self._ignored():
             return
         if t == "SET_MODE":

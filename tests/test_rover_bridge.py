@@ -1,5 +1,9 @@
 """The MAVLink rover bridge (``fieldgw ugv-bridge``) against the mock rover over UDP loopback:
-a waypoint on Zenoh drives the rover there, and its state comes back on Zenoh."""
+a waypoint on Zenoh drives the rover there, and its state comes back on Zenoh.
+
+Two independent autopilot stacks: the pymavlink mock rover (ArduPilot and PX4 dialogues,
+``sitl_mocks/rover.py``) and a rover on MAVSDK's server plugins (``sitl_mocks/mavsdk_rover.py``,
+MAVSDK's C++ MAVLink), which also shows that MAVSDK discovers the bridge by its HEARTBEAT."""
 
 from __future__ import annotations
 
@@ -46,6 +50,8 @@ def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_fir
                         "--zenoh-connect", ep, "--ack-timeout-s", "0.3", *flags],
                        "READY ugv1", 30)
         assert wait_for(lambda: gw.last_state("ugv1") is not None, 10), gw.link.counters
+        # the bridge is a MAVLink component of its own: the rover hears its HEARTBEAT
+        assert rover.wait_line(r"^PEER 250 192 type=18$", 5), rover.history
         st0 = gw.last_state("ugv1")
         assert st0.lat == pytest.approx(START[0], abs=1e-6) and st0.status == "idle"
         gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 8.0))
@@ -63,6 +69,42 @@ def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_fir
         stop(rover)
         rover = None
         assert wait_for(lambda: any(k == "UgvLeft" for k, _ in gw.presence("ugv1")), 6)
+    finally:
+        for p in (bridge, rover):
+            if p is not None:
+                stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("flags", [["--use-reposition"], []], ids=["reposition", "mission_item"])
+def test_bridge_drives_a_rover_built_on_mavsdk(flags: list[str]) -> None:
+    """MAVSDK as the vehicle: its autopilot heartbeat, GLOBAL_POSITION_INT from
+    TelemetryServer, commands answered through MavlinkDirectServer. MAVSDK lists the bridge
+    as system 250, component 192."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    udp = free_port()
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    rover = bridge = None
+    try:
+        rover = start([sys.executable, "-m", "sitl_mocks.mavsdk_rover", "--mavlink",
+                       f"udpout://127.0.0.1:{udp}", "--start", f"{START[0]},{START[1]}",
+                       "--speed-mps", "5"], "READY mavsdk-rover", 20)
+        bridge = start([sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", "ugv1",
+                        "--field-id", "t1", "--mavlink", f"udpin:127.0.0.1:{udp}",
+                        "--zenoh-connect", ep, "--ack-timeout-s", "0.3", *flags],
+                       "READY ugv1", 30)
+        assert wait_for(lambda: gw.last_state("ugv1") is not None, 10), gw.link.counters
+        assert rover.wait_line(r"^PEER 250 192$", 8), (rover.history, rover.stderr_text()[-800:])
+        st0 = gw.last_state("ugv1")
+        assert st0.lat == pytest.approx(START[0], abs=1e-6) and st0.status == "idle"
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 6.0, 8.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        st = gw.last_state("ugv1")
+        x, y = FRAME.to_enu(st.lat, st.lon)
+        assert abs(float(x) - 6.0) < 0.6 and abs(float(y) - 8.0) < 0.6
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 6.0, 8.0, hold=True))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
     finally:
         for p in (bridge, rover):
             if p is not None:
