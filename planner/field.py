@@ -374,11 +374,16 @@ def _check_connected(f: Field, source: str) -> None:
 
 def grid_field(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0,
                gap_m: float = 1.0, origin: tuple[float, float] = DEFAULT_ORIGIN,
-               mud: Sequence[MudPatch] = (), interests: Sequence[Interest] = ()) -> Field:
+               mud: Sequence[MudPatch] = (), interests: Sequence[Interest] = (),
+               angle_deg: float = 0.0, missing: float = 0.0, seed: int = 0) -> Field:
     """A regular field of ``rows`` x ``cols`` boxes, built in local metres (no geodesy).
 
     Boxes are ``box_l_m`` long (east) and ``box_w_m`` wide (north), ``gap_m`` apart, and the
     field is centred on the frame origin. Node 0 is the top-left corner.
+
+    ``angle_deg`` turns the whole grid counter-clockwise about the origin (rows not aligned
+    with east); ``missing`` leaves out that share of the boxes, drawn with ``seed`` (a field
+    with gaps; the rest must stay connected).
 
     Examples
     --------
@@ -391,19 +396,48 @@ def grid_field(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0
     check_box_count(rows, cols)      # before anything is allocated
     if min(box_l_m, box_w_m) <= 0 or gap_m <= 0:
         raise FieldError("--grid", "--box/--gap", "box sizes and gap must be > 0")
+    if not (math.isfinite(angle_deg) and -360.0 <= angle_deg <= 360.0):
+        raise FieldError("--grid", "--angle", f"must be an angle in degrees, not {angle_deg}")
+    if not (math.isfinite(missing) and 0.0 <= missing < 1.0):
+        raise FieldError("--grid", "--missing", f"must be a share in [0, 1), not {missing}")
     width = cols * box_l_m + (cols - 1) * gap_m
     height = rows * box_w_m + (rows - 1) * gap_m
     x0, y0 = -width / 2, height / 2
+    keep = _kept_boxes(rows * cols, missing, seed)
+    ca, sa = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+
+    def turn(x: float, y: float) -> tuple[float, float]:
+        return (x, y) if angle_deg == 0.0 else (x * ca - y * sa, x * sa + y * ca)
+
     boxes = []
     for r in range(rows):
         for c in range(cols):
+            if not keep[r * cols + c]:
+                continue
             xl = x0 + c * (box_l_m + gap_m)
             yt = y0 - r * (box_w_m + gap_m)
-            boxes.append(Box(r * cols + c, ((xl, yt), (xl + box_l_m, yt),
-                                            (xl + box_l_m, yt - box_w_m), (xl, yt - box_w_m))))
+            corners = ((xl, yt), (xl + box_l_m, yt), (xl + box_l_m, yt - box_w_m),
+                       (xl, yt - box_w_m))
+            boxes.append(Box(len(boxes), tuple(turn(x, y) for x, y in corners)))
     link = max(gap_m * 1.5, 1e-3) + 1e-6
-    return _make_field(boxes, LocalFrame(*origin), f"grid {rows}x{cols}", "--grid", mud,
-                       interests, max_link_m=link)
+    name = f"grid {rows}x{cols}"
+    if angle_deg:
+        name += f" at {angle_deg:g} deg"
+    if missing:
+        name += f", {missing:.0%} missing (seed {seed})"
+    return _make_field(boxes, LocalFrame(*origin), name, "--grid", mud, interests,
+                       max_link_m=link)
+
+
+def _kept_boxes(n: int, missing: float, seed: int) -> np.ndarray:
+    """Which of n boxes stay: ``round(missing * n)`` left out at random (``seed``)."""
+    keep = np.ones(n, dtype=bool)
+    k = int(round(missing * n))
+    if k >= n:
+        raise FieldError("--grid", "--missing", f"leaves none of the {n} boxes")
+    if k:
+        keep[np.random.default_rng(seed).choice(n, size=k, replace=False)] = False
+    return keep
 
 
 def check_box_count(rows: int, cols: int, source: str = "--grid") -> None:
@@ -420,7 +454,8 @@ def check_box_count(rows: int, cols: int, source: str = "--grid") -> None:
 
 
 def grid_geojson(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0,
-                 gap_m: float = 1.0, origin: tuple[float, float] = DEFAULT_ORIGIN) -> dict[str, Any]:
+                 gap_m: float = 1.0, origin: tuple[float, float] = DEFAULT_ORIGIN,
+                 angle_deg: float = 0.0, missing: float = 0.0, seed: int = 0) -> dict[str, Any]:
     """The GeoJSON of a regular grid field (see :func:`grid_field`).
 
     Raises
@@ -429,7 +464,8 @@ def grid_geojson(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2
         More than :data:`MAX_BOXES` boxes (checked before anything is built).
     """
     check_box_count(rows, cols, "--rows/--cols")
-    return grid_field(rows, cols, box_l_m, box_w_m, gap_m, origin).to_geojson()
+    return grid_field(rows, cols, box_l_m, box_w_m, gap_m, origin, angle_deg=angle_deg,
+                      missing=missing, seed=seed).to_geojson()
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,12 +25,20 @@ def add_parser(sub: Any) -> None:
     g.add_argument("--gap", type=float, default=1.0, metavar="G", help="gap in metres (1)")
     g.add_argument("--origin", default=f"{DEFAULT_ORIGIN[0]},{DEFAULT_ORIGIN[1]}",
                    metavar="LAT,LON", help="centre of the field")
+    g.add_argument("--angle", type=float, default=0.0, metavar="DEG",
+                   help="turn the rows this many degrees counter-clockwise from east (0)")
+    g.add_argument("--missing", type=float, default=0.0, metavar="FRAC",
+                   help="leave out this share of the boxes at random, 0..1 (0)")
+    g.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="random seed of --missing (0)")
     g.add_argument("-o", "--output", default="-", help="output file (default: stdout)")
     g.add_argument("--force", action="store_true", help="overwrite an existing file")
     g.set_defaults(func=_grid)
     c = fs.add_parser("check", help="load a field file and describe its graph")
     c.add_argument("file")
     c.set_defaults(func=_check)
+    from gateway.cli import field_detect  # `field detect`: its own module (orthomosaics)
+    field_detect.add_parser(fs)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
@@ -40,7 +48,8 @@ def _grid(args: argparse.Namespace) -> int:
     assert origin is not None
     if args.rows < 1 or args.cols < 1:
         raise FieldError("--rows/--cols", "", "must be >= 1")
-    doc = grid_geojson(args.rows, args.cols, bl, bw, args.gap, origin)
+    doc = grid_geojson(args.rows, args.cols, bl, bw, args.gap, origin, angle_deg=args.angle,
+                       missing=args.missing, seed=args.seed)
     text = json.dumps(doc, indent=1)
     if args.output == "-":
         sys.stdout.write(text + "\n")
@@ -49,8 +58,9 @@ def _grid(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise FieldError(str(out), "", "exists; not overwriting it (use --force)")
     out.write_text(text + "\n", encoding="utf-8")
-    print(f"wrote {out}: {args.rows}x{args.cols} boxes of {bl:g} x {bw:g} m, gap {args.gap:g} m, "
-          f"{4 * args.rows * args.cols} nodes", file=sys.stderr)
+    n_boxes = sum(1 for ft in doc["features"] if ft["properties"].get("kind") == "row")
+    print(f"wrote {out}: {n_boxes} of {args.rows}x{args.cols} boxes of {bl:g} x {bw:g} m, gap "
+          f"{args.gap:g} m, rows at {args.angle:g} deg, {4 * n_boxes} nodes", file=sys.stderr)
     return 0
 
 
