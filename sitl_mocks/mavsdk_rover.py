@@ -192,7 +192,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--speed-mps", type=float, default=2.0)
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
-    rover = MavsdkRover(a.mavlink, lat, lon, a.speed_mps)
+    try:
+        rover = MavsdkRover(a.mavlink, lat, lon, a.speed_mps)
+    except ImportError as e:
+        print(f"mavsdk-rover: needs MAVSDK's native binding, mavsdk>=4.1 (pip install "
+              f"'mavsdk>=4.1,<5'): {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        print(f"mavsdk-rover: {e}", file=sys.stderr)
+        return 2
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())
     signal.signal(signal.SIGINT, lambda *_: rover.stop.set())
     print("READY mavsdk-rover", flush=True)

@@ -165,7 +165,9 @@ def test_a_closed_link_counts_and_never_raises() -> None:
 def test_mavsdk_sees_the_heartbeat_sender_as_a_system() -> None:
     """MAVSDK as a ground station: the heartbeat loop's component is discovered as system
     250, component 191 (a companion computer), and is connected."""
-    from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
+    mavsdk = pytest.importorskip("mavsdk", minversion="4.1")
+    ComponentType, Configuration = mavsdk.ComponentType, mavsdk.Configuration
+    ConnectionResult, Mavsdk = mavsdk.ConnectionResult, mavsdk.Mavsdk
 
     port = free_port()
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))

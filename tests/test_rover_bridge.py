@@ -82,6 +82,7 @@ def test_bridge_drives_a_rover_built_on_mavsdk(flags: list[str]) -> None:
     """MAVSDK as the vehicle: its autopilot heartbeat, GLOBAL_POSITION_INT from
     TelemetryServer, commands answered through MavlinkDirectServer. MAVSDK lists the bridge
     as system 250, component 192."""
+    pytest.importorskip("mavsdk", minversion="4.1")
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     udp = free_port()
     gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
