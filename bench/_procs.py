@@ -3,7 +3,8 @@ UGVs as real processes on 127.0.0.1 (free ports), their memory, the status query
 
 Reuses ``tests/procs.py`` (start a process in its own group, wait for its ready line, stop
 the whole group) by path insertion; every process started here is stopped by
-:meth:`Fleet.stop` (call it in a ``finally``).
+:meth:`Fleet.stop` (call it in a ``finally``), and, whatever happens, when the bench exits or
+is stopped with SIGTERM / SIGHUP (``tests/procs.py`` registers every process it starts).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,8 @@ for _p in (str(ROOT), str(ROOT / "tests")):
 from procs import Proc, free_port, free_tcp_port, start, stop  # noqa: E402
 
 __all__ = ["PY", "ROOT", "Fleet", "Proc", "free_port", "free_tcp_port", "grid_field_file",
-           "mission_toml", "spread_starts", "vmrss_kb", "query_status", "start", "stop"]
+           "mission_toml", "spread_starts", "vmrss_kb", "query_status", "start", "stop",
+           "StatusProbe"]
 
 PY = [sys.executable, "-m", "gateway"]
 
@@ -76,7 +79,6 @@ field = "{field.resolve()}"
 ugvs = {json.dumps(ugvs)}
 starts = {json.dumps(starts)}
 mode = "complete"
-scenario = "{scenario}"
 
 [gateway]
 {gl}
@@ -188,3 +190,44 @@ def query_status(session: Any, field_id: str, timeout_s: float = 3.0) -> dict[st
                 return dict(json.loads(ok.payload.to_bytes()))
         time.sleep(0.2)
     return None
+
+
+class StatusProbe:
+    """Query ``fieldgw/<field>/status`` every ``period_s`` on its own thread and keep each
+    answer's round-trip time (``times_s``; a query with no answer within ``timeout_s``
+    counts in ``missed``)."""
+
+    def __init__(self, session: Any, field_id: str, period_s: float = 0.5,
+                 timeout_s: float = 2.0) -> None:
+        self.session = session
+        self.key = f"fieldgw/{field_id}/status"
+        self.period_s = period_s
+        self.timeout_s = timeout_s
+        self.times_s: list[float] = []
+        self.missed = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, name="status-probe", daemon=True)
+
+    def start(self) -> StatusProbe:
+        self._t.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            t0 = time.perf_counter()
+            got = False
+            try:
+                for reply in self.session.get(self.key, timeout=self.timeout_s):
+                    if getattr(reply, "ok", None) is not None:
+                        got = True
+                        break
+            except Exception:  # noqa: BLE001 - a closed session ends the probe
+                return
+            if got:
+                self.times_s.append(time.perf_counter() - t0)
+            else:
+                self.missed += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._t.join(self.timeout_s + 1)

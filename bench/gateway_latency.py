@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _procs import (  # noqa: E402
     ROOT,
     Fleet,
+    StatusProbe,
     free_port,
     free_tcp_port,
     grid_field_file,
@@ -56,7 +57,10 @@ from planner.field import Field, load_field  # noqa: E402
 from planner.model import Obstacle, Params  # noqa: E402
 from planner.weights import edge_weights  # noqa: E402
 
-TARGET_P99_1K_S = 0.050
+TARGET_P99_1K_S = 0.030          # issue #11: 1k nodes <= 30 ms (was 43 ms)
+TARGET_P99_5K_S = 0.060          # 5k nodes <= 60 ms (was 144 ms)
+TARGET_STATUS_S = 0.050          # the status queryable answers within 50 ms throughout
+BASELINE_P99_S = {"16x16": 0.043, "25x50": 0.144}
 TARGET_REPLAY_X = 100.0
 FIELD_ID = "bench"
 
@@ -169,6 +173,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
     uav = Uav(f, mav_port)
     session = None
     ugvs = {n: Ugv(n, s) for n, s in zip(names[:n_trapped], starts, strict=False)}
+    probe: StatusProbe | None = None
     node_of = dict(zip(names, starts, strict=True))      # every UGV's last waypoint node
     next_tid = [100_000]
     inbox: queue.Queue[tuple[int, str, dict[str, Any]]] = queue.Queue()
@@ -206,6 +211,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
                                 "listen": []})
         sub = session.declare_subscriber(f"fieldgw/{FIELD_ID}/ugv/*/waypoint", on_wp)
         fleet.start_ugvs(fpath, FIELD_ID, names, starts, z_port, speed_mps)
+        probe = StatusProbe(session, FIELD_ID).start()
         t_up = time.monotonic() - t_start
         probe_end = time.monotonic() + probe_s
         next_probe = time.monotonic() + 1.0
@@ -275,6 +281,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
                 rr = (rr + k + 1) % len(ugvs)
                 break
         del sub
+        probe.stop()
         code, result = fleet.stop_gateway()
     finally:
         if session is not None:
@@ -287,7 +294,9 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
                            "changed": [c["lat_s"] for c in changed], "any": any_lat,
                            "timeouts": timeouts, "other_target": other_target,
                            "stray_moves": stray_moves, "gateway_exit": code,
-                           "recording": rec, "startup_s": t_up, "datagrams_sent": uav.sent}
+                           "recording": rec, "startup_s": t_up, "datagrams_sent": uav.sent,
+                           "status": probe.times_s if probe else [],
+                           "status_missed": probe.missed if probe else 0}
     if rec:
         out.update(recording_figures(Path(rec), changed))
     return out
@@ -370,13 +379,21 @@ def main(argv: list[str] | None = None) -> int:
                   f"{pct(an, 50):>6.1f} ms {pct(an, 99):>6.1f} ms {pct(ins, 50):>7.1f} ms "
                   f"{pct(ins, 99):>6.1f} ms {pct(de, 50):>7.1f} ms {pct(de, 99):>6.1f} ms")
         print()
-        first = results[0] if results else None
-        if first:
-            p99 = pct(first["changed"], 99)
-            print(f"target: p99 < {TARGET_P99_1K_S * 1e3:.0f} ms on the {first['field']} field "
-                  f"({first['nodes']} nodes): measured {p99 * 1e3:.1f} ms -> "
-                  f"{'MET' if p99 < TARGET_P99_1K_S else 'NOT MET'} "
-                  f"(ratio target/p99 {TARGET_P99_1K_S / p99:.2f})")
+        for res, target in zip(results, (TARGET_P99_1K_S, TARGET_P99_5K_S), strict=False):
+            p99 = pct(res["changed"], 99)
+            base = BASELINE_P99_S.get(res["field"])
+            was = (f", before the planner process {base * 1e3:.0f} ms: now {p99 / base:.2f}x"
+                   if base else "")
+            print(f"target: changed p99 <= {target * 1e3:.0f} ms on the {res['field']} field "
+                  f"({res['nodes']} nodes): measured {p99 * 1e3:.1f} ms -> "
+                  f"{'MET' if p99 <= target else 'NOT MET'}{was}")
+        for res in results:
+            st = [v * 1e3 for v in res["status"]]
+            print(f"status queryable on {res['field']}: {len(st)} answers, p50 "
+                  f"{pct(st, 50):.1f} ms, p99 {pct(st, 99):.1f} ms, max "
+                  f"{max(st, default=float('nan')):.1f} ms, {res['status_missed']} unanswered "
+                  f"-> {'MET' if st and max(st) <= TARGET_STATUS_S * 1e3 and not res['status_missed'] else 'NOT MET'}"
+                  f" (target <= {TARGET_STATUS_S * 1e3:.0f} ms throughout)")
         print()
         print(f"{'field':>7} {'recording span':>15} {'replay --check':>15} {'exit':>5} "
               f"{'x real time':>12} (target >= {TARGET_REPLAY_X:.0f}x)")

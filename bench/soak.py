@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _procs import (  # noqa: E402
     PY,
     Fleet,
+    StatusProbe,
     free_port,
     free_tcp_port,
     grid_field_file,
@@ -48,7 +49,9 @@ from adapters.zenoh_session import open_session  # noqa: E402
 
 FIELD_ID = "soak"
 TARGET_GROWTH = 0.10
-TARGET_P99_S = 0.25
+TARGET_P99_S = 0.120            # issue #11: 20k-node decision p99 <= 120 ms (was 171 ms)
+BASELINE_P99_S = 0.171
+TARGET_STATUS_S = 0.050
 
 
 def scenario_toml(path: Path, rows: int, n: int = 5, speed_mps: float = 3.0) -> Path:
@@ -113,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     rss: list[tuple[float, int]] = []
     status: dict[str, Any] | None = None
+    probe: StatusProbe | None = None
     uav_sent = uav_dropped = -1
     t0 = time.monotonic()
 
@@ -128,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         # connected only to the gateway), so those are counted from the status and recording
         subs = [session.declare_subscriber(f"fieldgw/{FIELD_ID}/ugv/*/waypoint", watch.on_wp)]
         fleet.start_ugvs(fpath, FIELD_ID, names, starts, z_port, a.speed_mps, timeout=120)
+        probe = StatusProbe(session, FIELD_ID).start()
         say(f"{a.ugvs} mock UGVs up; starting the mock UAV (5 tracks at 5 Hz)")
         uav = fleet.start_other(PY + ["mock", "uav", "--mavlink",
                                       f"udpout:127.0.0.1:{mav_port}", "--field", str(fpath),
@@ -154,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         m = re.search(r"sent (\d+) frames, dropped (\d+)", uav.stderr_text())
         if m:
             uav_sent, uav_dropped = int(m.group(1)), int(m.group(2))
+        probe.stop()
         status = query_status(session, FIELD_ID)
         rss_end = vmrss_kb(gw.pid)
         with watch.lock:
@@ -200,8 +206,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'planner steps':<40} {len(dec):>16}")
     print(f"{'decision time p50':<40} {pct(dec, 50) * 1e3:>13.1f} ms")
     ok = pct(dec, 99) <= TARGET_P99_S
-    print(f"{'decision time p99':<40} {pct(dec, 99) * 1e3:>13.1f} ms {'<= 250 ms':>14} "
-          f"{'MET' if ok else 'NOT MET'}")
+    print(f"{'decision time p99':<40} {pct(dec, 99) * 1e3:>13.1f} ms {'<= 120 ms':>14} "
+          f"{'MET' if ok else 'NOT MET'} (was {BASELINE_P99_S * 1e3:.0f} ms: now "
+          f"{pct(dec, 99) / BASELINE_P99_S:.2f}x)")
+    st = [v * 1e3 for v in (probe.times_s if probe else [])]
+    missed = probe.missed if probe else 0
+    st_ok = bool(st) and max(st) <= TARGET_STATUS_S * 1e3 and not missed
+    print(f"{'status answer p99 / max':<40} {pct(st, 99):>6.1f} / {max(st, default=0):.1f} ms "
+          f"{'<= 50 ms':>14} {'MET' if st_ok else 'NOT MET'} ({len(st)} answers, {missed} "
+          "unanswered)")
     print(f"{'decision time max':<40} {max(dec, default=float('nan')) * 1e3:>13.1f} ms")
     print(f"{f'gateway RSS after warm-up ({warm_s:.0f} s)':<40} "
           f"{(base or 0) / 1024:>12.1f} MiB")

@@ -15,10 +15,16 @@ stop it (its whole process group), never leaving orphans.
 Each process gets its own process group (``start_new_session``), so :func:`stop` ends it and
 its children with one signal to that group and nothing else. Stdout and stderr are read by
 threads (the child never blocks on a full pipe).
+
+Every process started here is also registered: at interpreter exit, and when this process is
+told to stop (SIGTERM, SIGHUP), every registered process still running is stopped, so a test
+run or bench killed from outside leaves nothing behind (:func:`install_stop_handlers`, done
+on import from the main thread).
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import queue
@@ -30,7 +36,46 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
-__all__ = ["free_port", "free_tcp_port", "start", "stop", "stop_popen", "wait_for", "Proc"]
+__all__ = ["free_port", "free_tcp_port", "start", "stop", "stop_popen", "wait_for", "Proc",
+           "stop_all", "install_stop_handlers"]
+
+_STARTED: list[subprocess.Popen[str]] = []
+_LOCK = threading.Lock()
+
+
+def _register(p: subprocess.Popen[str]) -> None:
+    with _LOCK:
+        _STARTED[:] = [q for q in _STARTED if q.poll() is None]
+        _STARTED.append(p)
+
+
+def stop_all(timeout: float = 3.0) -> None:
+    """Stop every process started by :func:`start` (or registered) that still runs."""
+    with _LOCK:
+        procs = list(reversed(_STARTED))
+        _STARTED.clear()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            stop_popen(p, timeout)
+
+
+def _on_signal(signum: int, _frame: object) -> None:
+    stop_all()
+    # then as the signal's default would: exit, with the conventional code
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
+def install_stop_handlers() -> None:
+    """Stop every started process at exit and on SIGTERM / SIGHUP (main thread only; a
+    handler someone else installed is kept)."""
+    atexit.register(stop_all)
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        with contextlib.suppress(ValueError, OSError):
+            if signal.getsignal(sig) in (signal.SIG_DFL, None):
+                signal.signal(sig, _on_signal)
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -132,6 +177,7 @@ def start(cmd: Sequence[str], ready_pattern: str = "READY", timeout: float = 20.
     """
     p = subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True, env=env, bufsize=1, stdin=subprocess.DEVNULL)
+    _register(p)
     assert p.stdout is not None and p.stderr is not None
     proc = Proc(p, "")
     threading.Thread(target=_pump, args=(p.stderr, proc._stderr), daemon=True).start()
@@ -186,3 +232,6 @@ def stop_popen(p: subprocess.Popen[str], timeout: float = 5.0) -> int | None:
 def stop(proc: Proc | subprocess.Popen[str], timeout: float = 5.0) -> int | None:
     """Stop a process started by :func:`start` (or any Popen in its own session)."""
     return stop_popen(proc.popen if isinstance(proc, Proc) else proc, timeout)
+
+
+install_stop_handlers()

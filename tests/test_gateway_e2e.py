@@ -113,6 +113,25 @@ def test_bad_config_is_one_line_exit_2(tmp_path):
     assert r.returncode == 2 and "mission.what" in r.stderr
 
 
+@pytest.mark.parametrize("body, key", [
+    ('[zenoh]\nmode = "router"\nlisten = ["tcp/127.0.0.1:1"]\nlease_ms = -4\n', "zenoh"),
+    ('[mavlink]\nurl = "udpin:127.0.0.1:99999"\n', "mavlink.url"),
+    ('[mavlink]\nsigning_key_file = "missing.key"\n', "signing_key_file"),
+    ('[gateway]\nreplan_period_s = 0\n', "replan_period_s"),
+])
+def test_a_rejected_config_has_no_side_effect(tmp_path, body, key):
+    """Validated before anything is opened: no recording, no log line, one error line."""
+    _field(tmp_path)
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[record]\ndir = "runs"\n' + body)
+    r = subprocess.run(CMD + ["run", "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=60, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and key in lines[0], r.stderr
+    assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").glob("*.mcap"))
+
+
 def test_print_config_shows_every_default():
     r = subprocess.run(CMD + ["run", "--print-config"], capture_output=True, text=True,
                        timeout=60)
@@ -155,6 +174,7 @@ def test_port_in_use_is_one_clear_line(tmp_path):
     errors = [x for x in r.stderr.splitlines() if "error" in x]
     assert len(errors) == 1 and str(port) in errors[0] and "in use" in errors[0]
     assert "Traceback" not in r.stderr
+    assert not list(tmp_path.glob("runs/*.mcap"))        # the sockets open first
 
 
 def test_zenoh_port_in_use_is_one_clear_line(tmp_path):

@@ -112,3 +112,47 @@ def test_runtime_failures_exit_1_bad_input_exits_2(monkeypatch: pytest.MonkeyPat
         assert cli.main(["run"]) == code, exc
         lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(lines) == 1 and str(exc) in lines[0]
+
+
+@pytest.mark.timeout(60)
+def test_a_bench_stopped_with_sigterm_leaves_no_process_behind(tmp_path: Path) -> None:
+    """Issue #12: a bench killed with SIGTERM left its gateway and mock UGVs running, each in
+    its own process group. Whatever imports tests/procs.py (the benches do, through
+    bench/_procs.py) now stops what it started on SIGTERM."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    script = tmp_path / "bench_like.py"
+    script.write_text(
+        "import sys, time\n"
+        f"sys.path.insert(0, {str(Path(__file__).resolve().parents[1] / 'bench')!r})\n"
+        "import _procs\n"
+        "child = _procs.start([sys.executable, '-c', "
+        "'import time; print(\"READY\", flush=True); time.sleep(300)'], 'READY')\n"
+        "print('CHILD', child.pid, flush=True)\n"
+        "time.sleep(300)\n", encoding="utf-8")
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        assert line.startswith("CHILD"), line
+        child = int(line.split()[1])
+        os.kill(child, 0)                                  # it runs
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=20)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            os.killpg(child, signal.SIGKILL)
+            raise AssertionError("the bench's child survived its SIGTERM")
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)

@@ -133,7 +133,7 @@ class Gateway:
         Called on the loop thread only. An exception here is a crash (see module docstring).
         """
         core = self.core
-        if core is None or self._stop.is_set():
+        if core is None or self.rec is None or self._stop.is_set():
             return
         t = time.time_ns() if now_ns is None else now_ns
         try:
@@ -402,6 +402,11 @@ class Gateway:
             key = load_signing_key(str(cfg.path(cfg.mavlink["signing_key_file"])))
         self.core = Mission(self.f, cfg.ugvs, self.params, cfg.starts, settings_from(cfg, key))
         self._start_worker()       # builds its planner while the links open
+        # the sockets first: a port in use leaves no recording behind (datagrams that come
+        # before the recording is open are dropped, see feed)
+        self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
+        self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
+        self._warn_exposure()
         rendered = render_config(replace(cfg, params=self.params))
         meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
                 "config": rendered, "field": cfg.field,
@@ -419,11 +424,16 @@ class Gateway:
                      len(self.resume["visited"]))
         self.rec.write_viz_field(self.f.to_geojson(), time.time_ns())
         log.info("recording to %s", self.rec.path)
-        self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
-        self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
+        # survey: links opened by gateway.runtime.survey_stage before the field existed
+        if self.mav is None:
+            self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
+        if self.session is None:
+            self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
         self._warn_exposure()
-        self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
-                            self._on_ugv_event, tap=self._tap_any_thread, **_link_kwargs(cfg))
+        if self.link is None:
+            self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
+                                self._on_ugv_event, tap=self._tap_any_thread,
+                                **_link_kwargs(cfg))
         self.link.serve_status(self.status)
         ok = await asyncio.to_thread(self.worker.wait_ready, _WORKER_START_S)
         if not ok or not self.worker.alive:
