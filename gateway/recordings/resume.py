@@ -91,11 +91,12 @@ def _check_same_field(rec: Recording, field: Field, steps: list[RecordedStep]) -
     if meta.graph_hash is not None:
         if meta.graph_hash != want:
             other = recorded_field(rec, meta)
-            them = f" ({describe_graph(other)})" if other is not None else ""
+            them = f"{describe_graph(other)}, " if other is not None else ""
             raise BadRecordError(path, "metadata mission",
-                                 f"recorded on another field: {GRAPH_HASH_KEY} "
-                                 f"{meta.graph_hash} is not this field's {want} "
-                                 f"({describe_graph(field)}){them}; resume needs the same field")
+                                 f"recorded on another field ({them}{GRAPH_HASH_KEY} "
+                                 f"{meta.graph_hash}) than this mission's ("
+                                 f"{describe_graph(field)}, {want}); resume needs the same "
+                                 "field")
         return
     # Recorded before the hash existed: at least every node named must exist here.
     other = recorded_field(rec, meta)
