@@ -29,8 +29,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 import zenoh
@@ -126,8 +125,7 @@ def _ground_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     return _M_PER_DEG * math.hypot(lat2 - lat1, dlon * k)
 
 
-@dataclass(frozen=True)
-class _Anchor:
+class _Anchor(NamedTuple):
     t_ns: int          # the UGV's stamp
     rx_ns: int         # our receive clock
     lat: float
@@ -203,11 +201,11 @@ class JumpGuard:
             stamp_dt = (st.t_ns - a.t_ns) / 1e9
             dt = max(rx_dt, min(stamp_dt, rx_dt + self.stamp_credit_s))
             limit = self.max_speed_mps * dt + self.slack_m
-            d = _ground_m(a.lat, a.lon, st.lat, st.lon)
             if (a.x_m is not None and a.y_m is not None and st.x_m is not None
-                    and st.y_m is not None):
-                d = max(d, math.hypot(st.x_m - a.x_m, st.y_m - a.y_m))
-            if d > limit:
+                    and st.y_m is not None
+                    and math.hypot(st.x_m - a.x_m, st.y_m - a.y_m) > limit):
+                return "jump"
+            if _ground_m(a.lat, a.lon, st.lat, st.lon) > limit:
                 return "jump"
             self._anchor[ugv] = new
             return None

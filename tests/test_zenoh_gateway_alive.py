@@ -123,6 +123,8 @@ def test_ugv_holds_at_once_when_the_gateway_closes_and_resumes_on_the_next_waypo
         assert all(abs(_xy(s)[0] - x_hold) < 1e-6 for s in later)
         assert -8.0 < x_hold < -1.0, x_hold            # between node 0 (-10.5) and 1 (-0.5)
         assert t_hold - t_gone < 1.0, t_hold - t_gone
+        print(f"FIGURE hold after the gateway closed its link: {t_hold - t_gone:.3f} s, "
+              f"stopped at x = {x_hold:.2f} m (mid-edge)")
         # the gateway comes back: its token alone does not move the UGV ...
         link2 = open_link()
         time.sleep(1.5)

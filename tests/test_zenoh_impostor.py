@@ -88,6 +88,9 @@ def test_impostor_states_on_another_ugvs_key_are_rejected_while_it_drives() -> N
         assert any(s.status == "driving" for s in seen)
         c = gw.link.counters
         assert c["rej_jump"] >= 0.8 * sent[0] - 5, (c, sent)
+        print(f"FIGURE impostor: {sent[0]} forged states, {c['rej_jump']} rej_jump, "
+              f"{c.get('rej_stale', 0)} rej_stale; worst offset of an accepted ugv2 state from "
+              f"its real edge {worst:.4f} m")
         # ugv1 never affected
         assert all(s.node == 0 for s in gw.states("ugv1"))
 
@@ -131,5 +134,7 @@ def test_forged_waypoint_does_not_stall_the_ugv() -> None:
         c = gw.link.counters
         assert c.get("tx_resend", 0) >= 1, c
         assert stalled_s < 10, stalled_s
+        print(f"FIGURE forged hold: ugv1 reached its node {stalled_s:.2f} s after the forged "
+              f"hold stopped it ({c.get('tx_resend', 0)} re-sends)")
         st: UgvState = gw.last_state("ugv1")
         assert st.status == "idle"
