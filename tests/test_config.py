@@ -614,3 +614,19 @@ def test_toml_writer_round_trips_any_plain_table(table):
 
     text = "\n".join(toml_table("t", table))
     assert tomllib.loads(text)["t"] == table
+
+
+def test_the_configs_the_repository_writes_load(tmp_path):
+    """The fault rig's and the benches' mission configs (the demo's is run end to end)."""
+    from bench._procs import mission_toml
+    from tests.fault_rig import FaultRig
+
+    for speedup in (1.0, 8.0):
+        root = tmp_path / f"rig{speedup}"
+        root.mkdir()
+        cfg = load_config(FaultRig(root, speedup=speedup).config_path)   # starts nothing yet
+        assert cfg.gateway.ugv_speed_mps == speedup <= cfg.gateway.max_ugv_speed_mps
+    for speed in (1.0, 4.0, 12.0):
+        p = mission_toml(tmp_path / f"bench{speed}.toml", tmp_path / "f.geojson", "bench",
+                         ["u1", "u2"], [0, 5], 14550, 7447, tmp_path / "runs", speed)
+        assert load_config(p).gateway.ugv_speed_mps == speed
