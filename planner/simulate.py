@@ -292,50 +292,90 @@ def _finish(res: SimResult, visited: np.ndarray, todo: np.ndarray, dist: np.ndar
     res.ugv_conflicts = tracker.ugv_conflicts
 
 
-def _sweep_order(f: Field, starts: Sequence[int]) -> list[list[int]]:
-    """Boustrophedon tours: node rows split evenly among the UGVs, swept end to end."""
-    from planner.scenario import _node_rows
-
-    rows = [r[np.argsort(f.xy_m[r, 0])] for r in _node_rows(f)]
+def _tours(lines: list[list[np.ndarray]], along: np.ndarray, across: np.ndarray,
+           starts: Sequence[int], xy: np.ndarray) -> list[list[int]]:
+    """Boustrophedon tours: rows split evenly among the UGVs (bands, each to the UGV whose
+    start is nearest its first row), swept end to end, each from its end nearer the last
+    point; a row may offer alternative lines (a box row's two long sides), the nearer is
+    taken."""
     n = len(starts)
-    bands = np.array_split(np.arange(len(rows)), n)
-    # give each UGV the band whose first row is nearest its start (greedy, in index order)
+    bands = np.array_split(np.arange(len(lines)), n)
     free = list(range(n))
     tours = []
-    for k, s in enumerate(starts):
-        sy = f.xy_m[s, 1]
-        bi = min(free, key=lambda b: (min(abs(f.xy_m[rows[int(i)][0], 1] - sy)
-                                          for i in bands[b]) if len(bands[b]) else 1e18, b))
+
+    def key_row(i: int) -> float:
+        return float(across[lines[i][0][0]])
+
+    for s in starts:
+        sy = float(across[s])
+        bi = min(free, key=lambda b: (min(abs(key_row(int(i)) - sy) for i in bands[b])
+                                      if len(bands[b]) else 1e18, b))
         free.remove(bi)
         band = [int(i) for i in bands[bi]]
-        if band and abs(f.xy_m[rows[band[-1]][0], 1] - sy) < abs(f.xy_m[rows[band[0]][0], 1] - sy):
+        if band and abs(key_row(band[-1]) - sy) < abs(key_row(band[0]) - sy):
             band = band[::-1]
         tour: list[int] = []
-        x = f.xy_m[s, 0]
-        for j, ri in enumerate(band):
-            r = list(rows[ri])
-            if j == 0 and abs(f.xy_m[r[-1], 0] - x) < abs(f.xy_m[r[0], 0] - x) or j > 0 and tour and abs(f.xy_m[r[-1], 0] - f.xy_m[tour[-1], 0]) < abs(
-                    f.xy_m[r[0], 0] - f.xy_m[tour[-1], 0]):
-                r = r[::-1]
-            tour.extend(int(v) for v in r)
+        cur = int(s)
+        for ri in band:
+            def near(L: np.ndarray, cur: int = cur) -> float:
+                return float(min(np.hypot(*(xy[L[0]] - xy[cur])), np.hypot(*(xy[L[-1]] - xy[cur]))))
+            line = min(lines[ri], key=near)
+            if abs(along[line[-1]] - along[cur]) < abs(along[line[0]] - along[cur]):
+                line = line[::-1]
+            tour.extend(int(v) for v in line)
+            cur = int(line[-1])
         tours.append(tour)
-        del k
     return tours
 
 
+def _sweep_lines(f: Field, coverage: str) -> tuple[list[list[np.ndarray]], np.ndarray,
+                                                   np.ndarray]:
+    """What the lawnmower sweeps: node rows along the row axis (nodes), or per box row its
+    two long-side lines (rows); and the along/across coordinates."""
+    from planner.swaths import _along_across, axis_rows, box_rows, long_sides
+
+    along, across = _along_across(f)
+    if coverage == "nodes":
+        return [[r] for r in axis_rows(f)], along, across
+    sides = long_sides(f)
+    lines = []
+    for row in box_rows(f):
+        alt = []
+        for j in (0, 1):
+            # the side of each box on the same side of the row (more across first)
+            pts: list[int] = []
+            for b in row:
+                a_, b_ = sides[b]
+                hi_, lo_ = (a_, b_) if across[a_].mean() >= across[b_].mean() else (b_, a_)
+                side = hi_ if j == 0 else lo_
+                pts += sorted((int(v) for v in side), key=lambda v: along[v])
+            alt.append(np.array(pts, dtype=np.int64))
+        lines.append(alt)
+    return lines, along, across
+
+
 def lawnmower(f: Field, sc: ResolvedScenario, starts: Sequence[int], clearance_m: float = 1.0,
-              max_steps: int = 100_000) -> SimResult:
+              max_steps: int = 100_000, coverage: str = "nodes") -> SimResult:
     """The boustrophedon baseline: rows split evenly among the UGVs and swept, ignoring
-    obstacles, one edge per step, reported like :func:`simulate`."""
+    obstacles, one edge per step, reported like :func:`simulate`.
+
+    ``coverage = "nodes"`` sweeps every node row; ``"rows"`` one long side of every box
+    row (the nearer one), rows along the field's row axis (also on turned fields)."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import dijkstra
 
+    from planner.swaths import swath_box
+
     A = sp.csr_matrix((f.length_m, (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
+    lines, along, across = _sweep_lines(f, coverage)
     routes: list[list[int]] = []
-    for s, tour in zip(starts, _sweep_order(f, starts), strict=True):
+    for s, tour in zip(starts, _tours(lines, along, across, starts, f.xy_m), strict=True):
         route = [int(s)]
         for wp in tour:
             if wp == route[-1]:
+                continue
+            if f.edge_index(route[-1], wp) >= 0:
+                route.append(wp)
                 continue
             _, pred = dijkstra(A, indices=route[-1], return_predecessors=True)
             seg = [wp]
@@ -345,13 +385,17 @@ def lawnmower(f: Field, sc: ResolvedScenario, starts: Sequence[int], clearance_m
         routes.append(route)
     phi = f.phi()
     todo = phi > 0
+    sbox = swath_box(f)
+    rows_done: set[int] = set()
     res = SimResult("lawnmower", "lawnmower", sc.scenario.name, f.name, f.n_nodes)
+    res.coverage = coverage
     tracker = _Tracker(f, sc, clearance_m)
     visited = np.zeros(f.n_nodes, dtype=bool)
     visited[list(starts)] = True
     pos = [r[0] for r in routes]
     res.positions.append(list(pos))
     dist = np.zeros(len(starts))
+    ugv_steps = np.zeros(len(starts), dtype=np.int64)
     step_s = sc.scenario.step_s
     steps = max(len(r) for r in routes) - 1
     for i in range(min(steps, max_steps)):
@@ -359,8 +403,12 @@ def lawnmower(f: Field, sc: ResolvedScenario, starts: Sequence[int], clearance_m
         new = [r[min(i + 1, len(r) - 1)] for r in routes]
         for k in range(len(pos)):
             if new[k] != pos[k]:
-                dist[k] += float(f.length_m[f.edge_index(pos[k], new[k])])
+                e = f.edge_index(pos[k], new[k])
+                dist[k] += float(f.length_m[e])
+                ugv_steps[k] += 1
                 visited[new[k]] = True
+                if sbox[e] >= 0:
+                    rows_done.add(int(sbox[e]))
         tracker.step(t_s, step_s, pos, new)
         res.obstacles.append([[o.track_id, round(o.x_m, 3), round(o.y_m, 3)]
                               for o in sc.true_obstacles_at(t_s)])
@@ -368,6 +416,12 @@ def lawnmower(f: Field, sc: ResolvedScenario, starts: Sequence[int], clearance_m
         res.positions.append(list(pos))
         res.step_time_s.append(0.0)
         res.steps = i + 1
-    res.reason = "covered" if np.all(visited[todo]) else "max_steps"
-    _finish(res, visited, todo, dist, tracker)
+    if coverage == "rows":
+        res.rows_covered = len(rows_done)
+        ok = len(rows_done) >= len(f.boxes)
+    else:
+        ok = bool(np.all(visited[todo]))
+    res.reason = "covered" if ok else "max_steps"
+    _finish(res, visited, todo, dist, tracker, ugv_steps,
+            None if coverage == "nodes" else len(rows_done) / max(len(f.boxes), 1))
     return res

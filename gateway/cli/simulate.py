@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -25,8 +26,14 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--scenario", default="regular",
                    help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file "
                         "(default regular)")
-    p.add_argument("--mode", choices=["complete", "paper"], default="complete",
-                   help="complete (default: never stalls) or paper (Algorithm 1 as written)")
+    p.add_argument("--mode", choices=["complete", "greedy", "paper"], default="complete",
+                   help="complete (default: follow OR-tools route plans within the cells), "
+                        "greedy (nearest goal, no routes) or paper (Algorithm 1 as written)")
+    p.add_argument("--coverage", choices=["nodes", "rows"], default="nodes",
+                   help="nodes (default: visit every node with phi > 0) or rows (drive one "
+                        "long side of every row box)")
+    p.add_argument("--route-budget", type=float, default=2.0, metavar="S",
+                   help="OR-tools time budget per route plan, seconds (default 2)")
     p.add_argument("--planner", choices=["adaptive", "lawnmower"], default="adaptive",
                    help="adaptive (default) or the lawnmower baseline")
     g = p.add_mutually_exclusive_group()
@@ -57,9 +64,11 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--ugvs", "", f"must be 1..{f.n_nodes}")
         starts = default_starts(f, args.ugvs)
     p = Params(mode=args.mode)
+    if not (math.isfinite(args.route_budget) and 0 <= args.route_budget <= 3600):
+        raise InputError("--route-budget", "", f"must be 0..3600 s, not {args.route_budget}")
     t0 = time.perf_counter()
     if args.planner == "lawnmower":
-        res = lawnmower(f, sc, starts)
+        res = lawnmower(f, sc, starts, coverage=args.coverage)
     else:
         tty = sys.stderr.isatty()
 
@@ -68,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"\rstep {i + 1}  H {r.H:,.1f}", end="", file=sys.stderr, flush=True)
 
         res = simulate(f, sc, p, starts, max_steps=args.max_steps, clock=time.perf_counter,
-                       on_step=progress)
+                       on_step=progress, coverage=args.coverage,
+                       route_budget_s=args.route_budget)
         if tty:
             print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     wall = time.perf_counter() - t0
@@ -86,8 +96,10 @@ def run(args: argparse.Namespace) -> int:
         plot_time(f, res.positions, res.obstacles,
                   png.with_name(png.stem + "_time" + (png.suffix or ".png")), title)
     mo = res.min_obstacle_distance_m
+    what = "rows" if args.coverage == "rows" else "nodes"
+    blocked = "".join(f", node {v} blocked ({c})" for v, c in sorted(res.blocked.items()))
     print(f"{res.planner} ({res.mode}) on {res.field}, scenario {res.scenario}: {res.reason} "
-          f"after {res.steps} steps, {res.covered_fraction:.1%} covered, "
+          f"after {res.steps} steps, {res.covered_fraction:.1%} of {what} covered{blocked}, "
           f"{res.distance_m['total']:.0f} m driven, min distance to machinery "
           f"{'-' if mo is None else f'{mo:.2f} m'}, {wall:.2f} s")
     return 0
