@@ -250,3 +250,80 @@ def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
         for s in subs:
             s.undeclare()
         bystander.close()
+
+
+@pytest.mark.timeout(120)
+def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str) -> None:
+    """``fieldgw ugv-bridge`` on the mock ArduPilot rover: the gateway's token drops while the
+    rover drives, the bridge sets HOLD (status ``holding``, the rover stops), and the next
+    waypoint drives it on."""
+    import asyncio
+
+    from adapters.zenoh_payloads import Waypoint
+    from planner.geo import LocalFrame
+
+    start_ll = (38.5382, -121.7617)
+    frame = LocalFrame(*start_ll)
+
+    def wp(seq: int, node: int, x: float, y: float) -> Waypoint:
+        lat, lon = frame.to_geodetic(x, y)
+        return Waypoint(seq=seq, t_ns=time.time_ns(), node=node, lat=float(lat),
+                        lon=float(lon), x_m=x, y_m=y)
+
+    watch = Watch()
+    bystander = open_session({"mode": "client", "connect": [router]})
+    sub = bystander.declare_subscriber(state_key(FIELD_ID, "ugv1"), watch)
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    sessions: list[Any] = []
+    procs: list[Proc] = []
+
+    def open_link() -> UgvLink:
+        s = open_session({"mode": "client", "connect": [router]})
+        sessions.append(s)
+        return UgvLink(s, FIELD_ID, ["ugv1"], loop, lambda ev: None)
+
+    try:
+        udp = free_port()
+        procs.append(start([sys.executable, "-m", "sitl_mocks.rover", "--mavlink",
+                            f"udpout:127.0.0.1:{udp}", "--start",
+                            f"{start_ll[0]},{start_ll[1]}", "--speed-mps", "2"], "READY", 20))
+        procs.append(start(CMD + ["ugv-bridge", "--ugv", "ugv1", "--field-id", FIELD_ID,
+                                  "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh-mode",
+                                  "client", "--zenoh-connect", router, "--ack-timeout-s",
+                                  "0.3"], "READY ugv1", 30))
+        link = open_link()
+        assert wait_for(lambda: watch.last("ugv1") is not None, 10)
+        time.sleep(0.5)
+        link.publish_waypoint("ugv1", wp(1, 5, 0.0, 30.0))       # 30 m north at 2 m/s
+        assert wait_for(lambda: (s := watch.last("ugv1")) is not None and s.speed_mps > 1.0
+                        and float(frame.to_enu(s.lat, s.lon)[1]) > 3.0, 15), watch.last("ugv1")
+        t_gone = time.monotonic()
+        link.close()
+        assert wait_for(lambda: any(s.status == "holding" for _, s in watch.of(
+            "ugv1", t_gone)), 5), (watch.last("ugv1"), procs[1].stderr_text()[-2000:])
+        t_hold = min(t for t, s in watch.of("ugv1", t_gone) if s.status == "holding")
+        time.sleep(1.5)
+        last = watch.last("ugv1")
+        assert last is not None and last.status == "holding" and last.speed_mps < 0.05, last
+        y_hold = float(frame.to_enu(last.lat, last.lon)[1])
+        assert 3.0 < y_hold < 25.0, y_hold                       # stopped short of the target
+        print(f"FIGURE bridge: rover in HOLD {t_hold - t_gone:.2f} s after the gateway closed, "
+              f"at {y_hold:.1f} m of 30")
+        link2 = open_link()
+        time.sleep(1.0)
+        assert watch.last("ugv1").status == "holding"            # type: ignore[union-attr]
+        link2.publish_waypoint("ugv1", wp(2, 5, 0.0, 30.0))
+        assert wait_for(lambda: watch.last("ugv1").node == 5, 30), watch.last("ugv1")
+        link2.close()
+    finally:
+        for p in reversed(procs):
+            stop(p)
+        sub.undeclare()
+        bystander.close()
+        for s in sessions:
+            s.close()
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5)
+        loop.close()
