@@ -178,10 +178,11 @@ class GatewaySection(Section, frozen=True, kw_only=True, forbid_unknown_fields=T
     max_duration_s: Annotated[float, Meta(ge=0, le=10_000_000, extra=_unit(
         "s", "0: no limit; > 0: the mission gives up after this long (exit 1)"))] = 0.0
     max_tracks: Annotated[int, Meta(ge=1, le=10_000, extra=_unit(
-        "tracks", "tracks kept at once; a new track beyond the cap is dropped and "
-                  "counted"))] = 64
+        "tracks", "obstacle tracks held at once; when full, the ones nearest the field are "
+                  "kept and the others dropped, counted"))] = 64
     blocked_timeout_s: Annotated[float, Meta(gt=0, le=86_400, extra=_unit(
-        "s", "a node blocked this long is given up for the mission and reported"))] = 300.0
+        "s", "a node no safe path reaches for this long is given up (logged); when only such "
+             "nodes are left the mission ends, exit 1"))] = 300.0
     max_ugv_speed_mps: Annotated[float, Meta(gt=0, le=1000, extra=_unit(
         "m/s", "UGV states that jump faster than this are rejected (`rej_jump`); at least "
                "`ugv_speed_mps`"))] = 5.0
