@@ -54,6 +54,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--secure", action="store_true",
                    help="through a Zenoh router with TLS + user/password + access control "
                         "(examples/secure; certificates generated into OUT/secure/certs)")
+    p.add_argument("--survey", action="store_true",
+                   help="no field file: the gateway builds the field from the mock UAV's live "
+                        "survey (noisy FIELD_ROW_BOX detections, FIELD_SURVEY_STATUS), "
+                        "docs/field-file.md")
     p.set_defaults(func=run)
 
 
@@ -169,11 +173,13 @@ def run(args: argparse.Namespace) -> int:
     mav_port = _free_port(socket.SOCK_DGRAM)
     z_port = _free_port(socket.SOCK_STREAM)
     speed = 1.0 * args.speedup
+    # --survey: the field exists only in the UAV's reports (the file is the mock UAV's truth)
+    field_keys = ('field = ""\nrows_from_uav = true\nrows_wait_s = 20' if args.survey
+                  else f'field = "field.geojson"\nstarts = {_STARTS}')
     cfg = f"""[mission]
 field_id = "demo"
-field = "field.geojson"
+{field_keys}
 ugvs = ["ugv1", "ugv2", "ugv3"]
-starts = {_STARTS}
 mode = "complete"
 
 [planner]
@@ -233,9 +239,13 @@ dir = "runs"
             zflags = ["--zenoh-connect", z_ep]
             if sec is not None:
                 zflags += ["--zenoh-mode", "client", "--zenoh-config", str(sec / f"{u}.json5")]
+            # --survey: the UGVs know no field either, only where they stand
+            lat, lon = (float(v) for v in f.frame.to_geodetic(*f.xy_m[s]))
+            where = (["--start", f"{lat:.9f},{lon:.9f}",
+                      "--origin", f"{f.frame.lat0_deg},{f.frame.lon0_deg}"] if args.survey
+                     else ["--field", str(out / "field.geojson"), "--start-node", str(s)])
             c = _Child(u, py + [
-                "mock", "ugv", "--id", u, "--field-id", "demo",
-                "--field", str(out / "field.geojson"), "--start-node", str(s),
+                "mock", "ugv", "--id", u, "--field-id", "demo", *where,
                 "--speed-mps", str(speed), "--turn-rate-dps", str(90.0 * args.speedup),
                 *zflags], logs / f"{u}.log")
             children.append(c)
@@ -245,7 +255,11 @@ dir = "runs"
         say("3 mock UGVs up; starting the mock UAV")
         uav = _Child("uav", py + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav_port}",
                                   "--field", str(out / "field.geojson"), "--scenario", scen_arg,
-                                  "--time-scale", str(args.speedup)], logs / "uav.log")
+                                  "--time-scale", str(args.speedup),
+                                  *(["--survey", "--survey-jitter-m", "0.1", "--survey-miss",
+                                     "0", "--survey-dup", "0.3", "--survey-false", "0.2",
+                                     "--seed", "1"] if args.survey else [])],
+                    logs / "uav.log")
         children.append(uav)
         uav.wait_line("READY", 30)
         say("mock UAV flying; mission running")

@@ -34,10 +34,10 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(render_config(cfg))
         return 0
-    if cfg.rows_from_uav:
-        raise InputError(cfg.source, "key mission.rows_from_uav",
-                         "rows from the UAV are recorded but a mission still needs a field file "
-                         "in this version")
+    if cfg.rows_from_uav:            # the field from the UAV's survey (docs/field-file.md)
+        code = _surveyed(cfg, args)
+        if code is not None:
+            return code
     fpath = cfg.path(cfg.field)
     field = load_field(fpath, origin=cfg.origin)
     if cfg.starts:
@@ -54,3 +54,41 @@ def run(args: argparse.Namespace) -> int:
 
     return run_gateway(cfg, field, fpath.read_text(encoding="utf-8"), resume,
                        args.foxglove_port if args.foxglove else None)
+
+
+def _surveyed(cfg: Any, args: argparse.Namespace) -> int | None:
+    """``mission.rows_from_uav``: survey, then run (the survey helper's part of run).
+
+    With ``--resume`` the recording's surveyed field is used again (no new survey). A field
+    file that exists is refined by the rows; ``field = ""`` (or a missing file) surveys from
+    the rows alone.
+    """
+    import logging
+
+    from planner.field import Field
+
+    if args.resume:
+        from adapters.mcap_read import open_recording
+        from gateway.recordings.contents import field_of
+        from gateway.recordings.resume import resume_state
+        from gateway.runtime.runner import run_gateway
+
+        with open_recording(Path(args.resume)) as rec:
+            field = field_of(rec, args.resume)
+        resume = resume_state(Path(args.resume), list(cfg.ugvs), field)
+        import json
+
+        return run_gateway(cfg, field, json.dumps(field.to_geojson()), resume,
+                           args.foxglove_port if args.foxglove else None)
+    base: Field | None = None
+    if cfg.field:
+        fpath = cfg.path(cfg.field)
+        if fpath.exists():
+            base = load_field(fpath, origin=cfg.origin)
+        else:
+            logging.getLogger("fieldgw.survey").info(
+                "mission.field %s does not exist: the field comes from the UAV's rows alone",
+                fpath)
+    from gateway.runtime.survey_stage import run_surveyed_gateway
+
+    return run_surveyed_gateway(cfg, base, args.foxglove_port if args.foxglove else None)

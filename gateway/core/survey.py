@@ -32,7 +32,7 @@ import numpy as np
 
 from adapters.events import RowBox, SurveyStatus
 from planner.errors import FieldError
-from planner.field import Field
+from planner.field import Field, parse_field
 from planner.geo import LocalFrame, mean_origin
 from planner.survey import MergeParams, RowMerger
 
@@ -76,7 +76,12 @@ def build_field(merger: RowMerger, frame: LocalFrame, base: Field | None, versio
                      base.boundary_m if base else (), name)
     doc = f.to_geojson()
     doc["fieldgw"]["survey"] = {"version": version, "reason": reason, **merger.summary()}
-    return SurveyField(f, json.dumps(doc), version, reason)
+    text = json.dumps(doc)
+    # the mission runs on the field as read back from its GeoJSON (coordinates to 9 decimals),
+    # so that replay, plot and resume, which read the recorded text, get the same numbers
+    g = parse_field(json.loads(text), name, (frame.lat0_deg, frame.lon0_deg),
+                    merger.p.max_link_m)
+    return SurveyField(g, text, version, reason)
 
 
 class SurveyPhase:

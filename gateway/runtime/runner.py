@@ -62,6 +62,7 @@ from gateway.core.events import (
     MavlinkIn,
     PlanDone,
     RecordingFailed,
+    Resumed,
     RoutesDone,
     StateIn,
     Stop,
@@ -404,8 +405,11 @@ class Gateway:
         self._start_worker()       # builds its planner while the links open
         # the sockets first: a port in use leaves no recording behind (datagrams that come
         # before the recording is open are dropped, see feed)
-        self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
-        self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
+        # (a survey, gateway.runtime.survey_stage, opened them before the field existed)
+        if self.mav is None:
+            self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
+        if self.session is None:
+            self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
         self._warn_exposure()
         rendered = render_config(replace(cfg, params=self.params))
         meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
@@ -419,18 +423,12 @@ class Gateway:
         self.rec.declare_topic(TOPIC_PLANNER_STEP, dict)
         if self.resume:
             self.rec.link_previous(self.resume["path"], self.resume.get("last_t_ns"))
-            self.core.restore(self.resume["visited"], self.resume["positions"])
-            log.info("resumed from %s: %d nodes already visited", self.resume["path"],
-                     len(self.resume["visited"]))
+            self.feed(Resumed(str(self.resume["path"]),
+                              tuple(int(v) for v in self.resume["visited"]),
+                              {str(k): int(v) for k, v in self.resume["positions"].items()}))
         self.rec.write_viz_field(self.f.to_geojson(), time.time_ns())
         log.info("recording to %s", self.rec.path)
-        # survey: links opened by gateway.runtime.survey_stage before the field existed
-        if self.mav is None:
-            self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
-        if self.session is None:
-            self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
-        self._warn_exposure()
-        if self.link is None:
+        if self.link is None:           # (or the survey stage's)
             self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
                                 self._on_ugv_event, tap=self._tap_any_thread,
                                 **_link_kwargs(cfg))

@@ -1,0 +1,252 @@
+"""The survey before a mission whose field comes from the UAV (``mission.rows_from_uav``).
+
+:func:`run_surveyed_gateway` opens the gateway's links (MAVLink, Zenoh: the UGVs see the
+gateway from the start and are told to hold), collects the UAV's FIELD_ROW_BOX and
+FIELD_SURVEY_STATUS with the pure :class:`gateway.core.survey.SurveyPhase` until the start rule
+holds (``done``, or ``rows_wait_s`` without a new row), and then hands the open links to an
+ordinary :class:`gateway.runtime.runner.Gateway` run on the surveyed field. That field is the
+recording's ``field.geojson`` attachment (so ``inspect``, ``replay --check``, ``plot`` and
+``run --resume`` use exactly that graph), is written next to the recording as
+``<recording>.field.geojson``, and the survey's rows and status are recorded on ``/rows`` and
+``/survey/status``. docs/field-file.md describes the rules.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+from adapters.events import RowBox, SurveyStatus
+from adapters.mavlink_codec import MavlinkDecoder
+from adapters.mavlink_transport import MavlinkTransport
+from adapters.topics import TOPIC_ROWS, TOPIC_SURVEY_STATUS
+from adapters.zenoh_payloads import UgvState, Waypoint
+from gateway.config import MissionConfig
+from gateway.core.survey import SurveyField, SurveyPhase
+from gateway.runtime.runner import Gateway, _link_kwargs, _zenoh_table
+from planner.field import DEFAULT_ORIGIN, Field
+from planner.geo import LocalFrame
+from planner.survey import MergeParams
+
+__all__ = ["SurveyStage", "SurveyedGateway", "run_surveyed_gateway"]
+
+log = logging.getLogger("fieldgw.survey")
+
+_MAX_KEPT_EVENTS = 500_000          # rows/statuses kept for the recording (then counted)
+
+
+def _get(section: Any, key: str, default: Any) -> Any:
+    try:
+        v = section[key]
+    except (KeyError, TypeError, AttributeError):
+        v = getattr(section, key, default)
+    return default if v is None else v
+
+
+class SurveyStage:
+    """The links open, the survey collected, the UGVs held (see the module docstring)."""
+
+    def __init__(self, cfg: MissionConfig, base: Field | None,
+                 signing_key: bytes | None = None) -> None:
+        self.cfg = cfg
+        m = cfg.mission if hasattr(cfg, "mission") else {}
+        self.phase = SurveyPhase(
+            MergeParams(merge_iou=float(_get(m, "row_merge_iou", 0.5)),
+                        min_confidence=float(_get(m, "min_row_confidence", 0.5))),
+            rows_wait_s=float(cfg.rows_wait_s), base=base, origin=cfg.origin)
+        frame = base.frame if base is not None else LocalFrame(*(cfg.origin or DEFAULT_ORIGIN))
+        mav = cfg.mavlink
+        self.decoder = MavlinkDecoder(
+            frame, int(_get(mav, "uav_sysid", 1)), signing_key, field_bounds=None,
+            max_obstacle_speed_mps=float(_get(cfg.gateway, "max_obstacle_speed_mps", 15.0)),
+            uav_timeout_s=float(_get(mav, "uav_timeout_s", 5.0)), emit_raw=False)
+        self.stream = not str(_get(mav, "url", "udpin:")).startswith(("udp", "udpin", "udpout"))
+        self.kept: list[tuple[int, Any]] = []
+        self.dropped_events = 0
+        self.held: set[str] = set()
+        self._seq: dict[str, int] = {}
+        self.mav: MavlinkTransport | None = None
+        self.session: Any = None
+        self.link: Any = None
+        self._stop = asyncio.Event()
+        # where the links deliver: the stage now, the gateway after hand_over
+        self._on_datagram: Any = self._survey_datagram
+        self._on_ugv: Any = self._survey_ugv
+        self._on_tap: Any = None
+
+    # ------------------------------------------------------------------ links
+
+    async def open(self) -> None:
+        from adapters.ugv_link import UgvLink
+        from adapters.zenoh_session import open_session
+
+        cfg = self.cfg
+        loop = asyncio.get_running_loop()
+        self.mav = await MavlinkTransport(
+            cfg.mavlink["url"], lambda d, t: self._on_datagram(d, t)).open()
+        self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
+        self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
+                            lambda ev: self._on_ugv(ev), tap=self._tap, **_link_kwargs(cfg))
+        log.info("surveying: waiting for the UAV's rows (MAVLink %s); the mission starts on "
+                 "FIELD_SURVEY_STATUS done or %.0f s without a new row", cfg.mavlink["url"],
+                 self.phase.rows_wait_ns / 1e9)
+        print(f"READY gateway {json.dumps({'mavlink': self.mav.local_address, 'phase': 'survey'})}",
+              flush=True)
+
+    def _tap(self, direction: str, key: str, payload: bytes, t_ns: int) -> None:
+        fn = self._on_tap
+        if fn is not None:
+            fn(direction, key, payload, t_ns)
+
+    async def close(self) -> None:
+        if self.link is not None:
+            with contextlib.suppress(Exception):
+                self.link.close()
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.close()
+        if self.mav is not None:
+            with contextlib.suppress(Exception):
+                await self.mav.close()
+
+    # ------------------------------------------------------------------ inputs
+
+    def _keep(self, t_ns: int, ev: Any) -> None:
+        if len(self.kept) < _MAX_KEPT_EVENTS:
+            self.kept.append((t_ns, ev))
+        else:
+            self.dropped_events += 1
+
+    def _survey_datagram(self, data: bytes, t_ns: int) -> None:
+        recv = self.decoder.receive_stream if self.stream else self.decoder.receive_datagram
+        for ev in recv(data, t_ns):
+            if isinstance(ev, RowBox):
+                self.phase.on_row(ev, t_ns)
+                self._keep(t_ns, ev)
+            elif isinstance(ev, SurveyStatus):
+                first_done = ev.done and ev.survey_id not in self.phase.done_surveys
+                self.phase.on_status(ev, t_ns)
+                self._keep(t_ns, ev)
+                if first_done:
+                    log.info("survey %d done: %d rows sent, %d rows held", ev.survey_id,
+                             ev.rows_sent, self.phase.merger.n_rows)
+
+    def _survey_ugv(self, ev: Any) -> None:
+        """A UGV state while surveying: told to hold where it is (once)."""
+        if not isinstance(ev, UgvState) or ev.ugv in self.held:
+            return
+        self.held.add(ev.ugv)
+        seq = self._seq.get(ev.ugv, 0) + 1
+        self._seq[ev.ugv] = seq
+        # no graph yet: node 0 and the UGV's own position (hold means "stay where you are")
+        wp = Waypoint(seq, time.time_ns(), 0, float(ev.lat), float(ev.lon), 0.0, 0.0, True, ())
+        with contextlib.suppress(Exception):
+            self.link.publish_waypoint(ev.ugv, wp)
+        log.info("%s told to hold until the survey is done", ev.ugv)
+
+    # ------------------------------------------------------------------ the wait
+
+    async def wait(self) -> SurveyField | None:
+        """Until the start rule holds (None: stopped by a signal first)."""
+        period = float(_get(self.cfg.gateway, "replan_period_s", 0.5))
+        status_period = float(_get(self.cfg.gateway, "status_period_s", 1.0))
+        next_status = 0.0
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                signal.signal(sig, lambda *_a: loop.call_soon_threadsafe(self._stop.set))
+        while not self._stop.is_set():
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._stop.wait(), timeout=period)
+            now = time.time_ns()
+            self.decoder.tick(now)
+            sf = self.phase.poll(now)
+            if sf is not None:
+                log.info("survey complete (%s): %d rows, %d nodes, %d edges; the mission starts",
+                         sf.reason, len(sf.field.boxes), sf.field.n_nodes, sf.field.n_edges)
+                return sf
+            if time.monotonic() >= next_status:
+                next_status = time.monotonic() + status_period
+                st = self.phase.status()
+                log.info("surveying: %d row reports, %d rows held (%d low confidence)%s",
+                         st["rows_received"], st["rows"], st["low_confidence"],
+                         f"; {st['build_error']}" if st["build_error"] else "")
+        return None
+
+    def hand_over(self, gw: Gateway) -> None:
+        """The open links now deliver to the gateway."""
+        gw.mav, gw.session, gw.link = self.mav, self.session, self.link
+        self._on_datagram = gw._on_datagram
+        self._on_ugv = gw._on_ugv_event
+        self._on_tap = gw._tap_any_thread
+        self.mav = self.session = self.link = None
+
+
+class SurveyedGateway(Gateway):
+    """A gateway on a surveyed field: records the survey, writes the field file beside the
+    recording."""
+
+    def __init__(self, cfg: MissionConfig, sf: SurveyField, stage: SurveyStage,
+                 resume: dict[str, Any] | None = None) -> None:
+        super().__init__(cfg, sf.field, sf.geojson, resume)
+        self.survey = sf
+        self.stage = stage
+
+    async def _setup(self) -> None:
+        await super()._setup()
+        rec = self.rec
+        if rec is None:
+            return
+        path = Path(str(rec.path))
+        side = path.with_name(path.stem + ".field.geojson")
+        try:
+            side.write_text(self.survey.geojson + "\n", encoding="utf-8")
+            log.info("surveyed field written to %s", side)
+        except OSError as e:
+            log.error("cannot write the surveyed field next to the recording (%s): %s", side,
+                      e.strerror or e)
+        for t_ns, ev in self.stage.kept:
+            self._write(lambda r, t=t_ns, ev=ev: r.write_event(
+                TOPIC_SURVEY_STATUS if isinstance(ev, SurveyStatus) else TOPIC_ROWS, ev, t))
+        now = time.time_ns()
+        status = {**self.stage.phase.status(), "t_ns": now, "field_file": str(side),
+                  "kept_events": len(self.stage.kept),
+                  "dropped_events": self.stage.dropped_events}
+        self._write(lambda r: r.write_event(TOPIC_SURVEY_STATUS, status, now))
+
+
+def run_surveyed_gateway(cfg: MissionConfig, base: Field | None,
+                         foxglove_port: int | None = None) -> int:
+    """Survey, then run the mission on the surveyed field; returns the exit code."""
+    key = None
+    if cfg.mavlink["signing_key_file"]:
+        from adapters.mavlink_signing import load_signing_key
+
+        key = load_signing_key(str(cfg.path(cfg.mavlink["signing_key_file"])))
+
+    async def main() -> int:
+        stage = SurveyStage(cfg, base, key)
+        try:
+            await stage.open()
+            sf = await stage.wait()
+        except BaseException:
+            await stage.close()
+            raise
+        if sf is None:
+            await stage.close()
+            log.info("stopped before the survey was done: no mission")
+            print("RESULT " + json.dumps({"reason": "stopped while surveying",
+                                          **stage.phase.status()}), flush=True)
+            return 0
+        gw = SurveyedGateway(cfg, sf, stage)
+        gw.foxglove_port = foxglove_port
+        stage.hand_over(gw)
+        return await gw.run()
+
+    return asyncio.run(main())
