@@ -630,3 +630,15 @@ def test_the_configs_the_repository_writes_load(tmp_path):
         p = mission_toml(tmp_path / f"bench{speed}.toml", tmp_path / "f.geojson", "bench",
                          ["u1", "u2"], [0, 5], 14550, 7447, tmp_path / "runs", speed)
         assert load_config(p).gateway.ugv_speed_mps == speed
+
+
+def test_the_typical_config_of_the_docs_loads(tmp_path):
+    text = (ROOT / "docs" / "config.md").read_text(encoding="utf-8")
+    block = text.split("## A typical config", 1)[1].split("```toml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "certs").mkdir()
+    for n in ("ca.pem", "gateway.pem", "gateway-key.pem"):
+        (tmp_path / "certs" / n).write_text("pem\n")
+    (tmp_path / "signing.key").write_text("a passphrase\n")
+    (tmp_path / "mission.toml").write_text(block)
+    cfg = load_config(tmp_path / "mission.toml")
+    assert cfg.field_id == "north-40" and cfg.zenoh.mode == "client"
