@@ -484,6 +484,8 @@ class MavlinkDecoder:
                 self._reject(why, f"message id {msgid} from {sysid}/{compid}")
                 return True
         self.accepted[msgid] += 1
+        if msgid != MSG_HEARTBEAT:
+            self.link.heard(self._t_ns)
         if self._emit_raw:
             self._out.append(RawFrame(self._t_ns, msgid, sysid, compid, frame))
         if handler is not None:

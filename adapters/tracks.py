@@ -208,7 +208,8 @@ class LinkMonitor:
     """UAV link health from HEARTBEATs.
 
     The link is unknown until the first HEARTBEAT, up from then on, lost once ``timeout_s``
-    pass without one, and up again at the next.
+    pass without a HEARTBEAT or any other frame of the UAV (:meth:`heard`), and up again at
+    the next HEARTBEAT.
 
     Parameters
     ----------
@@ -231,6 +232,13 @@ class LinkMonitor:
             return None
         self.up = True
         return LinkHealth(t_ns, True, "heartbeat")
+
+    def heard(self, t_ns: int) -> None:
+        """Any other authentic frame of the UAV: keeps an up link up (it does not bring a
+        lost link back; only a HEARTBEAT does). Under a flood the kernel may drop the UAV's
+        few HEARTBEATs among thousands of frames; its other frames still say it talks."""
+        if self.up and (self.last_heartbeat_ns is None or t_ns > self.last_heartbeat_ns):
+            self.last_heartbeat_ns = t_ns
 
     def check(self, now_ns: int) -> LinkHealth | None:
         """The ``lost`` event if the link just timed out, else None."""

@@ -20,6 +20,7 @@ A sender with the UAV's system id and signing off sends, one phase after another
 
     frames = flood_phases(field, sysid=1)          # {"adsb": [...], "bad": [...], "far": [...]}
     sent = send_flood(port, field, rate_hz=5000)   # blocking; returns counts per phase
+    proc = start(flood_cmd(port, field_path), "READY flood")   # as its own process
 
     python -m tests.hostile_mavlink --port 14550 --field field.geojson [--phases adsb,bad,far]
 
@@ -45,7 +46,7 @@ from adapters.mavlink_codec import ADSB_EMITTER_SERVICE_SURFACE, MavlinkEncoder
 from planner.field import Field
 
 __all__ = ["flood_phases", "adsb_frames", "bad_frames", "far_frames", "send_flood",
-           "BAD_RADII", "BAD_WEIGHTS", "PHASES"]
+           "flood_cmd", "BAD_RADII", "BAD_WEIGHTS", "PHASES"]
 
 PHASES = ("adsb", "bad", "far")
 #: The radii of the issue, and a disc within the old 10 km limit but far beyond any field.
@@ -183,6 +184,16 @@ def send_flood(port: int, field: Field, sysid: int = 1, rate_hz: float = 5000.0,
     finally:
         sock.close()
     return counts
+
+
+def flood_cmd(port: int, field_path: Path | str, phases: Iterable[str] = PHASES,
+              rate_hz: float = 5000.0, adsb_s: float = 10.0, sysid: int = 1,
+              n_icao: int = 10_000) -> list[str]:
+    """The command line of the flood process (``python -m tests.hostile_mavlink ...``), e.g.
+    for :func:`tests.procs.start` with the ready line ``READY flood``."""
+    return [sys.executable, "-m", "tests.hostile_mavlink", "--port", str(port), "--field",
+            str(field_path), "--sysid", str(sysid), "--rate-hz", str(rate_hz), "--phases",
+            ",".join(phases), "--adsb-s", str(adsb_s), "--n-icao", str(n_icao)]
 
 
 def _main(argv: Sequence[str] | None = None) -> int:

@@ -258,3 +258,23 @@ def test_hotspot_weight_1e30_rejected_and_the_largest_accepted_keeps_phi_meaning
 def test_every_new_reason_is_counted() -> None:
     assert {"bad_radius", "too_large", "bad_weight"} <= set(REASONS)
     assert set(decoder().counters()) == {"accepted", *REASONS}
+
+
+# -- 5. the UAV's HEARTBEATs lost among the flood --------------------------------------------
+
+def test_the_uav_link_stays_up_while_its_other_frames_come() -> None:
+    """Under the flood the kernel drops datagrams; the UAV's few HEARTBEATs may be among
+    them. Its other authentic frames keep the link up (no ghosts of every track); only a
+    silence of every frame loses it, and only a HEARTBEAT brings it back."""
+    dec = decoder(uav_timeout_s=5.0)
+    enc = MavlinkEncoder(1)
+    assert any(getattr(e, "up", False) for e in dec.receive_datagram(enc.heartbeat(), 0))
+    for k in range(1, 20):                        # 19 s of positions, no HEARTBEAT
+        dec.receive_datagram(enc.global_position_int(*geo(5, 5), 30.0, 30.0), k * S)
+        assert dec.tick(k * S + S // 2) == []
+    lost = dec.tick(19 * S + 5 * S + 1)
+    assert len(lost) == 1 and not lost[0].up
+    dec.receive_datagram(enc.global_position_int(*geo(5, 5), 30.0, 30.0), 25 * S)
+    assert not dec.link.up                        # a position does not bring it back
+    back = [e for e in dec.receive_datagram(enc.heartbeat(), 26 * S) if hasattr(e, "up")]
+    assert back and back[0].up

@@ -239,3 +239,30 @@ def test_mavproxy_lists_the_heartbeat_sender_as_a_vehicle(tmp_path: Path) -> Non
     assert "link 1 OK" in out, out[-2000:]
     assert "Set vehicle 250" in out, out[-2000:]
     assert "type : 18" in out and "autopilot : 8" in out, out[-2000:]
+
+
+@pytest.mark.timeout(90)
+def test_the_running_gateway_is_a_system_mavsdk_discovers(tmp_path: Path) -> None:
+    """``fieldgw run`` on ``udpin``: a MAVSDK ground station sending to it (its own GCS
+    heartbeat, counted as ``wrong_sysid``) is answered with the gateway's HEARTBEAT and lists
+    it as system 250 with component 191."""
+    mavsdk = pytest.importorskip("mavsdk", minversion="4.1")
+    from tests.fault_rig import FaultRig
+
+    with FaultRig(tmp_path, ugvs=("ugv1",)) as rig:
+        rig.start_gateway()
+        sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(
+            mavsdk.ComponentType.GROUND_STATION))
+        try:
+            assert sdk.add_any_connection(f"udpout://127.0.0.1:{rig.mav_port}") \
+                == mavsdk.ConnectionResult.SUCCESS
+            seen: list[tuple[int, list[int]]] = []
+            deadline = time.monotonic() + 15
+            while time.monotonic() < deadline and not (seen and seen[0][1]):
+                time.sleep(0.2)
+                seen = [(s.get_system_id(), list(s.component_ids())) for s in sdk.get_systems()]
+            assert seen == [(250, [191])], seen
+        finally:
+            sdk.destroy()
+        counters = rig.status()["counters"]
+    assert counters.get("mavlink_rejected_wrong_sysid", 0) >= 1, counters
