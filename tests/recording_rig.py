@@ -48,17 +48,20 @@ class Mission:
     steps: list[dict[str, Any]] = field(default_factory=list)
     states: dict[str, list[int]] = field(default_factory=dict)   # nodes each UGV reported
     placeholders: dict[str, int] = field(default_factory=dict)   # position while not joined
+    state_docs: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
 
 def record_mission(folder: Path, rows: int = 3, cols: int = 3, n_steps: int = 8,
                    join_step: int = 3, with_hash: bool = True,
                    step_override: dict[int, bytes] | None = None,
                    field_bytes: bytes | None = None,
-                   meta_override: dict[str, str] | None = None) -> Mission:
+                   meta_override: dict[str, str] | None = None,
+                   state_override: dict[tuple[str, int], bytes] | None = None) -> Mission:
     """A short mission on a ``rows`` x ``cols`` grid: ugv1 and ugv2 from the start, ugv3
     joining at ``join_step`` (before that it sits at a placeholder node, inactive, as the
     gateway records a UGV that has not joined). ``step_override`` replaces step payloads by
-    index; ``field_bytes`` the field attachment; ``meta_override`` metadata keys."""
+    index; ``field_bytes`` the field attachment; ``meta_override`` metadata keys;
+    ``state_override`` the payload of a UGV's n-th state sample."""
     StepInputs, run_step = _core()
     from planner.fast import FastPlanner
     from planner.weights import MudCache
@@ -88,8 +91,11 @@ def record_mission(folder: Path, rows: int = 3, cols: int = 3, n_steps: int = 8,
         lat, lon = f.frame.to_geodetic(float(f.xy_m[node, 0]), float(f.xy_m[node, 1]))
         st = {"t_ns": t_ns, "lat": float(lat), "lon": float(lon), "heading_deg": 0.0,
               "speed_mps": 0.0, "node": node, "status": "idle"}
-        rec.write_zenoh("in", state_key(FIELD_ID, ugv), json.dumps(st).encode(), t_ns)
-        out.states.setdefault(ugv, []).append(node)
+        seen = out.states.setdefault(ugv, [])
+        data = (state_override or {}).get((ugv, len(seen)), json.dumps(st).encode())
+        rec.write_zenoh("in", state_key(FIELD_ID, ugv), data, t_ns)
+        out.state_docs.setdefault(ugv, []).append(st)
+        seen.append(node)
 
     t = T0
     for k in range(n_steps):

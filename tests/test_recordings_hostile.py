@@ -201,13 +201,18 @@ def _replace(doc: Any, path: tuple[Any, ...], value: Any) -> Any:
 @st.composite
 def _mutation(draw: st.DrawFn, steps: list[dict[str, Any]]) -> tuple[int, bytes]:
     k = draw(st.integers(0, len(steps) - 1))
+    return k, draw(_rewrite(steps[k]))
+
+
+@st.composite
+def _rewrite(draw: st.DrawFn, doc: Any) -> bytes:
     kind = draw(st.sampled_from(["subtree", "subtree", "subtree", "drop", "bytes", "deep"]))
-    doc = steps[k]
     if kind == "bytes":
-        return k, draw(st.binary(max_size=64))
+        return draw(st.binary(max_size=64))
     if kind == "deep":
         depth = draw(st.integers(1000, 100_000))
-        return k, b'{"inputs": {"positions": ' + b"[" * depth + b"]" * depth + b"}}"
+        key = draw(st.sampled_from([b"inputs", b"node", b"lat", b"extra"]))
+        return b'{"' + key + b'": ' + b"[" * depth + b"]" * depth + b"}"
     paths = _paths(doc)
     path = draw(st.sampled_from(paths))
     if kind == "drop" and path:
@@ -222,16 +227,17 @@ def _mutation(draw: st.DrawFn, steps: list[dict[str, Any]]) -> tuple[int, bytes]
         new = _replace(doc, parent, node)
     else:
         new = _replace(doc, path, draw(_VALUE))
-    return k, json.dumps(new, allow_nan=True).encode()   # NaN / Infinity, as a sender may
+    return json.dumps(new, allow_nan=True).encode()   # NaN / Infinity, as a sender may
 
 
 _BASE: dict[str, Any] = {}
 
 
-def _base_steps(tmp: Path) -> list[dict[str, Any]]:
+def _base(tmp: Path) -> tuple[list[dict[str, Any]], dict[str, list[dict[str, Any]]]]:
     if "steps" not in _BASE:
-        _BASE["steps"] = record_mission(tmp / "base").steps
-    return _BASE["steps"]
+        m = record_mission(tmp / "base")
+        _BASE["steps"], _BASE["states"] = m.steps, m.state_docs
+    return _BASE["steps"], _BASE["states"]
 
 
 @settings(max_examples=60, deadline=None,
@@ -240,10 +246,21 @@ def _base_steps(tmp: Path) -> list[dict[str, Any]]:
 def test_random_rewrites_never_crash(tmp_path_factory: pytest.TempPathFactory,
                                      capsys: pytest.CaptureFixture[str],
                                      data: st.DataObject) -> None:
+    from adapters.errors import BadRecordError
+    from gateway.recordings.resume import resume_state
+    from planner.field import grid_field
+
     tmp = tmp_path_factory.mktemp("rw")
-    steps = _base_steps(tmp)
-    k, payload = data.draw(_mutation(steps))
-    m = record_mission(tmp, step_override={k: payload})
+    steps, states = _base(tmp)
+    if data.draw(st.booleans()):
+        k, payload = data.draw(_mutation(steps))
+        m = record_mission(tmp, step_override={k: payload})
+        where = ["/planner/step", f"record {k}"]
+    else:                                        # a UGV state sample rewritten
+        ugv = data.draw(st.sampled_from(sorted(states)))
+        i = data.draw(st.integers(0, len(states[ugv]) - 1))
+        m = record_mission(tmp, state_override={(ugv, i): data.draw(_rewrite(states[ugv][i]))})
+        where = ["never"]                        # states are input: skipped, never an error
     commands = [_replay_argv(m.path), ["inspect", str(m.path)]]
     if data.draw(st.integers(0, 3)) == 0:         # plot is slower: a quarter of the examples
         commands.append(["plot", str(m.path), "-o", str(tmp / "p")])
@@ -251,6 +268,10 @@ def test_random_rewrites_never_crash(tmp_path_factory: pytest.TempPathFactory,
         rc, err, out = _run(argv, capsys)
         assert rc in (0, 1, 2), (argv, rc, err)
         if rc == 2:
-            _one_error_line(rc, err, str(m.path), "/planner/step", f"record {k}")
+            _one_error_line(rc, err, str(m.path), *where)
         elif rc == 1:
             assert "differs" in out + "\n".join(err), (out, err)
+    try:
+        resume_state(m.path, ["ugv1", "ugv2", "ugv3"], grid_field(3, 3))
+    except BadRecordError as e:
+        assert "\n" not in str(e) and all(w in str(e) for w in where), str(e)
