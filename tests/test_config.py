@@ -29,6 +29,7 @@ from gateway.config import (
     render_config,
 )
 from planner.errors import InputError
+from planner.model import Params
 
 ROOT = Path(__file__).resolve().parent.parent
 CMD = [sys.executable, "-m", "gateway"]
@@ -474,6 +475,25 @@ def test_params_from_recordings_old_and_new():
     assert params_from_recording({}, "rec", "paper").mode == "paper"
     with pytest.raises(InputError, match="rec"):
         params_from_recording({"planner": {"alpha": -1}}, "rec")
+
+
+@pytest.mark.parametrize(("planner", "key"), [
+    ({"n_lookahead": 1e9}, "planner.n_lookahead"),
+    ({"N": 10 ** 9}, "planner.N"),
+    ({"alpha": float("nan")}, "planner.alpha"),
+    ({"safety_horizon_s": 1e30}, "planner.safety_horizon_s"),
+    ({"v0_mps": "fast"}, "planner.v0_mps"),
+    ({"lambda": [1, 2]}, "planner.lambda"),
+])
+def test_a_hostile_recorded_planner_table_is_refused_naming_the_key(planner, key):
+    """Replay takes its planner parameters from the recording: same bounds as a config."""
+    with pytest.raises(InputError) as ei:
+        params_from_recording({"planner": planner}, "rec.mcap (mission.toml)")
+    assert ei.value.where == f"key {key}" and "\n" not in str(ei.value)
+    with pytest.raises(InputError, match="mission.mode"):
+        params_from_recording({"mission": {"mode": "turbo"}}, "rec")
+    # unknown keys of another version are skipped, not refused
+    assert params_from_recording({"planner": {"future_knob": 1, 3: 4}}, "rec") == Params()
 
 
 def test_docs_list_every_key_with_its_default_unit_and_bounds():

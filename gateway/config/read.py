@@ -14,7 +14,7 @@ import os
 import re
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -390,22 +390,37 @@ def params_from_recording(doc: Mapping[str, Any], source: str,
     """The planner parameters a recorded run used, from its ``mission.toml`` attachment.
 
     Reads the ``[planner]`` table as written by :func:`render_config` (the effective values,
-    safety horizon and UGV speed included) and the mode of ``[mission]``; keys that are not
-    planner parameters (``route_budget_s``) are skipped, so recordings of older and newer
-    versions both read. ``default_mode`` serves when ``[mission]`` has no mode.
+    safety horizon and UGV speed included) and the mode of ``[mission]``, within the same
+    bounds as a mission config (a recording cannot ask replay for ``n_lookahead = 1e9``).
+    Keys a recording of another version may carry that are not planner parameters are
+    skipped, so recordings of older and newer versions both read. ``default_mode`` serves
+    when ``[mission]`` has no mode.
 
     Raises
     ------
     InputError
-        A value is not a valid planner parameter.
+        A value is not a valid planner parameter (naming ``source`` and the key).
     """
     pl = doc.get("planner", {}) if isinstance(doc, Mapping) else {}
     mi = doc.get("mission", {}) if isinstance(doc, Mapping) else {}
     if not isinstance(pl, Mapping) or not isinstance(mi, Mapping):
         raise InputError(source, "", "[planner] and [mission] must be tables")
-    known = {f.name for f in fields(Params)}
-    vals = {k: v for k, v in pl.items() if PLANNER_ALIASES.get(k, k) in known}
-    vals["mode"] = mi.get("mode", default_mode)
-    return Params.from_mapping(vals, source)
+    vals, written = _planner_aliases(
+        {k: v for k, v in pl.items()
+         if isinstance(k, str) and PLANNER_ALIASES.get(k, k) in PlannerSection.__struct_fields__},
+        source)
+    try:
+        sec = _convert({"planner": vals}, source).planner
+    except InputError as e:
+        k = e.where.removeprefix("key planner.")
+        raise InputError(source, f"key planner.{written.get(k, k)}", e.problem) from None
+    kw: dict[str, Any] = {k: getattr(sec, k) for k in PARAM_KEYS}
+    kw.update({k: getattr(sec, k) for k in DERIVED_KEYS if getattr(sec, k) is not UNSET})
+    mode = mi.get("mode", default_mode)
+    try:
+        return Params(**kw, mode=mode)
+    except InputError as e:
+        where = "mission.mode" if e.where == "mode" else f"planner.{e.where}"
+        raise InputError(source, f"key {where}", e.problem) from None
 
 
