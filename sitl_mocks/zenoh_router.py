@@ -16,7 +16,7 @@ import threading
 from collections.abc import Sequence
 
 from adapters.errors import AdapterError
-from adapters.zenoh_session import open_session, settings_from_flags
+from adapters.zenoh_session import exposure_warning, open_session, settings_from_flags
 from planner.errors import InputError
 
 __all__ = ["main"]
@@ -37,6 +37,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
         settings = settings_from_flags("router", args.listen, args.connect, args.config)
+        warning = exposure_warning(settings)
+        if warning:
+            print(f"zenoh_router: warning: {warning}", file=sys.stderr, flush=True)
         session = open_session(settings, source=args.config or "zenoh router flags")
     except (InputError, AdapterError) as e:
         print(f"zenoh_router: error: {e}", file=sys.stderr)
