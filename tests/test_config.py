@@ -170,6 +170,9 @@ def test_problems_say_what_is_allowed(tmp_path):
         "must be one of 'complete', 'greedy', 'paper', not 'fast'"
     assert problem("[mission]\nbogus = 1").startswith("unknown key (known: field_id, field,")
     assert "belongs in [gateway]" in problem("[planner]\nreplan_period_s = 1")
+    assert problem('[planner]\nmode = "paper"') == "unknown key here: it belongs in [mission]"
+    assert problem("[gateway]\nsysid = 3") == "unknown key here: it belongs in [mavlink]"
+    assert problem("[mission]\nugv_speed_mps = 3") == "unknown key here: it belongs in [gateway]"
     # zenoh's own complaints, without their Rust debug wrapping
     assert problem('[zenoh.access_control]\nenabled = "x"').endswith(
         'invalid type: string "x", expected a boolean')

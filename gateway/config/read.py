@@ -230,6 +230,11 @@ def _explain(msg: str, d: dict[str, Any]) -> tuple[str, str]:
         key += f"[{s}]" if isinstance(s, int) else (f".{s}" if key else str(s))
     where = f"key {key}" if key else ""
     if unknown:
+        name = str(steps[-1])
+        home = [sec for sec, cls in SECTIONS.items() if name in cls.__struct_fields__
+                and [sec] != steps[:-1] and not (sec == "planner" and name in DERIVED_KEYS)]
+        if home and len(steps) == 2:
+            return where, f"unknown key here: it belongs in [{home[0]}]"
         known = fields_at(steps[:-1])
         return where, f"unknown key (known: {', '.join(known)})" if known else "unknown key"
     value: Any = d
