@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import json
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +46,10 @@ class Mission:
 
     path: Path
     field: Field
-    steps: list[dict[str, Any]] = field(default_factory=list)
-    states: dict[str, list[int]] = field(default_factory=dict)   # nodes each UGV reported
-    placeholders: dict[str, int] = field(default_factory=dict)   # position while not joined
-    state_docs: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    steps: list[dict[str, Any]] = dc_field(default_factory=list)
+    states: dict[str, list[int]] = dc_field(default_factory=dict)   # nodes each UGV reported
+    placeholders: dict[str, int] = dc_field(default_factory=dict)   # position while not joined
+    state_docs: dict[str, list[dict[str, Any]]] = dc_field(default_factory=dict)
 
 
 def record_mission(folder: Path, rows: int = 3, cols: int = 3, n_steps: int = 8,
