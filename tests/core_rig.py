@@ -51,6 +51,7 @@ class CoreRig:
         self.now = T0
         self.enc = MavlinkEncoder(sysid=1)
         self.log: list[Any] = []
+        self.recorded: list[tuple[int, int, Any]] = []     # (seq, now_ns, event) as fed
 
     # -- time and input ---------------------------------------------------------------------
 
@@ -58,7 +59,7 @@ class CoreRig:
         """Advance the clock by ``dt_ns`` and hand ``ev`` to the core; plan requests are
         answered (at the same time) when ``auto_plan``. Returns every action."""
         self.now += dt_ns
-        acts = self.m.handle(ev, self.now)
+        acts = self._handle(ev)
         out = list(acts)
         while self.auto_plan:
             reqs = [a for a in acts if isinstance(a, RequestPlan)]
@@ -74,9 +75,13 @@ class CoreRig:
         self.log += out
         return out
 
+    def _handle(self, ev: Any) -> list[Any]:
+        self.recorded.append((len(self.recorded), self.now, ev))
+        return self.m.handle(ev, self.now)
+
     def _solve(self, job: PlanJob) -> list[Any]:
         res = self.solver.solve(job)
-        return self.m.handle(PlanDone(job.job, res.decision_time_s, res), self.now)
+        return self._handle(PlanDone(job.job, res.decision_time_s, res))
 
     def answer(self, dt_ns: int = 0) -> list[Any]:
         """Answer the oldest waiting plan request."""
@@ -145,9 +150,10 @@ class CoreRig:
         f = [a for a in acts if isinstance(a, Finish)]
         return f[0] if f else None
 
-    def run_to_end(self, max_steps: int = 2000) -> Finish:
+    def run_to_end(self, max_steps: int = 2000, uav: bool = True) -> Finish:
         """Drive every UGV to the node it is sent to, one arrival per UGV per step, until
-        the core finishes."""
+        the core finishes (``uav``: a HEARTBEAT with each timer tick, so the UAV link stays
+        up and unrefreshed tracks expire)."""
         pending: dict[str, int] = {}
         for a in self.log:
             if isinstance(a, SendWaypoint) and not a.wp.hold:
@@ -158,6 +164,8 @@ class CoreRig:
                 return fin
             if not pending:
                 acts = self.tick()
+                if uav:
+                    acts += self.heartbeat()
             else:
                 ugv, node = next(iter(pending.items()))
                 del pending[ugv]

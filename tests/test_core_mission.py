@@ -92,7 +92,7 @@ def test_a_stale_answer_is_ignored() -> None:
     rig.join_all()
     job = rig.jobs[0]
     out = rig.solver.solve(job)
-    wrong = PlanOutcome(job.job + 7, out.inputs, out.stepped, out.moves, out.decisions,
+    wrong = PlanOutcome(job.job + 7, out.plan, out.stepped, out.moves, out.decisions,
                         out.goals, out.H, out.H_after, out.cells, out.weights_key, out.send_back)
     assert rig.m.handle(PlanDone(job.job + 7, 0.0, wrong), rig.now) == []
     assert rig.m.pending is not None

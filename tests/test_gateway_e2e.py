@@ -55,10 +55,18 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
         break
     else:
         raise AssertionError("no /viz/ugv/ugv1 message")
+    # the whole gateway replays byte-identical: every waypoint and every planner step
     chk = subprocess.run(CMD + ["replay", str(recs[0]), "--check"], capture_output=True,
-                         text=True, timeout=120)
+                         text=True, timeout=240)
     assert chk.returncode == 0, chk.stdout + chk.stderr
-    assert "all decisions identical" in chk.stdout
+    assert "whole gateway replayed" in chk.stdout and "identical" in chk.stdout
+    n_wp = int(re.search(r"(\d+) waypoints", chk.stdout).group(1))
+    assert n_wp == waypoints, chk.stdout
+    n_steps = int(re.search(r"(\d+) planner steps", chk.stdout).group(1))
+    assert n_steps == counts["/planner/step"], chk.stdout
+    chk = subprocess.run(CMD + ["replay", str(recs[0]), "--check", "--planner-only"],
+                         capture_output=True, text=True, timeout=120)
+    assert chk.returncode == 0 and "all decisions identical" in chk.stdout, chk.stdout
     assert (out / "plots").is_dir() and any((out / "plots").glob("*.png"))
     if scenario == "regular":
         # a recording cut in the middle (a power cut): inspect and replay read what is
@@ -72,6 +80,11 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
         assert ins.returncode == 0 and "INCOMPLETE" in ins.stdout.upper(), ins.stdout
         chk = subprocess.run(CMD + ["replay", str(cut), "--check"], capture_output=True,
                              text=True, timeout=120)
+        assert chk.returncode == 1, chk.stdout + chk.stderr       # a partial check fails...
+        assert "only part of the mission was checked" in chk.stdout
+        assert re.search(r"\d+ waypoints and \d+ planner steps", chk.stdout), chk.stdout
+        chk = subprocess.run(CMD + ["replay", str(cut), "--check", "--allow-partial"],
+                             capture_output=True, text=True, timeout=120)
         assert chk.returncode == 0 and "ends early" in chk.stdout, chk.stdout + chk.stderr
         assert cut.read_bytes() == before
 
@@ -92,7 +105,7 @@ def test_replay_check_finds_a_divergence(tmp_path):
     rec.close()
     r = subprocess.run(CMD + ["replay", str(rec.path), "--check"], capture_output=True, text=True,
                        timeout=60)
-    assert r.returncode == 1 and "step 1 differs" in r.stdout
+    assert r.returncode == 1 and "step 1 differs" in r.stdout, r.stdout + r.stderr
 
 
 def test_bad_config_is_one_line_exit_2(tmp_path):

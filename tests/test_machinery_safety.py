@@ -296,7 +296,7 @@ def test_a_held_ugv_in_a_ghosts_way_is_planned_and_evades():
     free, held = m.ready()
     assert free == [] and held == [0, 1, 2]          # all within 15 m of the ghost: held
     out = Solver(F, m.p).solve(PlanJob(1, m.inputs(now, free), tuple(held)))
-    assert out.inputs.plan == (2,)                   # but ugv3 stands in its way
+    assert out.plan == (2,)                   # but ugv3 stands in its way
     k, move, reason = out.decisions[2]
     assert reason == Reason.EVADE and move is not None and not w.danger[move]
 

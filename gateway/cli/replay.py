@@ -1,4 +1,5 @@
-"""``fieldgw replay``: re-run a recorded mission's planner (--check) or re-send it (--live)."""
+"""``fieldgw replay``: re-run a recorded mission through the gateway's core (--check) or
+re-send it (--live)."""
 
 from __future__ import annotations
 
@@ -16,8 +17,6 @@ from typing import Any
 from gateway.recordings.resume import planner_steps
 from planner.errors import InputError
 from planner.fast import FastPlanner
-from planner.field import parse_field
-from planner.model import Params
 from planner.weights import MudCache
 
 
@@ -25,9 +24,13 @@ def add_parser(sub: Any) -> None:
     from gateway.cli.args import add_zenoh_flags
 
     p = sub.add_parser("replay", help="re-run or re-send a recorded mission",
-                       description="--check: re-run the planner on the recorded inputs in "
-                                   "recorded order and compare its decisions (exit 1 at the "
-                                   "first divergence). --live: re-send, in one time-ordered "
+                       description="--check: feed the recorded inputs (MAVLink datagrams, UGV "
+                                   "states and presence, timer ticks, plan completions, route "
+                                   "plans) through the same mission core with the recorded "
+                                   "clock and compare every waypoint and every planner step "
+                                   "(exit 1 at the first divergence, naming the message and "
+                                   "the field; --planner-only: re-run the planner steps "
+                                   "alone). --live: re-send, in one time-ordered "
                                    "stream, the recorded MAVLink datagrams to a UDP endpoint "
                                    "and the recorded UGV states (and liveliness tokens) to "
                                    "Zenoh, with their timing scaled by --rate.")
@@ -35,6 +38,16 @@ def add_parser(sub: Any) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--check", action="store_true")
     g.add_argument("--live", action="store_true")
+    p.add_argument("--planner-only", action="store_true",
+                   help="--check: re-run only the recorded planner steps (recordings made "
+                        "before whole-gateway replay are checked this way)")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="--check: a recording that ends early (cut, power loss) passes when "
+                        "its intact part matches (default: exit 1, saying how much was "
+                        "checked)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="--check: the MAVLink signing key file of a signed mission (the "
+                        "recording does not hold the key)")
     p.add_argument("--rate", type=float, default=1.0, help="--live speed factor (default 1)")
     p.add_argument("--mavlink", default="udpout:127.0.0.1:14550",
                    help="--live: where to send the MAVLink datagrams (udpout:HOST:PORT, "
@@ -48,56 +61,175 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _mission(rec: Any, path: Path) -> tuple[Any, Params]:
-    meta = rec.metadata().get("mission", {})
-    att = {a.name: a.data for a in rec.attachments()}
-    if "field.geojson" not in att:
-        raise InputError(str(path), "attachment field.geojson", "missing: not a fieldgw recording")
-    origin = tuple(float(x) for x in str(meta.get("origin", "")).split(",")) if meta.get(
-        "origin") else None
-    f = parse_field(json.loads(att["field.geojson"]), f"{path} (field.geojson)",
-                    origin)  # type: ignore[arg-type]
-    import tomllib
-
-    from gateway.config import params_from_recording
-
-    cfg = tomllib.loads(att["mission.toml"].decode()) if "mission.toml" in att else {}
-    return f, params_from_recording(cfg, f"{path} (mission.toml)",
-                                    str(meta.get("mode", "complete")))
-
-
 def run(args: argparse.Namespace) -> int:
     path = Path(args.file)
     if args.live:
         return _live(path, args)
-    from gateway.core.mission import StepInputs, run_step
+    if args.planner_only:
+        return _planner_only(path, args)
+    return _whole(path, args)
+
+
+def _planner_only(path: Path, args: argparse.Namespace) -> int:
+    """Re-run the recorded planner steps (validated) and compare their decisions."""
+    from gateway.core.planning import StepInputs, run_step
+    from gateway.recordings.contents import mission_meta, recorded_field, recorded_params
 
     steps, rec = planner_steps(path)
-    f, p = _mission(rec, path)
-    planner = FastPlanner(f, p)
-    cache = MudCache(f, p)
-    t0 = time.perf_counter()
-    tty = sys.stderr.isatty()
-    for i, (_t, st) in enumerate(steps):
-        res, _w = run_step(planner, f, p, StepInputs.from_json(st["inputs"]), cache)
-        want_moves = [None if m is None else int(m) for m in st["moves"]]
-        if list(res.moves) != want_moves or [d.reason for d in res.decisions] != st["reasons"]:
-            print(f"{path}: step {st['step']} differs: recorded moves {want_moves} "
-                  f"({st['reasons']}), re-run {list(res.moves)} "
-                  f"({[d.reason for d in res.decisions]})")
-            return 1
-        if tty and i % 20 == 0:
-            print(f"\rchecking step {i + 1}/{len(steps)}", end="", file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
-    if tty:
-        print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
-    span = rec.time_span()
+    try:
+        meta = mission_meta(rec)
+        f = recorded_field(rec, meta)
+        if f is None:
+            raise InputError(str(path), "attachment field.geojson",
+                             "missing: not a fieldgw recording")
+        p = recorded_params(rec, meta)
+        planner = FastPlanner(f, p)
+        cache = MudCache(f, p)
+        t0 = time.perf_counter()
+        tty = sys.stderr.isatty()
+        for i, (_t, st) in enumerate(steps):
+            res, _w = run_step(planner, f, p, StepInputs.from_json(st["inputs"]), cache)
+            want_moves = [None if m is None else int(m) for m in st["moves"]]
+            if list(res.moves) != want_moves or [d.reason for d in res.decisions] != \
+                    st["reasons"]:
+                print(f"{path}: step {st['step']} differs: recorded moves {want_moves} "
+                      f"({st['reasons']}), re-run {list(res.moves)} "
+                      f"({[d.reason for d in res.decisions]})")
+                return 1
+            if tty and i % 20 == 0:
+                print(f"\rchecking step {i + 1}/{len(steps)}", end="", file=sys.stderr,
+                      flush=True)
+        wall = time.perf_counter() - t0
+        if tty:
+            print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
+        span = rec.time_span()
+        end = rec.end_state
+    finally:
+        rec.close()
     real = (span[1] - span[0]) / 1e9 if span else 0.0
     speed = f", {real / wall:.0f}x real time" if wall > 0 and real > 0 else ""
-    end = "" if rec.end_state.complete else f" (recording ends early: {rec.end_state.describe()})"
-    print(f"{path}: {len(steps)} planner steps re-run, all decisions identical ({wall:.2f} s for "
-          f"{real:.1f} s of mission{speed}){end}")
-    return 0
+    print(f"{path}: {len(steps)} planner steps re-run, all decisions identical ({wall:.2f} s "
+          f"for {real:.1f} s of mission{speed}){_partial_note(end)}")
+    return _partial_exit(path, end, args, f"{len(steps)} planner steps")
+
+
+def _partial_note(end: Any) -> str:
+    return "" if end.complete else f" (recording ends early: {end.describe()})"
+
+
+def _partial_exit(path: Path, end: Any, args: argparse.Namespace, what: str) -> int:
+    if end.complete:
+        return 0
+    if args.allow_partial:
+        return 0
+    print(f"{path}: only part of the mission was checked ({what}, up to where the recording "
+          f"ends early: {end.describe()}); exit 1 (--allow-partial accepts it)")
+    return 1
+
+
+def _whole(path: Path, args: argparse.Namespace) -> int:
+    """Feed the recorded inputs through the core and compare every output."""
+    import tomllib
+
+    import msgspec
+
+    from adapters.errors import BadRecordError
+    from adapters.mcap_read import open_recording
+    from adapters.topics import (
+        ATTACHMENT_FIELD,
+        TOPIC_GATEWAY_EVENTS,
+        TOPIC_MAVLINK,
+        TOPIC_PLANNER_ROUTES,
+        TOPIC_PLANNER_STEP,
+        ugv_waypoint_topic,
+    )
+    from gateway.config import parse_config
+    from gateway.core import settings_from
+    from gateway.core.events import decode_record
+    from gateway.core.mission import Mission
+    from gateway.core.planning import Solver
+    from gateway.core.replay import Recorded, merge_inputs, replay
+    from gateway.recordings.contents import mission_meta, recorded_field
+    from gateway.recordings.resume import load_steps
+
+    rec = open_recording(path, verify=True)
+    try:
+        topics = {c.topic for c in rec.channels()}
+        if TOPIC_GATEWAY_EVENTS not in topics:
+            rec.close()
+            print(f"{path}: recorded before whole-gateway replay (no {TOPIC_GATEWAY_EVENTS}): "
+                  "checking the planner steps only", file=sys.stderr)
+            return _planner_only(path, args)
+        load_steps(rec, require_decisions=True)          # hostile steps: exit 2, one line
+        meta = mission_meta(rec)
+        f = recorded_field(rec, meta)
+        if f is None:
+            raise BadRecordError(str(path), f"attachment {ATTACHMENT_FIELD}", "missing: not a "
+                                 "fieldgw recording")
+        att = {a.name: a.data for a in rec.attachments()}
+        where = "attachment mission.toml"
+        try:
+            doc = tomllib.loads(att["mission.toml"].decode())
+            cfg = parse_config(doc, f"{path} ({where})", path.parent, check_files=False)
+        except KeyError:
+            raise BadRecordError(str(path), where, "missing") from None
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as e:
+            raise BadRecordError(str(path), where, str(e)) from None
+        except InputError as e:
+            raise BadRecordError(str(path), where, f"{e.where}: {e.problem}") from None
+        key = None
+        if cfg.mavlink["signing_key_file"]:
+            if not args.signing_key:
+                raise InputError(str(path), "mavlink.signing_key_file", "the mission was "
+                                 "signed: pass its key with --signing-key FILE")
+            from adapters.mavlink_signing import load_signing_key
+
+            key = load_signing_key(args.signing_key)
+        mission = Mission(f, cfg.ugvs, cfg.params, cfg.starts, settings_from(cfg, key))
+        solver = Solver(f, cfg.params)
+        datagrams = [(t, bytes(d)) for _tp, t, d in rec.messages([TOPIC_MAVLINK])]
+        events = []
+        for i, (_tp, t, d) in enumerate(rec.messages([TOPIC_GATEWAY_EVENTS])):
+            try:
+                events.append(decode_record(bytes(d)))
+            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as e:
+                raise BadRecordError(str(path), TOPIC_GATEWAY_EVENTS, str(e), i, t) from None
+        routes: dict[int, tuple[Any, str]] = {}
+        for i, (_tp, t, d) in enumerate(rec.messages([TOPIC_PLANNER_ROUTES])):
+            try:
+                r = msgspec.json.decode(bytes(d))
+                routes[int(r["job"])] = (r.get("routes"), str(r.get("error") or ""))
+            except (msgspec.DecodeError, KeyError, TypeError, ValueError, RecursionError) as e:
+                raise BadRecordError(str(path), TOPIC_PLANNER_ROUTES, f"not a route record "
+                                     f"({e})", i, t) from None
+        waypoints = {u: [Recorded(tp, i, t, bytes(d)) for i, (tp, t, d) in enumerate(
+            rec.messages([ugv_waypoint_topic(cfg.field_id, u)]))] for u in cfg.ugvs}
+        steps = [Recorded(tp, i, t, bytes(d)) for i, (tp, t, d) in
+                 enumerate(rec.messages([TOPIC_PLANNER_STEP]))]
+        result = rec.metadata().get("result", {})
+        span = rec.time_span()
+        end = rec.end_state
+    finally:
+        rec.close()
+    t0 = time.perf_counter()
+    rep = replay(mission, solver, merge_inputs(datagrams, events), waypoints, steps, routes,
+                 cfg.field_id)
+    wall = time.perf_counter() - t0
+    what = (f"{rep.inputs} inputs ({rep.datagrams} MAVLink datagrams), {rep.waypoints} "
+            f"waypoints and {rep.steps} planner steps")
+    if rep.divergence is not None:
+        print(f"{path}: {rep.divergence.describe()} (after {what} identical)")
+        return 1
+    crashed = '"error"' in result.get("reason", "")
+    unmatched = [u for u in rep.unmatched if not (crashed and "not replayed" in u)]
+    if unmatched and end.complete:
+        print(f"{path}: {unmatched[0]} (after {what} identical)")
+        return 1
+    real = (span[1] - span[0]) / 1e9 if span else 0.0
+    speed = f", {real / wall:.0f}x real time" if wall > 0 and real > 0 else ""
+    print(f"{path}: whole gateway replayed, {what} identical ({wall:.2f} s for {real:.1f} s "
+          f"of mission{speed}){_partial_note(end)}")
+    return _partial_exit(path, end, args, what)
 
 
 # ------------------------------------------------------------------------------------------

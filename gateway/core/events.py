@@ -16,7 +16,7 @@ import msgspec
 from adapters.zenoh_payloads import UgvState
 
 __all__ = ["MavlinkIn", "StateIn", "Joined", "Left", "Tick", "PlanDone", "RoutesDone",
-           "WorkerDied", "RecordingFailed", "Stop", "Event", "RecordedEvent", "EventRecord",
+           "Resumed", "WorkerDied", "RecordingFailed", "Stop", "Event", "RecordedEvent", "EventRecord",
            "record_of", "encode_record", "decode_record"]
 
 
@@ -72,6 +72,14 @@ class RoutesDone(msgspec.Struct, frozen=True, tag=True):
     error: str = ""
 
 
+class Resumed(msgspec.Struct, frozen=True, tag=True):
+    """``run --resume``: the nodes the earlier run visited and where its UGVs were last."""
+
+    source: str
+    visited: tuple[int, ...]
+    positions: dict[str, int]
+
+
 class WorkerDied(msgspec.Struct, frozen=True, tag=True):
     """The planner worker process exited (``what``: which worker, ``detail``: exit code)."""
 
@@ -91,10 +99,10 @@ class Stop(msgspec.Struct, frozen=True, tag=True):
     reason: str = "stopped by operator"
 
 
-Event = MavlinkIn | StateIn | Joined | Left | Tick | PlanDone | RoutesDone | WorkerDied | \
-    RecordingFailed | Stop
-RecordedEvent = StateIn | Joined | Left | Tick | PlanDone | RoutesDone | WorkerDied | \
-    RecordingFailed | Stop
+Event = MavlinkIn | StateIn | Joined | Left | Tick | PlanDone | RoutesDone | Resumed | \
+    WorkerDied | RecordingFailed | Stop
+RecordedEvent = StateIn | Joined | Left | Tick | PlanDone | RoutesDone | Resumed | \
+    WorkerDied | RecordingFailed | Stop
 
 
 class EventRecord(msgspec.Struct, frozen=True):
@@ -124,6 +132,8 @@ def record_of(seq: int, now_ns: int, ev: RecordedEvent) -> EventRecord:
     outcome, a :class:`RoutesDone` without its routes: they are on ``/planner/routes``)."""
     if isinstance(ev, PlanDone) and ev.outcome is not None:
         ev = PlanDone(ev.job, ev.decision_time_s)
+    elif isinstance(ev, RoutesDone) and ev.routes is not None:
+        ev = RoutesDone(ev.job, None, ev.error)
     return EventRecord(seq, now_ns, ev)
 
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -81,6 +81,7 @@ from .events import (
     MavlinkIn,
     PlanDone,
     RecordingFailed,
+    Resumed,
     RoutesDone,
     StateIn,
     Stop,
@@ -153,6 +154,7 @@ class Mission(MissionState):
         self.routes_wanted = cfg.mode == "complete" and _routes_available()
         self.routes_pending: RouteJob | None = None
         self._route_job_no = 0
+        self._next_routes_ns = 0
         self._routes_dirty = self.routes_wanted
         self.result: dict[str, Any] = {}
         self._out: list[Action] = []
@@ -182,6 +184,9 @@ class Mission(MissionState):
             self._left(ev.ugv)
         elif isinstance(ev, RoutesDone):
             self._routes_done(ev, now_ns)
+        elif isinstance(ev, Resumed):
+            self.restore(ev.visited, ev.positions)
+            self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited")
         elif isinstance(ev, WorkerDied):
             self.fail(f"{ev.what} died ({ev.detail})", now_ns)
         elif isinstance(ev, RecordingFailed):
@@ -401,7 +406,8 @@ class Mission(MissionState):
 
     def _maybe_plan(self, now_ns: int) -> None:
         """Ask for a plan if one is needed and none is in flight."""
-        if self.routes_wanted and self._routes_dirty and self.routes_pending is None:
+        if self.routes_wanted and self._routes_dirty and self.routes_pending is None and \
+                now_ns >= self._next_routes_ns:
             self._request_routes(now_ns)
         if self.pending is not None or not self.plan_needed:
             return
@@ -483,7 +489,8 @@ class Mission(MissionState):
             "weights_changed": changed, "H": out.H, "H_after": out.H_after,
             "moves": list(out.moves), "reasons": [r for _k, _m, r in out.decisions],
             "goals": list(out.goals), "decision_time_s": ev.decision_time_s,
-            "cells": dict(self.cells), "inputs": out.inputs.to_json(),
+            "cells": dict(self.cells),
+            "inputs": replace(pend.job.inputs, plan=out.plan).to_json(),
         }
         if out.blocked:
             step["blocked"] = {str(v): c for v, c in out.blocked}
@@ -523,6 +530,9 @@ class Mission(MissionState):
             self._routes_dirty = True
             return
         self._route_job_no += 1
+        # at most one route plan per 2 budgets (and 3 s): a re-plan wanted at every step
+        # (UGVs far from their plans) must not keep a core busy with OR-tools
+        self._next_routes_ns = now_ns + int(max(2 * self.cfg.route_budget_s, 3.0) * 1e9)
         job = RouteJob(self._route_job_no, inp, (), self.cfg.route_budget_s, self.cfg.coverage)
         self.routes_pending = job
         self._out.append(RequestRoutes(job))

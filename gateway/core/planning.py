@@ -99,10 +99,11 @@ class PlanJob:
 @dataclass(frozen=True)
 class PlanOutcome:
     """What came of a :class:`PlanJob` (``stepped`` False: nobody was planned, only the
-    UGVs in transit were checked)."""
+    UGVs in transit were checked). ``plan``: the UGVs planned (the job's, plus held ones
+    that evade); the job's inputs with this plan are what the step ran on."""
 
     job: int
-    inputs: StepInputs
+    plan: tuple[int, ...]
     stepped: bool
     moves: tuple[int | None, ...]
     decisions: tuple[tuple[int, int | None, str], ...]
@@ -201,13 +202,13 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
     back = tuple(k for k, u, v, done in job.transit
                  if turn_back(f, w, u, v, done, p, job.turn_back_s))
     if res is None:
-        return PlanOutcome(job.job, inp, False, (None,) * n, (), inp.goals, float("nan"),
+        return PlanOutcome(job.job, inp.plan, False, (None,) * n, (), inp.goals, float("nan"),
                            float("nan"), (), w.key, back, decision_time_s=dt)
     cells = tuple(int(c) for c in np.bincount(res.owner[res.owner >= 0], minlength=n)[:n]) \
         if res.owner.size else (0,) * n
     blocked = getattr(res, "blocked", None) or {}
     return PlanOutcome(
-        job.job, inp, True, tuple(res.moves),
+        job.job, inp.plan, True, tuple(res.moves),
         tuple((d.ugv, d.move, str(d.reason)) for d in res.decisions), tuple(res.goals),
         float(res.H), float(res.H_after), cells, w.key, back,
         tuple(sorted((int(k), str(v)) for k, v in dict(blocked).items())),

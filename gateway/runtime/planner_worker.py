@@ -64,6 +64,10 @@ def _main(conn: Connection, f: Field, p: Params, kind: str) -> None:
     """The worker process: build once, then answer jobs until the pipe closes."""
     fault = os.environ.get("FIELDGW_FAULT", "")
     solver: Any = None
+    if kind == "routes":
+        # the route solver runs for its whole budget: below the step worker and the I/O loop
+        with contextlib.suppress(OSError):
+            os.nice(10)
     if kind == "steps":
         from gateway.core.planning import Solver
 

@@ -1,0 +1,100 @@
+"""Whole-gateway replay on fake time: a mission's recorded inputs through a fresh core give
+byte-identical outputs, and a changed output is named with its field."""
+
+from __future__ import annotations
+
+import msgspec
+from core_rig import MS, CoreRig
+
+from adapters.topics import TOPIC_PLANNER_STEP
+from adapters.zenoh_payloads import encode_waypoint
+from gateway.core.actions import Record, SendWaypoint
+from gateway.core.events import MavlinkIn, Tick, decode_record, encode_record
+from gateway.core.mission import Mission
+from gateway.core.replay import Recorded, merge_inputs, replay
+
+LANE_Y = 2.5
+
+
+def _mission() -> CoreRig:
+    rig = CoreRig()
+    rig.join_all()
+    rig.heartbeat()
+    rig.feed(rig.adsb(104, -16.0, LANE_Y, 8.0, 0.0), 10 * MS)
+    rig.tick()
+    rig.feed(rig.adsb(104, -12.0, LANE_Y, 8.0, 0.0), 500 * MS)
+    rig.run_to_end()
+    return rig
+
+
+def _as_recorded(rig: CoreRig) -> tuple[list[tuple[int, bytes]], list[object],
+                                        dict[str, list[Recorded]], list[Recorded]]:
+    """What the runner would have written: datagrams, event records, waypoints, steps."""
+    datagrams = [(t, ev.data) for _s, t, ev in rig.recorded if isinstance(ev, MavlinkIn)]
+    events = [decode_record(encode_record(s, t, ev)) for s, t, ev in rig.recorded
+              if not isinstance(ev, MavlinkIn)]
+    wps: dict[str, list[Recorded]] = {u: [] for u in rig.m.by_name}
+    steps: list[Recorded] = []
+    for a in rig.log:
+        if isinstance(a, SendWaypoint):
+            q = wps[a.ugv]
+            q.append(Recorded("wp", len(q), a.wp.t_ns, encode_waypoint(a.wp)))
+        elif isinstance(a, Record) and a.topic == TOPIC_PLANNER_STEP:
+            steps.append(Recorded(a.topic, len(steps), a.t_ns, msgspec.json.encode(a.payload)))
+    return datagrams, events, wps, steps
+
+
+def _fresh(rig: CoreRig) -> Mission:
+    return Mission(rig.f, list(rig.m.by_name), rig.m.p, rig.starts, rig.settings)
+
+
+def test_a_mission_replays_byte_identical() -> None:
+    rig = _mission()
+    dg, ev, wps, steps = _as_recorded(rig)
+    assert dg and ev and steps
+    rep = replay(_fresh(rig), rig.solver, merge_inputs(dg, ev), wps, steps, {}, "demo")
+    assert rep.divergence is None and rep.unmatched == []
+    assert rep.waypoints == sum(len(v) for v in wps.values())
+    assert rep.steps == len(steps) and rep.finished == "covered"
+    assert rep.inputs == len(rig.recorded) and rep.datagrams == len(dg)
+
+
+def test_a_changed_waypoint_is_named_with_its_field() -> None:
+    rig = _mission()
+    dg, ev, wps, steps = _as_recorded(rig)
+    r = wps["ugv2"][3]
+    doc = msgspec.json.decode(r.data)
+    doc["node"] += 1
+    wps["ugv2"][3] = Recorded(r.topic, r.index, r.t_ns, msgspec.json.encode(doc))
+    rep = replay(_fresh(rig), rig.solver, merge_inputs(dg, ev), wps, steps, {}, "demo")
+    assert rep.divergence is not None
+    text = rep.divergence.describe()
+    assert "ugv/ugv2/waypoint record 3" in text and "differs in node" in text
+
+
+def test_a_changed_step_input_is_named_with_its_path() -> None:
+    rig = _mission()
+    dg, ev, wps, steps = _as_recorded(rig)
+    r = steps[5]
+    doc = msgspec.json.decode(r.data)
+    doc["inputs"]["visited"][1] += 1
+    steps[5] = Recorded(r.topic, r.index, r.t_ns, msgspec.json.encode(doc))
+    rep = replay(_fresh(rig), rig.solver, merge_inputs(dg, ev), wps, steps, {}, "demo")
+    assert rep.divergence is not None
+    assert rep.divergence.message.startswith("/planner/step record 5")
+    assert rep.divergence.field == "inputs.visited[1]"
+
+
+def test_a_lost_input_shows_as_a_divergence_or_leftover() -> None:
+    rig = _mission()
+    dg, ev, wps, steps = _as_recorded(rig)
+    del dg[1]                                  # the first ADSB detection
+    rep = replay(_fresh(rig), rig.solver, merge_inputs(dg, ev), wps, steps, {}, "demo")
+    assert rep.divergence is not None or rep.unmatched
+
+
+def test_merge_puts_datagrams_in_the_places_no_record_holds() -> None:
+    dg = [(10, b"a"), (11, b"b"), (12, b"c")]
+    ev = [decode_record(encode_record(1, 5, Tick())), decode_record(encode_record(3, 6, Tick()))]
+    order = [(t, getattr(e, "data", "tick")) for t, e in merge_inputs(dg, ev)]
+    assert order == [(10, b"a"), (5, "tick"), (11, b"b"), (6, "tick"), (12, b"c")]
