@@ -246,9 +246,10 @@ class UgvLink:
         States that jump faster than this are rejected (``rej_jump``; see :class:`JumpGuard`).
         The mission config's ``gateway.max_ugv_speed_mps``.
     resend_after_s : float or None
-        Send a UGV its last waypoint again (same ``seq``, new ``t_ns``; counted ``tx_resend``)
-        when, this long after it was sent, the UGV reports ``idle`` or ``holding`` on another
-        node: the waypoint was lost, or a forged one took its place. None: never.
+        Send a UGV its last waypoint again (same ``seq``, new ``t_ns``; counted ``tx_resend``,
+        logged, not given to ``tap``: the recording keeps the mission's own decisions) when,
+        this long after it was sent, the UGV reports ``idle`` or ``holding`` on another node:
+        the waypoint was lost, or a forged one took its place. None: never.
 
     Attributes
     ----------
@@ -364,8 +365,10 @@ class UgvLink:
         log.info("UGV %s stands still at node %s, not at its waypoint's node %d: sending it "
                  "again", st.ugv, st.node, wp.node)
         with contextlib.suppress(TransportError):
+            # not tapped: the recording holds what the mission decided (replay compares it),
+            # and a re-send is the link repeating it; counted as tx_resend
             self._put(pub, waypoint_key(self.field_id, st.ugv), encode_waypoint(wp),
-                      "tx_resend")
+                      "tx_resend", tap=False)
 
     def _on_alive_sample(self, sample: zenoh.Sample) -> None:
         t_ns = self._clock()
@@ -390,7 +393,8 @@ class UgvLink:
 
     # -- outgoing ----------------------------------------------------------------------------
 
-    def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, counter: str) -> None:
+    def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, counter: str,
+             tap: bool = True) -> None:
         if self._closed:
             raise TransportError("the UGV link is closed")
         try:
@@ -398,7 +402,7 @@ class UgvLink:
         except zenoh.ZError as e:
             raise TransportError(f"zenoh: cannot publish on {key}: {e}") from None
         self._counters.add(counter)
-        if self._tap is not None:
+        if tap and self._tap is not None:
             self._tap("out", key, payload, self._clock())
 
     def publish_waypoint(self, ugv: str, wp: Waypoint) -> bytes:

@@ -133,6 +133,8 @@ def test_forged_waypoint_does_not_stall_the_ugv() -> None:
             imp.close()
         c = gw.link.counters
         assert c.get("tx_resend", 0) >= 1, c
+        # the recording tap got the mission's one waypoint, not the link's re-sends
+        assert gw.taps.count(("out", waypoint_key(FIELD_ID, "ugv1"))) == 1, gw.taps
         assert stalled_s < 10, stalled_s
         print(f"FIGURE forged hold: ugv1 reached its node {stalled_s:.2f} s after the forged "
               f"hold stopped it ({c.get('tx_resend', 0)} re-sends)")
