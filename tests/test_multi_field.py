@@ -27,7 +27,7 @@ import zenoh
 from adapters.zenoh_payloads import decode_state, decode_waypoint, parse_ugv_key
 from adapters.zenoh_session import open_session
 from planner.field import DEFAULT_ORIGIN, Field, grid_field
-from tests.procs import Proc, free_port, free_tcp_port, start, stop, wait_for
+from tests.procs import Proc, free_port, free_tcp_port, start, stop
 
 CMD = [sys.executable, "-m", "gateway"]
 SPEED = 4.0
@@ -142,7 +142,7 @@ def test_two_fields_one_router_no_waypoint_crosses_and_status_lists_both(
         for fid, (cfg, _fp, _f) in setups.items():
             gws[fid] = start(CMD + ["run", "--config", str(cfg)], r"^READY gateway", 60)
             procs.append(gws[fid])
-        for fid, (cfg, fpath, f) in setups.items():
+        for fid, (_cfg, fpath, f) in setups.items():
             for u, n in zip(UGVS, (0, f.n_nodes - 1), strict=True):
                 procs.append(start(CMD + [
                     "mock", "ugv", "--id", u, "--field-id", fid, "--field", str(fpath),
@@ -163,7 +163,7 @@ def test_two_fields_one_router_no_waypoint_crosses_and_status_lists_both(
         assert "ugv1: present" in text.stdout and "UAV link" in text.stdout, text.stdout
         one = status_cli(router, "--json", "--field", "south")
         assert one.returncode == 0 and set(json.loads(one.stdout)) == {"south"}
-        for fid, (cfg, fpath, _f) in setups.items():
+        for cfg, fpath, _f in setups.values():
             mav = cfg.read_text().split('url = "udpin:127.0.0.1:')[1].split('"')[0]
             procs.append(start(CMD + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav}",
                                       "--field", str(fpath), "--scenario", "none"],
