@@ -118,11 +118,13 @@ def bench_raw_events(folder: Path, evs: list[msgspec.Struct]) -> float:
     return dt
 
 
-def bench_read(path: Path) -> tuple[float, float, float, int]:
-    """Seconds to read every message: ours (summary path), the mcap library, ours on a copy
-    without its last 1000 bytes (the streaming path a killed run takes)."""
-    def ours(p: Path) -> int:
-        with open_recording(p) as rec:
+def bench_read(path: Path) -> tuple[float, float, float, float, int]:
+    """Seconds to read every message: ours (summary path, chunks unchecked: our decoder),
+    the mcap library, ours on a copy without its last 1000 bytes (the streaming path a killed
+    run takes), ours with ``verify=True`` (every chunk CRC-checked, then the messages from the
+    library's ``SeekingReader.iter_messages``: what replay, plot and resume use)."""
+    def ours(p: Path, verify: bool = False) -> int:
+        with open_recording(p, verify=verify) as rec:
             return sum(1 for _ in rec.messages())
 
     def raw() -> int:
@@ -136,7 +138,9 @@ def bench_read(path: Path) -> tuple[float, float, float, int]:
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) - 1000])
     dt_scan, _ = _time(lambda: ours(cut))
-    return dt_ours, dt_raw, dt_scan, n
+    dt_verified, n_verified = _time(lambda: ours(path, verify=True))
+    assert n_verified == n
+    return dt_ours, dt_raw, dt_scan, dt_verified, n
 
 
 def main() -> None:
@@ -155,7 +159,7 @@ def main() -> None:
         dt_ev_raw = bench_raw_events(folder / "raw", evs)
         dt_ev, ev_size = bench_ours_events(folder, evs)
         ev_mb = sum(len(msgspec.json.encode(e)) for e in evs) / 1e6
-        dt_read, dt_read_raw, dt_scan, n = bench_read(path)
+        dt_read, dt_read_raw, dt_scan, dt_verified, n = bench_read(path)
         size = path.stat().st_size
 
         rows = [
@@ -163,6 +167,7 @@ def main() -> None:
             ("write_event (JSON)", args.events / dt_ev, ev_mb / dt_ev, args.events / dt_ev_raw),
             ("read messages()", n / dt_read, mb / dt_read, n / dt_read_raw),
             ("read, no summary", n / dt_scan, mb / dt_scan, n / dt_read_raw),
+            ("read, verified+library", n / dt_verified, mb / dt_verified, n / dt_read_raw),
         ]
         print(f"{'operation':<22}{'msgs/s':>12}{'MB/s':>9}{'baseline msgs/s':>17}{'ratio':>7}")
         for name, rate, mbs, base in rows:
