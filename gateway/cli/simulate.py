@@ -64,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--ugvs", "", f"must be 1..{f.n_nodes}")
         starts = default_starts(f, args.ugvs)
     p = Params(mode=args.mode)
+    if not 1 <= args.max_steps <= 1_000_000:
+        raise InputError("--max-steps", "", f"must be 1..1000000, not {args.max_steps}")
     if not (math.isfinite(args.route_budget) and 0 <= args.route_budget <= 3600):
         raise InputError("--route-budget", "", f"must be 0..3600 s, not {args.route_budget}")
     t0 = time.perf_counter()
