@@ -240,3 +240,41 @@ def test_acl_ugvs_see_the_gateway_token_come_and_go(secure: Secure) -> None:
     ep2.close()
     token.undeclare()
     fake.undeclare()
+
+
+def test_monitor_user_lists_fields_and_may_do_nothing_else(secure: Secure) -> None:
+    """``fieldgw status --zenoh-config monitor.json5`` through the secure router: the monitor
+    user gets the status answers; a UGV's user gets none; the monitor cannot send waypoints."""
+    import json
+
+    from adapters.ugv_link import UgvEndpoint
+    from adapters.zenoh_payloads import status_key
+
+    gw = secure.open("gateway")
+    q = gw.declare_queryable(status_key(F), lambda query: query.reply(
+        status_key(F), json.dumps({"t_ns": 1, "progress": {"covered_fraction": 0.25}})))
+    cmd = [sys.executable, "-m", "gateway", "status", "--connect", secure.ep, "--json",
+           "--timeout", "2", "--zenoh-config"]
+    ok = subprocess.run(cmd + [str(secure.root / "monitor.json5")], capture_output=True,
+                        text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["demo"]["progress"] == {"covered_fraction": 0.25}
+    denied = subprocess.run(cmd + [str(secure.root / "ugv1.json5")], capture_output=True,
+                            text=True, timeout=60)
+    assert denied.returncode == 1 and json.loads(denied.stdout) == {}, denied
+    # the monitor's waypoint never reaches the UGV
+    got: list[Any] = []
+    u1 = secure.open("ugv1")
+    ep = UgvEndpoint(u1, F, "ugv1", got.append)
+    mon = secure.open("monitor")
+    box = Inbox()
+    keep = u1.declare_subscriber(waypoint_key(F, "ugv1"), box)
+    _until(b"from gw", box, lambda: gw.put(waypoint_key(F, "ugv1"), b"from gw"))
+    for _ in range(5):
+        mon.put(waypoint_key(F, "ugv1"), b"from monitor")
+        time.sleep(0.05)
+    time.sleep(0.3)
+    assert b"from monitor" not in box.payloads()
+    ep.close()
+    q.undeclare()
+    del keep

@@ -3,6 +3,7 @@
 #   ca.pem / ca-key.pem                 the field's certificate authority
 #   router.pem / router-key.pem         the router on the field laptop (SAN localhost, 127.0.0.1)
 #   gateway.pem, ugv1.pem, ugv2.pem ... client certificates for mutual TLS (+ *-key.pem)
+#   monitor.pem                         the monitoring client's (`fieldgw status`), always
 #   rogue-ca.pem, rogue.pem             a certificate from ANOTHER CA (for refusal tests)
 # Usage: make-certs.sh OUT_DIR [NAME ...]     (default names: gateway ugv1 ugv2 ugv3)
 # Test material only: keys are unencrypted, validity 30 days. Needs openssl (1.1.1 or 3.x).
@@ -31,8 +32,8 @@ leaf() {  # leaf NAME CA SAN EKU
 }
 ca ca "fieldgw test CA"
 leaf router ca "DNS:localhost,IP:127.0.0.1" "serverAuth,clientAuth"
-for n in "$@"; do leaf "$n" ca "DNS:$n" "clientAuth,serverAuth"; done
+for n in "$@" monitor; do leaf "$n" ca "DNS:$n" "clientAuth,serverAuth"; done
 ca rogue-ca "some other CA"
 leaf rogue rogue-ca "DNS:rogue" "clientAuth,serverAuth"
 rm -f ./*.srl
-echo "wrote CA, router, $*, rogue into $(pwd)"
+echo "wrote CA, router, $*, monitor, rogue into $(pwd)"
