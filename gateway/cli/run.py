@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         from gateway.recordings.resume import resume_state
 
-        resume = resume_state(Path(args.resume), list(cfg.ugvs))
+        resume = resume_state(Path(args.resume), list(cfg.ugvs), field)
     from gateway.runtime.runner import run_gateway
 
     return run_gateway(cfg, field, fpath.read_text(encoding="utf-8"), resume,
