@@ -72,3 +72,37 @@ def test_run_resume_refuses_another_field_with_one_line(tmp_path: Path) -> None:
     assert len(lines) == 1 and "another field" in lines[0] and str(m.path) in lines[0], lines
     assert "Traceback" not in r.stderr
     assert not list((tmp_path / "runs").glob("*.mcap"))
+
+
+def test_a_node_on_a_rounding_boundary_is_still_the_same_field() -> None:
+    """Positions are hashed rounded to 1 cm; a field written to GeoJSON and read back moves
+    its nodes by ~0.05 mm, which flips the rounding of a node sitting on a half centimetre.
+    The recorded field then decides (nodes within 5 cm), so resume still accepts it."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from gateway.recordings.contents import same_graph
+
+    g = grid_field(3, 3)
+    f = replace(g, xy_m=np.asarray(g.xy_m) + 0.005)      # corners on half centimetres
+    moved = replace(f, xy_m=np.asarray(f.xy_m) + 6e-5)
+    assert graph_hash(moved) != graph_hash(f)
+    assert graph_hash(moved).split(":")[:2] == graph_hash(f).split(":")[:2]   # same topology
+    assert same_graph(graph_hash(moved), moved, f)
+    assert not same_graph(graph_hash(moved), None, f)    # no recorded field: refuse
+    other = grid_field(3, 3, box_l_m=11.0)
+    assert not same_graph(graph_hash(other), other, f)
+    assert not same_graph(graph_hash(grid_field(4, 4)), grid_field(4, 4), f)
+
+
+def test_resume_accepts_its_field_read_back_from_geojson(tmp_path: Path) -> None:
+    """A surveyed mission resumes on the field of its own attachment (GeoJSON round trip)."""
+    from adapters.mcap_read import open_recording
+    from gateway.recordings.contents import field_of
+
+    m = record_mission(tmp_path)
+    with open_recording(m.path) as rec:
+        back = field_of(rec)
+    got = resume_state(m.path, UGVS, back)
+    assert got["visited"]

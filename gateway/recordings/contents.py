@@ -44,6 +44,7 @@ __all__ = [
     "recorded_field",
     "recorded_params",
     "graph_hash",
+    "same_graph",
     "GRAPH_HASH_KEY",
     "ATTACHMENT_CONFIG",
 ]
@@ -326,12 +327,13 @@ def recorded_params(rec: Recording, meta: MissionMeta | None = None) -> Params:
 
 
 def graph_hash(f: Field) -> str:
-    """A fingerprint of a field's graph: node positions (cm) and directed edges.
+    """A fingerprint of a field's graph: ``v1:<topology>:<geometry>``.
 
-    Two fields give the same hash exactly when they have the same nodes (rounded to 1 cm, in
-    the same local frame) and the same edges, so node indices mean the same corners. Recorded
-    as ``mission`` metadata ``graph_hash``; ``run --resume`` refuses a recording of another
-    graph.
+    The topology part hashes the node count and the directed edges, exactly; the geometry part
+    the node positions rounded to 1 cm (in the field's local frame). Equal hashes: the same
+    graph, node numbers meaning the same corners. Recorded as ``mission`` metadata
+    ``graph_hash``; ``run --resume`` refuses a recording of another graph (see
+    :func:`same_graph` for positions that sit on a rounding boundary).
 
     Examples
     --------
@@ -341,16 +343,37 @@ def graph_hash(f: Field) -> str:
     >>> graph_hash(grid_field(3, 3)) == graph_hash(grid_field(4, 4))
     False
     """
-    h = hashlib.sha256()
-    xy = np.rint(np.asarray(f.xy_m, dtype=np.float64) * 100.0).astype(np.int64)
-    h.update(b"fieldgw-graph-v1")
-    h.update(np.int64(f.n_nodes).tobytes())
-    h.update(np.ascontiguousarray(xy).tobytes())
+    topo = hashlib.sha256(b"fieldgw-graph-topology-v1")
+    topo.update(np.int64(f.n_nodes).tobytes())
     edges = np.stack([np.asarray(f.src, dtype=np.int64), np.asarray(f.dst, dtype=np.int64)],
                      axis=1)
     edges = edges[np.lexsort((edges[:, 1], edges[:, 0]))] if len(edges) else edges
-    h.update(np.ascontiguousarray(edges).tobytes())
-    return "v1:" + h.hexdigest()[:32]
+    topo.update(np.ascontiguousarray(edges).tobytes())
+    geom = hashlib.sha256(b"fieldgw-graph-geometry-v1")
+    xy = np.rint(np.asarray(f.xy_m, dtype=np.float64) * 100.0).astype(np.int64)
+    geom.update(np.ascontiguousarray(xy).tobytes())
+    return f"v1:{topo.hexdigest()[:16]}:{geom.hexdigest()[:16]}"
+
+
+SAME_NODE_M = 0.05
+"""Node positions closer than this are the same corner (a field written to GeoJSON and read
+back moves its nodes by well under a millimetre)."""
+
+
+def same_graph(recorded_hash: str, recorded: Field | None, f: Field) -> bool:
+    """Whether a recording's graph (its ``graph_hash``, and its field when attached) is the
+    graph of ``f``: the same topology, and node positions equal to 1 cm (or, when the rounded
+    positions differ but the recorded field is at hand, within :data:`SAME_NODE_M`)."""
+    want = graph_hash(f)
+    if recorded_hash == want:
+        return True
+    parts, mine = recorded_hash.split(":"), want.split(":")
+    if len(parts) != 3 or parts[:2] != mine[:2] or recorded is None:
+        return False
+    if recorded.n_nodes != f.n_nodes:
+        return False
+    d = np.hypot(*(np.asarray(recorded.xy_m) - np.asarray(f.xy_m)).T)
+    return bool(np.all(d <= SAME_NODE_M))
 
 
 def describe_graph(f: Field) -> str:

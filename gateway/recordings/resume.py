@@ -27,6 +27,7 @@ from gateway.recordings.contents import (
     read_steps,
     recorded_field,
     recorded_params,
+    same_graph,
 )
 from planner.field import Field
 
@@ -89,8 +90,8 @@ def _check_same_field(rec: Recording, field: Field, steps: list[RecordedStep]) -
     meta = mission_meta(rec)
     want = graph_hash(field)
     if meta.graph_hash is not None:
-        if meta.graph_hash != want:
-            other = recorded_field(rec, meta)
+        other = recorded_field(rec, meta)
+        if not same_graph(meta.graph_hash, other, field):
             them = f"{describe_graph(other)}, " if other is not None else ""
             raise BadRecordError(path, "metadata mission",
                                  f"recorded on another field ({them}{GRAPH_HASH_KEY} "
@@ -100,7 +101,7 @@ def _check_same_field(rec: Recording, field: Field, steps: list[RecordedStep]) -
         return
     # Recorded before the hash existed: at least every node named must exist here.
     other = recorded_field(rec, meta)
-    if other is not None and graph_hash(other) != want:
+    if other is not None and not same_graph(graph_hash(other), other, field):
         raise BadRecordError(path, "attachment field.geojson",
                              f"recorded on another field ({describe_graph(other)}, this one has"
                              f" {describe_graph(field)}); resume needs the same field")
