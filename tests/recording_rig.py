@@ -57,7 +57,8 @@ def record_mission(folder: Path, rows: int = 3, cols: int = 3, n_steps: int = 8,
                    step_override: dict[int, bytes] | None = None,
                    field_bytes: bytes | None = None,
                    meta_override: dict[str, str] | None = None,
-                   state_override: dict[tuple[str, int], bytes] | None = None) -> Mission:
+                   state_override: dict[tuple[str, int], bytes] | None = None,
+                   config_bytes: bytes | None = None) -> Mission:
     """A short mission on a ``rows`` x ``cols`` grid: ugv1 and ugv2 from the start, ugv3
     joining at ``join_step`` (before that it sits at a placeholder node, inactive, as the
     gateway records a UGV that has not joined). ``step_override`` replaces step payloads by
@@ -82,8 +83,9 @@ def record_mission(folder: Path, rows: int = 3, cols: int = 3, n_steps: int = 8,
         meta["graph_hash"] = graph_hash(f)
     meta.update(meta_override or {})
     field_doc = json.dumps(f.to_geojson()).encode() if field_bytes is None else field_bytes
+    config_doc = CONFIG.encode() if config_bytes is None else config_bytes
     rec = Recorder.open(folder, meta, [("field.geojson", "application/geo+json", field_doc),
-                                       ("mission.toml", "application/toml", CONFIG.encode())],
+                                       ("mission.toml", "application/toml", config_doc)],
                         start_t_ns=T0)
     rec.declare_topic(TOPIC_PLANNER_STEP, dict)
     out = Mission(rec.path, f, placeholders={"ugv3": placeholder})

@@ -135,6 +135,22 @@ def test_bad_mission_metadata_is_one_line_exit_2(tmp_path: Path,
         _one_error_line(rc, err, str(m.path), "metadata mission", what)
 
 
+@pytest.mark.parametrize(("data", "what"), [
+    (b"\xff\xfe not utf-8", "utf-8"),
+    (b"[planner\nalpha = ", "attachment mission.toml"),
+    (b"planner = 5\n", "tables"),
+    (b"[planner]\nalpha = -1e400\n", "alpha"),
+    (b"[planner]\nn_lookahead = 1000000000\n", "n_lookahead"),
+], ids=["binary", "bad-toml", "not-a-table", "huge", "out-of-bounds"])
+def test_bad_config_attachment_is_one_line_exit_2(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str],
+                                                  data: bytes, what: str) -> None:
+    m = record_mission(tmp_path, config_bytes=data)
+    for argv in (_replay_argv(m.path), ["plot", str(m.path), "-o", str(tmp_path / "p")]):
+        rc, err, _ = _run(argv, capsys)
+        _one_error_line(rc, err, str(m.path), "attachment mission.toml", what)
+
+
 def test_garbage_metadata_does_not_break_inspect(tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     deep = "[" * 100_000 + "]" * 100_000
