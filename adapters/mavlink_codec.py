@@ -34,7 +34,8 @@ a frame), ``bad_crc``, ``unknown_msgid``, ``wrong_sysid``, ``unsigned``, ``bad_s
 ``outside_field``, ``not_obstacle`` (ADSB traffic of another emitter type), ``not_tracking``
 (camera not in active tracking), ``bad_radius`` (a disc of radius 0 or less),
 ``too_large`` (a disc larger than the field's extent), ``bad_weight`` (a hotspot weight not in
-(0, :data:`MAX_HOTSPOT_WEIGHT`]). docs/mavlink.md lists them for integrators.
+(0, :data:`MAX_HOTSPOT_WEIGHT`]), ``too_many_ids`` (a new patch or hotspot id beyond
+``max_patches`` / ``max_hotspots``). docs/mavlink.md lists them for integrators.
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ __all__ = ["MavlinkDecoder", "MavlinkEncoder", "RawFrame", "FastEnu", "REASONS",
            "MSG_CAMERA_TRACKING_GEO_STATUS", "MSG_FIELD_TERRAIN_PATCH", "MSG_FIELD_ROW_BOX",
            "MSG_FIELD_HOTSPOT", "MSG_FIELD_SURVEY_STATUS", "ADSB_EMITTER_SERVICE_SURFACE",
            "ADSB_EMITTER_POINT_OBSTACLE",
-           "MAX_HOTSPOT_WEIGHT", "field_extent_m", "encode_heartbeat", "HeartbeatEncoder",
+           "MAX_HOTSPOT_WEIGHT", "DEFAULT_MAX_IDS", "field_extent_m", "encode_heartbeat", "HeartbeatEncoder",
            "MAV_TYPE_GCS", "MAV_TYPE_ONBOARD_CONTROLLER", "MAV_AUTOPILOT_INVALID",
            "GATEWAY_SYSID", "GATEWAY_COMPID"]
 
@@ -96,7 +97,8 @@ _CAMERA_TRACKING_STATUS_ACTIVE = 1
 
 REASONS = ("garbage", "truncated", "bad_crc", "unknown_msgid", "wrong_sysid", "unsigned",
            "bad_signature", "replay", "nan", "out_of_range", "too_fast", "outside_field",
-           "not_obstacle", "not_tracking", "bad_radius", "too_large", "bad_weight")
+           "not_obstacle", "not_tracking", "bad_radius", "too_large", "bad_weight",
+           "too_many_ids")
 
 _MAX_DEGE7_LAT = 900_000_000
 _MAX_DEGE7_LON = 1_800_000_000
@@ -105,6 +107,8 @@ _MAX_RADIUS_M = 10_000.0          # discs with no field bounds to measure them b
 #: The largest hotspot weight accepted (field interest weights are O(1); a weight of 1e30
 #: drowns every other node's phi in rounding, so the planner sees only that hotspot).
 MAX_HOTSPOT_WEIGHT = 1000.0
+#: Distinct terrain-patch ids and hotspot ids accepted per mission (each), by default.
+DEFAULT_MAX_IDS = 64
 _MAX_UAV_SPEED_MPS = 100.0
 _LOG_INTERVAL_S = 5.0
 
@@ -257,11 +261,15 @@ class MavlinkDecoder:
     max_obstacle_speed_mps : float
         Faster obstacle reports are rejected (``too_fast``).
     uav_timeout_s : float
-        Link lost after this long without a HEARTBEAT (see :meth:`tick`).
+        Link lost after this long without a HEARTBEAT or any other frame of the UAV (see
+        :meth:`tick`).
     clock : callable, optional
         Monotonic ns clock for the rate-limited log lines (default ``time.monotonic_ns``).
     emit_raw : bool
         Emit a :class:`RawFrame` for every accepted frame (the gateway records them).
+    max_patches, max_hotspots : int
+        Distinct ``FIELD_TERRAIN_PATCH`` / ``FIELD_HOTSPOT`` ids accepted (64 each); a new id
+        beyond is rejected (``too_many_ids``), repeats of a held id are not.
 
     Examples
     --------
@@ -280,7 +288,8 @@ class MavlinkDecoder:
                  field_bounds: tuple[float, float, float, float] | None = None,
                  field_margin_m: float = 50.0, uav_range_m: float = 5000.0,
                  max_obstacle_speed_mps: float = 15.0, uav_timeout_s: float = 5.0,
-                 clock: Callable[[], int] | None = None, emit_raw: bool = True) -> None:
+                 clock: Callable[[], int] | None = None, emit_raw: bool = True,
+                 max_patches: int = DEFAULT_MAX_IDS, max_hotspots: int = DEFAULT_MAX_IDS) -> None:
         self._dialect = load_dialect()
         self.frame = frame
         self._enu = FastEnu(frame)
@@ -294,6 +303,9 @@ class MavlinkDecoder:
         self._max_speed = float(max_obstacle_speed_mps)
         self.link = LinkMonitor(uav_timeout_s)
         self._emit_raw = emit_raw
+        self._max_patches, self._max_hotspots = int(max_patches), int(max_hotspots)
+        self._patch_ids: set[int] = set()
+        self._hotspot_ids: set[int] = set()
         self._log = _RateLimitedLog(clock or time.monotonic_ns)
         #: Rejections by reason.
         self.rejected: Counter[str] = Counter()
@@ -600,6 +612,17 @@ class MavlinkDecoder:
                           f"extent ({self.max_radius_m:.0f} m)")
         return float(radius)
 
+    @staticmethod
+    def _new_id(ids: set[int], i: int, cap: int, what: str) -> None:
+        """Hold a patch or hotspot id; a new one beyond the cap is rejected (``too_many_ids``):
+        the gateway keeps every id it was given for the mission, and the cost of phi and of
+        the mud penalty grows with their number."""
+        if i in ids:
+            return
+        if len(ids) >= cap:
+            raise _Reject("too_many_ids", f"{what}: already {cap} distinct ids")
+        ids.add(i)
+
     def _terrain_patch(self, t: tuple[Any, ...], sysid: int, compid: int) -> TerrainPatch:
         ix = self._idx[MSG_FIELD_TERRAIN_PATCH]
         pid = t[ix["patch_id"]]
@@ -621,6 +644,7 @@ class MavlinkDecoder:
         if any(self._outside(vx, vy, self._margin_m) for vx, vy in verts):
             raise _Reject("outside_field", f"{what}: a vertex is more than "
                           f"{self._margin_m:g} m off the field")
+        self._new_id(self._patch_ids, pid, self._max_patches, what)
         return TerrainPatch(self._t_ns, pid, float(severity), lat, lon, x, y, radius, verts)
 
     def _row_box(self, t: tuple[Any, ...], sysid: int, compid: int) -> RowBox:
@@ -654,6 +678,7 @@ class MavlinkDecoder:
         x, y = self._enu.xy(lat, lon)
         if self._outside(x, y, self._margin_m + radius):
             raise _Reject("outside_field", f"{what} at ({x:.0f}, {y:.0f}) m")
+        self._new_id(self._hotspot_ids, hid, self._max_hotspots, what)
         return Hotspot(self._t_ns, hid, lat, lon, x, y, radius, float(weight))
 
     def _survey_status(self, t: tuple[Any, ...], sysid: int, compid: int) -> SurveyStatus:

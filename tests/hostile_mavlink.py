@@ -45,7 +45,7 @@ from typing import Any
 from adapters.mavlink_codec import ADSB_EMITTER_SERVICE_SURFACE, MavlinkEncoder
 from planner.field import Field
 
-__all__ = ["flood_phases", "adsb_frames", "bad_frames", "far_frames", "send_flood",
+__all__ = ["flood_phases", "adsb_frames", "bad_frames", "far_frames", "many_frames", "send_flood",
            "flood_cmd", "BAD_RADII", "BAD_WEIGHTS", "PHASES"]
 
 PHASES = ("adsb", "bad", "far")
@@ -129,11 +129,26 @@ def far_frames(field: Field, sysid: int = 1, n_icao: int = 10_000, seed: int = 1
     return out
 
 
+def many_frames(field: Field, sysid: int = 1, n_ids: int = 10_000, seed: int = 15,
+                first_id: int = 200_000) -> list[bytes]:
+    """Valid terrain patches and hotspots (radius 3 m, severity 3, weight 5) on the field,
+    ``n_ids`` distinct ids of each: not part of the issue's flood, the same attack on the
+    id tables."""
+    rng = random.Random(seed)
+    enc = MavlinkEncoder(sysid, 1)
+    out = []
+    for k, (lat, lon) in enumerate(_points(field, n_ids, rng)):
+        out.append(enc.terrain_patch(first_id + k, lat, lon, 3.0, 3.0))
+        out.append(enc.hotspot(first_id + k, lat, lon, 3.0, 5.0))
+    return out
+
+
 def flood_phases(field: Field, sysid: int = 1, n_icao: int = 10_000, n_bad_ids: int = 50
                  ) -> dict[str, list[bytes]]:
-    """The frames of every phase (see the module docstring), by phase name."""
+    """The frames of every phase (see the module docstring), by phase name (``many`` is
+    extra: valid patches and hotspots of 10,000 distinct ids, not sent by default)."""
     return {"adsb": adsb_frames(field, sysid, n_icao), "bad": bad_frames(field, sysid, n_bad_ids),
-            "far": far_frames(field, sysid, n_icao)}
+            "far": far_frames(field, sysid, n_icao), "many": many_frames(field, sysid)}
 
 
 def _send_paced(sock: socket.socket, target: tuple[str, int], frames: Sequence[bytes],
@@ -171,12 +186,12 @@ def send_flood(port: int, field: Field, sysid: int = 1, rate_hz: float = 5000.0,
     ``on_phase(name)`` is called as each phase starts.
     """
     frames = flood_phases(field, sysid, n_icao, n_bad_ids)
-    counts = {p: 0 for p in PHASES} | {"errors": 0}
+    counts = {p: 0 for p in frames} | {"errors": 0}
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for ph in phases:
             if ph not in frames:
-                raise ValueError(f"unknown phase {ph!r} (one of {', '.join(PHASES)})")
+                raise ValueError(f"unknown phase {ph!r} (one of {', '.join(frames)})")
             if on_phase is not None:
                 on_phase(ph)
             _send_paced(sock, (host, port), frames[ph], rate_hz,

@@ -278,3 +278,26 @@ def test_the_uav_link_stays_up_while_its_other_frames_come() -> None:
     assert not dec.link.up                        # a position does not bring it back
     back = [e for e in dec.receive_datagram(enc.heartbeat(), 26 * S) if hasattr(e, "up")]
     assert back and back[0].up
+
+
+# -- 6. valid patches and hotspots of 10,000 distinct ids -----------------------------------
+
+def test_distinct_patch_and_hotspot_ids_are_capped() -> None:
+    """Not in the issue's flood but the same attack on the id tables: phi is recomputed for
+    every new hotspot id (134 ms with 10,000 of them, on the event loop) and the mud penalty
+    for every new set of patches (1.5 s with 10,000). The decoder holds 64 ids of each; a
+    held id still updates, a new one beyond is ``too_many_ids``."""
+    from tests.hostile_mavlink import many_frames
+
+    dec = decoder()
+    evs = decode_all(dec, many_frames(FIELD, n_ids=1000))
+    patches = {e.patch_id for e in evs if isinstance(e, TerrainPatch)}
+    hotspots = {e.hotspot_id for e in evs if isinstance(e, Hotspot)}
+    assert len(patches) == len(hotspots) == 64
+    assert dec.counters()["too_many_ids"] == 2 * (1000 - 64)
+    enc = MavlinkEncoder(1)
+    again = dec.receive_datagram(enc.hotspot(min(hotspots), *geo(3, 3), 2.0, 1.0), 1)
+    assert isinstance(again[0], Hotspot)          # a held id is updated
+    small = decoder(max_patches=2, max_hotspots=1)
+    decode_all(small, many_frames(FIELD, n_ids=5))
+    assert small.counters()["too_many_ids"] == 3 + 4
