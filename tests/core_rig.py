@@ -150,10 +150,11 @@ class CoreRig:
         f = [a for a in acts if isinstance(a, Finish)]
         return f[0] if f else None
 
-    def run_to_end(self, max_steps: int = 2000, uav: bool = True) -> Finish:
+    def run_to_end(self, max_steps: int = 2000, uav: bool = True,
+                   each_tick: Any = None) -> Finish:
         """Drive every UGV to the node it is sent to, one arrival per UGV per step, until
         the core finishes (``uav``: a HEARTBEAT with each timer tick, so the UAV link stays
-        up and unrefreshed tracks expire)."""
+        up and unrefreshed tracks expire; ``each_tick()`` returns more inputs to feed at each round)."""
         pending: dict[str, int] = {}
         for a in self.log:
             if isinstance(a, SendWaypoint) and not a.wp.hold:
@@ -170,6 +171,8 @@ class CoreRig:
                 ugv, node = next(iter(pending.items()))
                 del pending[ugv]
                 acts = self.arrive(ugv, node)
+            for ev in (each_tick() if each_tick is not None else ()):
+                acts += self.feed(ev)
             for a in acts:
                 if isinstance(a, SendWaypoint):
                     if a.wp.hold:

@@ -316,3 +316,40 @@ def test_finish_result_carries_clearance_and_distance() -> None:
     fin = rig.run_to_end()
     assert isinstance(fin, Finish) and fin.result["distance_m"] > 0
     assert fin.result["steps"] == rig.m.step_no > 0
+
+
+def test_a_parked_machine_gives_blocked_nodes_the_mission_ends_naming_them() -> None:
+    """Issue #9: a machine parked on a node. No UGV waits for ever on it: the nodes no safe
+    path reaches are reported with their cause (log, status, step record) and, blocked for
+    blocked_timeout_s, given up; the mission ends with exit 1 naming them."""
+    rig = CoreRig(settings=Settings(obstacle_ttl_s=0.6, uav_timeout_s=2.0, replan_period_s=0.2,
+                                    blocked_timeout_s=3.0, turn_back_s=0.25))
+    park = 36                                          # a corner node mid-field
+    x, y = map(float, rig.f.xy_m[park])
+    rig.join_all()
+    rig.heartbeat()
+    fin = rig.run_to_end(each_tick=lambda: [rig.adsb(300, x, y)])
+    assert fin.exit_code == 1, fin
+    named = fin.result["blocked_nodes"]
+    assert str(park) in named and named[str(park)], named
+    logs = rig.logs(rig.log)
+    assert any(f"node {park} blocked" in t for t in logs)
+    assert any("nodes left blocked" in t and str(park) in t for t in logs)
+    steps = rig.records(rig.log, TOPIC_PLANNER_STEP)
+    assert any(str(park) in s.get("blocked", {}) for s in steps)
+    # every other node was visited
+    assert set(rig.m.left_to_visit()) <= {int(v) for v in named}
+
+
+def test_the_console_shows_blocked_nodes_and_a_failed_recording() -> None:
+    from rich.console import Console
+
+    from gateway.runtime.console import render
+
+    rig = _ready_rig()
+    rig.m._note_blocked({36: "machinery"}, rig.now)
+    rig.m.recording_error = "No space left on device"
+    con = Console(record=True, width=120)
+    con.print(render({"progress": rig.m.status()}))
+    text = con.export_text()
+    assert "blocked nodes: 36 (machinery)" in text and "RECORDING FAILED" in text

@@ -21,6 +21,9 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
                               "--timeout", "150"], capture_output=True, text=True, timeout=220)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "100% covered" in r.stdout
+    # the mission shows as it runs (a pipe: plain progress lines with a bar)
+    progress = [ln for ln in r.stdout.splitlines() if "] [" in ln and "covered" in ln]
+    assert len(progress) >= 2, r.stdout
     # UGV states (10 Hz) against the machine's track extrapolated to the same instant; the
     # grid's lanes are exactly 1 m apart, so allow the sampling error of a 10 Hz report.
     d = re.search(r"min distance to machinery ([0-9.]+) m", r.stdout)
@@ -259,3 +262,49 @@ def test_run_with_foxglove_serves_the_visual_channels_and_stops_on_sigint(tmp_pa
     r = subprocess.run(CMD + ["inspect", str(recs[0])], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 0 and "complete" in r.stdout
+
+
+@pytest.mark.timeout(90)
+def test_gateway_heartbeat_identity_and_exposure_warning(tmp_path):
+    """The gateway sends a 1 Hz HEARTBEAT on its MAVLink link as 250:191, type
+    ONBOARD_CONTROLLER (18), to the UAV it hears; listening beyond loopback without TLS and
+    authentication is warned about once; SIGINT ends it with exit 0."""
+    import os
+    import signal
+    import socket
+    import time
+
+    from adapters.mavlink_codec import MavlinkEncoder
+    from tests.procs import free_port, free_tcp_port, start, stop
+
+    _field(tmp_path)
+    mav = free_port()
+    cfg = tmp_path / "m.toml"
+    cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{mav}"\n[zenoh]\n'
+                   f'listen = ["tcp/0.0.0.0:{free_tcp_port()}"]\n')
+    gw = start(CMD + ["run", "--config", str(cfg)], r"^READY gateway", 60)
+    try:
+        uav = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        uav.settimeout(0.5)
+        enc = MavlinkEncoder(sysid=1)
+        seen = []
+        end = time.monotonic() + 10
+        while time.monotonic() < end and len(seen) < 2:
+            uav.sendto(enc.heartbeat(), ("127.0.0.1", mav))
+            try:
+                data, _ = uav.recvfrom(2048)
+            except TimeoutError:
+                continue
+            if data[:1] == b"\xfd" and data[7:10] == b"\x00\x00\x00":      # HEARTBEAT v2
+                seen.append((data[5], data[6], data[10 + 4], time.monotonic()))
+        uav.close()
+        assert len(seen) >= 2, seen
+        assert all(s[:3] == (250, 191, 18) for s in seen), seen
+        assert 0.5 <= seen[1][3] - seen[0][3] <= 2.0          # about 1 Hz
+        os.killpg(gw.pid, signal.SIGINT)
+        assert gw.popen.wait(timeout=30) == 0
+    finally:
+        stop(gw)
+    err = gw.stderr_text()
+    warn = [ln for ln in err.splitlines() if "WARNING" in ln and "0.0.0.0" in ln]
+    assert len(warn) == 1 and "TLS" in warn[0], err[-2000:]

@@ -108,6 +108,104 @@ class _Child:
         self.log.close()
 
 
+class _MissionView:
+    """The mission as it runs: the gateway's live console (UGVs, covered share, machinery,
+    H) on a terminal, a plain progress line on a pipe (at most every 5 s, and whenever the
+    covered share moves on by 10 %).
+
+    The status comes from the gateway's ``fieldgw/demo/status`` queryable over Zenoh; with
+    ``--secure`` (the demo holds no credentials) from the ``progress:`` lines of its log.
+    """
+
+    _PIPE_EVERY_S = 5.0
+
+    def __init__(self, z_ep: str | None, log_path: Path, t0: float) -> None:
+        from gateway.runtime.console import ConsoleView
+
+        self.t0 = t0
+        self.log_path = log_path
+        self.tty = sys.stdout.isatty() or sys.stderr.isatty()
+        self.console = ConsoleView(enabled=sys.stderr.isatty())
+        self.console.start()
+        self.session: Any = None
+        if z_ep is not None:
+            with contextlib.suppress(Exception):
+                from adapters.zenoh_session import open_session
+
+                self.session = open_session({"mode": "peer", "connect": [z_ep], "listen": []})
+        self._last_print = -1e9
+        self._last_cov = -1.0
+        self._log_pos = 0
+
+    def _status(self) -> dict[str, Any] | None:
+        if self.session is None:
+            return None
+        try:
+            for reply in self.session.get("fieldgw/demo/status", timeout=0.5):
+                ok = getattr(reply, "ok", None)
+                if ok is not None:
+                    doc = json.loads(ok.payload.to_bytes())
+                    return doc if isinstance(doc, dict) else None
+        except Exception:  # noqa: BLE001 - the view is for a person: never stop the demo
+            return None
+        return None
+
+    def _from_log(self) -> dict[str, Any] | None:
+        """The last ``progress: NN% of M nodes covered, step S`` line of the gateway log."""
+        import re
+
+        try:
+            with self.log_path.open("r", encoding="utf-8", errors="replace") as fh:
+                fh.seek(self._log_pos)
+                text = fh.read()
+                self._log_pos = fh.tell()
+        except OSError:
+            return None
+        found = re.findall(r"progress: (\d+)% of (\d+) nodes covered, step (\d+)", text)
+        if not found:
+            return None
+        pct, n, step = found[-1]
+        return {"progress": {"covered_fraction": int(pct) / 100, "to_visit": int(n),
+                             "step": int(step)}}
+
+    def tick(self) -> None:
+        st = self._status() or self._from_log()
+        if st is None:
+            return
+        if self.console.running:
+            self.console.update(st)
+            return
+        from gateway.runtime.console import one_line
+
+        now = time.monotonic()
+        cov = float(st.get("progress", {}).get("covered_fraction") or 0.0)
+        if now - self._last_print >= self._PIPE_EVERY_S or cov >= self._last_cov + 0.1:
+            self._last_print, self._last_cov = now, cov
+            bar = "#" * int(20 * cov)
+            print(f"[{now - self.t0:5.1f} s] [{bar:<20}] {one_line(st)}", flush=True)
+
+    def wait_result(self, gw: _Child, timeout: float) -> str:
+        """The gateway's RESULT line, showing the mission meanwhile."""
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"gateway did not say 'RESULT' within {timeout:.0f} s "
+                                   f"(log: {gw.log.name})")
+            try:
+                return gw.wait_line("RESULT", min(1.0, left))
+            except RuntimeError:
+                if gw.p.poll() is not None:
+                    raise
+            self.tick()
+
+    def close(self) -> None:
+        self.console.stop()
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.close()
+
+
 def _toml(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -263,7 +361,11 @@ dir = "runs"
         children.append(uav)
         uav.wait_line("READY", 30)
         say("mock UAV flying; mission running")
-        line = gw.wait_line("RESULT", args.timeout)
+        view = _MissionView(z_ep if sec is None else None, logs / "gateway.log", t0)
+        try:
+            line = view.wait_result(gw, args.timeout)
+        finally:
+            view.close()
         result = json.loads(line.split(" ", 1)[1])
         gw.p.wait(timeout=20)
         code = gw.p.returncode

@@ -85,10 +85,13 @@ def _planner_only(path: Path, args: argparse.Namespace) -> int:
         p = recorded_params(rec, meta)
         planner = FastPlanner(f, p)
         cache = MudCache(f, p)
+        plans = _route_plans(rec)
         t0 = time.perf_counter()
         tty = sys.stderr.isatty()
         for i, (_t, st) in enumerate(steps):
-            res, _w = run_step(planner, f, p, StepInputs.from_json(st["inputs"]), cache)
+            routes = plans.get(int(st.get("routes_job") or 0))
+            res, _w = run_step(planner, f, p, StepInputs.from_json(st["inputs"]), cache,
+                               routes)
             want_moves = [None if m is None else int(m) for m in st["moves"]]
             if list(res.moves) != want_moves or [d.reason for d in res.decisions] != \
                     st["reasons"]:
@@ -111,6 +114,28 @@ def _planner_only(path: Path, args: argparse.Namespace) -> int:
     print(f"{path}: {len(steps)} planner steps re-run, all decisions identical ({wall:.2f} s "
           f"for {real:.1f} s of mission{speed}){_partial_note(end)}")
     return _partial_exit(path, end, args, f"{len(steps)} planner steps")
+
+
+def _route_plans(rec: Any) -> dict[int, Any]:
+    """The recorded route plans (``/planner/routes``) by route job, as RoutePlans."""
+    import msgspec
+
+    from adapters.errors import BadRecordError
+    from adapters.topics import TOPIC_PLANNER_ROUTES
+
+    out: dict[int, Any] = {}
+    for i, (_tp, t, d) in enumerate(rec.messages([TOPIC_PLANNER_ROUTES])):
+        try:
+            r = msgspec.json.decode(bytes(d))
+            if r.get("routes") is None:
+                continue
+            from planner.routes import RoutePlan
+
+            out[int(r["job"])] = RoutePlan.from_json(r["routes"])
+        except Exception as e:  # noqa: BLE001 - any unusable record is one clear line
+            raise BadRecordError(str(rec.path), TOPIC_PLANNER_ROUTES,
+                                 f"not a route record ({e})", i, t) from None
+    return out
 
 
 def _partial_note(end: Any) -> str:

@@ -155,6 +155,7 @@ class Mission(MissionState):
         self.routes_pending: RouteJob | None = None
         self._route_job_no = 0
         self._next_routes_ns = 0
+        self._routes_job = 0
         self._routes_dirty = self.routes_wanted
         self.result: dict[str, Any] = {}
         self._out: list[Action] = []
@@ -421,7 +422,8 @@ class Mission(MissionState):
             return
         self._job_no += 1
         job = PlanJob(self._job_no, self.inputs(now_ns, free), tuple(held), tuple(transit),
-                      self.cfg.turn_back_s, self.routes)
+                      self.cfg.turn_back_s, self.routes,
+                      self._routes_job if self.routes is not None else 0)
         self.pending = _Pending(job, now_ns)
         self._out.append(RequestPlan(job))
 
@@ -494,6 +496,8 @@ class Mission(MissionState):
         }
         if out.blocked:
             step["blocked"] = {str(v): c for v, c in out.blocked}
+        if pend.job.routes_job:
+            step["routes_job"] = pend.job.routes_job      # its plan on /planner/routes
         self._out.append(Record(TOPIC_PLANNER_STEP, step, now_ns))
         text = ", ".join(f"{names[k]}->{m}" if m is not None else f"{names[k]} {r}"
                          for k, m, r in out.decisions if r != Reason.IDLE)
@@ -550,6 +554,7 @@ class Mission(MissionState):
         from planner.routes import RoutePlan  # type: ignore[import-not-found]
 
         self.routes = RoutePlan.from_json(ev.routes)
+        self._routes_job = ev.job
         self._log(INFO, f"route plan {ev.job} ready: "
                         f"{', '.join(str(len(r)) for r in self.routes.routes)} nodes per UGV")
         self.plan_needed = True

@@ -86,6 +86,8 @@ class PlanJob:
         Seconds a UGV needs to turn round.
     routes : object, optional
         The current ``planner.routes.RoutePlan`` (mode "complete"), else None.
+    routes_job : int
+        The route job that plan came from (its record on ``/planner/routes``), 0: none.
     """
 
     job: int
@@ -94,6 +96,7 @@ class PlanJob:
     transit: tuple[tuple[int, int, int, float], ...] = ()
     turn_back_s: float = 0.0
     routes: Any = None
+    routes_job: int = 0
 
 
 @dataclass(frozen=True)

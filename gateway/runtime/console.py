@@ -156,6 +156,15 @@ def render(status: Mapping[str, Any]) -> RenderableType:
     lines: list[RenderableType] = [head]
     if isinstance(held, list) and held:
         lines.append(Text(f"held (UAV link lost): {', '.join(map(str, held))}", style="yellow"))
+    blocked = prog.get("blocked")
+    if isinstance(blocked, Mapping) and blocked:
+        shown = list(blocked.items())[:8]
+        more = f" (+{len(blocked) - len(shown)} more)" if len(blocked) > len(shown) else ""
+        lines.append(Text("blocked nodes: " + ", ".join(f"{k} ({v})" for k, v in shown)
+                          + more, style="yellow"))
+    err = prog.get("recording_error")
+    if isinstance(err, str) and err:
+        lines.append(Text(f"RECORDING FAILED: {err}", style="bold red"))
     cnt = Text()
     for k in ("datagrams", "zenoh_in", "zenoh_out", "steps", "waypoints"):
         if k in counters:

@@ -254,9 +254,6 @@ class Gateway:
         except RecordingError as e:
             self._recording_failed = True
             log.error("%s", e)
-            if self.console is not None:
-                with contextlib.suppress(Exception):
-                    self.console.note(f"RECORDING FAILED: {e}")
             self._from_thread(self.feed, RecordingFailed(str(e)))
 
     # =====================================================================================
