@@ -111,3 +111,25 @@ def test_bridge_drives_a_rover_built_on_mavsdk(flags: list[str]) -> None:
             if p is not None:
                 stop(p)
         close_gateway(gw)
+
+
+def test_heartbeats_of_ground_stations_and_companions_are_not_taken_for_the_rover() -> None:
+    """A GCS, the gateway or another bridge on the same link (MAV_TYPE_GCS,
+    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID) must not become 'the rover'."""
+    from pymavlink import mavutil
+
+    from adapters.mavlink_codec import MAV_TYPE_GCS, encode_heartbeat
+    from gateway.ugv.bridge import BridgeOptions, RoverBridge
+
+    opts = BridgeOptions("ugv1", "t1", "udpin:127.0.0.1:0", heartbeat_hz=0.0)
+    bridge = RoverBridge(None, opts)  # type: ignore[arg-type]   # no session needed: ignored
+    try:
+        parser = mavutil.mavlink.MAVLink(None)
+        for frame in (encode_heartbeat(250, 191), encode_heartbeat(255, 190, MAV_TYPE_GCS),
+                      encode_heartbeat(7, 1, mav_type=10)):      # a rover type, autopilot INVALID
+            for msg in parser.parse_buffer(frame) or []:
+                bridge._dispatch(msg)
+        assert bridge._sysid == 0 and bridge._endpoint is None
+        assert bridge.counters["rx_heartbeat"] == 0
+    finally:
+        bridge.mav.close()
