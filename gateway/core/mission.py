@@ -25,7 +25,7 @@ standing at a node when what the planner sees changes, and all of them every
 is planned next.
 
 Phases: the core starts in :attr:`Mission.phase` ``"running"``, or ``"surveying"`` (no
-planning, the UGVs hold) until :meth:`start_running` is called; see docs/architecture.md.
+planning, the UGVs hold) until :meth:`start_running` is called; see docs/mission-core.md.
 """
 
 from __future__ import annotations
