@@ -66,6 +66,7 @@ __all__ = [
     "plan_key",
     "status_key",
     "field_wildcard",
+    "STATUS_WILDCARD",
     "parse_ugv_key",
 ]
 
@@ -205,6 +206,10 @@ def status_key(field_id: str) -> str:
 def field_wildcard(field_id: str) -> str:
     """``fieldgw/<field>/**``: every key of one field."""
     return f"{field_prefix(field_id)}/**"
+
+
+STATUS_WILDCARD = f"{KEY_ROOT}/*/status"
+"""Every field's status queryable (``fieldgw status``)."""
 
 
 def parse_ugv_key(key: str) -> tuple[str, str, UgvKeyKind] | None:

@@ -24,6 +24,7 @@ from mcap.writer import CompressionType, Writer
 from adapters.events import ObstacleTrack, UavState
 from adapters.mcap_read import open_recording
 from adapters.mcap_record import Recorder
+from adapters.topics import TOPIC_MAVLINK, TOPIC_OBSTACLES, TOPIC_UAV_STATE
 
 FRAME_BYTES = 44          # a GLOBAL_POSITION_INT frame (MAVLink 2, unsigned) is 40 bytes
 
@@ -71,7 +72,7 @@ def bench_raw_mavlink(folder: Path, frames: list[bytes]) -> float:
     with open(folder / "raw.mcap", "wb") as fh:
         w = Writer(fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         w.start()
-        cid = w.register_channel("/mavlink/in", "mavlink", 0)
+        cid = w.register_channel(TOPIC_MAVLINK, "mavlink", 0)
 
         def run() -> int:
             t = 1_000_000_000
@@ -86,7 +87,7 @@ def bench_raw_mavlink(folder: Path, frames: list[bytes]) -> float:
 
 def bench_ours_events(folder: Path, evs: list[msgspec.Struct]) -> tuple[float, int]:
     rec = Recorder.open(folder / "ours_ev", {"bench": "events"})
-    topics = ["/uav/state" if isinstance(e, UavState) else "/obstacles" for e in evs]
+    topics = [TOPIC_UAV_STATE if isinstance(e, UavState) else TOPIC_OBSTACLES for e in evs]
 
     def run() -> int:
         for i, (topic, e) in enumerate(zip(topics, evs, strict=True)):
@@ -104,8 +105,8 @@ def bench_raw_events(folder: Path, evs: list[msgspec.Struct]) -> float:
     with open(folder / "raw_ev.mcap", "wb") as fh:
         w = Writer(fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         w.start()
-        a = w.register_channel("/uav/state", "json", 0)
-        b = w.register_channel("/obstacles", "json", 0)
+        a = w.register_channel(TOPIC_UAV_STATE, "json", 0)
+        b = w.register_channel(TOPIC_OBSTACLES, "json", 0)
 
         def run() -> int:
             for i, e in enumerate(evs):
