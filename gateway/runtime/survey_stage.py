@@ -70,7 +70,6 @@ class SurveyStage:
         self.kept: list[tuple[int, Any]] = []
         self.dropped_events = 0
         self.held: set[str] = set()
-        self._seq: dict[str, int] = {}
         self.mav: MavlinkTransport | None = None
         self.session: Any = None
         self.link: Any = None
@@ -142,10 +141,9 @@ class SurveyStage:
         if not isinstance(ev, UgvState) or ev.ugv in self.held:
             return
         self.held.add(ev.ugv)
-        seq = self._seq.get(ev.ugv, 0) + 1
-        self._seq[ev.ugv] = seq
-        # no graph yet: node 0 and the UGV's own position (hold means "stay where you are")
-        wp = Waypoint(seq, time.time_ns(), 0, float(ev.lat), float(ev.lon), 0.0, 0.0, True, ())
+        # no graph yet: node 0 and the UGV's own position (hold means "stay where you are");
+        # seq 0, so that the mission's first waypoint (seq 1) is newer
+        wp = Waypoint(0, time.time_ns(), 0, float(ev.lat), float(ev.lon), 0.0, 0.0, True, ())
         with contextlib.suppress(Exception):
             self.link.publish_waypoint(ev.ugv, wp)
         log.info("%s told to hold until the survey is done", ev.ugv)
