@@ -273,9 +273,9 @@ class Recorder:
     :class:`~adapters.errors.RecordWriteError`, ``on_error`` (if set) is called once with it
     on the loop thread, and the file is cut back to the end of the last complete flush so that
     everything flushed before stays readable (no footer: readers report it as cut there). The
-    call that found the failure raises the error too (the timer and fsync paths have no
-    caller). Every later write is dropped and counted in :attr:`dropped`, as are writes after
-    :meth:`close`.
+    call that found the failure raises the error too; when the timer or the fsync found it
+    (no caller) and no ``on_error`` is set, the next ``write_*`` call raises it instead. Every
+    later write is dropped and counted in :attr:`dropped`, as are writes after :meth:`close`.
     """
 
     def __init__(self, path: Path, stream: IO[bytes], writer: Writer, *,
@@ -291,6 +291,7 @@ class Recorder:
         self._failed = False
         self._error: RecordWriteError | None = None
         self._good_bytes = 0                    # file size at the last complete flush
+        self._unreported = False                # failed on a path without caller or on_error
         self.on_error: Callable[[RecordWriteError], None] | None = None
         """Called once, on the loop thread, with the first write failure."""
         self.dropped = 0
@@ -437,6 +438,10 @@ class Recorder:
     # ------------------------------------------------------------------ writing
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
         if not self._open or self._failed:
+            if self._unreported and self._error is not None:
+                self._unreported = False        # found by the timer: tell the next caller
+                self.dropped += 1
+                raise self._error
             if self.dropped == 0:
                 log.warning("%s: recording %s; dropping further messages (counted)", self.path,
                             "failed" if self._failed else "closed")
@@ -541,7 +546,9 @@ class Recorder:
 
     def add_metadata(self, name: str, data: Mapping[str, object]) -> None:
         """Write one more metadata record (non-string values JSON-encoded)."""
-        if not self._open or self._failed:
+        if self._error is not None:
+            raise self._error
+        if not self._open:
             raise RecordingError(f"{self.path}: recording is closed")
         try:
             self._writer.add_metadata(name, {str(k): _metadata_value(str(k), v)
@@ -601,7 +608,9 @@ class Recorder:
         try:
             self.flush()
         except RecordingError:
-            return              # reported by _fail (log, on_error)
+            # reported by _fail (log, on_error); without on_error the next write raises it
+            self._unreported = self.on_error is None
+            return
         now = time.monotonic()
         if (self._fsync_interval_s is not None and self._loop is not None
                 and now - self._last_fsync >= self._fsync_interval_s):
@@ -616,6 +625,7 @@ class Recorder:
         e = None if fut.cancelled() else fut.result()
         if e is not None and self._open and not self._failed:
             self._fail(e, "fsync")
+            self._unreported = self.on_error is None
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:

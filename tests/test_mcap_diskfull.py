@@ -185,3 +185,34 @@ def test_failure_at_close_is_reported_and_the_flushed_part_kept(tmp_path: Path) 
 def test_record_write_error_is_a_recording_error() -> None:
     assert issubclass(RecordWriteError, RecordingError)
     assert RecordWriteError("x", errno.ENOSPC).errno == errno.ENOSPC
+
+
+def test_without_on_error_the_next_write_raises_what_the_timer_found(tmp_path: Path) -> None:
+    """The gateway wraps each recorder call and turns its RecordingError into a mission input;
+    a failure the autoflush timer found (no caller) reaches it through the next write."""
+    async def main() -> Recorder:
+        rec = Recorder.open(tmp_path, {"field_id": "t"}, start_t_ns=T0,
+                            flush_interval_s=0.02)
+        rec.write_mavlink(os.urandom(FRAME_BYTES), T0)
+        rec.flush()
+        _Budget(rec, 10)
+        rec.write_mavlink(os.urandom(FRAME_BYTES), T0 + 1)
+        rec.start_autoflush()
+        for _ in range(500):
+            await asyncio.sleep(0.01)
+            if rec.failed is not None:
+                break
+        return rec
+
+    rec = asyncio.run(main())
+    assert rec.failed is not None
+    with pytest.raises(RecordWriteError) as e:
+        rec.write_mavlink(b"x", T0 + 2)               # the next call is told, once
+    assert e.value is rec.failed
+    rec.write_mavlink(b"x", T0 + 3)                   # then dropped quietly
+    with pytest.raises(RecordWriteError):
+        rec.add_metadata("result", {"reason": "x"})   # metadata after a failure: the error
+    assert rec.dropped == 2
+    rec.close()
+    with open_recording(rec.path) as r:
+        assert r.counts().get(TOPIC_MAVLINK, 0) == 1
