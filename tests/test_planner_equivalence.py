@@ -30,7 +30,7 @@ def worlds(draw):
         r = draw(st.floats(0.5, 4))
         mud.append(MudPatch(i, ((cx - r, cy - r), (cx + r, cy - r), (cx + r, cy + r),
                                 (cx - r, cy + r)), draw(st.floats(0, 3))))
-    mode = draw(st.sampled_from(["paper", "complete"]))
+    mode = draw(st.sampled_from(["paper", "complete", "greedy"]))
     horizon = draw(st.sampled_from([0.0, 0.0, 1.0, 4.0]))
     ugv_speed = draw(st.sampled_from([0.0, 1.0, 6.0]))
     return f, starts, obs, mud, Params(mode=mode, safety_horizon_s=horizon,
