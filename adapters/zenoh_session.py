@@ -8,6 +8,7 @@ The table (TOML, or the same keys in a dict)::
     connect = []                         # endpoints to connect to
     multicast_scouting = false           # off by default: peers are connected explicitly
     lease_ms = 1000                      # transport/link/tx/lease this session announces
+                                         # (default 1000 here; zenoh's own is 10000)
     keep_alive = 4                       # keep-alives per lease
     [zenoh.tls]                          # -> transport/link/tls/*
     root_ca_certificate = "certs/ca.pem"
@@ -27,8 +28,9 @@ The table (TOML, or the same keys in a dict)::
 
 Relative file paths in ``tls`` and ``usrpwd`` are taken from ``base_dir`` (the mission
 config's folder). The lease matters for presence: a peer that freezes is noticed after the
-lease *it* announced, so UGVs should set a short one (1000 ms is noticed in 0.75-1.0 s), and
-so should the gateway, whose token the UGVs watch (docs/zenoh.md).
+lease *it* announced, so UGVs need a short one (1000 ms is noticed in 0.75-1.0 s), and so does
+the gateway, whose token the UGVs watch (docs/zenoh.md). Unset, it is :data:`DEFAULT_LEASE_MS`
+(1000), not zenoh's 10 s: with that a gateway frozen for 5 s would never be noticed.
 
 The default profile (plain TCP, no authentication) is for loopback and trusted links:
 :func:`exposure_warning` says when a table reaches beyond that.
@@ -49,9 +51,11 @@ from adapters.errors import TransportError
 from planner.errors import InputError
 
 __all__ = ["zenoh_config", "open_session", "settings_from_flags", "exposure_warning",
-           "endpoint_host", "MODES"]
+           "endpoint_host", "MODES", "DEFAULT_LEASE_MS"]
 
 MODES = ("peer", "client", "router")
+#: The lease a session announces when the table sets none (zenoh's own default is 10000 ms).
+DEFAULT_LEASE_MS = 1000
 _TLS_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key",
              "connect_certificate", "connect_private_key", "enable_mtls",
              "verify_name_on_connect", "close_link_on_expiration")
@@ -150,11 +154,12 @@ def zenoh_config(settings: Mapping[str, Any], base_dir: str | Path | None = None
     if not isinstance(mcast, bool):
         raise _bad("multicast_scouting", f"must be true or false, not {mcast!r}", source)
     _insert(cfg, "scouting/multicast/enabled", mcast, source, "multicast_scouting")
-    if "lease_ms" in settings:
-        lease = settings["lease_ms"]
-        if isinstance(lease, bool) or not isinstance(lease, int) or lease < 100:
-            raise _bad("lease_ms", f"must be a whole number of ms >= 100, not {lease!r}", source)
-        _insert(cfg, "transport/link/tx/lease", lease, source, "lease_ms")
+    lease = settings.get("lease_ms", DEFAULT_LEASE_MS)
+    if lease is None:
+        lease = DEFAULT_LEASE_MS
+    if isinstance(lease, bool) or not isinstance(lease, int) or lease < 100:
+        raise _bad("lease_ms", f"must be a whole number of ms >= 100, not {lease!r}", source)
+    _insert(cfg, "transport/link/tx/lease", lease, source, "lease_ms")
     if "keep_alive" in settings:
         ka = settings["keep_alive"]
         if isinstance(ka, bool) or not isinstance(ka, int) or ka < 1:

@@ -175,7 +175,6 @@ uav_sysid = 1
 mode = "client"
 connect = ["{ep}"]
 listen = []
-lease_ms = 1000
 
 [record]
 dir = "runs"
@@ -189,8 +188,9 @@ dir = "runs"
 @pytest.mark.timeout(180)
 def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
         router: str, tmp_path: Path) -> None:
-    """``fieldgw run`` frozen with SIGSTOP for 4 s: the UGVs hold within lease + margin
-    (a driving one mid-edge), and when it is thawed the mission goes on to full coverage."""
+    """``fieldgw run`` frozen with SIGSTOP for 5 s (the issue's case), with the default lease
+    (no ``lease_ms`` in the config: 1000 ms): the UGVs hold within lease + margin (a driving one
+    mid-edge), and when it is thawed the mission goes on to full coverage."""
     import signal
 
     speed = 2.0
@@ -217,7 +217,7 @@ def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
         time.sleep(0.3)
         t_stop = time.monotonic()
         gw.signal(signal.SIGSTOP)
-        time.sleep(4.0)
+        time.sleep(5.0)
         holds = {}
         for u in ("ugv1", "ugv2"):
             h = [t for t, s in watch.of(u, t_stop) if s.status == "holding"]
@@ -239,7 +239,7 @@ def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
         result = json.loads(line.split(" ", 1)[1])
         assert result["reason"] == "covered", result
         assert math.isclose(float(result["covered_fraction"]), 1.0)
-        print(f"FIGURE hold after SIGSTOP of the gateway (lease 1 s): "
+        print(f"FIGURE hold after SIGSTOP of the gateway (default lease 1 s): "
               f"{', '.join(f'{u} {v:.2f} s' for u, v in holds.items())}")
     finally:
         for p in reversed(procs):
