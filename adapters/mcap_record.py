@@ -556,6 +556,21 @@ class Recorder:
         except OSError as e:
             raise self._fail(e) from e
 
+    def add_attachment(self, name: str, media_type: str, data: bytes,
+                       t_ns: int | None = None) -> None:
+        """Store one more file whole (e.g. a ``field.geojson`` the survey rebuilt; readers
+        take the last attachment of a name)."""
+        if self._error is not None:
+            raise self._error
+        if not self._open:
+            raise RecordingError(f"{self.path}: recording is closed")
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        try:
+            self._writer.add_attachment(create_time=t, log_time=t, name=name,
+                                        media_type=media_type, data=bytes(data))
+        except OSError as e:
+            raise self._fail(e) from e
+
     def link_previous(self, path: str | os.PathLike[str],
                       last_log_time_ns: int | None = None) -> None:
         """Record (metadata ``resumed_from``) that this run resumes the recording at ``path``."""

@@ -95,3 +95,27 @@ def test_a_flipped_chunk_length_is_corrupt_not_a_huge_allocation(tmp_path: Path)
         assert "length fields disagree" in end.error
         n = sum(1 for _ in rec.messages())
     assert 0 < n < 800
+
+
+def test_a_later_attachment_of_the_same_name_wins(tmp_path: Path) -> None:
+    """Recorder.add_attachment mid-run (a field the live survey rebuilt): readers take the
+    last ``field.geojson``."""
+    import json
+
+    from gateway.recordings.contents import field_of
+    from planner.field import grid_field
+
+    a, b = grid_field(2, 2), grid_field(3, 3)
+    rec = Recorder.open(tmp_path, {"field_id": "t"},
+                        [("field.geojson", "application/geo+json",
+                          json.dumps(a.to_geojson()).encode())], start_t_ns=T0)
+    rec.write_mavlink(b"x", T0 + 1)
+    rec.add_attachment("field.geojson", "application/geo+json",
+                       json.dumps(b.to_geojson()).encode(), T0 + 2)
+    rec.close()
+    with pytest.raises(Exception, match="closed"):
+        rec.add_attachment("x", "text/plain", b"")
+    for verify in (True, False):
+        with open_recording(rec.path, verify=verify) as r:
+            assert [x.name for x in r.attachments()] == ["field.geojson"] * 2
+            assert field_of(r).n_nodes == b.n_nodes
