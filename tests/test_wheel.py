@@ -25,7 +25,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SECURE_FILES = {"credentials.txt", "gateway.json5", "make-certs.sh", "ugv1.json5",
-                "ugv2.json5", "zenoh-router.json5"}
+                "ugv2.json5", "zenoh-router.json5", "monitor.json5"}
 _IGNORE = shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info", "runs",
                                  "demo-out", "__pycache__", ".mypy_cache", ".ruff_cache",
                                  ".pytest_cache", ".hypothesis", "*.mcap", "tests", "bench")
@@ -104,7 +104,7 @@ def test_packaged_secure_profile_is_found_and_works(installed: Installed) -> Non
     assert str(installed.venv) in str(packaged), packaged
     assert {p.name for p in packaged.iterdir()} >= SECURE_FILES
     sec = installed.work / sec
-    for name in ("ca.pem", "router.pem", "gateway.pem", "ugv3.pem", "ugv3-key.pem"):
+    for name in ("ca.pem", "router.pem", "gateway.pem", "ugv3.pem", "ugv3-key.pem", "monitor.pem"):
         assert (sec / "certs" / name).is_file(), name
     assert (sec / "ugv3.json5").is_file()
     # the packaged router config opens (mutual TLS files found, ACL accepted by zenoh)
