@@ -14,7 +14,7 @@ from typing import Any
 from adapters.zenoh_payloads import Plan, Waypoint
 
 __all__ = ["SendWaypoint", "PublishPlan", "Record", "RecordVizUgv", "RecordVizObstacles",
-           "Log", "RequestPlan", "RequestRoutes", "Finish", "Action"]
+           "Log", "RequestPlan", "RequestRoutes", "Finish", "FieldChanged", "Action"]
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,16 @@ class RequestRoutes:
 
 
 @dataclass(frozen=True)
+class FieldChanged:
+    """The mission now runs on ``field`` (a survey rebuilt it, see
+    :func:`gateway.core.survey.apply_field`): re-create the planner on it, show it."""
+
+    field: Any
+    lost_visited: int = 0
+    relocated: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Finish:
     """The mission is over: stop, close, print ``RESULT`` and exit with ``exit_code``.
 
@@ -99,4 +109,4 @@ class Finish:
 
 
 Action = (SendWaypoint | PublishPlan | Record | RecordVizUgv | RecordVizObstacles | Log
-          | RequestPlan | RequestRoutes | Finish)
+          | RequestPlan | RequestRoutes | Finish | FieldChanged)

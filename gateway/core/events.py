@@ -16,6 +16,7 @@ import msgspec
 from adapters.zenoh_payloads import UgvState
 
 __all__ = ["MavlinkIn", "StateIn", "Joined", "Left", "Tick", "PlanDone", "RoutesDone",
+           "FieldRebuilt",
            "Resumed", "WorkerDied", "RecordingFailed", "Stop", "Event", "RecordedEvent", "EventRecord",
            "record_of", "encode_record", "decode_record"]
 
@@ -93,6 +94,15 @@ class RecordingFailed(msgspec.Struct, frozen=True, tag=True):
     error: str
 
 
+class FieldRebuilt(msgspec.Struct, frozen=True, tag=True):
+    """The survey rebuilt the field from rows that came after the start (``geojson``: the
+    new field, RFC 7946 text; ``version``: the survey's field version), docs/field-file.md.
+    Recorded whole, so replay swaps in exactly the same graph."""
+
+    geojson: str
+    version: int
+
+
 class Stop(msgspec.Struct, frozen=True, tag=True):
     """The operator asked to stop (SIGINT / SIGTERM)."""
 
@@ -100,9 +110,9 @@ class Stop(msgspec.Struct, frozen=True, tag=True):
 
 
 Event = MavlinkIn | StateIn | Joined | Left | Tick | PlanDone | RoutesDone | Resumed | \
-    WorkerDied | RecordingFailed | Stop
+    WorkerDied | RecordingFailed | Stop | FieldRebuilt
 RecordedEvent = StateIn | Joined | Left | Tick | PlanDone | RoutesDone | Resumed | \
-    WorkerDied | RecordingFailed | Stop
+    WorkerDied | RecordingFailed | Stop | FieldRebuilt
 
 
 class EventRecord(msgspec.Struct, frozen=True):

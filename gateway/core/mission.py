@@ -76,6 +76,7 @@ from .actions import (
     SendWaypoint,
 )
 from .events import (
+    FieldRebuilt,
     Joined,
     Left,
     MavlinkIn,
@@ -190,6 +191,8 @@ class Mission(MissionState):
             self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited")
         elif isinstance(ev, WorkerDied):
             self.fail(f"{ev.what} died ({ev.detail})", now_ns)
+        elif isinstance(ev, FieldRebuilt):
+            self._field_rebuilt(ev, now_ns)
         elif isinstance(ev, RecordingFailed):
             self._recording_failed(ev.error, now_ns)
         elif isinstance(ev, Stop):
@@ -351,6 +354,12 @@ class Mission(MissionState):
         node = st.node
         if node is not None and not 0 <= node < self.f.n_nodes:
             node = None
+        stale = getattr(self, "node_ids_stale", None)       # survey: after a field rebuild
+        if stale and s.name in stale and node is not None:
+            if math.hypot(*(self.f.xy_m[node] - (s.x_m, s.y_m))) > NODE_SNAP_M:
+                node = None            # a node id of the old graph: not believed
+            else:
+                stale.discard(s.name)
         if s.node is None:
             # first fix: the configured start, else the nearest node
             if node is None:
@@ -558,6 +567,29 @@ class Mission(MissionState):
         self._log(INFO, f"route plan {ev.job} ready: "
                         f"{', '.join(str(len(r)) for r in self.routes.routes)} nodes per UGV")
         self.plan_needed = True
+
+    # =====================================================================================
+    # The survey: a field rebuilt from rows that came after the start (docs/field-file.md)
+
+    def _field_rebuilt(self, ev: FieldRebuilt, now_ns: int) -> None:
+        import json
+
+        from planner.errors import InputError
+        from planner.field import parse_field
+
+        from .survey import apply_field
+
+        try:
+            new = parse_field(json.loads(ev.geojson), f"survey v{ev.version}",
+                              (self.f.frame.lat0_deg, self.f.frame.lon0_deg))
+            acts = apply_field(self, new, now_ns)
+        except (InputError, ValueError) as e:
+            self._log(WARNING, f"survey field v{ev.version} not used: {e}")
+            return
+        self.node_ids_stale = {s.name for s in self.slots if s.present}
+        self._log(INFO, f"field rebuilt from the survey (v{ev.version}): {new.n_nodes} nodes, "
+                        f"{int(self.visited.sum())} visited carried over by position")
+        self._out += acts
 
     # =====================================================================================
     # Ending

@@ -26,7 +26,7 @@ import msgspec
 from adapters.topics import TOPIC_PLANNER_STEP, ugv_waypoint_topic
 from adapters.zenoh_payloads import encode_waypoint
 
-from .actions import Finish, Record, RequestPlan, SendWaypoint
+from .actions import FieldChanged, Finish, Record, RequestPlan, SendWaypoint
 from .events import EventRecord, MavlinkIn, PlanDone, RoutesDone
 from .mission import Mission
 from .planning import PlanJob, Solver
@@ -160,7 +160,7 @@ def replay(mission: Mission, solver: Solver, inputs: Iterable[tuple[int, Any]],
         For the names of the waypoint channels in the report.
     """
     rep = ReplayReport()
-    jobs: dict[int, PlanJob] = {}
+    jobs: dict[int, tuple[PlanJob, Solver]] = {}      # each job solved on its own field
     wp_left = {u: deque(v) for u, v in waypoints.items()}
     st_left = deque(steps)
     for now_ns, ev in inputs:
@@ -168,13 +168,14 @@ def replay(mission: Mission, solver: Solver, inputs: Iterable[tuple[int, Any]],
         if isinstance(ev, MavlinkIn):
             rep.datagrams += 1
         elif isinstance(ev, PlanDone):
-            job = jobs.pop(ev.job, None)
-            if job is None:
+            got_job = jobs.pop(ev.job, None)
+            if got_job is None:
                 rep.divergence = Divergence(
                     f"/gateway/events plan completion of job {ev.job}", "job",
                     "a job the gateway asked for", "no such request in the replay")
                 return rep
-            out = solver.solve(job)
+            job, job_solver = got_job
+            out = job_solver.solve(job)
             rep.plans_solved += 1
             ev = PlanDone(ev.job, ev.decision_time_s, out)
         elif isinstance(ev, RoutesDone):
@@ -183,7 +184,9 @@ def replay(mission: Mission, solver: Solver, inputs: Iterable[tuple[int, Any]],
                             got[1] if got else ev.error or "route plan not recorded")
         for a in mission.handle(ev, now_ns):
             if isinstance(a, RequestPlan):
-                jobs[a.job.job] = a.job
+                jobs[a.job.job] = (a.job, solver)
+            elif isinstance(a, FieldChanged):      # a survey rebuilt the field
+                solver = Solver(a.field, solver.p)
             elif isinstance(a, SendWaypoint):
                 q = wp_left.get(a.ugv)
                 mine = encode_waypoint(a.wp)

@@ -36,7 +36,8 @@ from planner.field import Field, parse_field
 from planner.geo import LocalFrame, mean_origin
 from planner.survey import MergeParams, RowMerger
 
-__all__ = ["SurveyPhase", "SurveyField", "build_field", "carry_state", "CarriedState"]
+__all__ = ["SurveyPhase", "SurveyField", "build_field", "carry_state", "CarriedState",
+           "apply_field"]
 
 
 @dataclass(frozen=True)
@@ -270,3 +271,74 @@ def carry_state(old: Field, new: Field, visited: np.ndarray,
         else:
             out_nodes[name] = m[v]
     return CarriedState(vis_new, out_nodes, lost, relocated)
+
+
+def apply_field(mission: Any, new: Field, now_ns: int) -> list[Any]:
+    """Swap a rebuilt survey field into a running :class:`gateway.core.mission.Mission`.
+
+    Node numbers change in a rebuild; everything that names nodes is carried by position
+    (:func:`carry_state`) or reset: visited nodes stay visited, each UGV keeps the node it
+    stands on (one whose node went is sent to the nearest node of the new graph), goals,
+    routes, blocked nodes and the plan in flight are dropped (its answer is for the old
+    graph), phi and the mud cache are rebuilt, and a plan is asked for.
+
+    Returns the actions: waypoints for relocated UGVs and a
+    :class:`gateway.core.actions.FieldChanged` for the runner (re-create the planner on the
+    new field) and for replay.
+
+    Raises
+    ------
+    ValueError
+        The new field is in another frame (a rebuild keeps the mission's frame).
+    """
+    from adapters.mavlink_codec import field_bounds_of
+    from gateway.core.actions import FieldChanged, SendWaypoint
+    from gateway.core.planning import phi_for
+    from planner.weights import MudCache
+
+    m = mission
+    old: Field = m.f
+    if new.frame != old.frame:
+        raise ValueError("a rebuilt field must keep the mission's frame")
+    out: list[Any] = []
+    nodes: dict[str, int | None] = {s.name: s.node for s in m.slots}
+    targets = {s.name: s.target for s in m.slots if s.target is not None and s.target != s.node}
+    cs = carry_state(old, new, m.visited, nodes)
+    ct = carry_state(old, new, np.zeros(old.n_nodes, dtype=bool), dict(targets))
+    m.f = new
+    m.visited = cs.visited
+    m.phi = phi_for(new, list(m.hotspots.values()))
+    m.todo = m.phi > 0
+    m._mud_cache = MudCache(new, m.p)
+    m.goals = [None] * len(m.slots)
+    m.blocked, m.blocked_since_ns, m.given_up = {}, {}, {}
+    m._track_sig = {}
+    m.cells = {}
+    m.weights_key = None
+    m.pending = None                       # its PlanDone is for the old graph: ignored
+    m.routes = None
+    m.routes_pending = None
+    m._routes_dirty = m.routes_wanted
+    m.plan_needed = True
+    bounds = field_bounds_of(new.xy_m)
+    if hasattr(m.decoder, "_bounds"):
+        m.decoder._bounds = bounds
+    for s in m.slots:
+        s.node = cs.nodes[s.name]
+        if s.node is None:
+            s.target = None
+            continue
+        if s.name in cs.relocated or (s.name in targets and s.name in ct.relocated):
+            s.target = s.node                    # its node or target went: to the nearest
+        elif s.name in targets:
+            s.target = ct.nodes[s.name]
+        else:
+            s.target = None
+        s.holding = False
+        # the UGV reports node ids of the waypoints it got: give it the new ids at once (a
+        # waypoint to where it stands or drives; a UGV standing there just takes the id)
+        go = s.target if s.target is not None else s.node
+        assert go is not None
+        out.append(SendWaypoint(s.name, m.waypoint(s, go, now_ns, False)))
+    out.append(FieldChanged(new, len(cs.lost_visited), tuple(cs.relocated)))
+    return out

@@ -55,7 +55,7 @@ class SurveyStage:
     def __init__(self, cfg: MissionConfig, base: Field | None,
                  signing_key: bytes | None = None) -> None:
         self.cfg = cfg
-        m = cfg.mission if hasattr(cfg, "mission") else {}
+        m: Any = cfg.mission if hasattr(cfg, "mission") else {}
         self.phase = SurveyPhase(
             MergeParams(merge_iou=float(_get(m, "row_merge_iou", 0.5)),
                         min_confidence=float(_get(m, "min_row_confidence", 0.5))),
@@ -188,13 +188,128 @@ class SurveyStage:
 
 class SurveyedGateway(Gateway):
     """A gateway on a surveyed field: records the survey, writes the field file beside the
-    recording."""
+    recording, and keeps surveying: rows that come after the start rebuild the field in a
+    thread, and the core swaps it in (:class:`gateway.core.events.FieldRebuilt`)."""
 
     def __init__(self, cfg: MissionConfig, sf: SurveyField, stage: SurveyStage,
                  resume: dict[str, Any] | None = None) -> None:
         super().__init__(cfg, sf.field, sf.geojson, resume)
         self.survey = sf
         self.stage = stage
+        self.side_path: Path | None = None
+        self.rebuilds = 0
+
+    # -- rows after the start ---------------------------------------------------------------
+
+    def _on_datagram(self, data: bytes, t_ns: int) -> None:
+        super()._on_datagram(data, t_ns)
+        st = self.stage
+        recv = st.decoder.receive_stream if st.stream else st.decoder.receive_datagram
+        for ev in recv(data, t_ns):
+            if isinstance(ev, RowBox):
+                st.phase.on_row(ev, t_ns)
+            elif isinstance(ev, SurveyStatus):
+                st.phase.on_status(ev, t_ns)
+                if self.core is not None and self.rec is not None:
+                    self._write(lambda r, ev=ev: r.write_event(TOPIC_SURVEY_STATUS, ev, t_ns))
+
+    async def _status_loop(self) -> None:
+        await asyncio.gather(super()._status_loop(), self._rebuild_loop())
+
+    async def _rebuild_loop(self) -> None:
+        """Rebuild the field when rows were added (off the loop: a step never waits), start
+        a planner on it, then hand it to the core."""
+        from gateway.core.survey import build_field
+        from gateway.recordings.contents import graph_hash
+        from planner.errors import FieldError
+
+        period = max(float(_get(self.cfg.gateway, "status_period_s", 1.0)), 0.5)
+        ph = self.stage.phase
+        while not self._stop.is_set():
+            await asyncio.sleep(period)
+            if not ph.rebuild_due():
+                continue
+            snap = ph.snapshot()
+            try:
+                sf = await asyncio.to_thread(build_field, *snap, "more rows")
+            except FieldError as e:
+                log.warning("survey rebuild v%d failed: %s", snap[3], e)
+                continue
+            if graph_hash(sf.field) == graph_hash(self.f):
+                continue                     # the new rows joined no graph (or merged)
+            worker = await asyncio.to_thread(self._prepared_worker, sf.field)
+            if worker is None or self._stop.is_set():
+                continue
+            self._next_worker = worker
+            self._write(lambda r, sf=sf: r.add_attachment(
+                "field.geojson", "application/geo+json", sf.geojson.encode()))
+            self._write_side(sf.geojson)
+            self.survey = sf
+            self.rebuilds += 1
+            log.info("survey: %d rows now, field v%d has %d nodes (was %d); swapping it in",
+                     len(sf.field.boxes), sf.version, sf.field.n_nodes, self.f.n_nodes)
+            from gateway.core.events import FieldRebuilt
+
+            self.feed(FieldRebuilt(sf.geojson, sf.version))
+
+    def _prepared_worker(self, f: Field) -> Any:
+        """A planner process on ``f``, started and ready before the swap."""
+        from gateway.runtime.planner_worker import PlannerWorker
+
+        w = PlannerWorker(
+            f, self.params,
+            lambda j, out, dt: self._from_thread(self._plan_done, j, out, dt),
+            lambda why: self._from_thread(self._worker_died, "planner worker", why))
+        if not w.wait_ready(120.0) or not w.alive:
+            with contextlib.suppress(Exception):
+                w.close()
+            log.error("survey: the planner on the rebuilt field did not start")
+            return None
+        return w
+
+    def execute(self, actions: Any, now_ns: int) -> None:
+        from gateway.core.actions import FieldChanged
+
+        acts = list(actions)
+        for i, a in enumerate(acts):
+            if isinstance(a, FieldChanged):
+                super().execute(acts[:i], now_ns)
+                self._field_changed(a, now_ns)
+                self.execute(acts[i + 1:], now_ns)
+                return
+        super().execute(acts, now_ns)
+
+    def _field_changed(self, a: Any, now_ns: int) -> None:
+        old, self.f = self.worker, a.field
+        nxt = getattr(self, "_next_worker", None)
+        self._next_worker = None
+        if nxt is not None:
+            self.worker = nxt
+        else:                                  # (replayed or unexpected: start one now)
+            self._start_worker()
+        if old is not None and old is not self.worker:
+            with contextlib.suppress(Exception):
+                old.close(0.5)
+        if self.route_worker is not None:      # restarted on the new field when asked
+            with contextlib.suppress(Exception):
+                self.route_worker.close(0.5)
+            self.route_worker = None
+        self._write(lambda r: r.write_viz_field(self.f.to_geojson(), now_ns))
+        if self.live is not None:
+            with contextlib.suppress(Exception):
+                self.live.log_field(self.f.to_geojson(), now_ns)
+        if a.lost_visited or a.relocated:
+            log.warning("survey rebuild: %d visited nodes had no node within 1 m in the new "
+                        "graph; relocated: %s", a.lost_visited, ", ".join(a.relocated) or "-")
+
+    def _write_side(self, text: str) -> None:
+        if self.side_path is None:
+            return
+        try:
+            self.side_path.write_text(text + "\n", encoding="utf-8")
+        except OSError as e:
+            log.error("cannot write the surveyed field next to the recording (%s): %s",
+                      self.side_path, e.strerror or e)
 
     async def _setup(self) -> None:
         await super()._setup()
@@ -203,12 +318,9 @@ class SurveyedGateway(Gateway):
             return
         path = Path(str(rec.path))
         side = path.with_name(path.stem + ".field.geojson")
-        try:
-            side.write_text(self.survey.geojson + "\n", encoding="utf-8")
-            log.info("surveyed field written to %s", side)
-        except OSError as e:
-            log.error("cannot write the surveyed field next to the recording (%s): %s", side,
-                      e.strerror or e)
+        self.side_path = side
+        self._write_side(self.survey.geojson)
+        log.info("surveyed field written to %s", side)
         for t_ns, ev in self.stage.kept:
             self._write(lambda r, t=t_ns, ev=ev: r.write_event(
                 TOPIC_SURVEY_STATUS if isinstance(ev, SurveyStatus) else TOPIC_ROWS, ev, t))
