@@ -630,6 +630,77 @@ class FastPlanner:
                 return None
             limit = limit * 4 if limit < 1e12 else np.inf
 
+    def _local_hop(self, w: EdgeWeights, base: np.ndarray, here: int, goal: int,
+                   first_edges: Sequence[int], reserved: set[int],
+                   head_on: set[tuple[int, int]], scale: float) -> int | None:
+        """:meth:`_next_hop` on a small sub-graph around ``here`` and ``goal`` (a route
+        leg is short), with the same answer.
+
+        The region is the bounding box of the two nodes grown by a margin M (plus the
+        first edges' heads). A path that leaves it travels at least M out and M back, so
+        costs at least 2M when every weight is at least its straight-line length; a best
+        cost below 2M (with the tie tolerance) is therefore the least over the whole safe
+        graph, and so are all costs it ties with. Otherwise M grows; most of the field:
+        the full search. ``base`` is this step's transition weights with the edges unsafe
+        for everyone (blocked, or into a danger node) at inf; this UGV's own unsafe edges
+        (into reserved nodes, head-on) are masked on the sub-graph only.
+        """
+        f, tg, tol = self.f, self.tg, self.p.tol_rel
+        if not first_edges:
+            self._hop_cost = math.inf
+            return None
+        fe = sorted(first_edges, key=lambda e: int(f.dst[e]))
+        heads = np.array([int(f.dst[e]) for e in fe], dtype=np.int64)
+        xy = f.xy_m
+        M = scale
+        while self._eu_ok and self._chord_ok:
+            lo = np.minimum(xy[here], xy[goal]) - M
+            hi = np.maximum(xy[here], xy[goal]) + M
+            region = np.all((xy >= lo) & (xy <= hi), axis=1)
+            region[heads] = True
+            region[here] = True
+            if np.count_nonzero(region) > _FULL_SHARE * len(region):
+                break
+            sub, nodes, ne_a = tg.sub_matrix(region, base, np.array([here]))
+            cnt = tg.node_count[nodes]
+            off = np.cumsum(cnt) - cnt
+
+            def local(states: np.ndarray, off: np.ndarray = off,
+                      nodes: np.ndarray = nodes) -> np.ndarray:
+                v = tg.state_node[states]
+                return off[np.searchsorted(nodes, v)] + (states - tg.node_start[v])
+
+            bad: list[np.ndarray] = []
+            for v in reserved:
+                if region[v]:
+                    lo_s = int(tg.node_start[v])
+                    bad.append(local(np.arange(lo_s, lo_s + int(tg.node_count[v]))))
+            for a, b in head_on:
+                e = f.edge_index(a, b)
+                if e >= 0 and region[b]:
+                    bad.append(local(np.array([int(tg.edge_state[e])])))
+            if bad:
+                sub.data[np.isin(sub.indices, np.concatenate(bad))] = np.inf
+            src = local(tg.edge_state[np.asarray(fe, dtype=np.int64)])
+            g0 = int(tg.node_start[goal])
+            gl = local(np.arange(g0, g0 + int(tg.node_count[goal])))
+            d = dijkstra(sub, directed=True, indices=src, limit=2 * M * (1 + 1e-9) + 1e-9)
+            self.stats["goal_searches"] += 1
+            dg = np.atleast_2d(d)[:, gl].min(axis=1)
+            best_u, best = None, math.inf
+            for i, e in enumerate(fe):
+                if not np.isfinite(dg[i]):
+                    continue
+                cost = float(w.c[e]) + float(dg[i])
+                if best_u is None or _better(cost, best, tol):
+                    best_u, best = int(f.dst[e]), cost
+            if best_u is not None and best * (1 + 10 * tol) + 1e-9 < 2 * M:
+                self._hop_cost = best
+                return best_u
+            M *= 4
+        masked = self._masked(self._unsafe_edges(w, reserved, head_on))
+        return self._next_hop(masked[1], here, goal, list(first_edges), scale)
+
     def _data_first(self, e: int) -> float:
         return float(self._w.c[e])
 
@@ -673,6 +744,7 @@ class FastPlanner:
         blocked: dict[int, str] = {}
         far = False
         idle_route = False
+        base: np.ndarray | None = None      # route legs: transition weights, unsafe at inf
 
         act = [k for k in range(n) if active[k]]
         fleet = [pos[k] for k in act]
@@ -724,14 +796,17 @@ class FastPlanner:
                 move, reason = best_u, Reason.EVADE if w.danger[here] else Reason.YIELD
             elif on_route:
                 assert routes is not None
-                masked = self._masked(self._unsafe_edges(w, reserved, head_on))
+                if base is None:
+                    unsafe0 = w.blocked | w.danger[f.dst]
+                    base = np.where(unsafe0[self.tg.t_edge], np.inf, self._data)
                 direct = set(cands)
                 hops: dict[int, tuple[int | None, float]] = {}
 
-                def hop(g: int, masked: tuple[sp.csr_matrix, sp.csr_matrix] = masked,
-                        here: int = here, cand_edges: list[int] = cand_edges,
+                def hop(g: int, base: np.ndarray = base, here: int = here,
+                        cand_edges: list[int] = cand_edges, reserved: set[int] = reserved,
+                        head_on: set[tuple[int, int]] = head_on,
                         hops: dict[int, tuple[int | None, float]] = hops) -> int | None:
-                    u = self._next_hop(masked[1], here, g, cand_edges, scale)
+                    u = self._local_hop(w, base, here, g, cand_edges, reserved, head_on, scale)
                     hops[g] = (u, self._hop_cost)
                     return u
 
