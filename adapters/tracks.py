@@ -1,8 +1,9 @@
 """Obstacle tracks and UAV link health over time (pure: the caller passes the clock).
 
 :class:`TrackTable` keeps the newest report of every obstacle track, at most ``max_tracks``
-of them (the nearest to the field), and expires a track not refreshed within ``ttl_s``. :class:`LinkMonitor` says when the UAV link is lost (no HEARTBEAT
-for ``timeout_s``) and when it is back (the next HEARTBEAT).
+of them (the nearest to the field), and expires a track not refreshed within ``ttl_s``.
+:class:`LinkMonitor` says when the UAV link is lost (nothing from the UAV for ``timeout_s``)
+and when it is back (the next HEARTBEAT). docs/mavlink.md has the rules for integrators.
 """
 
 from __future__ import annotations
