@@ -430,3 +430,68 @@ def test_flood_of_garbage_counted_rate_limited_memory_flat(tmp_path: Path) -> No
     # one line per reason per 5 s interval (a dozen reasons at most), not one per input
     assert len(rejected_lines) <= 60, rejected_lines[:20]
     assert rss1 <= rss0 * 1.15 + 10_000, (rss0, rss1)
+
+
+@pytest.mark.timeout(120)
+def test_sigint_during_a_garbage_flood_is_never_lost(tmp_path: Path) -> None:
+    """Issue #12: under a flood SIGINT was lost (``BlockingIOError`` on the signal wake-up fd:
+    asyncio's self-pipe, shared with ``call_soon_threadsafe``, was full of zenoh's wake-ups)
+    and only SIGKILL stopped the gateway. Now SIGINT mid-flood ends the run promptly with a
+    RESULT line, exit 0 and a complete recording."""
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+        gw = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        rig.wait_progress(0.05, 30)
+        fl = start([sys.executable, "-m", "tests.fault_rig", "flood", "--mavlink-port",
+                    str(rig.mav_port), "--zenoh", rig.z_ep, "--ugv", "ugv1", "--rate-hz",
+                    str(FLOOD_HZ), "--seconds", "20"], "READY flood", 30)
+        rig.procs.append(fl)
+        time.sleep(4.0)                                   # the flood is on
+        t0 = time.monotonic()
+        gw.popen.send_signal(signal.SIGINT)
+        code = gw.popen.wait(timeout=30)
+        ended_s = time.monotonic() - t0
+        line = gw.wait_line(r"^RESULT ", 2.0)
+        err = gw.stderr_text()
+    _figure("SIGINT to exit under a garbage flood (s)", round(ended_s, 2))
+    assert code == 0 and line is not None, err[-2000:]
+    assert json.loads(line.split(" ", 1)[1])["reason"].startswith("stopped by operator")
+    assert "BlockingIOError" not in err
+    assert ended_s < 15.0
+    assert "complete" in Rec(rig.recordings()[-1]).end
+
+
+@pytest.mark.timeout(180)
+def test_a_parked_machine_blocks_a_node_reported_then_given_up_exit_1(tmp_path: Path) -> None:
+    """Issue #9: a machine parked on a node. The node is reported blocked with its cause in
+    the log, the status and the RESULT line; no UGV waits for ever on it; once every other
+    node is visited and it has been blocked for gateway.blocked_timeout_s, the mission ends
+    with exit 1 naming it."""
+    from planner.field import DEFAULT_ORIGIN, grid_field
+
+    park = 36
+    x, y = map(float, grid_field(4, 4, 10, 2, 1, DEFAULT_ORIGIN).xy_m[park])
+    scen = tmp_path / "parked.toml"
+    scen.write_text('name = "parked"\nstep_s = 1.0\n\n[[obstacles]]\nid = 300\n'
+                    f'speed_mps = 0.0\npoints_m = [[{x}, {y}], [{x + 0.5}, {y}]]\n'
+                    'end = "stop"\n', encoding="utf-8")
+    with FaultRig(tmp_path, scenario=str(scen), speedup=SPEEDUP, max_duration_s=MISSION_S,
+                  gateway={"blocked_timeout_s": 4.0}) as rig:
+        gw = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        seen: dict[str, Any] = {}
+
+        def blocked_in_status() -> bool:
+            seen.update(rig.status()["progress"].get("blocked") or {})
+            return str(park) in seen
+
+        assert wait_for(blocked_in_status, 60, 0.3), seen
+        result = rig.result(MISSION_S + 20)
+        err = gw.stderr_text()
+    assert result["exit_code"] == 1, result
+    assert result["reason"] == "covered except blocked nodes", result
+    assert str(park) in result["blocked_nodes"] and result["blocked_nodes"][str(park)]
+    assert f"node {park} blocked" in err and "nodes left blocked" in err
+    _figure("blocked nodes given up", result["blocked_nodes"])

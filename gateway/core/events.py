@@ -4,7 +4,7 @@ Each input reaches :meth:`gateway.core.mission.Mission.handle` as one of these w
 it happened (``now_ns``, the gateway's clock). The runner records every input except the
 MAVLink datagrams (already on ``/mavlink/in``) on ``/gateway/events`` as an
 :class:`EventRecord`, so that ``fieldgw replay --check`` can feed the same inputs, in the same
-order and at the same times, through the same core (docs/mcap.md, "Whole-gateway replay").
+order and at the same times, through the same core (docs/mission-core.md, "Whole-gateway replay").
 """
 
 from __future__ import annotations
