@@ -409,7 +409,7 @@ def grid_field(rows: int, cols: int, box_l_m: float = 10.0, box_w_m: float = 2.0
     def turn(x: float, y: float) -> tuple[float, float]:
         return (x, y) if angle_deg == 0.0 else (x * ca - y * sa, x * sa + y * ca)
 
-    boxes = []
+    boxes: list[Box] = []
     for r in range(rows):
         for c in range(cols):
             if not keep[r * cols + c]:
