@@ -134,19 +134,37 @@ class _Anchor(NamedTuple):
     y_m: float | None
 
 
+class _Track:
+    """A run of mutually consistent states of one UGV key: its last state and its length."""
+
+    __slots__ = ("last", "streak", "extended_rx_ns")
+
+    def __init__(self, last: _Anchor) -> None:
+        self.last = last
+        self.streak = 1
+        self.extended_rx_ns = last.rx_ns
+
+
 class JumpGuard:
     """Rejects UGV states that move faster than a UGV can drive (sans-I/O, fake-time testable).
 
-    Each UGV has an anchor: its last accepted state. A new state is accepted when it is no
-    farther from the anchor than ``max_speed_mps * dt + slack_m``; ``dt`` is the time between
-    the two on *our* receive clock, plus at most ``stamp_credit_s`` more when the UGV's own
-    stamps say more time passed (samples delayed and delivered in a bunch). A state whose stamp
-    is not newer than the anchor's is ``stale``. Both lat/lon and, when both states carry
-    them, ``x_m``/``y_m`` are checked. When no state was accepted for ``reanchor_after_s`` (a
-    UGV carried elsewhere, a restarted clock) the next state becomes the anchor; so does the
-    first one, and the first after :meth:`forget` (the UGV left). An impostor that publishes
-    on a UGV's key while that UGV reports is thereby rejected; one that is alone on the key
-    is not (the secure profile stops that: docs/zenoh-field-setup.md).
+    Each UGV has an accepted track: its last accepted state. A new state extends it when it is
+    no farther from it than ``max_speed_mps * dt + slack_m``; ``dt`` is the time between the two
+    on *our* receive clock, plus at most ``stamp_credit_s`` more when the UGV's own stamps say
+    more time passed (samples delayed and delivered in a bunch). A state whose stamp is not
+    newer than the accepted one's is ``stale``; one too far is a ``jump``. Both lat/lon and,
+    when both states carry them, ``x_m``/``y_m`` are checked.
+
+    Rejected states are kept as candidate tracks (up to ``max_candidates``), each extended by
+    the states consistent with it. A candidate that reached ``switch_streak`` consistent states
+    while the accepted track was not extended for ``switch_silence_s`` becomes the accepted
+    track: a UGV carried elsewhere, or a real UGV whose key an impostor's state had captured,
+    is followed again within about a second. The first state of a UGV (and the first after
+    :meth:`forget`, when its token dropped) is accepted as it comes.
+
+    An impostor that publishes states on a UGV's key while the UGV reports is thereby rejected,
+    unless its states form a believable track of their own before the real UGV's do; the
+    secure profile stops that (docs/zenoh-field-setup.md).
 
     Parameters
     ----------
@@ -155,7 +173,11 @@ class JumpGuard:
     slack_m : float
         Position noise allowed on top (GNSS jumps, rounding).
     stamp_credit_s : float
-    reanchor_after_s : float
+    switch_streak : int
+    switch_silence_s : float
+    max_candidates : int
+    on_switch : callable, optional
+        ``on_switch(ugv)`` after a candidate became the accepted track (outside the lock).
 
     Examples
     --------
@@ -171,44 +193,80 @@ class JumpGuard:
     """
 
     def __init__(self, max_speed_mps: float = 5.0, slack_m: float = 3.0,
-                 stamp_credit_s: float = 1.0, reanchor_after_s: float = 3.0) -> None:
+                 stamp_credit_s: float = 1.0, switch_streak: int = 5,
+                 switch_silence_s: float = 1.0, max_candidates: int = 4,
+                 on_switch: Callable[[str], None] | None = None) -> None:
         if not (math.isfinite(max_speed_mps) and max_speed_mps > 0):
             raise ValueError(f"max_speed_mps must be > 0, not {max_speed_mps!r}")
         self.max_speed_mps = float(max_speed_mps)
         self.slack_m = float(slack_m)
         self.stamp_credit_s = float(stamp_credit_s)
-        self.reanchor_after_s = float(reanchor_after_s)
-        self._anchor: dict[str, _Anchor] = {}
+        self.switch_streak = int(switch_streak)
+        self.switch_silence_ns = int(switch_silence_s * 1e9)
+        self.max_candidates = int(max_candidates)
+        self.switches = 0
+        self._on_switch = on_switch
+        self._accepted: dict[str, _Track] = {}
+        self._candidates: dict[str, list[_Track]] = {}
         self._lock = threading.Lock()
 
     def forget(self, ugv: str) -> None:
-        """Drop the anchor of ``ugv`` (its token dropped: it may come back elsewhere)."""
+        """Drop what is known of ``ugv`` (its token dropped: it may come back elsewhere)."""
         with self._lock:
-            self._anchor.pop(ugv, None)
+            self._accepted.pop(ugv, None)
+            self._candidates.pop(ugv, None)
+
+    def _fits(self, a: _Anchor, new: _Anchor) -> bool:
+        """``new`` is reachable from ``a`` (stamps aside)."""
+        rx_dt = max(0.0, (new.rx_ns - a.rx_ns) / 1e9)
+        stamp_dt = (new.t_ns - a.t_ns) / 1e9
+        dt = max(rx_dt, min(stamp_dt, rx_dt + self.stamp_credit_s))
+        limit = self.max_speed_mps * dt + self.slack_m
+        if (a.x_m is not None and a.y_m is not None and new.x_m is not None
+                and new.y_m is not None
+                and math.hypot(new.x_m - a.x_m, new.y_m - a.y_m) > limit):
+            return False
+        return _ground_m(a.lat, a.lon, new.lat, new.lon) <= limit
 
     def check(self, ugv: str, st: UgvState, rx_ns: int) -> str | None:
-        """None if ``st`` is accepted (it becomes the anchor), else the reason: ``"jump"`` or
-        ``"stale"``."""
+        """None if ``st`` is accepted (it extends, or now is, the accepted track), else the
+        reason: ``"jump"`` or ``"stale"``."""
+        why = self._check(ugv, st, rx_ns)
+        if why == "switched":
+            if self._on_switch is not None:
+                self._on_switch(ugv)
+            return None
+        return why
+
+    def _check(self, ugv: str, st: UgvState, rx_ns: int) -> str | None:
         new = _Anchor(st.t_ns, rx_ns, st.lat, st.lon, st.x_m, st.y_m)
         with self._lock:
-            a = self._anchor.get(ugv)
-            if a is None or rx_ns - a.rx_ns > self.reanchor_after_s * 1e9:
-                self._anchor[ugv] = new
+            acc = self._accepted.get(ugv)
+            if acc is None:
+                self._accepted[ugv] = _Track(new)
                 return None
-            if st.t_ns <= a.t_ns:
-                return "stale"
-            rx_dt = max(0.0, (rx_ns - a.rx_ns) / 1e9)
-            stamp_dt = (st.t_ns - a.t_ns) / 1e9
-            dt = max(rx_dt, min(stamp_dt, rx_dt + self.stamp_credit_s))
-            limit = self.max_speed_mps * dt + self.slack_m
-            if (a.x_m is not None and a.y_m is not None and st.x_m is not None
-                    and st.y_m is not None
-                    and math.hypot(st.x_m - a.x_m, st.y_m - a.y_m) > limit):
-                return "jump"
-            if _ground_m(a.lat, a.lon, st.lat, st.lon) > limit:
-                return "jump"
-            self._anchor[ugv] = new
-            return None
+            if st.t_ns > acc.last.t_ns and self._fits(acc.last, new):
+                acc.last, acc.extended_rx_ns = new, rx_ns
+                acc.streak += 1
+                return None
+            why = "stale" if st.t_ns <= acc.last.t_ns else "jump"
+            cands = self._candidates.setdefault(ugv, [])
+            for c in cands:
+                if st.t_ns > c.last.t_ns and self._fits(c.last, new):
+                    c.last = new
+                    c.streak += 1
+                    if (c.streak >= self.switch_streak
+                            and rx_ns - acc.extended_rx_ns >= self.switch_silence_ns):
+                        cands.remove(c)
+                        c.extended_rx_ns = rx_ns
+                        self._accepted[ugv] = c
+                        self.switches += 1
+                        return "switched"
+                    return why
+            if len(cands) >= self.max_candidates:
+                cands.remove(min(cands, key=lambda c: c.last.rx_ns))
+            cands.append(_Track(new))
+            return why
 
 
 def _bytes(sample: zenoh.Sample) -> bytes:
@@ -256,8 +314,9 @@ class UgvLink:
     counters : dict of str to int
         A snapshot: ``rx_state``, ``tx_waypoint``, ``tx_resend``, ``tx_plan``,
         ``status_queries``, ``unknown_status`` (states kept whose status is not one of
-        :data:`~adapters.zenoh_payloads.STATUSES`) and one key per rejection reason
-        (``rej_<reason>``, e.g. ``rej_jump``, ``rej_stale``, ``rej_bad_json``).
+        :data:`~adapters.zenoh_payloads.STATUSES`), ``track_switch`` (:class:`JumpGuard`
+        followed another run of states) and one key per rejection reason (``rej_<reason>``,
+        e.g. ``rej_jump``, ``rej_stale``, ``rej_bad_json``).
     """
 
     def __init__(self, session: zenoh.Session, field_id: str, ugv_ids: Iterable[str],
@@ -281,7 +340,7 @@ class UgvLink:
         self._status_q: Any = None
         self._token: Any = None
         self._lock = threading.Lock()
-        self.guard = JumpGuard(max_ugv_speed_mps)
+        self.guard = JumpGuard(max_ugv_speed_mps, on_switch=self._on_track_switch)
         self._resend_ns = None if resend_after_s is None else int(resend_after_s * 1e9)
         self._last_wp: dict[str, tuple[Waypoint, int]] = {}   # ugv -> (waypoint, sent at)
         try:
@@ -348,6 +407,12 @@ class UgvLink:
         self._counters.add("rx_state")
         self._deliver(st)
         self._maybe_resend(st, t_ns)
+
+    def _on_track_switch(self, ugv: str) -> None:
+        self._counters.add("track_switch")
+        log.warning("UGV %s: following another run of states on its key (the previous one "
+                    "stopped while this one moved consistently): carried elsewhere, or states "
+                    "from two sources (an impostor? see docs/zenoh-field-setup.md)", ugv)
 
     def _maybe_resend(self, st: UgvState, t_ns: int) -> None:
         if self._resend_ns is None or st.status not in ("idle", "holding"):

@@ -4,6 +4,7 @@ and the exposure warning of the default profile."""
 from __future__ import annotations
 
 import math
+import random
 
 import msgspec
 import pytest
@@ -56,16 +57,45 @@ def test_xy_is_checked_too() -> None:
     assert g.check("u", state(1.1, x_m=50.0, y_m=0.0), rx_ns=S + S // 10) == "jump"
 
 
-def test_silence_reanchors_and_forget_resets() -> None:
-    g = JumpGuard(max_speed_mps=1.0, slack_m=0.5, reanchor_after_s=3.0)
+def test_a_ugv_carried_elsewhere_is_followed_again_and_forget_resets() -> None:
+    g = JumpGuard(max_speed_mps=1.0, slack_m=0.5, switch_streak=5, switch_silence_s=1.0)
     assert g.check("u", state(1.0), rx_ns=S) is None
-    assert g.check("u", state(2.0, north_m=100), rx_ns=2 * S) == "jump"
-    # carried 100 m away by hand: after 3 s without an accepted state it is taken again
-    assert g.check("u", state(4.5, north_m=100), rx_ns=int(4.5 * S)) is None
-    assert g.check("u", state(4.6, north_m=0), rx_ns=int(4.6 * S)) == "jump"
+    # carried 100 m away by hand: its states are consistent with each other, the old track
+    # is silent; after 5 of them and 1 s it is followed again
+    verdicts = [g.check("u", state(2.0 + i / 10, north_m=100), rx_ns=int((2.0 + i / 10) * S))
+                for i in range(6)]
+    assert verdicts[:4] == ["jump"] * 4 and verdicts[4] is None, verdicts
+    assert verdicts[5] is None and g.switches == 1
+    assert g.check("u", state(2.7, north_m=0), rx_ns=int(2.7 * S)) == "jump"
     g.forget("u")
-    assert g.check("u", state(4.7, north_m=0), rx_ns=int(4.7 * S)) is None
-    assert g.check("v", state(4.7, north_m=500), rx_ns=int(4.7 * S)) is None   # per UGV
+    assert g.check("u", state(2.8, north_m=0), rx_ns=int(2.8 * S)) is None
+    assert g.check("v", state(2.8, north_m=500), rx_ns=int(2.8 * S)) is None   # per UGV
+
+
+def test_an_impostor_that_came_first_loses_the_key_to_the_real_ugv() -> None:
+    """The first state on a key is taken as it comes, even a forged one; the real UGV's
+    consistent states win the key back about a second later, and the forged ones (random,
+    never consistent with each other) are rejected from then on."""
+    switched: list[str] = []
+    g = JumpGuard(max_speed_mps=5.0, slack_m=1.0, on_switch=switched.append)
+    rng = random.Random(1)
+    t = 1.0
+    assert g.check("u", state(t, north_m=200.0), rx_ns=int(t * S)) is None   # forged, first
+    real_ok, t_won = [], None
+    for i in range(60):
+        t += 0.05
+        far = (rng.uniform(50, 500), rng.uniform(50, 500))
+        forged_verdict = g.check("u", state(t, *far), rx_ns=int(t * S))
+        t += 0.05
+        v = g.check("u", state(t, north_m=0.2 * i), rx_ns=int(t * S))
+        real_ok.append(v is None)
+        if v is None and t_won is None:
+            t_won = t - 1.0
+        if t_won is not None and i > 0 and real_ok[-2]:
+            assert forged_verdict == "jump"
+    assert t_won is not None and t_won < 1.5, t_won
+    assert all(real_ok[real_ok.index(True):])
+    assert switched == ["u"]
 
 
 def test_bad_speed_refused() -> None:
@@ -77,15 +107,16 @@ def test_bad_speed_refused() -> None:
 @settings(max_examples=200, deadline=None)
 @given(speeds=st.lists(st.floats(0.0, 4.99), min_size=2, max_size=60),
        headings=st.lists(st.floats(0.0, 2 * math.pi), min_size=60, max_size=60),
-       gaps=st.lists(st.floats(0.01, 2.0), min_size=60, max_size=60),
+       gaps=st.lists(st.floats(0.01, 0.5), min_size=60, max_size=60),
        impostor=st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)),
                          min_size=60, max_size=60))
 def test_real_track_always_accepted_impostor_far_always_rejected(
         speeds: list[float], headings: list[float], gaps: list[float],
         impostor: list[tuple[float, float]]) -> None:
-    """A UGV driving below the limit is never rejected, whatever its speed profile and report
-    gaps; an impostor interleaving states more than 25 m from it is always rejected."""
-    g = JumpGuard(max_speed_mps=5.0, slack_m=1.0, reanchor_after_s=3.0)
+    """A UGV driving below the limit and reporting at least every 0.5 s is never rejected,
+    whatever its speed profile; an impostor interleaving states more than 25 m from it is
+    always rejected, even one that stands still (a believable track of its own)."""
+    g = JumpGuard(max_speed_mps=5.0, slack_m=1.0)
     t, n, e = 1.0, 0.0, 0.0
     assert g.check("u", state(t), rx_ns=int(t * S)) is None
     for i, v in enumerate(speeds):

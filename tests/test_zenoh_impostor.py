@@ -11,6 +11,7 @@ import random
 import sys
 import threading
 import time
+from typing import Any
 
 import pytest
 
@@ -140,3 +141,94 @@ def test_forged_waypoint_does_not_stall_the_ugv() -> None:
               f"hold stopped it ({c.get('tx_resend', 0)} re-sends)")
         st: UgvState = gw.last_state("ugv1")
         assert st.status == "idle"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_mission_completes_under_impostor_states_and_a_forged_waypoint(tmp_path: Any) -> None:
+    """``fieldgw run`` with two mock UGVs through a router, the default (unauthenticated)
+    profile. An impostor publishes 20 Hz of ugv2 states 30-300 m off claiming random nodes,
+    and one forged ``hold`` to ugv1 mid-mission. The mission covers the field, and it is real
+    coverage: the real UGVs' own reports (inside the field) visited every node."""
+    import json
+
+    from planner.field import DEFAULT_ORIGIN, grid_field
+    from tests.procs import free_port
+    from tests.test_zenoh_gateway_alive import CMD, Watch, _ugv, _write_mission
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = start([sys.executable, "-m", "sitl_mocks.zenoh_router", "--listen", ep],
+                   "READY", 20)
+    procs = [router]
+    f = grid_field(2, 3, 10, 2, 1, DEFAULT_ORIGIN)
+    mav_port = free_port()
+    cfg = _write_mission(tmp_path, ep, mav_port, 2.0)
+    watch = Watch()
+    imp = open_session({"mode": "client", "connect": [ep]})
+    subs = [imp.declare_subscriber(state_key("demo", u), watch) for u in ("ugv1", "ugv2")]
+    done = threading.Event()
+    sent = [0]
+
+    def forge() -> None:
+        rng = random.Random(5)
+        pub = imp.declare_publisher(state_key("demo", "ugv2"))
+        while not done.is_set():
+            ang, r = rng.uniform(0, 2 * math.pi), rng.uniform(30, 300)
+            x, y = r * math.cos(ang), r * math.sin(ang)
+            lat, lon = f.frame.to_geodetic(x, y)
+            pub.put(b'{"t_ns":%d,"lat":%.9f,"lon":%.9f,"heading_deg":0,"speed_mps":0,'
+                    b'"node":%d,"status":"idle","x_m":%.3f,"y_m":%.3f}'
+                    % (time.time_ns(), float(lat), float(lon), rng.randrange(f.n_nodes), x, y))
+            sent[0] += 1
+            time.sleep(0.05)
+
+    forger = threading.Thread(target=forge, daemon=True)
+    try:
+        gw = start(CMD + ["run", "--config", str(cfg)], r"^READY gateway", 40)
+        procs.append(gw)
+        for u, n in (("ugv1", 0), ("ugv2", f.n_nodes - 1)):
+            procs.append(_ugv(ep, u, n, "demo", field_file=tmp_path / "field.geojson",
+                              speed=2.0))
+        forger.start()
+        procs.append(start(CMD + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav_port}",
+                                  "--field", str(tmp_path / "field.geojson"), "--scenario",
+                                  "none"], "READY", 30))
+        assert wait_for(lambda: (s := watch.last("ugv1")) is not None
+                        and s.status == "driving", 40)
+        x0, y0 = (float(v) for v in f.xy_m[0])
+        lat0, lon0 = f.frame.to_geodetic(x0, y0)
+        forged = Waypoint(seq=10**6, t_ns=time.time_ns(), node=0, lat=float(lat0),
+                          lon=float(lon0), x_m=x0, y_m=y0, hold=True)
+        wpub = imp.declare_publisher(waypoint_key("demo", "ugv1"))
+        t_forge = time.monotonic()
+
+        def held() -> bool:
+            wpub.put(encode_waypoint(forged))
+            return any(s.status == "holding" for _, s in watch.of("ugv1", t_forge))
+        assert wait_for(held, 10, 0.1), "the forged hold never took effect (proves nothing)"
+        line = gw.wait_line(r"^RESULT ", 180)
+        assert line is not None, gw.stderr_text()[-3000:]
+        result = json.loads(line.split(" ", 1)[1])
+    finally:
+        done.set()
+        forger.join(5)
+        for p in reversed(procs):
+            stop(p)
+        for s in subs:
+            s.undeclare()
+        imp.close()
+    assert result["reason"] == "covered", result
+    c = result.get("counters", {})
+    assert c.get("zenoh_rej_jump", 0) >= 0.8 * sent[0] - 20, (c, sent)
+    assert c.get("zenoh_tx_resend", 0) >= 1, c
+    real_nodes: set[int] = set()
+    for u in ("ugv1", "ugv2"):
+        for _, s in watch.of(u):
+            x, y = f.frame.to_enu(s.lat, s.lon)
+            inside = abs(float(x)) < 25 and abs(float(y)) < 10
+            if inside and s.node is not None:
+                real_nodes.add(s.node)
+    assert real_nodes == set(range(f.n_nodes)), sorted(real_nodes)
+    print(f"FIGURE mission under impostor: covered with {sent[0]} forged ugv2 states "
+          f"({c.get('zenoh_rej_jump')} rej_jump) and one forged hold "
+          f"({c.get('zenoh_tx_resend')} re-sends)")
