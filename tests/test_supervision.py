@@ -156,3 +156,58 @@ def test_a_bench_stopped_with_sigterm_leaves_no_process_behind(tmp_path: Path) -
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
+
+
+_SIGNAL_FLOOD = """
+import asyncio, signal, sys, threading, time
+from gateway.runtime.runner import install_stop_signals
+
+async def main() -> None:
+    loop = asyncio.get_running_loop()
+    got = asyncio.Event()
+    if sys.argv[1] == "asyncio":
+        loop.add_signal_handler(signal.SIGINT, got.set)
+    else:
+        install_stop_signals(loop, lambda name: got.set())
+
+    def flood() -> None:             # zenoh's threads: a wake-up per sample
+        while True:
+            loop.call_soon_threadsafe(lambda: None)
+
+    threading.Thread(target=flood, daemon=True).start()
+    print("READY", flush=True)
+    deadline = time.monotonic() + 8
+    while not got.is_set() and time.monotonic() < deadline:
+        time.sleep(0.05)             # the loop busy (a long callback)
+        await asyncio.sleep(0)
+    print("GOT" if got.is_set() else "LOST", flush=True)
+
+asyncio.run(main())
+"""
+
+
+@pytest.mark.timeout(60)
+def test_sigint_is_never_lost_while_threads_flood_the_loop() -> None:
+    """The cause of issue #12's lost SIGINT, reproduced in isolation: with
+    ``loop.add_signal_handler`` the signal reaches asyncio only as a byte on the loop's
+    self-pipe, which ``call_soon_threadsafe`` from other threads fills while the loop is busy
+    (``BlockingIOError`` on the wake-up fd; the signal is lost). The gateway's handler
+    (:func:`gateway.runtime.runner.install_stop_signals`) gets it every time."""
+    import signal
+    import time
+
+    from tests.procs import start, stop
+
+    outs = {}
+    for mode in ("ours", "asyncio"):
+        p = start([sys.executable, "-c", _SIGNAL_FLOOD, mode], "READY", 30)
+        try:
+            time.sleep(1.0)
+            p.popen.send_signal(signal.SIGINT)
+            line = p.wait_line(r"^(GOT|LOST)", 20)
+            outs[mode] = (line, p.stderr_text())
+        finally:
+            stop(p)
+    assert outs["ours"][0] == "GOT", outs["ours"]
+    print(f"FIGURE asyncio's own handler under the same flood: {outs['asyncio'][0]}, "
+          f"BlockingIOError on the wake-up fd: {'BlockingIOError' in outs['asyncio'][1]}")

@@ -74,7 +74,7 @@ from gateway.core.mission import Mission
 from planner.field import Field
 from planner.model import Params
 
-__all__ = ["Gateway", "run_gateway", "safety_params"]
+__all__ = ["Gateway", "run_gateway", "safety_params", "install_stop_signals"]
 
 log = logging.getLogger("fieldgw.gateway")
 
@@ -370,21 +370,10 @@ class Gateway:
             kind="routes")
 
     def _install_signals(self) -> None:
-        """SIGINT / SIGTERM stop the mission.
-
-        Not ``loop.add_signal_handler``: that shares asyncio's self-pipe with
-        ``call_soon_threadsafe``, which zenoh's threads fill under a flood of samples; the
-        signal's wake-up byte is then dropped (``BlockingIOError``) and the signal lost.
-        A plain Python handler is run by the interpreter whatever the pipe holds.
-        """
-        def handler(signum: int, _frame: Any) -> None:
-            name = signal.Signals(signum).name
-            self._from_thread(self.feed, Stop(f"stopped by operator ({name})"))
-
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, handler)
-        with contextlib.suppress(ValueError, OSError):
-            signal.set_wakeup_fd(-1)
+        """SIGINT / SIGTERM stop the mission (see :func:`install_stop_signals`)."""
+        assert self._loop is not None
+        install_stop_signals(self._loop, lambda name: self.feed(
+            Stop(f"stopped by operator ({name})")))
 
     async def _setup(self) -> None:
         """Everything up to READY; a failure here propagates (the CLI maps it)."""
@@ -544,6 +533,29 @@ class Gateway:
 
 class _Stopped(Exception):
     """The mission ended normally: leaves the task group."""
+
+
+def install_stop_signals(loop: asyncio.AbstractEventLoop, on_signal: Any) -> None:
+    """Call ``on_signal(name)`` on ``loop`` for SIGINT and SIGTERM (main thread only).
+
+    Not ``loop.add_signal_handler``: asyncio delivers a signal through one byte the C-level
+    handler writes to the loop's self-pipe, the same socket every ``call_soon_threadsafe``
+    writes a wake-up byte to. Zenoh's threads call it for every sample; while the loop is
+    busy the socket fills (each one-byte write costs a whole socket buffer slot), the
+    signal's byte is dropped (``BlockingIOError`` on the wake-up fd) and the signal is lost.
+    A plain Python handler is run by the interpreter between bytecodes whatever the pipe
+    holds; it hands the signal to the loop with ``call_soon_threadsafe`` (a failed wake-up
+    write there only delays it to the loop's next turn).
+    """
+    def handler(signum: int, _frame: Any) -> None:
+        name = signal.Signals(signum).name
+        with contextlib.suppress(RuntimeError):          # the loop is closed: shutting down
+            loop.call_soon_threadsafe(on_signal, name)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+    with contextlib.suppress(ValueError, OSError):
+        signal.set_wakeup_fd(-1)
 
 
 def _cfg(section: Any, key: str, default: Any) -> Any:
