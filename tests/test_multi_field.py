@@ -238,3 +238,33 @@ def test_status_formatting_tolerates_odd_answers() -> None:
     odd: dict[str, Any] = {"progress": {"covered_fraction": float("nan"), "ugvs": [1]},
                            "links": "x", "counters": {"a": "b"}}
     assert format_field("g", odd)[0].startswith("field g: -")
+
+
+def test_status_cli_against_a_peer_gateway_on_loopback() -> None:
+    """The default setup has no router: `fieldgw status --connect` the gateway's own listen
+    endpoint (a client session to a peer) gets its answer."""
+    import asyncio
+
+    from adapters.ugv_link import UgvLink
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    session = open_session({"mode": "peer", "listen": [ep]})
+    link = UgvLink(session, "east", ["u1"], loop, lambda ev: None)
+    try:
+        link.serve_status(lambda: {"progress": {"covered_fraction": 0.5, "visited": 2,
+                                                "to_visit": 4, "ugvs": {"u1": {
+                                                    "present": False, "node": None}}},
+                                   "links": {"uav": "lost", "ugvs": {"u1": False}}})
+        r = status_cli(ep)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.splitlines()[:2] == ["field east: 50% covered (2/4 nodes), UAV link lost",
+                                             "  u1: ABSENT, node ?"], r.stdout
+    finally:
+        link.close()
+        session.close()
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5)
+        loop.close()

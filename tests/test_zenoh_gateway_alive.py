@@ -26,7 +26,7 @@ from adapters.ugv_link import UgvLink
 from adapters.zenoh_payloads import UgvState, decode_state, gateway_alive_key, state_key
 from adapters.zenoh_session import open_session
 from tests.procs import Proc, free_port, free_tcp_port, start, stop, wait_for
-from tests.test_ugv_link import FIELD_ID, waypoint
+from tests.test_ugv_link import FIELD_ID, GRID, waypoint
 
 CMD = [sys.executable, "-m", "gateway"]
 
@@ -253,10 +253,11 @@ def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
 
 
 @pytest.mark.timeout(120)
-def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str) -> None:
-    """``fieldgw ugv-bridge`` on the mock ArduPilot rover: the gateway's token drops while the
-    rover drives, the bridge sets HOLD (status ``holding``, the rover stops), and the next
-    waypoint drives it on."""
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str, autopilot: str) -> None:
+    """``fieldgw ugv-bridge`` on the mock rover: the gateway's token drops while the rover
+    drives, the bridge sets HOLD (ArduPilot) or AUTO.LOITER (PX4) (status ``holding``, the rover
+    stops), and the next waypoint drives it on."""
     import asyncio
 
     from adapters.zenoh_payloads import Waypoint
@@ -288,7 +289,8 @@ def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str) -> None
         udp = free_port()
         procs.append(start([sys.executable, "-m", "sitl_mocks.rover", "--mavlink",
                             f"udpout:127.0.0.1:{udp}", "--start",
-                            f"{start_ll[0]},{start_ll[1]}", "--speed-mps", "2"], "READY", 20))
+                            f"{start_ll[0]},{start_ll[1]}", "--speed-mps", "2",
+                            "--autopilot", autopilot], "READY", 20))
         procs.append(start(CMD + ["ugv-bridge", "--ugv", "ugv1", "--field-id", FIELD_ID,
                                   "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh-mode",
                                   "client", "--zenoh-connect", router, "--ack-timeout-s",
@@ -309,7 +311,8 @@ def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str) -> None
         assert last is not None and last.status == "holding" and last.speed_mps < 0.05, last
         y_hold = float(frame.to_enu(last.lat, last.lon)[1])
         assert 3.0 < y_hold < 25.0, y_hold                       # stopped short of the target
-        print(f"FIGURE bridge: rover in HOLD {t_hold - t_gone:.2f} s after the gateway closed, "
+        print(f"FIGURE bridge ({autopilot}): rover held {t_hold - t_gone:.2f} s after the "
+              "gateway closed, "
               f"at {y_hold:.1f} m of 30")
         link2 = open_link()
         time.sleep(1.0)
@@ -327,3 +330,33 @@ def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str) -> None
         loop.call_soon_threadsafe(loop.stop)
         thread.join(5)
         loop.close()
+
+
+def test_mock_ugv_holds_at_once_mid_edge_and_resumes_on_the_next_waypoint() -> None:
+    """The mock's rule on fake time (no sockets): the gateway's token drops mid-edge -> it
+    stops where it is (status holding, node null); the token's return alone does not move it;
+    the next waypoint does."""
+    from sitl_mocks.ugv import MockUgv
+
+    f = GRID
+    mock = MockUgv("ugv1", FIELD_ID, f.frame, (float(f.xy_m[0, 0]), float(f.xy_m[0, 1])), 0,
+                   f, speed_mps=2.0, turn_rate_dps=720.0)
+    mock.on_waypoint(waypoint(1, 1))              # 0 -> 1: 10 m east
+    for _ in range(20):
+        mock.tick(0.1)
+    x_mid = mock.model.x_m
+    assert mock.status == "driving" and -9.0 < x_mid < -2.0
+    mock.on_gateway(False)
+    mock.tick(0.1)
+    st = mock.state(1)
+    assert (st.status, st.node, st.speed_mps) == ("holding", None, 0.0)
+    assert abs(mock.model.x_m - x_mid) < 1e-9          # not one step further
+    mock.on_gateway(True)
+    for _ in range(20):
+        mock.tick(0.1)
+    assert mock.status == "holding" and abs(mock.model.x_m - x_mid) < 1e-9
+    mock.on_waypoint(waypoint(2, 1))
+    for _ in range(60):
+        mock.tick(0.1)
+    assert (mock.status, mock.node) == ("idle", 1)
+    assert mock.gateway_holds == 1
