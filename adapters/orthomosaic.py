@@ -45,6 +45,7 @@ __all__ = ["Orthomosaic", "open_orthomosaic", "Detection", "detect_rows", "tile_
 WGS84 = "EPSG:4326"
 _MAX_ANISOTROPY = 0.03       # ground pixel width and height may differ by this fraction
 _MIN_VEG_FRACTION = 1e-4     # fewer vegetation pixels than this in the samples: none found
+_GDAL_CACHE_MB = 128         # GDAL's block cache (its default is 5% of the machine's RAM)
 
 
 class Orthomosaic:
@@ -61,8 +62,9 @@ class Orthomosaic:
         1-based band indexes of red, green, blue.
     """
 
-    def __init__(self, ds: Any, path: str) -> None:
+    def __init__(self, ds: Any, path: str, env: Any = None) -> None:
         self._ds = ds
+        self._env = env
         self.path = path
         self.width = int(ds.width)
         self.height = int(ds.height)
@@ -79,6 +81,9 @@ class Orthomosaic:
 
     def close(self) -> None:
         self._ds.close()
+        if self._env is not None:
+            self._env.__exit__(None, None, None)
+            self._env = None
 
     @property
     def dtype(self) -> str:
@@ -194,11 +199,14 @@ def open_orthomosaic(path: str | Path) -> Orthomosaic:
     p = str(path)
     if not Path(p).is_file():
         raise InputError(p, "", "no such file")
+    env = rasterio.Env(GDAL_CACHEMAX=_GDAL_CACHE_MB)
+    env.__enter__()
     try:
         with warnings.catch_warnings(), _quiet_gdal():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)
             ds = rasterio.open(p)
     except RasterioIOError:
+        env.__exit__(None, None, None)
         raise InputError(p, "", "not a GeoTIFF (GDAL cannot open it as a raster)") from None
     try:
         if ds.driver != "GTiff":
@@ -207,9 +215,10 @@ def open_orthomosaic(path: str | Path) -> Orthomosaic:
         if ds.crs is None or ds.transform.is_identity:
             raise InputError(p, "georeference", "the GeoTIFF has no georeference (no CRS or "
                              "no geotransform); export a georeferenced orthomosaic")
-        return Orthomosaic(ds, p)
+        return Orthomosaic(ds, p, env)
     except BaseException:
         ds.close()
+        env.__exit__(None, None, None)
         raise
 
 

@@ -113,6 +113,13 @@ def make_scene(size_px: int = 2000, pixel_m: float = 0.02, angle_deg: float = 30
                 pv[0] = pv[-1] = vk
                 keep = rng.random(n) >= p_missing
                 keep[0] = keep[-1] = True
+                # at most 2 missing plants in a row: soil gaps inside a box stay under 0.35 m,
+                # the gaps between boxes are gap_m (0.8 m and more); --gap 0.5 m separates
+                run = 0
+                for i in range(n):
+                    run = 0 if keep[i] else run + 1
+                    if run > 2:
+                        keep[i], run = True, 0
                 pu, pv, pr = pu[keep], pv[keep], pr[keep]
                 keys.append(k * KEY + pu + KEY / 10)
                 rows_.append(np.full(len(pu), k))
@@ -299,7 +306,7 @@ def evaluate(field_path: str | Path, sc: Scene, crs: str = "EPSG:32633",
     return match_boxes(det, truth_crs(sc, origin_en), 0.5)
 
 
-def _run_detect(tif: Path, out: Path, extra: list[str]) -> tuple[float, float, int, str]:
+def _run_detect(tif: Path, out: Path, extra: list[str]) -> tuple[float, float, float, int, str]:
     cmd = [sys.executable, "-m", "gateway", "field", "detect", str(tif), "-o", str(out),
            "--force", *extra]
     t0 = time.perf_counter()
@@ -310,7 +317,7 @@ def _run_detect(tif: Path, out: Path, extra: list[str]) -> tuple[float, float, i
     err = proc.stderr.read() if proc.stderr else ""
     proc.returncode = os.waitstatus_to_exitcode(status)
     rss_mb = ru.ru_maxrss / 1024       # Linux: kilobytes
-    return dt, rss_mb, proc.returncode, err
+    return dt, ru.ru_utime + ru.ru_stime, rss_mb, proc.returncode, err
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -322,13 +329,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weeds", type=float, default=1.5, help="weeds per m^2 (1.5)")
     ap.add_argument("--keep", metavar="DIR", help="keep the image and outputs in DIR")
     ap.add_argument("--plot", action="store_true", help="also write detect.png")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep DIR/ortho.tif if it exists (same --size/--angle/--seed)")
+    ap.add_argument("--check", action="store_true",
+                    help="let the command also build the mission graph (slow: seconds per "
+                         "thousand boxes)")
     a = ap.parse_args(argv)
     work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="ortho_bench_"))
     work.mkdir(parents=True, exist_ok=True)
     tif = work / "ortho.tif"
     t0 = time.perf_counter()
     sc = make_scene(a.size, a.pixel_cm / 100, a.angle, a.seed, weeds_per_m2=a.weeds)
-    write_scene(tif, sc)
+    if not (a.reuse and tif.exists()):
+        write_scene(tif, sc)
     (work / "ortho.truth.geojson").write_text(json.dumps(truth_geojson(sc)) + "\n")
     gen_s = time.perf_counter() - t0
     side_m = a.size * a.pixel_cm / 100
@@ -337,14 +350,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(sc.weeds)} weeds; written in {gen_s:.1f} s ({tif.stat().st_size / 1e6:.0f} MB)")
     out = work / "field.geojson"
     extra = ["--plot", str(work / "detect.png")] if a.plot else []
-    dt, rss, rc, err = _run_detect(tif, out, extra)
+    if not a.check:
+        extra.append("--no-check")
+    dt, cpu, rss, rc, err = _run_detect(tif, out, extra)
     if rc != 0:
         print(f"fieldgw field detect failed (exit {rc}):\n{err}", file=sys.stderr)
         return 1
     res = evaluate(out, sc)
     print(err.strip().splitlines()[-1] if err.strip() else "")
-    print(f"detect: {dt:.1f} s wall, peak RSS {rss:.0f} MB (limit 2048 MB: ratio "
-          f"{rss / 2048:.2f}); {a.size * a.size / dt / 1e6:.1f} Mpx/s")
+    n_px = a.size * a.size
+    print(f"detect: {dt:.1f} s wall, {cpu:.1f} s CPU, peak RSS {rss:.0f} MB (limit 2048 MB: ratio "
+          f"{rss / 2048:.2f}); {n_px / dt / 1e6:.1f} Mpx/s")
     print(f"quality: {res.n_detected} boxes detected, {res.n_true} true; precision "
           f"{res.precision:.3f}, recall {res.recall:.3f} at IoU 0.5 (target 0.95); corner "
           f"error mean {res.mean_corner_err_m * 100:.1f} cm, max "

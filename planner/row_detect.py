@@ -250,7 +250,8 @@ class Fragment:
     """A connected component of one tile, in the row-aligned lattice (U along, V across).
 
     ``u_hist[k]`` counts the component's core vegetation pixels (before the closing, and
-    within its V band) in lattice column ``u_off + k``; ``v_hist`` counts its core pixels (after the closing) in
+    within its V band) in lattice column ``u_off + k``, ``c_hist[k]`` the same after the
+    closing; ``v_hist`` counts its core pixels (after the closing) in
     lattice row ``v_off + k``. ``u_full``/``v_band`` are the extent with the tile overlap
     (``v_band``: where the full V histogram is at least ``edge_frac`` of its peak), used to
     decide which fragments of neighbouring tiles are the same row.
@@ -260,6 +261,7 @@ class Fragment:
     v_band: tuple[int, int]
     u_off: int
     u_hist: np.ndarray
+    c_hist: np.ndarray
     v_off: int
     v_hist: np.ndarray
 
@@ -370,12 +372,14 @@ def tile_fragments(mask: np.ndarray, core: tuple[int, int, int, int], x0: int, y
         band = _band(vfull, opts.edge_frac, float(vfull.max()))
         assert band is not None
         subc = sub & incore[sl]
-        uh = (subc & veg0[sl])[band[0]:band[1] + 1].sum(axis=0).astype(np.int64)
+        inband = subc[band[0]:band[1] + 1]
+        uh = (inband & veg0[sl][band[0]:band[1] + 1]).sum(axis=0).astype(np.int64)
+        ch = inband.sum(axis=0).astype(np.int64)
         vh = subc.sum(axis=1).astype(np.int64)
         uo = u_lo + sl[1].start
         vo = v_lo + sl[0].start
         out.append(Fragment((uo + int(cols[0]), uo + int(cols[-1])),
-                            (vo + band[0], vo + band[1]), uo, uh, vo, vh))
+                            (vo + band[0], vo + band[1]), uo, uh, ch, vo, vh))
     return out
 
 
@@ -410,8 +414,9 @@ def merge_fragments(frags: Sequence[Fragment], angle_rad: float, pixel_m: float,
 
     Two fragments are one row when their U extents overlap (by a pixel or more) and their V
     bands overlap by at least half the narrower one. A joined row is split again at every
-    gap of at least ``opts.gap_m`` in its U histogram (columns thinner than ``end_frac`` of
-    the row's median count are gap). Boxes outside the width range or
+    gap of at least ``opts.gap_m`` in its U histogram after the closing (columns thinner
+    than ``end_frac`` of the row's median count are gap), and each box ends where the
+    vegetation before the closing gets that thin. Boxes outside the width range or
     shorter than ``opts.min_row_length_m`` are dropped.
 
     Returns
@@ -444,6 +449,7 @@ def merge_fragments(frags: Sequence[Fragment], angle_rad: float, pixel_m: float,
     rows: list[RowRect] = []
     for members in groups.values():
         uo, uh = _add_hists([(frags[i].u_off, frags[i].u_hist) for i in members])
+        _, ch = _add_hists([(frags[i].u_off, frags[i].c_hist) for i in members])
         vo, vh = _add_hists([(frags[i].v_off, frags[i].v_hist) for i in members])
         total = int(vh.sum())
         if total == 0:
@@ -454,9 +460,16 @@ def merge_fragments(frags: Sequence[Fragment], angle_rad: float, pixel_m: float,
         width = v1 - v0
         if not wmin_px <= width <= wmax_px:
             continue
-        pos = uh[uh > 0]
-        strong = uh >= opts.end_frac * float(np.median(pos))
-        for a, b in _pieces(strong, gap_px):
+        # split where the closed row is thin for gap_px or more (the closing bridged what is
+        # shorter, including a weed near a row's end); end each box where the vegetation
+        # itself (before the closing) is thin, so a bridged weed does not lengthen it
+        u_ref = float(np.median(uh[uh > 0])) if np.any(uh > 0) else 0.0
+        c_ref = float(np.median(ch[ch > 0]))
+        for a, b in _pieces(ch >= opts.end_frac * c_ref, gap_px):
+            strong = np.nonzero(uh[a:b] >= opts.end_frac * u_ref)[0]
+            if strong.size == 0:
+                continue
+            a, b = a + int(strong[0]), a + int(strong[-1]) + 1
             u0, u1 = uo + a, uo + b
             if u1 - u0 < lmin_px:
                 continue

@@ -50,6 +50,9 @@ def add_parser(fs: Any) -> None:
                         "is Otsu's above it)")
     d.add_argument("--tile", type=int, default=2048, metavar="PX",
                    help="tile side in pixels (default %(default)s)")
+    d.add_argument("--no-check", action="store_true",
+                   help="skip building the mission graph from the boxes (a check that takes "
+                        "seconds per thousand boxes)")
     d.add_argument("--force", action="store_true", help="overwrite existing output files")
     d.set_defaults(func=_detect)
 
@@ -138,6 +141,8 @@ def _detect(args: argparse.Namespace) -> int:
               f"deg, {100 * det.pixel_m:.2f} cm/px, ExG threshold {det.threshold:.3f} "
               f"({100 * det.veg_fraction:.1f}% green), {det.tiles} tiles, {dt:.1f} s",
               file=sys.stderr)
+    if args.no_check:
+        return 0
     try:
         parse_field(doc, where)
     except FieldError as e:
