@@ -147,6 +147,7 @@ class Mission(MissionState):
         self.plan_needed = True
         self.pending: _Pending | None = None
         self._job_no = 0
+        self._last_job_ns = 0
         self._next_status_ns: int | None = None
         self._started_ns: int | None = None
         self._last_cov = -1.0
@@ -394,7 +395,9 @@ class Mission(MissionState):
     # Timers
 
     def _tick(self, now_ns: int) -> None:
-        self.plan_needed = True
+        # the periodic re-plan: only when no plan was asked for within the period
+        if now_ns - self._last_job_ns >= int(self.cfg.replan_period_s * 1e9) * 0.9:
+            self.plan_needed = True
         self._expire(now_ns)
         if self._next_status_ns is None or now_ns >= self._next_status_ns:
             self._next_status_ns = now_ns + int(self.cfg.status_period_s * 1e9)
@@ -434,6 +437,7 @@ class Mission(MissionState):
                       self.cfg.turn_back_s, self.routes,
                       self._routes_job if self.routes is not None else 0)
         self.pending = _Pending(job, now_ns)
+        self._last_job_ns = now_ns
         self._out.append(RequestPlan(job))
 
     def _finished_by_coverage(self, now_ns: int) -> bool:
@@ -500,6 +504,7 @@ class Mission(MissionState):
             "weights_changed": changed, "H": out.H, "H_after": out.H_after,
             "moves": list(out.moves), "reasons": [r for _k, _m, r in out.decisions],
             "goals": list(out.goals), "decision_time_s": ev.decision_time_s,
+            "t_request_ns": pend.sent_ns,
             "cells": dict(self.cells),
             "inputs": replace(pend.job.inputs, plan=out.plan).to_json(),
         }

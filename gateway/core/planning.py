@@ -177,6 +177,18 @@ class Solver:
         self.f, self.p = f, p
         self.planner = FastPlanner(f, p)
         self.mud_cache = MudCache(f, p)
+        self._last: tuple[tuple[Obstacle, ...], tuple[MudPatch, ...], EdgeWeights] | None = None
+
+    def weights(self, inp: StepInputs) -> EdgeWeights:
+        """This moment's weights; the last ones again when obstacles and mud are unchanged
+        (standing machinery, a periodic re-plan), as they would be recomputed equal."""
+        last = self._last
+        if last is not None and last[0] == inp.obstacles and last[1] == inp.mud:
+            return last[2]
+        w = edge_weights(self.f, inp.obstacles,
+                         self.mud_cache.penalty(list(self.f.mud) + list(inp.mud)), self.p)
+        self._last = (inp.obstacles, inp.mud, w)
+        return w
 
     def solve(self, job: PlanJob) -> PlanOutcome:
         """Run one job (see :func:`solve`)."""
@@ -192,7 +204,7 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
     f, p = s.f, s.p
     t0 = time.perf_counter()
     inp = job.inputs
-    w = edge_weights(f, inp.obstacles, s.mud_cache.penalty(list(f.mud) + list(inp.mud)), p)
+    w = s.weights(inp)
     plan = set(inp.plan)
     plan.update(k for k in job.held if w.danger[inp.positions[k]])
     if plan != set(inp.plan):
