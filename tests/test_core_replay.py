@@ -98,3 +98,32 @@ def test_merge_puts_datagrams_in_the_places_no_record_holds() -> None:
     ev = [decode_record(encode_record(1, 5, Tick())), decode_record(encode_record(3, 6, Tick()))]
     order = [(t, getattr(e, "data", "tick")) for t, e in merge_inputs(dg, ev)]
     assert order == [(10, b"a"), (5, "tick"), (11, b"b"), (6, "tick"), (12, b"c")]
+
+
+def test_a_hostile_event_record_is_one_line_exit_2(tmp_path, capsys) -> None:
+    """A /gateway/events payload that is not an event record: exit 2, one line naming the
+    channel, the record and the problem (no traceback)."""
+    import json as _json
+
+    from adapters.mcap_record import Recorder
+    from adapters.topics import TOPIC_GATEWAY_EVENTS
+    from gateway.cli import main
+    from gateway.config import load_config, render_config
+    from planner.field import grid_field
+
+    f = grid_field(2, 2)
+    cfg = render_config(load_config(None))
+    rec = Recorder.open(tmp_path, {"field_id": "demo", "ugvs": "ugv1,ugv2,ugv3",
+                                   "mode": "complete"},
+                        [("field.geojson", "application/geo+json",
+                          _json.dumps(f.to_geojson()).encode()),
+                         ("mission.toml", "application/toml", cfg.encode())])
+    good = decode_record(encode_record(0, 5, Tick()))
+    rec.write_event(TOPIC_GATEWAY_EVENTS, good, 5)
+    rec.write_event(TOPIC_GATEWAY_EVENTS, {"seq": "x", "event": [1, 2, 3]}, 6)
+    rec.close()
+    capsys.readouterr()
+    rc = main(["replay", str(rec.path), "--check"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == 2, err
+    assert len(err) == 1 and TOPIC_GATEWAY_EVENTS in err[0] and "record 1" in err[0], err
