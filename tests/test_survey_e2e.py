@@ -88,3 +88,40 @@ def test_survey_config_is_checked_before_anything_starts(tmp_path):
                        timeout=60)
     assert r.returncode == 2 and "rows_wait_s" in r.stderr
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.timeout(400)
+def test_second_pass_extends_the_graph_mid_mission(tmp_path):
+    """A quarter of the rows missed on the first pass: the mission starts on the rest, the
+    second pass rebuilds the graph while the UGVs drive (visited nodes carried over by
+    position), and the mission covers the whole field; replay and resume follow the rebuild."""
+    out = tmp_path / "demo"
+    # no machinery here (the first test has it): this one is about the rebuild
+    r = subprocess.run(CMD + ["demo", "--survey", "--survey-miss", "0.25", "--scenario", "none",
+                              "--out", str(out), "--speedup", "8", "--timeout", "150"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "100% covered" in r.stdout
+    log = (out / "logs" / "gateway.log").read_text()
+    assert "field rebuilt from the survey (v2)" in log, log[-3000:]
+    rec_path = sorted((out / "runs").glob("*.mcap"))[0]
+
+    from adapters.mcap_read import open_recording
+    from gateway.recordings.contents import graph_hash, recorded_field
+    from gateway.recordings.resume import resume_state
+
+    with open_recording(rec_path) as rec:
+        first = recorded_field(rec, first=True)
+        last = recorded_field(rec)
+        fields = [a for a in rec.attachments() if a.name == "field.geojson"]
+    assert first is not None and last is not None and len(fields) >= 2
+    assert first.n_nodes < last.n_nodes == 64
+    side = load_field(rec_path.with_name(rec_path.stem + ".field.geojson"))
+    assert graph_hash(side) == graph_hash(last)
+    chk = subprocess.run(CMD + ["replay", str(rec_path), "--check"], capture_output=True,
+                         text=True, timeout=200)
+    assert chk.returncode == 0, chk.stdout + chk.stderr
+    state = resume_state(rec_path, ["ugv1", "ugv2", "ugv3"], None,
+                         since_ns=fields[-1].log_time_ns)
+    assert all(0 <= v < last.n_nodes for v in state["visited"])
+    assert len(state["visited"]) >= last.n_nodes - 3      # up to the last step's

@@ -58,6 +58,9 @@ def add_parser(sub: Any) -> None:
                    help="no field file: the gateway builds the field from the mock UAV's live "
                         "survey (noisy FIELD_ROW_BOX detections, FIELD_SURVEY_STATUS), "
                         "docs/field-file.md")
+    p.add_argument("--survey-miss", type=float, default=0.0, metavar="FRAC",
+                   help="with --survey: share of rows the UAV misses on its first pass; they "
+                        "come on a second pass during the mission and extend the graph (0)")
     p.set_defaults(func=run)
 
 
@@ -355,8 +358,9 @@ dir = "runs"
                                   "--field", str(out / "field.geojson"), "--scenario", scen_arg,
                                   "--time-scale", str(args.speedup),
                                   *(["--survey", "--survey-jitter-m", "0.1", "--survey-miss",
-                                     "0", "--survey-dup", "0.3", "--survey-false", "0.2",
-                                     "--seed", "1"] if args.survey else [])],
+                                     str(args.survey_miss), "--survey-dup", "0.3",
+                                     "--survey-false", "0.2", "--seed", "1"]
+                                    if args.survey else [])],
                     logs / "uav.log")
         children.append(uav)
         uav.wait_line("READY", 30)

@@ -187,7 +187,7 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
             return _planner_only(path, args)
         load_steps(rec, require_decisions=True)          # hostile steps: exit 2, one line
         meta = mission_meta(rec)
-        f = recorded_field(rec, meta)
+        f = recorded_field(rec, meta, first=True)   # a survey may rebuild it (FieldRebuilt)
         if f is None:
             raise BadRecordError(str(path), f"attachment {ATTACHMENT_FIELD}", "missing: not a "
                                  "fieldgw recording")

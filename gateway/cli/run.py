@@ -74,8 +74,15 @@ def _surveyed(cfg: Any, args: argparse.Namespace) -> int | None:
         from gateway.runtime.runner import run_gateway
 
         with open_recording(Path(args.resume)) as rec:
-            field = field_of(rec, args.resume)
-        resume = resume_state(Path(args.resume), list(cfg.ugvs), field)
+            field = field_of(rec, args.resume)            # the graph it ended on
+            fields = [a for a in rec.attachments() if a.name == "field.geojson"]
+        if len(fields) > 1:
+            # rebuilt during the mission: node ids changed then; the steps after the last
+            # rebuild carry every visited node (by position) in the final graph's ids
+            resume = resume_state(Path(args.resume), list(cfg.ugvs), None,
+                                  since_ns=fields[-1].log_time_ns)
+        else:
+            resume = resume_state(Path(args.resume), list(cfg.ugvs), field)
         import json
 
         return run_gateway(cfg, field, json.dumps(field.to_geojson()), resume,

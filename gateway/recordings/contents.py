@@ -262,14 +262,17 @@ def mission_meta(rec: Recording) -> MissionMeta:
         raise BadRecordError(str(rec.path), f"metadata {METADATA_MISSION}", str(e)) from None
 
 
-def _attachment(rec: Recording, name: str) -> bytes | None:
+def _attachment(rec: Recording, name: str, first: bool = False) -> bytes | None:
     found = [a.data for a in rec.attachments() if a.name == name]
-    return found[-1] if found else None
+    return (found[0] if first else found[-1]) if found else None
 
 
-def recorded_field(rec: Recording, meta: MissionMeta | None = None) -> Field | None:
+def recorded_field(rec: Recording, meta: MissionMeta | None = None, *,
+                   first: bool = False) -> Field | None:
     """The field of the ``field.geojson`` attachment (None when there is none), in the
-    recorded origin's frame.
+    recorded origin's frame. A surveyed mission whose graph was rebuilt has several: the
+    last is the graph it ended on (resume, plot), ``first=True`` the one it started on
+    (replay).
 
     Raises
     ------
@@ -278,7 +281,7 @@ def recorded_field(rec: Recording, meta: MissionMeta | None = None) -> Field | N
         metadata origin is garbage.
     """
     path = str(rec.path)
-    data = _attachment(rec, ATTACHMENT_FIELD)
+    data = _attachment(rec, ATTACHMENT_FIELD, first)
     if data is None:
         return None
     meta = meta if meta is not None else mission_meta(rec)

@@ -108,7 +108,8 @@ def _check_same_field(rec: Recording, field: Field, steps: list[RecordedStep]) -
     check_steps(steps, field.n_nodes, path)
 
 
-def resume_state(path: Path, ugvs: list[str], field: Field | None = None) -> dict[str, Any]:
+def resume_state(path: Path, ugvs: list[str], field: Field | None = None,
+                 since_ns: int | None = None) -> dict[str, Any]:
     """Visited nodes and last known positions.
 
     Visited: every node a UGV reported reaching, and every node a step saw visited except
@@ -126,6 +127,10 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None) -> dic
         The mission's field: the recording must be of the same graph (see
         :func:`~gateway.recordings.contents.graph_hash`), and states naming nodes outside it
         are ignored.
+    since_ns : int, optional
+        Only the steps from this log time on (a surveyed mission whose graph was rebuilt:
+        node numbers changed then; the steps after it carry every node visited before, by
+        position). The UGVs' own node reports are not used then.
 
     Raises
     ------
@@ -143,6 +148,8 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None) -> dic
         positions: dict[str, int] = {}
         last_t = None
         for s in steps:
+            if since_ns is not None and s.t_ns < since_ns:
+                continue
             inp = s.record.inputs
             heading_for = {c[1] for c in inp.crossing if c}
             visited.update(v for v in inp.visited if v not in heading_for)
@@ -152,6 +159,8 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None) -> dic
             last_t = s.t_ns
         topics = {c.topic: c for c in rec.channels() if c.topic.startswith(ZENOH_IN_PREFIX)
                   and c.topic.endswith("/state")}
+        if since_ns is not None:
+            topics = {}
         for topic, _t, data in rec.messages(list(topics)) if topics else []:
             try:
                 node = _STATE.decode(data).node    # as received: a bad one was ignored live
