@@ -39,6 +39,7 @@ __all__ = ["SurveyStage", "SurveyedGateway", "run_surveyed_gateway"]
 log = logging.getLogger("fieldgw.survey")
 
 _MAX_KEPT_EVENTS = 500_000          # rows/statuses kept for the recording (then counted)
+_REBUILD_MIN_S = 5.0                # at most one rebuild per this long (and 3x its own time)
 
 
 def _get(section: Any, key: str, default: Any) -> Any:
@@ -225,16 +226,21 @@ class SurveyedGateway(Gateway):
 
         period = max(float(_get(self.cfg.gateway, "status_period_s", 1.0)), 0.5)
         ph = self.stage.phase
+        next_ok = 0.0
         while not self._stop.is_set():
             await asyncio.sleep(period)
-            if not ph.rebuild_due():
+            if not ph.rebuild_due() or time.monotonic() < next_ok:
                 continue
             snap = ph.snapshot()
+            t0 = time.monotonic()
             try:
                 sf = await asyncio.to_thread(build_field, *snap, "more rows")
             except FieldError as e:
                 log.warning("survey rebuild v%d failed: %s", snap[3], e)
                 continue
+            finally:
+                # a UAV that keeps sending new rows cannot keep the gateway rebuilding
+                next_ok = time.monotonic() + max(_REBUILD_MIN_S, 3 * (time.monotonic() - t0))
             if graph_hash(sf.field) == graph_hash(self.f):
                 continue                     # the new rows joined no graph (or merged)
             worker = await asyncio.to_thread(self._prepared_worker, sf.field)
