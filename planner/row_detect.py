@@ -79,6 +79,9 @@ class DetectOptions:
         A box ends where the row's histogram along (U; vegetation pixels per column, before
         the closing) falls below this fraction of its median; runs of such columns longer than ``gap_m`` split boxes (a
         weed in a gap is thinner than the row).
+    split_frac : float
+        Columns of the closed row thinner than this fraction of its median are gap: a run
+        of them ``gap_m`` or longer splits the row.
     min_cover : float
         Boxes whose vegetation (before the closing) covers less than this fraction of their
         area are dropped (weeds strung along a line).
@@ -95,6 +98,7 @@ class DetectOptions:
     exg_floor: float = 0.05
     edge_frac: float = 0.3
     end_frac: float = 0.6
+    split_frac: float = 0.3
     min_cover: float = 0.4
     angle_deg: float | None = None
 
@@ -109,7 +113,8 @@ class DetectOptions:
         if self.row_width_min_m >= self.row_width_max_m:
             raise InputError(source, "row width", f"min {self.row_width_min_m:g} m must be "
                              f"below max {self.row_width_max_m:g} m")
-        if not (0 < self.edge_frac < 1 and 0 < self.end_frac < 1 and 0 <= self.min_cover < 1):
+        if not (0 < self.edge_frac < 1 and 0 < self.end_frac < 1 and 0 < self.split_frac < 1
+                and 0 <= self.min_cover < 1):
             raise InputError(source, "edge fraction", "must be in (0, 1)")
         if self.angle_deg is not None and not math.isfinite(self.angle_deg):
             raise InputError(source, "angle", "must be finite")
@@ -352,8 +357,9 @@ def tile_fragments(mask: np.ndarray, core: tuple[int, int, int, int], x0: int, y
     incore = (rot & 2) > 0
     veg = rot & 1
     del rot
-    close_px = max(1, round(opts.gap_m / pixel_m))
-    open_px = max(1, round(opts.weed_m / pixel_m))
+    # odd lengths: the windows are centred, so the closing and the opening shift nothing
+    close_px = _odd(opts.gap_m / pixel_m)
+    open_px = _odd(opts.weed_m / pixel_m)
     veg = ndimage.maximum_filter1d(veg, close_px, axis=1, mode="nearest")
     veg = ndimage.minimum_filter1d(veg, close_px, axis=1, mode="nearest")
     veg = ndimage.minimum_filter1d(veg, open_px, axis=1, mode="nearest")
@@ -381,6 +387,10 @@ def tile_fragments(mask: np.ndarray, core: tuple[int, int, int, int], x0: int, y
         out.append(Fragment((uo + int(cols[0]), uo + int(cols[-1])),
                             (vo + band[0], vo + band[1]), uo, uh, ch, vo, vh))
     return out
+
+
+def _odd(n: float) -> int:
+    return 2 * max(0, round((n - 1) / 2)) + 1
 
 
 class _DSU:
@@ -415,8 +425,8 @@ def merge_fragments(frags: Sequence[Fragment], angle_rad: float, pixel_m: float,
     Two fragments are one row when their U extents overlap (by a pixel or more) and their V
     bands overlap by at least half the narrower one. A joined row is split again at every
     gap of at least ``opts.gap_m`` in its U histogram after the closing (columns thinner
-    than ``end_frac`` of the row's median count are gap), and each box ends where the
-    vegetation before the closing gets that thin. Boxes outside the width range or
+    than ``split_frac`` of the row's median count are gap), and each box ends where the
+    vegetation before the closing gets thinner than ``end_frac`` of its median. Boxes outside the width range or
     shorter than ``opts.min_row_length_m`` are dropped.
 
     Returns
@@ -465,7 +475,7 @@ def merge_fragments(frags: Sequence[Fragment], angle_rad: float, pixel_m: float,
         # itself (before the closing) is thin, so a bridged weed does not lengthen it
         u_ref = float(np.median(uh[uh > 0])) if np.any(uh > 0) else 0.0
         c_ref = float(np.median(ch[ch > 0]))
-        for a, b in _pieces(ch >= opts.end_frac * c_ref, gap_px):
+        for a, b in _pieces(ch >= opts.split_frac * c_ref, gap_px):
             strong = np.nonzero(uh[a:b] >= opts.end_frac * u_ref)[0]
             if strong.size == 0:
                 continue

@@ -36,6 +36,8 @@ SCENES = {
              "p_missing": 0.15},
     "weeds": {"angle_deg": 160.0, "seed": 13, "weeds_per_m2": 6.0,
               "weed_r_m": (0.02, 0.08)},
+    # the coarse end of the defaults' range: 5 cm/px (rows 5-6 px wide), 35 x 35 m
+    "coarse": {"angle_deg": 117.0, "seed": 14, "pixel_m": 0.05, "size_px": 700},
 }
 
 
@@ -44,7 +46,8 @@ def images(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Sc
     d = tmp_path_factory.mktemp("ortho")
     out: dict[str, tuple[Path, Scene]] = {}
     for name, kw in SCENES.items():
-        sc = make_scene(SIZE, 0.02, **kw)   # type: ignore[arg-type]
+        args = {"size_px": SIZE, "pixel_m": 0.02, **kw}
+        sc = make_scene(**args)   # type: ignore[arg-type]
         p = d / f"{name}.tif"
         write_scene(p, sc)
         out[name] = (p, sc)
@@ -71,10 +74,10 @@ def detected(images, tmp_path_factory) -> dict[str, Path]:
 def test_quality_on_synthetic_orthomosaics(images, detected, name):
     _tif, sc = images[name]
     res = evaluate(detected[name], sc)   # WGS84 corners back to UTM with rasterio; metres
-    assert res.n_true > 80
+    assert res.n_true > 80 if sc.pixel_m == 0.02 else res.n_true > 50
     assert res.precision >= 0.95, (res.precision, res.n_detected, res.n_true)
     assert res.recall >= 0.95, (res.recall, res.n_detected, res.n_true)
-    assert res.max_corner_err_m <= 0.2, res.max_corner_err_m
+    assert res.max_corner_err_m <= (0.2 if sc.pixel_m <= 0.02 else 0.25), res.max_corner_err_m
     assert res.mean_corner_err_m <= 0.08, res.mean_corner_err_m
     doc = json.loads(detected[name].read_text())
     assert doc["fieldgw"]["row_angle_deg"] == pytest.approx(sc.angle_deg, abs=0.05)
@@ -138,21 +141,36 @@ def test_gap_option_splits_rows(images, tmp_path):
     ("EPSG:3857", (1_000_000.0, 6_000_000.0), 0.03),      # Web Mercator (DroneDeploy)
 ])
 def test_crs_round_trip(tmp_path, crs, origin, pixel_m):
+    _round_trip(tmp_path, crs, origin, pixel_m, rotate_deg=0.0)
+
+
+def test_crs_round_trip_rotated_geotransform(tmp_path):
+    """A geotransform that is not north-up (rotation terms) maps the same way."""
+    _round_trip(tmp_path, "EPSG:32633", (500_000.0, 5_300_000.0), 0.02, rotate_deg=25.0)
+
+
+def _round_trip(tmp_path, crs, origin, pixel_m, rotate_deg):
     import rasterio
+    from affine import Affine
     from rasterio.transform import from_origin
 
     from adapters.orthomosaic import open_orthomosaic
 
     p = tmp_path / "o.tif"
+    t = from_origin(*origin, pixel_m, pixel_m)
+    if rotate_deg:
+        t = Affine.translation(*origin) * Affine.rotation(rotate_deg) * Affine.scale(
+            pixel_m, -pixel_m)
     with rasterio.open(p, "w", driver="GTiff", width=64, height=48, count=3, dtype="uint8",
-                       crs=crs, transform=from_origin(*origin, pixel_m, pixel_m)) as d:
+                       crs=crs, transform=t) as d:
         d.write(np.zeros((3, 48, 64), dtype=np.uint8))
     with open_orthomosaic(p) as o:
         x = np.array([0.0, 64.0, 12.25, 63.5])
         y = np.array([0.0, 48.0, 7.75, 0.5])
         e, n = o.pixel_to_crs(x, y)
         assert e[0] == pytest.approx(origin[0]) and n[0] == pytest.approx(origin[1])
-        assert e[1] - e[0] == pytest.approx(64 * pixel_m)
+        assert math.hypot(e[1] - e[0], n[1] - n[0]) == pytest.approx(
+            math.hypot(64, 48) * pixel_m)
         lon, lat = o.crs_to_lonlat(e, n)
         e2, n2 = o.lonlat_to_crs(lon, lat)
         x2, y2 = o.crs_to_pixel(e2, n2)
@@ -164,6 +182,20 @@ def test_crs_round_trip(tmp_path, crs, origin, pixel_m):
         scale = math.cos(math.radians(float(lat[0]))) if crs == "EPSG:3857" else 1.0
         expect = pixel_m * scale
         assert o.pixel_m == pytest.approx(expect, rel=2e-3)
+
+
+def test_bench_writes_an_image_a_user_can_try(tmp_path):
+    """bench/ortho_detect.py at a small size: image, truth, detection and its figures."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    cp = subprocess.run([sys.executable, "bench/ortho_detect.py", "--size", "600", "--keep",
+                         str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=300)
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    assert "precision 1.000, recall 1.000" in cp.stdout and "PASS" in cp.stdout
+    assert (tmp_path / "ortho.tif").exists() and (tmp_path / "ortho.truth.geojson").exists()
+    assert load_field(tmp_path / "ortho.truth.geojson").n_nodes > 0
 
 
 # --------------------------------------------------------------------------------------------
