@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import signal
@@ -194,6 +195,10 @@ class SurveyedGateway(Gateway):
 
     def __init__(self, cfg: MissionConfig, sf: SurveyField, stage: SurveyStage,
                  resume: dict[str, Any] | None = None) -> None:
+        if cfg.starts:           # node numbers of a graph nobody knew when the config was written
+            log.warning("mission.starts ignored with a survey: each UGV starts at the node "
+                        "nearest its first position")
+            cfg = dataclasses.replace(cfg, starts=())
         super().__init__(cfg, sf.field, sf.geojson, resume)
         self.survey = sf
         self.stage = stage
