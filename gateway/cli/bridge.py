@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 from typing import Any
 
@@ -52,7 +53,7 @@ def add_parser(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run until SIGTERM / Ctrl-C."""
     from adapters.zenoh_payloads import check_id
-    from adapters.zenoh_session import open_session
+    from adapters.zenoh_session import exposure_warning, open_session
     from gateway.cli import UsageError
     from gateway.ugv.bridge import BridgeOptions, RoverBridge
 
@@ -70,7 +71,11 @@ def run(args: argparse.Namespace) -> int:
                          args.ack_timeout_s, args.retries, args.heartbeat_timeout_s,
                          args.arrive_m, source_system=args.source_sysid,
                          source_component=args.source_compid, heartbeat_hz=args.heartbeat_hz)
-    session = open_session(zenoh_settings_from_args(args), source="--zenoh-* flags")
+    settings = zenoh_settings_from_args(args)
+    warning = exposure_warning(settings)
+    if warning:
+        print(f"fieldgw ugv-bridge: warning: {warning}", file=sys.stderr, flush=True)
+    session = open_session(settings, source="--zenoh-* flags")
     try:
         bridge = RoverBridge(session, opts,
                              on_ready=lambda: print(f"READY {args.ugv}", flush=True))
