@@ -67,7 +67,8 @@ def spread_starts(rows: int, cols: int, n: int = 10) -> list[int]:
 
 def mission_toml(path: Path, field: Path, field_id: str, ugvs: list[str], starts: list[int],
                  mav_port: int, z_port: int, record_dir: Path, speed_mps: float,
-                 scenario: str = "", gateway_extra: dict[str, float] | None = None) -> Path:
+                 scenario: str = "", gateway_extra: dict[str, float] | None = None,
+                 mode: str = "complete") -> Path:
     """Write a mission config for a loopback run; returns its path."""
     g = {"ugv_speed_mps": speed_mps, "max_ugv_speed_mps": max(5.0, 2 * speed_mps),
          "max_duration_s": 0.0}
@@ -78,7 +79,7 @@ field_id = "{field_id}"
 field = "{field.resolve()}"
 ugvs = {json.dumps(ugvs)}
 starts = {json.dumps(starts)}
-mode = "complete"
+mode = "{mode}"
 
 [gateway]
 {gl}

@@ -154,7 +154,8 @@ def pct(xs: list[float], q: float) -> float:
 
 
 def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
-              interval_s: float, speed_mps: float, work: Path) -> dict[str, Any]:
+              interval_s: float, speed_mps: float, work: Path, mode: str = "complete"
+              ) -> dict[str, Any]:
     """One field size: start everything, probe for ``probe_s`` s, stop, read the recording."""
     fpath = grid_field_file(work, rows, cols)
     f = load_field(fpath)
@@ -168,7 +169,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
     starts = spread_starts(rows, cols, n_ugvs)
     mav_port, z_port = free_port(socket.SOCK_DGRAM), free_tcp_port()
     cfg = mission_toml(work / f"mission-{rows}x{cols}.toml", fpath, FIELD_ID, names, starts,
-                       mav_port, z_port, work / "runs", speed_mps)
+                       mav_port, z_port, work / "runs", speed_mps, mode=mode)
     fleet = Fleet(cfg)
     uav = Uav(f, mav_port)
     session = None
@@ -349,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--probe-s", type=float, default=40.0, help="probing time per field")
     ap.add_argument("--interval-s", type=float, default=0.25, help="time between probes")
     ap.add_argument("--speed-mps", type=float, default=4.0, help="mock UGV speed")
+    ap.add_argument("--mode", default="complete", choices=["complete", "greedy", "paper"],
+                    help="planner mode (greedy: the rule the baselines were measured with)")
     ap.add_argument("--out", default="", help="keep the work folder here (default: temp)")
     a = ap.parse_args(argv)
     work, tmp = work_dir(a.out, "fieldgw-latency-")
@@ -357,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         for spec in a.fields.split(","):
             r, c = (int(v) for v in spec.lower().split("x"))
             print(f"field {r}x{c} boxes: starting gateway + {a.ugvs} mock UGVs ...", flush=True)
-            res = run_field(r, c, a.ugvs, min(a.trapped, a.ugvs), a.probe_s, a.interval_s, a.speed_mps, work)
+            res = run_field(r, c, a.ugvs, min(a.trapped, a.ugvs), a.probe_s, a.interval_s,
+                            a.speed_mps, work, a.mode)
             if res.get("recording"):
                 dt, code, ratio = replay_speed(Path(res["recording"]), res["span_s"])
                 res.update(replay_s=dt, replay_exit=code, replay_x=ratio)

@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-mps", type=float, default=20.0, help="mock UGV speed")
     ap.add_argument("--warmup-s", type=float, default=0.0,
                     help="memory baseline after this long (default: 15%% of the run, >= 10 s)")
+    ap.add_argument("--mode", default="complete", choices=["complete", "greedy", "paper"],
+                    help="planner mode (greedy: the rule the 171 ms baseline was measured with)")
     ap.add_argument("--out", default="", help="keep the work folder here (default: temp)")
     a = ap.parse_args(argv)
     rows, cols = (int(v) for v in a.grid.lower().split("x"))
@@ -110,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     mav_port, z_port = free_port(socket.SOCK_DGRAM), free_tcp_port()
     cfg = mission_toml(work / "mission.toml", fpath, FIELD_ID, names, starts, mav_port, z_port,
                        work / "runs", a.speed_mps, scenario="soak",
-                       gateway_extra={"replan_period_s": 0.5})
+                       gateway_extra={"replan_period_s": 0.5}, mode=a.mode)
     fleet = Fleet(cfg)
     watch = Watch()
     session = None
@@ -200,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         k.split("rejected_", 1)[1].startswith(o) for o in ok_names)}
     prog = (status or {}).get("progress", {})
     print()
-    print(f"soak: {rows}x{cols} boxes, {a.ugvs} UGVs at {a.speed_mps} m/s, 5 tracks at 5 Hz, "
+    print(f"soak: mode {a.mode}, {rows}x{cols} boxes, {a.ugvs} UGVs at {a.speed_mps} m/s, 5 tracks at 5 Hz, "
           f"{run_s / 60:.1f} min wall; gateway exit {code} ({result.get('reason')})")
     print(f"{'what':<40} {'measured':>16} {'target':>14}")
     print(f"{'planner steps':<40} {len(dec):>16}")

@@ -445,6 +445,8 @@ class Mission(MissionState):
         if self.done():
             self.finish("covered", now_ns, 0)
             return True
+        if not self.blocked_since_ns:
+            return False
         left = self.left_to_visit()
         tmo = int(self.cfg.blocked_timeout_s * 1e9)
         for v, t in self.blocked_since_ns.items():
