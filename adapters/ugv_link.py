@@ -222,6 +222,8 @@ class JumpGuard:
         stamp_dt = (new.t_ns - a.t_ns) / 1e9
         dt = max(rx_dt, min(stamp_dt, rx_dt + self.stamp_credit_s))
         limit = self.max_speed_mps * dt + self.slack_m
+        if _M_PER_DEG * abs(new.lat - a.lat) > limit:     # cheap: the north-south part alone
+            return False
         if (a.x_m is not None and a.y_m is not None and new.x_m is not None
                 and new.y_m is not None
                 and math.hypot(new.x_m - a.x_m, new.y_m - a.y_m) > limit):

@@ -4,9 +4,11 @@ Runs an echo UGV as a separate process (a :class:`adapters.ugv_link.UgvEndpoint`
 each waypoint with a state whose ``node`` is the waypoint's ``seq``), and the gateway side
 (:class:`adapters.ugv_link.UgvLink`) here, first peer-to-peer (the baseline), then through a
 router process with both as clients. Prints p50 / p99 round trip and pipelined samples/s side
-by side, with the router / peer ratio.
+by side, with the router / peer ratio. Then the cost per state of the gateway's checks, in
+this process: decoding (``decode_state``) against the jump guard (:class:`JumpGuard`) on an
+accepted state and on a rejected one (an impostor's), so their ratio to the decode.
 
-    python bench/zenoh_link.py [--round-trips 1000] [--burst 5000]
+    python bench/zenoh_link.py [--round-trips 1000] [--burst 5000] [--guard-only]
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from adapters.ugv_link import UgvEndpoint, UgvLink  # noqa: E402
-from adapters.zenoh_payloads import UgvState, Waypoint  # noqa: E402
+from adapters.ugv_link import JumpGuard, UgvEndpoint, UgvLink  # noqa: E402
+from adapters.zenoh_payloads import UgvState, Waypoint, decode_state, state_key  # noqa: E402
 from adapters.zenoh_session import open_session  # noqa: E402
 from tests.procs import free_tcp_port, start, stop  # noqa: E402
 
@@ -138,16 +140,51 @@ def measure(gw_settings: dict[str, Any], ugv_settings: dict[str, Any], n_rt: int
         stop(echo)
 
 
+def guard_cost(n: int = 100_000) -> dict[str, float]:
+    """Microseconds per state: decode, guard (accepted), guard (rejected, 4 candidates)."""
+    import timeit
+
+    import msgspec
+
+    key, now = state_key(FIELD, UGV), time.time_ns()
+    raw = (b'{"t_ns":%d,"lat":38.5,"lon":-121.7,"heading_deg":10,"speed_mps":0.5,"node":null,'
+           b'"status":"driving","x_m":1.0,"y_m":2.0}' % now)
+    st = decode_state(key, raw, now)
+    real = [msgspec.structs.replace(st, t_ns=now + i + 1) for i in range(n)]
+    forged = [msgspec.structs.replace(st, t_ns=now + i + 1, lat=39.0 + (i % 7) * 0.01)
+              for i in range(n)]
+
+    def per_call(fn: Any) -> float:
+        it = iter(range(n))
+        return timeit.timeit(lambda: fn(next(it)), number=n) / n * 1e6
+
+    base = per_call(lambda i: (real[i], now + i + 1))
+    g_ok, g_bad = JumpGuard(), JumpGuard()
+    g_bad.check(UGV, st, now)
+    return {"decode_us": timeit.timeit(lambda: decode_state(key, raw, now), number=n) / n * 1e6,
+            "guard_accepted_us": per_call(lambda i: g_ok.check(UGV, real[i], now + i + 1)) - base,
+            "guard_rejected_us": per_call(lambda i: g_bad.check(UGV, forged[i], now + i + 1))
+            - base}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--round-trips", type=int, default=1000)
     ap.add_argument("--burst", type=int, default=5000, help="pipelined waypoints for samples/s")
+    ap.add_argument("--guard-only", action="store_true",
+                    help="only the per-state cost of decode and jump guard")
     ap.add_argument("--echo", metavar="JSON", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.echo:
         import json
 
         echo_main(json.loads(a.echo))
+        return 0
+    g = guard_cost()
+    print("per UGV state, this process:")
+    for k in ("decode_us", "guard_accepted_us", "guard_rejected_us"):
+        print(f"  {k:<20}{g[k]:>8.2f} us  ({g[k] / g['decode_us']:.2f} x decode)")
+    if a.guard_only:
         return 0
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     peer = measure({"mode": "peer", "listen": [ep]},
