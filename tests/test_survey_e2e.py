@@ -50,7 +50,8 @@ def test_mission_from_the_survey_alone(tmp_path):
     assert meta.graph_hash == graph_hash(recorded)         # what run --resume checks
     # the rows and the survey's status are kept in the recording
     assert counts.get("/rows", 0) >= 16 and counts.get("/survey/status", 0) >= 2
-    summary = status[-1]
+    summary = [st for st in status if "started" in st][-1]     # the gateway's own summary
+    assert any("survey_id" in st for st in status)              # and the UAV's statuses
     assert summary["started"] and summary["start_reason"] == "done"
     assert summary["low_confidence"] > 0 and summary["merged"] > 0
     # the surveyed graph is the true field's (a 4x4 grid), node for node by position

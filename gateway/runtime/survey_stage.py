@@ -261,7 +261,15 @@ class SurveyedGateway(Gateway):
                      len(sf.field.boxes), sf.version, sf.field.n_nodes, self.f.n_nodes)
             from gateway.core.events import FieldRebuilt
 
+            now = time.time_ns()
+            summary = {**ph.status(), "t_ns": now, "field_file": str(self.side_path)}
+            self._write(lambda r, s=summary, t=now: r.write_event(TOPIC_SURVEY_STATUS, s, t))
             self.feed(FieldRebuilt(sf.geojson, sf.version))
+
+    def status(self) -> dict[str, Any]:
+        out = super().status()
+        out["survey"] = self.stage.phase.status()
+        return out
 
     def _prepared_worker(self, f: Field) -> Any:
         """A planner process on ``f``, started and ready before the swap."""
