@@ -214,3 +214,17 @@ def test_surveyed_field_is_anchored_at_its_centre():
     x, y = sf.field.frame.to_enu(truth.frame.lat0_deg, truth.frame.lon0_deg)
     assert float(np.hypot(x, y)) < 0.02
     assert np.abs(np.sort(sf.field.xy_m, axis=0) - np.sort(truth.xy_m, axis=0)).max() < 0.02
+
+
+def test_rows_far_from_the_field_are_ignored():
+    truth = _truth(2, 2)
+    cfg = MockUavConfig(survey=True, survey_miss=0.0, survey_false=0.0, seed=3)
+    ph = SurveyPhase(rows_wait_s=30)
+    evs = _events(truth, cfg)
+    far = RowBox(0, 999, tuple((lat + 0.5, lon) for lat, lon in evs[0][1].corners_deg),
+                 evs[0][1].corners_m, 1.0)
+    for t_ns, ev in evs:
+        if isinstance(ev, RowBox):
+            ph.on_row(ev, t_ns)
+            assert ph.on_row(far, t_ns) == "too_far"        # 55 km north
+    assert ph.status()["too_far"] > 0 and ph.merger.n_rows == 4

@@ -36,7 +36,11 @@ from planner.field import Field, parse_field
 from planner.geo import LocalFrame, mean_origin
 from planner.survey import MergeParams, RowMerger
 
-__all__ = ["SurveyPhase", "SurveyField", "build_field", "carry_state", "CarriedState",
+#: Rows further than this from the frame's origin (the field file's, ``mission.origin`` or the
+#: first row's) are no part of this field: counted as ``too_far`` and ignored.
+MAX_RANGE_M = 5000.0
+
+__all__ = ["SurveyPhase", "SurveyField", "build_field", "carry_state", "CarriedState", "MAX_RANGE_M",
            "apply_field"]
 
 
@@ -138,6 +142,9 @@ class SurveyPhase:
         lat_a = np.array([c[0] for c in ev.corners_deg], dtype=float)
         lon_a = np.array([c[1] for c in ev.corners_deg], dtype=float)
         x, y = self.frame.to_enu(lat_a, lon_a)
+        if not np.all(np.hypot(x, y) <= MAX_RANGE_M):
+            self.merger.counts["too_far"] += 1
+            return "too_far"
         out = self.merger.add_box(ev.row_id, list(zip(x.tolist(), y.tolist(), strict=True)),
                                   ev.confidence)
         if out in ("new", "merged"):
@@ -221,7 +228,8 @@ class SurveyPhase:
                 "surveys": {str(k): {"rows_total": v.rows_total, "rows_sent": v.rows_sent,
                                      "done": v.done} for k, v in sorted(self.surveys.items())},
                 "origin": [self.frame.lat0_deg, self.frame.lon0_deg] if self.frame else None,
-                "build_error": self.build_error, **self.merger.summary()}
+                "build_error": self.build_error, "too_far": self.merger.counts.get("too_far", 0),
+                **self.merger.summary()}
 
 
 @dataclass(frozen=True)
