@@ -114,6 +114,9 @@ def _detect(args: argparse.Namespace) -> int:
             raise InputError(str(p), "", "exists; not overwriting it (use --force)")
     t0 = time.perf_counter()
     with open_orthomosaic(args.ortho) as ortho:
+        if ortho.pixel_m > 0.1:
+            print(f"fieldgw: warning: {args.ortho}: {100 * ortho.pixel_m:.0f} cm/px is coarse; "
+                  "plant rows need about 1-5 cm/px", file=sys.stderr)
         bar = None if getattr(args, "quiet", False) else _Bar()
         try:
             det = detect_rows(ortho, opts, tile_px=args.tile, progress=bar)
