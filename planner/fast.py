@@ -63,7 +63,7 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.routes import BUSY_ITEMS, FAR_FACTOR, RoutePlan, follow, pending_items
+from planner.routes import FAR_FACTOR, RoutePlan, follow
 from planner.safety import plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.turns import TurnGraph
@@ -96,15 +96,6 @@ def _far(f: Field, here: int, target: int, cost: float, scale: float) -> bool:
     the state, a new one is wanted."""
     d = float(np.hypot(*(f.xy_m[target] - f.xy_m[here])))
     return cost > FAR_FACTOR * d * math.sqrt(2) + 2 * scale
-
-
-def _busy(f: Field, routes: RoutePlan | None, state: FleetState, visited: np.ndarray,
-          rows_done: set[int]) -> bool:
-    """Whether some active UGV still has at least ``BUSY_ITEMS`` items of work on its route
-    (asked when another has finished its own: the work can be shared anew)."""
-    assert routes is not None
-    return any(pending_items(f, routes, k, visited, rows_done) >= BUSY_ITEMS
-               for k in range(min(len(routes.routes), len(state.active))) if state.active[k])
 
 
 def _causes(nodes: np.ndarray, w: EdgeWeights) -> dict[int, str]:
@@ -743,7 +734,6 @@ class FastPlanner:
         swaths: list[int] = []
         blocked: dict[int, str] = {}
         far = False
-        idle_route = False
         base: np.ndarray | None = None      # route legs: transition weights, unsafe at inf
 
         act = [k for k in range(n) if active[k]]
@@ -830,7 +820,6 @@ class FastPlanner:
                 else:
                     goals[k] = None
                     reason = Reason.BLOCKED if left else Reason.HOLD
-                    idle_route = idle_route or not left
             else:
                 g = goals[k]
                 if p.completes and g is not None and (visited[g] or phi0[g] <= 0):
@@ -889,7 +878,6 @@ class FastPlanner:
                 del blocked[v]
         needs = p.mode == "complete" and (
             routes is None or far
-            or (idle_route and _busy(f, routes, state, visited, rows_done))
             or self._uncovered(routes, state, visited, phi0, rows_done, owner, blocked))
         return StepResult(tuple(moves), tuple(d for d in decisions if d is not None),
                           tuple(goals), H_start, H_after, owner, blocked, needs,

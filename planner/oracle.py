@@ -55,7 +55,7 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.routes import BUSY_ITEMS, FAR_FACTOR, RoutePlan, follow, pending_items
+from planner.routes import FAR_FACTOR, RoutePlan, follow
 from planner.safety import plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.weights import EdgeWeights
@@ -202,7 +202,6 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
     swaths: list[int] = []
     blocked: dict[int, str] = {}
     far = False
-    idle_route = False
     scale = 4.0 * float(np.median(f.length_m)) + 4 * p.lam + 1.0
 
     def Js_for(positions: Sequence[int]) -> list[np.ndarray | None]:
@@ -288,7 +287,6 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             else:
                 goals[k] = None
                 reason = Reason.BLOCKED if left else Reason.HOLD
-                idle_route |= not left
         else:
             g = goals[k]
             if p.completes and g is not None and (visited[g] or phi0[g] <= 0):
@@ -344,8 +342,6 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
     blocked = {v: c for v, c in blocked.items() if not visited[v]}
     needs = p.mode == "complete" and (
         routes is None or far
-        or (idle_route and any(pending_items(f, routes, k, visited, rows_done) >= BUSY_ITEMS
-                               for k in range(min(n, len(routes.routes))) if active[k]))
         or _uncovered(f, routes, state, visited, phi0, rows_done, owner, blocked, sbox))
     return StepResult(tuple(moves), tuple(d for d in decisions if d is not None), tuple(goals),
                       H_start, H_after, owner, blocked, needs, tuple(dict.fromkeys(swaths)))

@@ -53,7 +53,7 @@ from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
 __all__ = ["RoutePlan", "plan_routes", "follow", "COVERAGES", "route_cost", "check_plan",
-           "FAR_FACTOR", "BUSY_ITEMS", "pending_items"]
+           "FAR_FACTOR", "pending_items"]
 
 COVERAGES = ("nodes", "rows")
 _SCALE = 1000.0          # OR-tools integer arc costs: millimetres
@@ -68,8 +68,6 @@ _MAX_SKIP = 4            # route items tried per step before a UGV holds
 #: a leg dearer than this times the straight line (times sqrt 2) plus twice the step's
 #: search scale means the plan is far from the state (StepResult.needs_routes)
 FAR_FACTOR = 2.0
-#: a UGV whose route is done asks for a new plan while another has this many items left
-BUSY_ITEMS = 4
 
 
 @dataclass(frozen=True)
@@ -196,7 +194,7 @@ def route_cost(f: Field, c: np.ndarray, start: int, route: Sequence[int]) -> flo
 def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np.ndarray | None,
                 params: Params, budget_s: float, coverage: str = "nodes", *,
                 phi: np.ndarray | None = None, solution_limit: int | None = None,
-                tg: TurnGraph | None = None) -> RoutePlan:
+                tg: TurnGraph | None = None, previous: RoutePlan | None = None) -> RoutePlan:
     """A route per active UGV over the open work of its cell (module docstring).
 
     Parameters
@@ -219,6 +217,11 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
         Stop each OR-tools search after this many solutions (reproducible results).
     tg : TurnGraph, optional
         The field's turn-aware graph, if one exists already.
+    previous : RoutePlan, optional
+        The plan being followed. If it still covers all the open work for the same fleet
+        and what is left of it costs no more (by the joint cost: sum + span) than the new
+        plan, what is left of it is returned instead: a re-plan never makes the fleet's
+        remaining work dearer.
 
     Returns
     -------
@@ -276,7 +279,7 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
         return rs, cs
 
     joint = len(act) > 1 and int(keep.sum()) <= _JOINT_MAX
-    routes, costs = solve_all(assign, 0.3 if joint else 0.7)
+    routes, costs = solve_all(assign, 0.6 if joint else 0.7)
     mean = float(np.mean(costs))
     if len(act) > 1 and mean > 0 and max(costs) > (1 + _BAL_TOL) * mean:
         # one more round on the solved lengths
@@ -296,7 +299,11 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
         starts = [int(state.positions[k]) for k in act]
         routes, costs = solver.joint(starts, Jk, routes, costs, coverage,
                                      [items[j] for j in range(len(items)) if keep[j]],
-                                     budget_s * 0.6)
+                                     budget_s * 0.3)
+    if previous is not None:
+        kept = _keep_previous(previous, solver, state, act, Jk, coverage, items, keep, costs)
+        if kept is not None:
+            routes, costs = kept
     out: list[tuple[int, ...]] = list(empty)
     cost_m = [0.0] * n
     for i, k in enumerate(act):
@@ -385,6 +392,45 @@ def _balance(assign: np.ndarray, Jitem: np.ndarray, est: np.ndarray, keep: np.nd
     return best
 
 
+def _objective(costs: Sequence[float]) -> float:
+    return float(sum(costs)) + _SPAN_COEF * len(costs) * float(max(costs, default=0.0))
+
+
+def _keep_previous(prev: RoutePlan, solver: _Solver, state: FleetState, act: list[int],
+                   Jk: np.ndarray, coverage: str, items: list[Any], keep: np.ndarray,
+                   costs: list[float]) -> tuple[list[tuple[int, ...]], list[float]] | None:
+    """What is left of ``prev`` and its cost, if it is for the same fleet and coverage,
+    covers every work item, and costs no more than ``costs``; else None."""
+    n = len(state.positions)
+    if (prev.coverage != coverage or len(prev.routes) != n
+            or (prev.active and tuple(prev.active) != tuple(state.active))):
+        return None
+    f = solver.f
+    sbox = swath_box(f)
+    left: list[tuple[int, ...]] = []
+    for k in act:
+        r = prev.routes[k]
+        if coverage == "nodes":
+            left.append(tuple(int(v) for v in r if not state.visited[v]))
+        else:
+            left.append(tuple(x for a, b in prev.swaths(k)
+                              if int(sbox[f.edge_index(a, b)]) not in state.rows_done
+                              for x in (a, b)))
+    want = {items[j] for j in range(len(items)) if keep[j]}
+    if coverage == "nodes":
+        have = {v for r in left for v in r}
+    else:
+        have = {int(sbox[f.edge_index(r[i], r[i + 1])]) for r in left
+                for i in range(0, len(r), 2)}
+    if not want <= have:
+        return None
+    old = [solver.chain_cost(int(state.positions[k]), Jk[i], left[i], coverage)
+           for i, k in enumerate(act)]
+    if _objective(old) <= _objective(costs) + 1e-6:
+        return left, old
+    return None
+
+
 class _Solver:
     """Cell routes with OR-tools; leg costs from the turn-aware graph."""
 
@@ -466,6 +512,29 @@ class _Solver:
             J = J.copy()
             J[ii, jj] = np.hypot(*(xy[a[ii]] - xy[b[jj]]).T) * math.sqrt(2) + self.reach_m
         return J
+
+    def chain_cost(self, start: int, J_start: np.ndarray, route: Sequence[int],
+                   coverage: str) -> float:
+        """The planned cost of following ``route`` from ``start`` (same leg costs as the
+        solver's)."""
+        if not route:
+            return 0.0
+        if coverage == "nodes":
+            pts = np.asarray(route, dtype=np.int64)
+            first = float(self._fill(J_start[pts[:1]][None, :], np.array([start]), pts[:1])[0, 0])
+            if len(pts) == 1:
+                return first
+            J = self._fill(self._j_block(pts[:-1], pts[1:]), pts[:-1], pts[1:])
+            return first + float(np.trace(J))
+        s_ = np.asarray(route[0::2], dtype=np.int64)
+        e_ = np.asarray(route[1::2], dtype=np.int64)
+        L = sum(float(self.c[self.f.edge_index(int(a), int(b))]) for a, b in zip(s_, e_,
+                                                                                  strict=True))
+        first = float(self._fill(J_start[s_[:1]][None, :], np.array([start]), s_[:1])[0, 0])
+        if len(s_) == 1:
+            return first + L
+        J = self._fill(self._j_block(e_[:-1], s_[1:]), e_[:-1], s_[1:])
+        return first + L + float(np.trace(J))
 
     # -- one cell ---------------------------------------------------------------------
 

@@ -206,7 +206,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
     def replan(st: FleetState, w: EdgeWeights, owner: np.ndarray | None) -> RoutePlan:
         t0 = clock() if clock else 0.0
         rp = plan_routes(f, w, st, owner, p, route_budget_s, coverage, phi=phi,
-                         solution_limit=route_solution_limit, tg=tg)
+                         solution_limit=route_solution_limit, tg=tg, previous=routes)
         res.plan_time_s.append(round((clock() - t0) if clock else 0.0, 4))
         res.replans += 1
         return rp
@@ -256,13 +256,14 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
                 and i + 1 - last_plan >= replan_every):
             routes, last_plan, replanned = replan(state, w, r.owner), i + 1, True
         moved = any(m is not None for m in r.moves)
-        idle = 0 if moved or replanned else idle + 1
-        if not moved and not replanned and (
-                (not dynamic and t_s >= last_detect) or idle >= stall_steps):
-            if p.mode == "complete" and r.needs_routes and idle < stall_steps:
-                continue            # a re-plan is due within replan_every steps
-            res.reason = "stalled"
-            break
+        idle = 0 if moved else idle + 1
+        if not moved:
+            # static: nothing changes any more, unless a new plan is (being) made
+            waiting = p.mode == "complete" and (replanned or r.needs_routes) and (
+                idle <= replan_every)
+            if idle >= stall_steps or (not dynamic and t_s >= last_detect and not waiting):
+                res.reason = "stalled"
+                break
     else:
         if done(state):
             res.reason = "covered"
