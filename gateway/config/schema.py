@@ -268,7 +268,7 @@ class ZenohSection(Section, frozen=True, kw_only=True, forbid_unknown_fields=Tru
         "", "find peers by multicast (off: peers are connected explicitly)"))] = False
     lease_ms: Annotated[int, Meta(ge=100, le=3_600_000, extra=_unit(
         "ms", "the lease this session announces (peers notice it gone after it); unset: "
-              "zenoh's default"))] | UnsetType = UNSET
+              "1000 (zenoh's own default, 10 s, would hide a frozen gateway)"))] | UnsetType = UNSET
     keep_alive: Annotated[int, Meta(ge=1, le=100, extra=_unit(
         "", "keep-alives per lease; unset: zenoh's default"))] | UnsetType = UNSET
     tls: Annotated[ZenohTls, Meta(extra=_unit(
