@@ -34,6 +34,7 @@ SPEEDUP = 8.0
 MISSION_S = 150.0
 FLOOD_HZ = 5000.0
 ADSB_S = 10.0
+MACHINE = 101          # the 'regular' scenario's machine, seen from the start
 pytestmark = pytest.mark.slow
 
 
@@ -110,6 +111,13 @@ def _step_times(rec: Rec, t0_ns: int, t1_ns: int) -> tuple[list[float], list[flo
     return before, during, n_obs
 
 
+def _machine_share(rec: Rec, t0_ns: int, t1_ns: int, track_id: int = MACHINE) -> float:
+    """Share of the planning steps under the flood that still saw the real machine."""
+    during = [s for t, s in rec.steps() if t0_ns <= t <= t1_ns]
+    seen = sum(any(int(o[0]) == track_id for o in s["inputs"]["obstacles"]) for s in during)
+    return seen / len(during) if during else 0.0
+
+
 @pytest.fixture(scope="module")
 def flood_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One demo mission under the whole flood, to the end; what it measured."""
@@ -126,8 +134,12 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         gw_log = gw.stderr_text().splitlines()
         rec = Rec(rig.recordings()[-1])
     before, during, n_obs = _step_times(rec, t0_ns, t1_ns)
+    machine = _machine_share(rec, t0_ns, t1_ns)
     status = probe.between(t0, t1)
-    last_steps = [{k: st.get(k) for k in ("step", "moves", "reasons", "blocked")}
+    last_steps = [{k: st.get(k) for k in ("step", "moves", "reasons", "blocked", "goals")}
+                  | {"positions": st["inputs"].get("positions"),
+                     "obstacles": [o[:3] for o in st["inputs"]["obstacles"]],
+                     "unvisited": sorted(set(range(64)) - set(st["inputs"].get("visited", [])))}
                   for _t, st in rec.steps()[-3:]]
     c = {k: v for k, v in result.get("counters", {}).items()
          if (k.startswith("mavlink") or k.startswith("tracks_")) and v}
@@ -139,11 +151,16 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             (len(during), round(statistics.median(during) * 1e3, 2) if during else None,
              round(max(during) * 1e3, 2) if during else None))
     _figure("most obstacles one step saw", n_obs)
+    _figure("share of the steps under the flood that saw the real machine", round(machine, 3))
     _figure("status during the flood: n, median, max ms, failures",
             (len(status), round(statistics.median(status), 1) if status else None,
              round(max(status), 1) if status else None, probe.failures))
     _figure("result", {k: result.get(k) for k in ("reason", "covered_fraction", "exit_code")})
+    if result.get("reason") != "covered":
+        _figure("last steps", json.dumps(last_steps))
+        print("\n".join(gw_log[-40:]))
     return {"sent": sent, "counters": c, "before": before, "during": during, "n_obs": n_obs,
+            "machine": machine,
             "status": status, "status_failures": probe.failures, "result": result,
             "recording": rec.end, "log_tail": gw_log[-40:], "last_steps": last_steps}
 
@@ -163,6 +180,8 @@ def test_under_the_flood_the_mission_completes_and_the_planner_sees_at_most_max_
     assert r["recording"].startswith("complete"), r["recording"]
     # the planner never sees more than max_tracks obstacles (the link stays up: no ghosts)
     assert r["n_obs"] <= 64, r["n_obs"]
+    # ... and the flood did not push the real machine out of the track table
+    assert r["machine"] >= 0.95, r["machine"]
     # the status answers (how fast, and whether every time: the next test)
     assert len(r["status"]) >= 10, r["status"]
 
