@@ -156,22 +156,27 @@ def _detect(args: argparse.Namespace) -> int:
 
 def _plot(ortho: Orthomosaic, det: Detection, path: Path) -> None:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import PolyCollection
 
-    img, scale = ortho.read_preview()
+    img, scale = ortho.read_preview(2400)
     h, w = img.shape[:2]
-    fig, ax = plt.subplots(figsize=(10, 10 * h / w), dpi=120)
+    dpi = 200
+    fig, ax = plt.subplots(figsize=(w / dpi, h / dpi), dpi=dpi)
     ax.imshow(img, interpolation="nearest")
     polys = [c * scale for c in det.corners_px]
+    # lines a third of a box wide (in figure points), so dense fields stay readable
+    width_px = float(np.median([r.width_px for r in det.rows])) * scale
+    lw = float(np.clip(width_px / 3 * 72 / dpi, 0.08, 0.8))
     ax.add_collection(PolyCollection(polys, facecolors="none", edgecolors="#ff2d95",
-                                     linewidths=0.8))
+                                     linewidths=lw))
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.set_title(f"{Path(ortho.path).name}: {len(det.rows)} row boxes, rows at "
-                 f"{det.angle_deg:.1f} deg, {100 * det.pixel_m:.1f} cm/px", fontsize=9)
+                 f"{det.angle_deg:.1f} deg, {100 * det.pixel_m:.1f} cm/px", fontsize=6)
     ax.set_axis_off()
     fig.tight_layout()
     try:
