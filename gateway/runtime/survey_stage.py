@@ -157,6 +157,7 @@ class SurveyStage:
         period = float(_get(self.cfg.gateway, "replan_period_s", 0.5))
         status_period = float(_get(self.cfg.gateway, "status_period_s", 1.0))
         next_status = 0.0
+        last_seen = -1
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -171,9 +172,11 @@ class SurveyStage:
                 log.info("survey complete (%s): %d rows, %d nodes, %d edges; the mission starts",
                          sf.reason, len(sf.field.boxes), sf.field.n_nodes, sf.field.n_edges)
                 return sf
-            if time.monotonic() >= next_status:
-                next_status = time.monotonic() + status_period
-                st = self.phase.status()
+            st = self.phase.status()
+            if time.monotonic() >= next_status or st["rows_received"] != last_seen:
+                # a line when rows came in, else one every 10 status periods
+                next_status = time.monotonic() + 10 * status_period
+                last_seen = st["rows_received"]
                 log.info("surveying: %d row reports, %d rows held (%d low confidence)%s",
                          st["rows_received"], st["rows"], st["low_confidence"],
                          f"; {st['build_error']}" if st["build_error"] else "")
