@@ -228,3 +228,20 @@ def test_rows_far_from_the_field_are_ignored():
             ph.on_row(ev, t_ns)
             assert ph.on_row(far, t_ns) == "too_far"        # 55 km north
     assert ph.status()["too_far"] > 0 and ph.merger.n_rows == 4
+
+
+def test_rows_seen_again_do_not_hold_the_start_off():
+    truth = _truth(2, 2)
+    ph = SurveyPhase(rows_wait_s=5.0)
+    rows = [ev for _t, ev in _events(truth, MockUavConfig(survey=True, survey_miss=0.0,
+                                                           survey_false=0.0, seed=1))
+            if isinstance(ev, RowBox)]
+    for ev in rows:
+        ph.on_row(ev, 0)
+    t = 0
+    while t + int(0.5e9) < int(5e9):       # the UAV hovers and re-reports its rows, no "done"
+        t += int(0.5e9)
+        assert ph.on_row(rows[t // int(0.5e9) % len(rows)], t) == "merged"
+        assert ph.poll(t) is None
+    sf = ph.poll(int(5e9))
+    assert sf is not None and sf.reason == "quiet"

@@ -147,7 +147,7 @@ class SurveyPhase:
             return "too_far"
         out = self.merger.add_box(ev.row_id, list(zip(x.tolist(), y.tolist(), strict=True)),
                                   ev.confidence)
-        if out in ("new", "merged"):
+        if out == "new":           # a row seen again is no new row: it does not delay the start
             self.last_row_ns = now_ns
         return out
 
