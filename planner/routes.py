@@ -441,7 +441,7 @@ class _Solver:
         emax = float(np.max(f.length_m, initial=1.0))
         self.margin_m = emax + 1.0
         #: legs longer than this are not searched: their cost is estimated (below)
-        self.reach_m = 4.0 * emax + 4.0 * p.lam + 1.0
+        self.reach_m = 2.0 * emax + 4.0 * p.lam + 1.0
 
     # -- estimates of work ----------------------------------------------------------
 
