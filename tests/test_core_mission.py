@@ -353,3 +353,23 @@ def test_the_console_shows_blocked_nodes_and_a_failed_recording() -> None:
     con.print(render({"progress": rig.m.status()}))
     text = con.export_text()
     assert "blocked nodes: 36 (machinery)" in text and "RECORDING FAILED" in text
+
+
+def test_a_node_blocked_on_and_off_is_given_up_on_its_total_blocked_time() -> None:
+    """A machine that comes and goes: the node is blocked in spells no UGV can use. Their
+    sum counts, so the mission ends (exit 1 naming the node) instead of running for ever."""
+    rig = _ready_rig(settings=Settings(blocked_timeout_s=5.0, obstacle_ttl_s=0.6))
+    m = rig.m
+    left = [v for v in range(rig.f.n_nodes) if v not in (0, 24, 56)]
+    m.visited[left[:-1]] = True
+    last = left[-1]
+    for _ in range(4):                       # 1.5 s blocked, 1 s free, four times: 6 s
+        m._note_blocked({last: "machinery"}, rig.now)
+        rig.now += 1_500 * MS
+        m._note_blocked({}, rig.now)
+        rig.now += 1_000 * MS
+        assert m.phase != FINISHED or m.blocked_total_ns[last] >= 5 * S
+    rig.tick(0)
+    fin = rig.finish(rig.log)
+    assert fin is not None and fin.exit_code == 1
+    assert fin.result["blocked_nodes"] == {str(last): "machinery"}

@@ -441,19 +441,28 @@ class Mission(MissionState):
         self._out.append(RequestPlan(job))
 
     def _finished_by_coverage(self, now_ns: int) -> bool:
-        """Every node visited, or every one left blocked past ``blocked_timeout_s``."""
+        """Every node visited, or every one left blocked for ``blocked_timeout_s`` in all.
+
+        The time counts over every spell a node was reported blocked (a machine that comes
+        and goes, so that no UGV reaches the node in between, must not keep the mission
+        going for ever)."""
         if self.done():
             self.finish("covered", now_ns, 0)
             return True
-        if not self.blocked_since_ns:
+        if not (self.blocked_since_ns or self.blocked_total_ns):
             return False
         left = self.left_to_visit()
         tmo = int(self.cfg.blocked_timeout_s * 1e9)
-        for v, t in self.blocked_since_ns.items():
-            if now_ns - t >= tmo and v not in self.given_up:
-                self.given_up[v] = self.blocked.get(v, "blocked")
-                self._log(ERROR, f"node {v} given up: blocked for {self.cfg.blocked_timeout_s:.0f}"
-                                 f" s ({self.given_up[v]})")
+        for v in left:
+            if v in self.given_up:
+                continue
+            t = self.blocked_total_ns.get(v, 0)
+            if v in self.blocked_since_ns:
+                t += now_ns - self.blocked_since_ns[v]
+            if t >= tmo:
+                self.given_up[v] = self.blocked_cause.get(v, "blocked")
+                self._log(ERROR, f"node {v} given up: blocked for "
+                                 f"{self.cfg.blocked_timeout_s:.0f} s ({self.given_up[v]})")
         if left and all(v in self.given_up for v in left):
             self.finish("covered except blocked nodes", now_ns, 1)
             return True
@@ -531,12 +540,13 @@ class Mission(MissionState):
     def _note_blocked(self, blocked: dict[int, str], now_ns: int) -> None:
         """Nodes no safe path reaches, with their cause (as the planner reports them)."""
         for v, cause in blocked.items():
+            self.blocked_cause[v] = cause
             if v not in self.blocked_since_ns:
                 self.blocked_since_ns[v] = now_ns
                 self._log(WARNING, f"node {v} blocked: {cause}")
         for v in [v for v in self.blocked_since_ns if v not in blocked]:
-            del self.blocked_since_ns[v]
-            self.given_up.pop(v, None)
+            self.blocked_total_ns[v] = self.blocked_total_ns.get(v, 0) + (
+                now_ns - self.blocked_since_ns.pop(v))
             self._log(INFO, f"node {v} reachable again")
         self.blocked = dict(blocked)
 

@@ -161,7 +161,9 @@ class MissionState:
         self.uav_timeout_ns = int(self.cfg.uav_timeout_s * 1e9)
         self.hold_radius_m = self.cfg.hold_radius_m
         self.blocked: dict[int, str] = {}               # node -> cause, as the planner says
-        self.blocked_since_ns: dict[int, int] = {}
+        self.blocked_since_ns: dict[int, int] = {}      # start of the current blocked spell
+        self.blocked_total_ns: dict[int, int] = {}      # earlier spells, summed
+        self.blocked_cause: dict[int, str] = {}
         self.given_up: dict[int, str] = {}              # blocked past blocked_timeout_s
 
     # -- progress -------------------------------------------------------------------------

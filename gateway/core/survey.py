@@ -320,6 +320,7 @@ def apply_field(mission: Any, new: Field, now_ns: int) -> list[Any]:
     m._mud_cache = MudCache(new, m.p)
     m.goals = [None] * len(m.slots)
     m.blocked, m.blocked_since_ns, m.given_up = {}, {}, {}
+    m.blocked_total_ns, m.blocked_cause = {}, {}
     m._track_sig = {}
     m.cells = {}
     m.weights_key = None
