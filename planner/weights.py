@@ -20,9 +20,12 @@ closer than ``clearance_m`` to an obstacle or to its predicted path.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import shapely
@@ -32,7 +35,8 @@ from planner.field import Field
 from planner.model import MudPatch, Obstacle, Params
 
 __all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
-           "predict_obstacle", "route_edges", "COS_CONTINUE", "CLEARANCE_TOL_M"]
+           "predict_obstacle", "route_edges", "COS_CONTINUE", "CLEARANCE_TOL_M",
+           "snap_edges", "predict_obstacles"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
 COS_CONTINUE = math.cos(math.radians(45)) - 1e-9
@@ -349,25 +353,11 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
     c = pre.copy()
     blocked = np.zeros(f.n_edges, dtype=bool)
     danger = np.zeros(f.n_nodes, dtype=bool)
-    rev = f.reverse_edge
     timed = p.safety_horizon_s > 0 and p.ugv_speed_mps > 0
     arrival = np.full(f.n_nodes, np.inf) if timed else None
-    for o in obstacles:
-        P = obstacle_factor(o.speed_mps, p)
-        path = obstacle_path(f, o, pre, p)
-        for e, fac in path:
-            c[e] += P * fac
-            c[rev[e]] += P * fac
-        for e, _ in path:       # on it or within the look-ahead: never entered
-            blocked[e] = blocked[rev[e]] = True
-            danger[f.src[e]] = danger[f.dst[e]] = True
-        near = [e for e, _ in path]
-        if p.safety_horizon_s > 0 and path and o.speed_mps >= p.min_obstacle_speed_mps:
-            near += _timed_safety(f, o, path, p, blocked, danger, arrival)
-        # nodes near the obstacle or its predicted path
-        A = np.vstack([[o.x_m, o.y_m], f.xy_m[f.src[near]]])
-        B = np.vstack([[o.x_m, o.y_m], f.xy_m[f.dst[near]]])
-        danger |= _near_segments(f.xy_m, A, B, p.clearance_m)
+    # all obstacles at once (the same arithmetic as obstacle_path, _timed_safety and
+    # _near_segments per obstacle; see _obstacle_batch)
+    _obstacle_batch(f, obstacles, pre, p, c, blocked, danger, arrival)
     if arrival is not None:
         arrival[danger & np.isinf(arrival)] = 0.0
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
@@ -447,4 +437,467 @@ def _near_segments(xy: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np
     proj = A[None] + t[..., None] * AB
     d = np.hypot(P[..., 0] - proj[..., 0], P[..., 1] - proj[..., 1])
     out[cand] = d.min(axis=1) < r - CLEARANCE_TOL_M
+    return out
+
+
+# -- all obstacles at once ------------------------------------------------------------------
+#
+# The functions above handle one obstacle; a flood of tracks (up to ``gateway.max_tracks``)
+# made a step cost ~0.35 ms per obstacle. The batched forms below do the same arithmetic,
+# in the same order where the order matters (the weight sums), on arrays over all obstacles:
+# the results are bit-for-bit those of the one-obstacle functions (tests/test_weights_batch.py
+# holds them against a copy of the one-obstacle implementation).
+#
+# The look-ahead walk keeps a set of the edges it used; it never needs it: every edge it takes
+# is within 45 degrees of the (fixed) motion, so the walk's position along the motion strictly
+# grows and it cannot come back to a node or an edge. The batched walk is therefore a function
+# of (head node, direction) alone, one array step for all walks at once.
+
+
+class _Tables:
+    """Per-field arrays for the batched obstacle functions (built once per field)."""
+
+    def __init__(self, f: Field) -> None:
+        deg = np.diff(f.out_ptr)
+        D = max(int(deg.max()) if deg.size else 1, 1)
+        tab = np.full((f.n_nodes, D), -1, dtype=np.int64)
+        col = np.arange(f.n_edges) - np.repeat(f.out_ptr[:-1], deg)
+        tab[f.src, col] = np.arange(f.n_edges)
+        self.out_tab = tab
+        self.vec = f.xy_m[f.dst] - f.xy_m[f.src]
+        self.hyp = np.hypot(self.vec[:, 0], self.vec[:, 1])
+        self.src = f.src.astype(np.int64)
+        self.dst = f.dst.astype(np.int64)
+        self.rev = f.reverse_edge
+        self.lmax = float(f.length_m.max()) if f.n_edges else 0.0
+        self._near: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._node_tree: Any = None
+        self.f = weakref.ref(f)
+
+    def node_tree(self) -> Any:
+        if self._node_tree is None:
+            from scipy.spatial import cKDTree
+            f = self.f()
+            assert f is not None
+            self._node_tree = cKDTree(f.xy_m)
+        return self._node_tree
+
+    def near_nodes(self, r: float) -> tuple[np.ndarray, np.ndarray]:
+        """CSR (ptr, nodes): the nodes closer than ``r`` to each directed edge, measured as
+        :func:`_near_segments` measures them (a node's distance to a segment depends on the
+        two alone, so it is computed once per field)."""
+        got = self._near.get(r)
+        if got is not None:
+            return got
+        f = self.f()
+        assert f is not None
+        xy = f.xy_m
+        A, B = xy[f.src], xy[f.dst]
+        if f.n_edges == 0:
+            got = (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
+        else:
+            lists = self.node_tree().query_ball_point((A + B) / 2, self.hyp / 2 + r + 1e-6)
+            cnt = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+            seg = np.repeat(np.arange(f.n_edges), cnt)
+            nodes = (np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
+                     if cnt.sum() else np.zeros(0, dtype=np.int64))
+            Pp, Ap = xy[nodes], A[seg]
+            AB = (B - A)[seg]
+            L2 = np.einsum("ij,ij->i", AB, AB)
+            t = np.einsum("ij,ij->i", Pp - Ap, AB) / np.where(L2 > 0, L2, 1.0)
+            t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
+            proj = Ap + t[:, None] * AB
+            d = np.hypot(Pp[:, 0] - proj[:, 0], Pp[:, 1] - proj[:, 1])
+            keep = d < r - CLEARANCE_TOL_M
+            seg, nodes = seg[keep], nodes[keep]
+            ptr = np.concatenate([[0], np.cumsum(np.bincount(seg, minlength=f.n_edges))])
+            got = (ptr.astype(np.int64), nodes)
+        self._near[r] = got
+        return got
+
+
+_TABLES: weakref.WeakKeyDictionary[Field, _Tables] = weakref.WeakKeyDictionary()
+
+
+def _tables(f: Field) -> _Tables:
+    t = _TABLES.get(f)
+    if t is None:
+        t = _TABLES[f] = _Tables(f)
+    return t
+
+
+def _as_arrays(obstacles: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (n, 2), velocities (n, 2) and speeds (n,) of the obstacles."""
+    n = len(obstacles)
+    a = np.fromiter((v for o in obstacles for v in (o.x_m, o.y_m, o.vx_mps, o.vy_mps)),
+                    dtype=float, count=4 * n).reshape(n, 4)
+    q, vel = a[:, :2].copy(), a[:, 2:].copy()
+    return q, vel, np.hypot(vel[:, 0], vel[:, 1])
+
+
+def _flatten(lists: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Lengths and concatenation of a k-d tree's lists of indices."""
+    cnt = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
+    flat = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64,
+                       count=int(cnt.sum()))
+    return cnt, flat
+
+
+def snap_edges(f: Field, obstacles: Sequence[Obstacle], p: Params) -> np.ndarray:
+    """:func:`snap_edge` of every obstacle at once: (n,) directed edge indices, -1 = none."""
+    q, vel, speed = _as_arrays(obstacles)
+    return _snap_batch(f, obstacles, q, vel, speed, p)
+
+
+def _snap_batch(f: Field, obstacles: Sequence[Obstacle], q: np.ndarray, vel: np.ndarray,
+                speed: np.ndarray, p: Params) -> np.ndarray:
+    n = len(q)
+    out = np.full(n, -1, dtype=np.int64)
+    if n == 0 or f.n_edges == 0:
+        return out
+    g = f.edge_index_geometry
+    lists = g.tree.query_ball_point(q, p.obstacle_snap_m + g.half_max + 1e-9)
+    cnt, near = _flatten(lists)
+    if not cnt.any():
+        return out
+    owner = np.repeat(np.arange(n), cnt)
+    order = np.lexsort((near, owner))
+    cand0 = g.und[near[order]]
+    qq = q[owner]
+    a = f.xy_m[f.src[cand0]]
+    ab = f.xy_m[f.dst[cand0]] - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", qq - a, ab) / L2, 0.0, 1.0)
+    proj = a + ab * t[:, None]
+    d = np.hypot(proj[:, 0] - qq[:, 0], proj[:, 1] - qq[:, 1])
+    has = np.nonzero(cnt)[0]
+    start = np.concatenate([[0], np.cumsum(cnt)])[:-1]
+    dmin = np.full(n, np.inf)
+    dmin[has] = np.minimum.reduceat(d, start[has])
+    sel = d <= dmin[owner] + 1e-6
+    nsel = np.bincount(owner[sel], minlength=n)
+    ok = dmin <= p.obstacle_snap_m
+    moving = speed >= p.min_obstacle_speed_mps
+    # the first (lowest index) of the nearest edges; ties of moving obstacles: the scalar rule
+    first = np.full(n, -1, dtype=np.int64)
+    idx = np.nonzero(sel)[0]                     # sorted by owner, then edge
+    o1, at1 = np.unique(owner[idx], return_index=True)
+    first[o1] = cand0[idx[at1]]
+    out[ok] = first[ok]
+    tie = ok & moving & (nsel > 1)
+    if tie.any():
+        # equally near edges: the one best aligned with the motion (cosine to 9 decimals),
+        # then the lowest index. _snap takes the dot products with BLAS (gemv, fused
+        # multiply-adds), so these may differ from it in the last bit; that changes the
+        # rounded cosine only next to a rounding boundary, where _snap itself decides.
+        k = np.nonzero(sel & tie[owner])[0]
+        ok_ = owner[k]
+        u = vel[ok_] / speed[ok_][:, None]
+        cos = np.abs(ab[k, 0] * u[:, 0] + ab[k, 1] * u[:, 1]) / np.sqrt(L2[k])
+        scaled = cos * 1e9
+        edge = np.abs(scaled - np.floor(scaled) - 0.5) < 1e-4
+        rc = np.round(cos, 9)
+        o = np.lexsort((cand0[k], -rc, ok_))
+        firsts = o[np.concatenate([[True], ok_[o][1:] != ok_[o][:-1]])]
+        out[ok_[firsts]] = cand0[k[firsts]]
+        for i in np.unique(ok_[edge]):
+            out[i] = _snap(f, obstacles[int(i)], p)
+            moving[i] = False           # _snap has turned it already
+    turn = np.nonzero(ok & moving)[0]
+    if turn.size:
+        e = out[turn]
+        vec = f.xy_m[f.dst[e]] - f.xy_m[f.src[e]]
+        back = np.vecdot(vec, vel[turn]) < 0
+        out[turn[back]] = f.reverse_edge[e[back]]
+    return out
+
+
+@dataclass
+class _Walked:
+    """Steps of a batched walk, step-major: owner, edge, and the distances in and out."""
+
+    owner: np.ndarray
+    edge: np.ndarray
+    d_in: np.ndarray
+    d_out: np.ndarray
+    pre: np.ndarray       # cumulative pre-obstacle weight after each step (look-ahead)
+    step: np.ndarray      # 1-based
+    dead: np.ndarray      # (n,) the walk ended for want of an edge that continues
+    d: np.ndarray         # (n,) the distance where each walk stopped
+
+
+def _walk_batch(tb: _Tables, e0: np.ndarray, vel: np.ndarray, d: np.ndarray,
+                reach: np.ndarray, n_free: np.ndarray, lim: np.ndarray,
+                pre: np.ndarray | None = None, dp: np.ndarray | None = None,
+                length: np.ndarray | None = None) -> _Walked:
+    """:func:`_walk` from every ``e0[i]`` with direction ``vel[i]`` at once.
+
+    Step k of walk i is taken if k <= n_free[i], or if d < reach[i] and k <= lim[i], where
+    d starts at d[i] and grows by the edge lengths (the rule of :func:`safety_path`).
+    """
+    n = len(e0)
+    d = d.astype(float).copy()
+    dp = np.zeros(n) if dp is None else dp.astype(float).copy()
+    head = tb.dst[e0].copy() if n else np.zeros(0, dtype=np.int64)
+    dead = np.zeros(n, dtype=bool)
+    act = np.arange(n)
+    parts: list[tuple[np.ndarray, ...]] = []
+    k = 1
+    assert length is not None
+    D = tb.out_tab.shape[1]
+    while act.size:
+        act = act[(k <= n_free[act]) | ((d[act] < reach[act]) & (k <= lim[act]))]
+        if not act.size:
+            break
+        cand = tb.out_tab[head[act]]
+        valid = cand >= 0
+        cc = np.where(valid, cand, 0)
+        cos = np.vecdot(tb.vec[cc], vel[act][:, None, :]) / tb.hyp[cc]
+        best = np.full(len(act), -1, dtype=np.int64)
+        best_cos = np.full(len(act), COS_CONTINUE)
+        for j in range(D):
+            m = valid[:, j] & (cos[:, j] > best_cos + 1e-12)
+            best = np.where(m, cand[:, j], best)
+            best_cos = np.where(m, cos[:, j], best_cos)
+        stop = best < 0
+        dead[act[stop]] = True
+        act, best = act[~stop], best[~stop]
+        d_in = d[act]
+        d_out = d_in + length[best]
+        d[act] = d_out
+        if pre is not None:
+            dp[act] = dp[act] + pre[best]
+        parts.append((act, best, d_in, d_out, dp[act], np.full(len(act), k)))
+        head[act] = tb.dst[best]
+        k += 1
+    if parts:
+        cols = [np.concatenate(c) for c in zip(*parts, strict=True)]
+    else:
+        cols = [np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0),
+                np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64)]
+    return _Walked(cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], dead, d)
+
+
+def _owner_major(owner: np.ndarray) -> np.ndarray:
+    return np.argsort(owner, kind="stable")
+
+
+def _obstacle_batch(f: Field, obstacles: Sequence[Obstacle], pre: np.ndarray, p: Params,
+                    c: np.ndarray, blocked: np.ndarray, danger: np.ndarray,
+                    arrival: np.ndarray | None) -> None:
+    """The obstacle part of :func:`edge_weights` for all obstacles at once (in place)."""
+    n = len(obstacles)
+    if n == 0:
+        return
+    tb = _tables(f)
+    rev = tb.rev
+    q, vel, speed = _as_arrays(obstacles)
+    e0 = _snap_batch(f, obstacles, q, vel, speed, p)
+    on = e0 >= 0
+    moving = on & (speed >= p.min_obstacle_speed_mps)
+    N = int(p.n_lookahead) if p.n_lookahead >= 1 else 0
+    T = p.safety_horizon_s
+    v = p.ugv_speed_mps
+    safety = T > 0
+    mv = np.nonzero(moving)[0]
+    unit = vel[mv] / speed[mv][:, None]
+    # the look-ahead and the safety path: one walk (the look-ahead is its first N steps)
+    if safety:
+        reach = speed[mv] * (T + 2 * tb.lmax / v) if v > 0 else speed[mv] * T
+    else:
+        reach = np.full(len(mv), -np.inf)
+    em = e0[mv]
+    d_start = np.hypot(f.xy_m[tb.dst[em], 0] - q[mv, 0], f.xy_m[tb.dst[em], 1] - q[mv, 1])
+    w = _walk_batch(tb, em, unit, d_start, reach, np.full(len(mv), N),
+                    np.full(len(mv), 10_000), pre=pre, dp=pre[em], length=f.length_m)
+    # weights: per obstacle its edge (factor 1), then its look-ahead edges, in that order
+    P = np.array([obstacle_factor(float(s), p) for s in speed])
+    look = np.nonzero(w.step <= N)[0]
+    fac = np.fromiter((math.exp(-x / p.d0_m) for x in w.pre[look]), dtype=float,
+                      count=len(look))
+    own_on = np.nonzero(on)[0]
+    pe_owner = np.concatenate([own_on, mv[w.owner[look]]])
+    pe_edge = np.concatenate([e0[own_on], w.edge[look]])
+    pe_fac = np.concatenate([np.ones(len(own_on)), fac])
+    o = _owner_major(pe_owner)
+    pe_owner, pe_edge, pe_fac = pe_owner[o], pe_edge[o], pe_fac[o]
+    add = P[pe_owner] * pe_fac
+    np.add.at(c, np.stack([pe_edge, rev[pe_edge]], axis=1).ravel(), np.repeat(add, 2))
+    blocked[pe_edge] = True
+    blocked[rev[pe_edge]] = True
+    danger[tb.src[pe_edge]] = True
+    danger[tb.dst[pe_edge]] = True
+    near = [pe_edge]
+    if safety and mv.size:
+        # the safety path: edge, look-ahead and on; round at the row end
+        sp_o = [np.arange(len(mv)), w.owner]
+        sp_e = [em, w.edge]
+        sp_in = [np.zeros(len(mv)), w.d_in]
+        sp_out = [d_start, w.d_out]
+        nwalk = np.bincount(w.owner, minlength=len(mv))
+        bk = np.nonzero(w.dead & (w.d < reach))[0]
+        if bk.size:
+            e0b = em[bk]
+            r0 = rev[e0b]
+            d2 = 2 * w.d[bk]
+            back = np.hypot(f.xy_m[tb.src[e0b], 0] - q[mv[bk], 0],
+                            f.xy_m[tb.src[e0b], 1] - q[mv[bk], 1])
+            sp_o.append(bk)
+            sp_e.append(r0)
+            sp_in.append(d2)
+            sp_out.append(d2 + back)
+            wb = _walk_batch(tb, r0, -unit[bk], d2 + back, reach[bk],
+                             np.zeros(len(bk), dtype=np.int64), 10_001 - (nwalk[bk] + 2),
+                             length=f.length_m)
+            sp_o.append(bk[wb.owner])
+            sp_e.append(wb.edge)
+            sp_in.append(wb.d_in)
+            sp_out.append(wb.d_out)
+        so = np.concatenate(sp_o)
+        se = np.concatenate(sp_e)
+        s_in = np.concatenate(sp_in)
+        s_out = np.concatenate(sp_out)
+        spd = speed[mv][so]
+        soon = s_in < spd * T
+        near.append(se[soon])
+        if v <= 0:
+            blocked[se[soon]] = True
+            blocked[rev[se[soon]]] = True
+            danger[tb.src[se[soon]]] = True
+            danger[tb.dst[se[soon]]] = True
+        else:
+            L = f.length_m
+            b = s_in < spd * (T + L[se] / v)
+            blocked[se[b]] = True
+            blocked[rev[se[b]]] = True
+            nodes = np.concatenate([tb.src[se], tb.dst[se]])
+            when = np.concatenate([s_in, s_out])
+            sp2 = np.concatenate([spd, spd])
+            if arrival is not None:
+                np.minimum.at(arrival, nodes, when / sp2)
+            exit_m = f.exit_m[nodes]
+            danger[nodes[when < sp2 * (T + exit_m / v)]] = True
+            outs = tb.out_tab[nodes]
+            ok = outs >= 0
+            r = rev[np.where(ok, outs, 0)]
+            hit = ok & (when[:, None] < sp2[:, None] * (T + (L[r] + exit_m[:, None]) / v))
+            blocked[r[hit]] = True
+    # nodes near an obstacle or its predicted path
+    ptr, nn = tb.near_nodes(float(p.clearance_m))
+    ne = np.unique(np.concatenate(near))
+    if ne.size:
+        lo, hi = ptr[ne], ptr[ne + 1]
+        cnt = hi - lo
+        if cnt.sum():
+            idx = np.repeat(lo - np.cumsum(np.concatenate([[0], cnt[:-1]])), cnt) + np.arange(
+                cnt.sum())
+            danger[nn[idx]] = True
+    r_m = float(p.clearance_m)
+    cnt, cand = _flatten(tb.node_tree().query_ball_point(q, max(r_m, 0.0) + 1e-6))
+    if cand.size:
+        owner = np.repeat(np.arange(n), cnt)
+        dq = np.hypot(f.xy_m[cand, 0] - q[owner, 0], f.xy_m[cand, 1] - q[owner, 1])
+        danger[cand[dq < r_m - CLEARANCE_TOL_M]] = True
+
+
+def predict_obstacles(f: Field, obstacles: Sequence[Obstacle], dt_s: Sequence[float] | np.ndarray,
+                      p: Params) -> list[Obstacle]:
+    """:func:`predict_obstacle` of every obstacle at once (``dt_s[i]`` for obstacle i).
+
+    The same positions and velocities, bit for bit, as calling :func:`predict_obstacle` on
+    each; the lane walks of all obstacles run as array steps together.
+    """
+    n = len(obstacles)
+    dts = np.asarray(dt_s, dtype=float).reshape(-1)
+    if dts.shape != (n,):
+        raise ValueError(f"dt_s has {dts.size} values for {n} obstacles")
+    out: list[Obstacle] = list(obstacles)
+    if n == 0:
+        return out
+    q, vel, speed = _as_arrays(obstacles)
+    pos = dts > 0
+    e0 = np.full(n, -1, dtype=np.int64)
+    fast = pos & (speed >= p.min_obstacle_speed_mps)
+    idx = np.nonzero(fast)[0]
+    if idx.size:
+        e0[idx] = _snap_batch(f, [obstacles[int(i)] for i in idx], q[idx], vel[idx],
+                              speed[idx], p)
+    for i in np.nonzero(pos & (e0 < 0))[0]:
+        o, t = obstacles[int(i)], float(dts[i])
+        out[int(i)] = Obstacle(o.track_id, o.x_m + o.vx_mps * t, o.y_m + o.vy_mps * t,
+                               o.vx_mps, o.vy_mps)
+    act = np.nonzero(e0 >= 0)[0]
+    if not act.size:
+        return out
+    tb = _tables(f)
+    xy = f.xy_m
+    m = len(act)
+    spd = speed[act]
+    s = spd * dts[act]
+    e = e0[act]
+    u = vel[act] / spd[:, None]
+    prev = q[act].copy()
+    done = np.zeros(m)
+    npts = np.ones(m, dtype=np.int64)
+    cum = np.zeros(m)
+    ch_start = q[act].copy()
+    ch_seg = np.zeros((m, 2))
+    ch_L = np.zeros(m)
+    ch_cum = np.zeros(m)
+    has = np.zeros(m, dtype=bool)
+
+    def segment(k: np.ndarray, end: np.ndarray) -> None:
+        """The polyline of walks k goes on to ``end`` (as :func:`_along` measures it)."""
+        seg = end - prev[k]
+        L = np.hypot(seg[:, 0], seg[:, 1])
+        keep = L > 1e-9
+        k, seg, L, start = k[keep], seg[keep], L[keep], prev[k][keep]
+        take = cum[k] <= s[k]
+        t = k[take]
+        ch_start[t], ch_seg[t], ch_L[t], ch_cum[t] = start[take], seg[take], L[take], cum[k][take]
+        has[t] = True
+        cum[k] = cum[k] + L
+
+    live = np.arange(m)
+    for _ in range(64):                  # legs: each ends where it reaches s or a row's end
+        if not live.size:
+            break
+        end = xy[tb.dst[e[live]]]
+        step = end - prev[live]
+        done[live] = done[live] + np.hypot(step[:, 0], step[:, 1])
+        segment(live, end)
+        prev[live] = end
+        npts[live] += 1
+        last = e[live].copy()
+        lim = np.maximum(20_001 - npts[live], 1)
+        w = _walk_batch(tb, e[live], u[live], done[live], s[live],
+                        np.zeros(len(live), dtype=np.int64), lim, length=f.length_m)
+        if w.edge.size:
+            bounds = np.concatenate([[0], np.nonzero(np.diff(w.step))[0] + 1, [w.edge.size]])
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                k = live[w.owner[a:b]]
+                end = xy[tb.dst[w.edge[a:b]]]
+                segment(k, end)
+                prev[k] = end
+                npts[k] += 1
+            # step-major: an owner's last entry is its last edge
+            ro = w.owner[::-1]
+            o1, at1 = np.unique(ro, return_index=True)
+            last[o1] = w.edge[::-1][at1]
+        done[live] = w.d
+        fin = (done[live] >= s[live]) | (npts[live] > 20_000)
+        turn = ~fin
+        e[live[turn]] = tb.rev[last[turn]]
+        et = e[live[turn]]
+        u[live[turn]] = tb.vec[et] / tb.hyp[et][:, None]
+        live = live[turn]
+    for j, i in enumerate(act):
+        o = obstacles[int(i)]
+        if not has[j]:
+            out[int(i)] = Obstacle(o.track_id, float(q[i, 0]), float(q[i, 1]), o.vx_mps, o.vy_mps)
+            continue
+        uu = ch_seg[j] / ch_L[j]
+        pp = ch_start[j] + uu * min(s[j] - ch_cum[j], ch_L[j])
+        out[int(i)] = Obstacle(o.track_id, float(pp[0]), float(pp[1]),
+                               float(uu[0] * spd[j]), float(uu[1] * spd[j]))
     return out
