@@ -191,10 +191,13 @@ def test_simulated_missions_complete_on_graph_edges(world, scen, coverage):
     f, starts, _ = world
     # the built-in scenarios drive machines along node rows/columns of north-aligned grids;
     # on a field of one box row the machine owns a whole side (the greedy rule stalls too),
-    # and a UGV that starts under the machine is hit at step 0 whatever the rule
+    # a UGV that starts under the machine is hit at step 0 whatever the rule, and with gaps
+    # narrower than the clearance a machine bouncing along a row keeps the next row in
+    # danger for good (the greedy rule stalls there too)
     dyn = scen not in ("none", "mud")
     assume(not dyn or ("deg" not in f.name and len({round(b.corners_m[0][1], 3)
-                                                    for b in f.boxes}) >= 2))
+                                                    for b in f.boxes}) >= 2
+                       and f.length_m.min() >= Params().clearance_m))
     try:
         sc = resolve(load_scenario(scen), f)
     except ScenarioError:
