@@ -355,13 +355,42 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
     danger = np.zeros(f.n_nodes, dtype=bool)
     timed = p.safety_horizon_s > 0 and p.ugv_speed_mps > 0
     arrival = np.full(f.n_nodes, np.inf) if timed else None
-    # all obstacles at once (the same arithmetic as obstacle_path, _timed_safety and
-    # _near_segments per obstacle; see _obstacle_batch)
-    _obstacle_batch(f, obstacles, pre, p, c, blocked, danger, arrival)
+    if len(obstacles) > _BATCH_FROM:
+        # all obstacles at once (the same arithmetic as the loop below; see _obstacle_batch)
+        _obstacle_batch(f, obstacles, pre, p, c, blocked, danger, arrival)
+    else:
+        for o in obstacles:
+            _one_obstacle(f, o, pre, p, c, blocked, danger, arrival)
     if arrival is not None:
         arrival[danger & np.isinf(arrival)] = 0.0
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
     return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m, arrival)
+
+
+#: Below this many obstacles the one-obstacle functions are quicker than the array passes
+#: (both give the same results).
+_BATCH_FROM = 2
+
+
+def _one_obstacle(f: Field, o: Obstacle, pre: np.ndarray, p: Params, c: np.ndarray,
+                  blocked: np.ndarray, danger: np.ndarray, arrival: np.ndarray | None) -> None:
+    """The part of :func:`edge_weights` for one obstacle (in place)."""
+    rev = f.reverse_edge
+    P = obstacle_factor(o.speed_mps, p)
+    path = obstacle_path(f, o, pre, p)
+    for e, fac in path:
+        c[e] += P * fac
+        c[rev[e]] += P * fac
+    for e, _ in path:       # on it or within the look-ahead: never entered
+        blocked[e] = blocked[rev[e]] = True
+        danger[f.src[e]] = danger[f.dst[e]] = True
+    near = [e for e, _ in path]
+    if p.safety_horizon_s > 0 and path and o.speed_mps >= p.min_obstacle_speed_mps:
+        near += _timed_safety(f, o, path, p, blocked, danger, arrival)
+    # nodes near the obstacle or its predicted path
+    A = np.vstack([[o.x_m, o.y_m], f.xy_m[f.src[near]]])
+    B = np.vstack([[o.x_m, o.y_m], f.xy_m[f.dst[near]]])
+    danger |= _near_segments(f.xy_m, A, B, p.clearance_m)
 
 
 def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Params,
@@ -811,9 +840,9 @@ def predict_obstacles(f: Field, obstacles: Sequence[Obstacle], dt_s: Sequence[fl
     dts = np.asarray(dt_s, dtype=float).reshape(-1)
     if dts.shape != (n,):
         raise ValueError(f"dt_s has {dts.size} values for {n} obstacles")
+    if n <= _BATCH_FROM:
+        return [predict_obstacle(f, o, float(t), p) for o, t in zip(obstacles, dts, strict=True)]
     out: list[Obstacle] = list(obstacles)
-    if n == 0:
-        return out
     q, vel, speed = _as_arrays(obstacles)
     pos = dts > 0
     e0 = np.full(n, -1, dtype=np.int64)

@@ -107,6 +107,25 @@ def test_a_flood_on_the_demo_field_equals_the_reference() -> None:
               ref.edge_weights(f, obs, np.zeros(f.n_edges), p))
 
 
+def test_the_array_pass_for_one_and_two_obstacles(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Below ``_BATCH_FROM`` obstacles edge_weights takes the one-obstacle loop; the array
+    pass gives the same there too."""
+    from planner import weights
+
+    monkeypatch.setattr(weights, "_BATCH_FROM", 0)
+    rng = np.random.default_rng(3)
+    for seed in range(40):
+        f = _field(3, 3, [0.0, 30.0][seed % 2], 0.0, [0.0, 0.2][seed % 2], seed)
+        p = Params(safety_horizon_s=[0.0, 5.0][seed % 2], ugv_speed_mps=[0.0, 1.0][seed % 3 > 0])
+        for n in (1, 2):
+            obs = _obstacles(f, rng, n)
+            _same(edge_weights(f, obs, np.zeros(f.n_edges), p),
+                  ref.edge_weights(f, obs, np.zeros(f.n_edges), p))
+            dt = rng.uniform(0, 30, n)
+            assert predict_obstacles(f, obs, dt, p) == [
+                ref.predict_obstacle(f, o, float(t), p) for o, t in zip(obs, dt, strict=True)]
+
+
 def test_no_obstacles_and_empty_inputs() -> None:
     f = grid_field(2, 2)
     p = Params(safety_horizon_s=5.0, ugv_speed_mps=1.0)
