@@ -1,4 +1,4 @@
-"""Complete mode covers 100% on random fields up to 8x8 boxes with 2-10 UGVs."""
+"""Complete mode (routes) covers 100% on random fields up to 8x8 boxes with 2-10 UGVs."""
 
 import numpy as np
 import pytest
@@ -26,7 +26,7 @@ def test_fifty_random_fields_are_fully_covered():
     for i in range(50):
         f, starts, scen = _case(i)
         sc = resolve(load_scenario(scen), f)
-        r = simulate(f, sc, Params(), starts, max_steps=20 * f.n_nodes)
+        r = simulate(f, sc, Params(), starts, max_steps=20 * f.n_nodes, route_solution_limit=10)
         assert r.covered_fraction == 1.0, (i, f.name, starts, scen, r.reason)
         for step in r.positions:
             assert len(set(step)) == len(step)
@@ -34,4 +34,4 @@ def test_fifty_random_fields_are_fully_covered():
             assert r.min_detected_obstacle_distance_m >= 1.0 - 1e-6, (i, scen)
         if scen in ("none", "mud"):
             ratios.append(r.distance_m["total"] / lawnmower(f, sc, starts).distance_m["total"])
-    assert np.median(ratios) < 1.6
+    assert np.median(ratios) < 1.0          # routes drive less than the lawnmower
