@@ -585,13 +585,13 @@ def _snap_batch(f: Field, obstacles: Sequence[Obstacle], q: np.ndarray, vel: np.
     if n == 0 or f.n_edges == 0:
         return out
     g = f.edge_index_geometry
-    lists = g.tree.query_ball_point(q, p.obstacle_snap_m + g.half_max + 1e-9)
+    lists = g.tree.query_ball_point(q, p.obstacle_snap_m + g.half_max + 1e-9,
+                                    return_sorted=True)
     cnt, near = _flatten(lists)
     if not cnt.any():
         return out
-    owner = np.repeat(np.arange(n), cnt)
-    order = np.lexsort((near, owner))
-    cand0 = g.und[near[order]]
+    owner = np.repeat(np.arange(n), cnt)      # owner-major, each owner's edges ascending
+    cand0 = g.und[near]
     qq = q[owner]
     a = f.xy_m[f.src[cand0]]
     ab = f.xy_m[f.dst[cand0]] - a
@@ -681,13 +681,24 @@ def _walk_batch(tb: _Tables, e0: np.ndarray, vel: np.ndarray, d: np.ndarray,
         cand = tb.out_tab[head[act]]
         valid = cand >= 0
         cc = np.where(valid, cand, 0)
-        cos = np.vecdot(tb.vec[cc], vel[act][:, None, :]) / tb.hyp[cc]
-        best = np.full(len(act), -1, dtype=np.int64)
-        best_cos = np.full(len(act), COS_CONTINUE)
-        for j in range(D):
-            m = valid[:, j] & (cos[:, j] > best_cos + 1e-12)
-            best = np.where(m, cand[:, j], best)
-            best_cos = np.where(m, cos[:, j], best_cos)
+        cos = np.where(valid, np.vecdot(tb.vec[cc], vel[act][:, None, :]) / tb.hyp[cc],
+                       -np.inf)
+        # _walk's rule: the first edge more than 1e-12 straighter than the best so far. That
+        # is the straightest edge unless another is within 1e-12 of it: those rows (exact
+        # ties, e.g. a motion at 45 degrees to the rows) take the rule itself
+        srt = np.sort(cos, axis=1)
+        top = srt[:, -1]
+        j = np.argmax(cos, axis=1)
+        best = np.where(top > COS_CONTINUE + 1e-12,
+                        np.take_along_axis(cand, j[:, None], axis=1)[:, 0], -1)
+        if D > 1:
+            near_tie = np.nonzero((srt[:, -2] >= top - 1e-12) & (top > COS_CONTINUE))[0]
+            for r in near_tie:
+                b, bc = -1, COS_CONTINUE
+                for jj in range(D):
+                    if valid[r, jj] and cos[r, jj] > bc + 1e-12:
+                        b, bc = int(cand[r, jj]), float(cos[r, jj])
+                best[r] = b
         stop = best < 0
         dead[act[stop]] = True
         act, best = act[~stop], best[~stop]
