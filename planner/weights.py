@@ -665,29 +665,38 @@ def _walk_batch(tb: _Tables, e0: np.ndarray, vel: np.ndarray, d: np.ndarray,
     d starts at d[i] and grows by the edge lengths (the rule of :func:`safety_path`).
     """
     n = len(e0)
-    d = d.astype(float).copy()
-    dp = np.zeros(n) if dp is None else dp.astype(float).copy()
-    head = tb.dst[e0].copy() if n else np.zeros(0, dtype=np.int64)
+    assert length is not None
+    d_all = d.astype(float).copy()
+    dp_all = np.zeros(n) if dp is None else dp.astype(float).copy()
     dead = np.zeros(n, dtype=bool)
+    # the state of the walks still going, compressed to them
     act = np.arange(n)
+    head = tb.dst[e0] if n else np.zeros(0, dtype=np.int64)
+    dd, dpp, vv = d_all.copy(), dp_all.copy(), vel
+    nf, rc, lm = n_free, reach, lim
     parts: list[tuple[np.ndarray, ...]] = []
     k = 1
-    assert length is not None
     D = tb.out_tab.shape[1]
     while act.size:
-        act = act[(k <= n_free[act]) | ((d[act] < reach[act]) & (k <= lim[act]))]
-        if not act.size:
-            break
-        cand = tb.out_tab[head[act]]
+        go = (k <= nf) | ((dd < rc) & (k <= lm))
+        if not go.all():
+            d_all[act], dp_all[act] = dd, dpp
+            act, head, dd, dpp, vv = act[go], head[go], dd[go], dpp[go], vv[go]
+            nf, rc, lm = nf[go], rc[go], lm[go]
+            if not act.size:
+                break
+        cand = tb.out_tab[head]
         valid = cand >= 0
         cc = np.where(valid, cand, 0)
-        cos = np.where(valid, np.vecdot(tb.vec[cc], vel[act][:, None, :]) / tb.hyp[cc],
-                       -np.inf)
+        cos = np.where(valid, np.vecdot(tb.vec[cc], vv[:, None, :]) / tb.hyp[cc], -np.inf)
         # _walk's rule: the first edge more than 1e-12 straighter than the best so far. That
         # is the straightest edge unless another is within 1e-12 of it: those rows (exact
         # ties, e.g. a motion at 45 degrees to the rows) take the rule itself
-        srt = np.sort(cos, axis=1)
-        top = srt[:, -1]
+        if D > 1:
+            srt = np.sort(cos, axis=1)
+            top = srt[:, -1]
+        else:
+            top = cos[:, 0]
         j = np.argmax(cos, axis=1)
         best = np.where(top > COS_CONTINUE + 1e-12,
                         np.take_along_axis(cand, j[:, None], axis=1)[:, 0], -1)
@@ -700,16 +709,22 @@ def _walk_batch(tb: _Tables, e0: np.ndarray, vel: np.ndarray, d: np.ndarray,
                         b, bc = int(cand[r, jj]), float(cos[r, jj])
                 best[r] = b
         stop = best < 0
-        dead[act[stop]] = True
-        act, best = act[~stop], best[~stop]
-        d_in = d[act]
-        d_out = d_in + length[best]
-        d[act] = d_out
+        if stop.any():
+            dead[act[stop]] = True
+            d_all[act], dp_all[act] = dd, dpp
+            keep = ~stop
+            act, head, dd, dpp, vv, best = (act[keep], head[keep], dd[keep], dpp[keep],
+                                           vv[keep], best[keep])
+            nf, rc, lm = nf[keep], rc[keep], lm[keep]
+        d_in = dd
+        dd = d_in + length[best]
         if pre is not None:
-            dp[act] = dp[act] + pre[best]
-        parts.append((act, best, d_in, d_out, dp[act], np.full(len(act), k)))
-        head[act] = tb.dst[best]
+            dpp = dpp + pre[best]
+        parts.append((act, best, d_in, dd, dpp, np.full(len(act), k)))
+        head = tb.dst[best]
         k += 1
+    d_all[act], dp_all[act] = dd, dpp
+    d = d_all
     if parts:
         cols = [np.concatenate(c) for c in zip(*parts, strict=True)]
     else:
