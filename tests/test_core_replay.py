@@ -9,7 +9,7 @@ from core_rig import MS, CoreRig
 from adapters.topics import TOPIC_PLANNER_STEP
 from adapters.zenoh_payloads import encode_waypoint
 from gateway.core.actions import Record, SendWaypoint
-from gateway.core.events import MavlinkIn, Tick, decode_record, encode_record
+from gateway.core.events import EventRecord, MavlinkIn, Tick, decode_record, encode_record
 from gateway.core.mission import Mission
 from gateway.core.replay import Recorded, merge_inputs, replay
 
@@ -27,7 +27,7 @@ def _mission() -> CoreRig:
     return rig
 
 
-def _as_recorded(rig: CoreRig) -> tuple[list[tuple[int, bytes]], list[object],
+def _as_recorded(rig: CoreRig) -> tuple[list[tuple[int, bytes]], list[EventRecord],
                                         dict[str, list[Recorded]], list[Recorded]]:
     """What the runner would have written: datagrams, event records, waypoints, steps."""
     datagrams = [(t, ev.data) for _s, t, ev in rig.recorded if isinstance(ev, MavlinkIn)]
