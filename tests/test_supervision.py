@@ -211,3 +211,64 @@ def test_sigint_is_never_lost_while_threads_flood_the_loop() -> None:
     assert outs["ours"][0] == "GOT", outs["ours"]
     print(f"FIGURE asyncio's own handler under the same flood: {outs['asyncio'][0]}, "
           f"BlockingIOError on the wake-up fd: {'BlockingIOError' in outs['asyncio'][1]}")
+
+
+def _procs_mentioning(text: str) -> list[int]:
+    """Pids of the processes whose command line contains ``text`` (read from /proc)."""
+    import os
+
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if text in cmd:
+            out.append(int(d))
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_demo_stopped_with_sigterm_stops_its_children(tmp_path: Path) -> None:
+    """``fieldgw demo`` runs the gateway and the mock vehicles each in its own session: on
+    SIGTERM it stops them all before it exits."""
+    import contextlib
+    import os
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "demo-sigterm"
+    p = subprocess.Popen([sys.executable, "-m", "gateway", "demo", "--out", str(out),
+                          "--speedup", "8", "--timeout", "100"], stdout=subprocess.PIPE,
+                         stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    try:
+        assert p.stdout is not None
+        for line in p.stdout:
+            if "mission running" in line:
+                break
+        kids = [k for k in _procs_mentioning(str(out)) if k != p.pid]
+        assert len(kids) >= 5, kids                 # gateway, 3 UGVs, UAV (and workers)
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=60) != 0
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and [k for k in kids if _alive(k)]:
+            time.sleep(0.2)
+        left = [k for k in kids if _alive(k)]
+        for k in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
+        assert not left, left
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"

@@ -263,8 +263,17 @@ def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _exit_on_signal(signum: int, _frame: Any) -> None:
+    """SIGTERM / SIGHUP: leave through the ``finally`` that stops every child (each runs in
+    its own session, so nothing else would)."""
+    raise SystemExit(128 + signum)
+
+
 def run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)     # fails early (exit 2) on a bad scenario
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        with contextlib.suppress(ValueError, OSError):    # not the main thread
+            signal.signal(sig, _exit_on_signal)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     f = grid_field(4, 4, 10, 2, 1, DEFAULT_ORIGIN)
