@@ -9,14 +9,13 @@ plus a margin, the kind ``gateway.max_tracks`` lets through), it prints the mill
 call of ``edge_weights`` and of predicting every obstacle (``predict_obstacle`` one by one vs
 ``predict_obstacles``), old and new, with their ratio, and a planning step as the gateway runs
 it (``edge_weights`` + ``FastPlanner.step`` for 3 UGVs, fresh weights each step), relative to
-the same step with one obstacle. The obstacles move a little between repetitions, so every
-step has new weights (no cache hit). Both implementations' results are checked equal.
+the same step with one obstacle; the last column is ``FastPlanner.step`` alone (new weights). The obstacles move a little between repetitions, so every
+step has new weights (no cache hit). Times are the least of ``--reps`` calls. Both implementations' results are checked equal.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -49,13 +48,15 @@ def at(xy: np.ndarray, v: np.ndarray, t_s: float) -> list[Obstacle]:
             for i in range(len(xy))]
 
 
-def median_ms(fn, reps: int) -> float:  # type: ignore[no-untyped-def]
+def best_ms(fn, reps: int) -> float:  # type: ignore[no-untyped-def]
+    """The least milliseconds of ``reps`` calls (the machine is shared: the least is the
+    figure least disturbed by other processes)."""
     ts = []
     for r in range(reps):
         t0 = time.perf_counter()
         fn(r)
         ts.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(ts)
+    return 1e3 * min(ts)
 
 
 def main() -> None:
@@ -66,9 +67,9 @@ def main() -> None:
     # the gateway's parameters: safety horizon 2 half turns + 2 periods, UGVs at 1 m/s
     p = Params(safety_horizon_s=5.0, ugv_speed_mps=1.0)
     print(f"{'field':>6} {'obst':>5} | {'edge_weights ms':>22} | {'predict all ms':>22} |"
-          f" {'step ms (ew+FastPlanner)':>26}")
+          f" {'step ms (ew+FastPlanner)':>26} | {'FastPl.':>6}")
     print(f"{'':>6} {'':>5} | {'old':>6} {'new':>6} {'ratio':>8} | {'old':>6} {'new':>6}"
-          f" {'ratio':>8} | {'old':>7} {'new':>6} {'new/1obst':>10}")
+          f" {'ratio':>8} | {'old':>7} {'new':>6} {'new/1obst':>10} | {'ms':>6}")
     for name in args.sizes.split(","):
         rows, cols = FIELDS[name]
         f = grid_field(rows, cols, 10, 2, 1, DEFAULT_ORIGIN)
@@ -82,16 +83,18 @@ def main() -> None:
             reps = args.reps if n <= 64 else max(3, args.reps // 4)
             row = case(f, fp, phi, state, mud, p, n, reps)
             if base_new is None:
-                base_new = row[-1]
-            ew_old, ew_new, pr_old, pr_new, st_old, st_new = row
+                base_new = row[-2]
+            ew_old, ew_new, pr_old, pr_new, st_old, st_new, fp_ms = row
             print(f"{name:>6} {n:>5} | {ew_old:6.2f} {ew_new:6.2f} {ew_old / ew_new:7.1f}x |"
                   f" {pr_old:6.2f} {pr_new:6.2f} {pr_old / pr_new:7.1f}x |"
-                  f" {st_old:7.2f} {st_new:6.2f} {st_new / base_new:9.2f}x", flush=True)
+                  f" {st_old:7.2f} {st_new:6.2f} {st_new / base_new:9.2f}x | {fp_ms:6.2f}",
+                  flush=True)
 
 
 def case(f: Field, fp: FastPlanner, phi: np.ndarray, state: FleetState, mud: np.ndarray,
          p: Params, n: int, reps: int) -> tuple[float, ...]:
-    """Milliseconds of (edge_weights old, new, predict old, new, step old, new)."""
+    """Milliseconds of (edge_weights old, new, predict old, new, step old, new, and
+    FastPlanner.step alone)."""
     xy, v = flood(f, n, n)
     dt = np.full(n, 0.7)
     for r in range(3):                                    # equal results
@@ -102,16 +105,18 @@ def case(f: Field, fp: FastPlanner, phi: np.ndarray, state: FleetState, mud: np.
         assert predict_obstacles(f, obs, dt, p) == [ref.predict_obstacle(f, o, 0.7, p)
                                                      for o in obs]
     obs = at(xy, v, 0.0)
+    ws = [edge_weights(f, at(xy, v, 0.1 * r + 0.05), mud, p) for r in range(reps)]
 
     def step(r: int, ew=ref.edge_weights) -> None:  # type: ignore[no-untyped-def]
         fp.step(ew(f, at(xy, v, 0.1 * r + 0.05), mud, p), phi, state)
 
-    return (median_ms(lambda r: ref.edge_weights(f, at(xy, v, 0.1 * r), mud, p), reps),
-            median_ms(lambda r: edge_weights(f, at(xy, v, 0.1 * r), mud, p), reps),
-            median_ms(lambda r: [ref.predict_obstacle(f, o, 0.7, p) for o in obs], reps),
-            median_ms(lambda r: predict_obstacles(f, obs, dt, p), reps),
-            median_ms(step, reps),
-            median_ms(lambda r: step(r, edge_weights), reps))
+    return (best_ms(lambda r: ref.edge_weights(f, at(xy, v, 0.1 * r), mud, p), reps),
+            best_ms(lambda r: edge_weights(f, at(xy, v, 0.1 * r), mud, p), reps),
+            best_ms(lambda r: [ref.predict_obstacle(f, o, 0.7, p) for o in obs], reps),
+            best_ms(lambda r: predict_obstacles(f, obs, dt, p), reps),
+            best_ms(step, reps),
+            best_ms(lambda r: step(r, edge_weights), reps),
+            best_ms(lambda r: fp.step(ws[r], phi, state), reps))
 
 
 if __name__ == "__main__":
