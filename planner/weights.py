@@ -36,7 +36,7 @@ from planner.model import MudPatch, Obstacle, Params
 
 __all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
            "predict_obstacle", "route_edges", "COS_CONTINUE", "CLEARANCE_TOL_M",
-           "snap_edges", "predict_obstacles"]
+           "snap_edges", "predict_obstacles", "near_field"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
 COS_CONTINUE = math.cos(math.radians(45)) - 1e-9
@@ -343,11 +343,15 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
     ----------
     f : Field
     obstacles : sequence of Obstacle
-        The obstacles currently known (ENU position and velocity).
+        The obstacles currently known (ENU position and velocity). Those further from the
+        field than ``obstacle_snap_m`` and ``clearance_m`` (on no edge, near no node: they
+        weigh nothing) are left out first, and so are those without a finite position; the
+        cost of a step grows with the obstacles near the field only.
     mud : sequence of MudPatch, or ndarray (E,)
         Mud patches, or their precomputed :func:`mud_penalty` (the patches change rarely).
     p : Params
     """
+    obstacles = near_field(f, obstacles, p)
     mud_pen = mud if isinstance(mud, np.ndarray) else mud_penalty(f, mud, p)
     pre = f.length_m + mud_pen
     c = pre.copy()
@@ -365,6 +369,26 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
         arrival[danger & np.isinf(arrival)] = 0.0
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
     return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m, arrival)
+
+
+def near_field(f: Field, obstacles: Sequence[Obstacle], p: Params) -> Sequence[Obstacle]:
+    """The obstacles that can weigh on the field (in their order): a finite position within
+    ``max(obstacle_snap_m, clearance_m)`` (plus 1 m) of the box around the field's nodes.
+
+    An obstacle further out is on no edge (it is more than ``obstacle_snap_m`` from every
+    edge) and near no node, so :func:`edge_weights` gives the same with or without it.
+    """
+    if not obstacles or f.n_nodes == 0:
+        return obstacles
+    tb = _tables(f)
+    margin = max(float(p.obstacle_snap_m), float(p.clearance_m), 0.0) + 1.0
+    q = np.fromiter((v for o in obstacles for v in (o.x_m, o.y_m)), dtype=float,
+                    count=2 * len(obstacles)).reshape(-1, 2)
+    with np.errstate(invalid="ignore"):
+        keep = np.all((q >= tb.lo - margin) & (q <= tb.hi + margin), axis=1)
+    if keep.all():
+        return obstacles
+    return [o for o, k in zip(obstacles, keep, strict=True) if k]
 
 
 #: Below this many obstacles the one-obstacle functions are quicker than the array passes
@@ -499,6 +523,8 @@ class _Tables:
         self.dst = f.dst.astype(np.int64)
         self.rev = f.reverse_edge
         self.lmax = float(f.length_m.max()) if f.n_edges else 0.0
+        self.lo = f.xy_m.min(axis=0) if f.n_nodes else np.zeros(2)
+        self.hi = f.xy_m.max(axis=0) if f.n_nodes else np.zeros(2)
         self._near: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._node_tree: Any = None
         self.f = weakref.ref(f)
@@ -870,7 +896,10 @@ def predict_obstacles(f: Field, obstacles: Sequence[Obstacle], dt_s: Sequence[fl
         return [predict_obstacle(f, o, float(t), p) for o, t in zip(obstacles, dts, strict=True)]
     out: list[Obstacle] = list(obstacles)
     q, vel, speed = _as_arrays(obstacles)
-    pos = dts > 0
+    finite = np.isfinite(q).all(axis=1) & np.isfinite(vel).all(axis=1) & np.isfinite(dts)
+    for i in np.nonzero(~finite)[0]:       # as the one-obstacle rule has it
+        out[int(i)] = predict_obstacle(f, obstacles[int(i)], float(dts[i]), p)
+    pos = finite & (dts > 0)
     e0 = np.full(n, -1, dtype=np.int64)
     fast = pos & (speed >= p.min_obstacle_speed_mps)
     idx = np.nonzero(fast)[0]

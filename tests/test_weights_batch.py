@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from planner.field import Field, grid_field
 from planner.model import Obstacle, Params
-from planner.weights import edge_weights, predict_obstacles, snap_edge, snap_edges
+from planner.weights import edge_weights, near_field, predict_obstacles, snap_edge, snap_edges
 from tests import _weights_reference as ref
 
 
@@ -132,3 +132,26 @@ def test_no_obstacles_and_empty_inputs() -> None:
     _same(edge_weights(f, [], [], p), ref.edge_weights(f, [], [], p))
     assert len(snap_edges(f, [], p)) == 0
     assert predict_obstacles(f, [], np.zeros(0), p) == []
+
+
+def test_obstacles_far_off_or_without_a_position_weigh_nothing() -> None:
+    """Tracks far off the field (1e300 m made the k-d tree overflow) or at NaN/inf are left
+    out before any work; those near the field give the reference's weights."""
+    f = grid_field(4, 4)
+    p = Params(safety_horizon_s=5.0, ugv_speed_mps=1.0)
+    rng = np.random.default_rng(11)
+    near = _obstacles(f, rng, 20)
+    far = [Obstacle(100 + i, x, y, 1.0, 0.0) for i, (x, y) in enumerate(
+        [(1e300, 0.0), (float("nan"), 0.0), (0.0, float("inf")), (-1e6, 3.0), (60.0, 0.0)])]
+    mixed = near[:7] + far[:3] + near[7:] + far[3:]
+    assert near_field(f, mixed, p) == near
+    _same(edge_weights(f, mixed, np.zeros(f.n_edges), p),
+          ref.edge_weights(f, near, np.zeros(f.n_edges), p))
+    # just outside the margin, a finite obstacle changes nothing in the reference either
+    edge = [Obstacle(1, float(f.xy_m[:, 0].max()) + 3.01, 0.0, -2.0, 0.0)]
+    _same(ref.edge_weights(f, edge, np.zeros(f.n_edges), p), ref.edge_weights(f, [], [], p))
+    assert near_field(f, edge, p) == []
+    # predictions: a NaN velocity gives what the one-obstacle rule gives (NaN compares unequal)
+    odd = near + far[3:] + [Obstacle(7, 0.0, 0.0, float("nan"), 0.0)] * 3
+    got = predict_obstacles(f, odd, np.ones(len(odd)), p)
+    assert repr(got) == repr([ref.predict_obstacle(f, o, 1.0, p) for o in odd])
