@@ -6,8 +6,9 @@ make way first (YIELD): they are planned before everyone else in the step and mo
 best safe neighbour even if H does not fall, so the escape is free when the UGV in danger
 is planned.
 
-A UGV between two nodes when its way becomes unsafe either drives on or turns back
-(:func:`turn_back`), whichever leaves it more time to spare before the machinery arrives.
+A UGV between two nodes when its way becomes unsafe drives on while that still leaves it
+time to spare, else drives on or turns back (:func:`turn_back`), whichever leaves it more
+time to spare before the machinery arrives.
 """
 
 from __future__ import annotations
@@ -20,7 +21,14 @@ from planner.field import Field
 from planner.model import Params
 from planner.weights import EdgeWeights
 
-__all__ = ["yielders", "plan_order", "transit_margins", "turn_back", "refuge_forbidden"]
+__all__ = ["yielders", "plan_order", "transit_margins", "turn_back", "refuge_forbidden",
+           "UNDER_WAY_SHARE"]
+
+#: Share of the fixed part of the safety horizon (``safety_horizon_s``: two half turns and
+#: two planning periods) a UGV already under way still needs when it drives on: one
+#: planning period and one half turn at the node it reaches (the other half was its
+#: start-up, spent once the move was sent). See :func:`turn_back`.
+UNDER_WAY_SHARE = 0.5
 
 
 def yielders(f: Field, w: EdgeWeights, positions: Sequence[int], active: Sequence[bool],
@@ -87,9 +95,18 @@ def turn_back(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params
               turn_back_s: float = 0.0) -> bool:
     """Whether a UGV ``done_m`` metres along edge u -> v should turn back to u.
 
-    Only when its way on (the edge, or v) is unsafe, and turning back leaves more time to
-    spare than driving on (:func:`transit_margins`). Without timed weights: when the way on
-    is unsafe and u is not in danger.
+    Only when its way on (the edge, or v) is unsafe, driving on does not leave it time to
+    spare, and turning back leaves more (:func:`transit_margins`). Without timed weights:
+    when the way on is unsafe and u is not in danger.
+
+    "Unsafe" is judged by the edge rule of :mod:`planner.weights`, which is the rule for a
+    UGV *standing* at u (the whole fixed part ``T`` of the horizon still ahead: a start-up
+    half turn and planning period, then the same at v). A UGV already sent needs only the
+    part at v (``UNDER_WAY_SHARE * T``) to drive on: judging it by the standing rule again
+    turned back, one planning period later, every UGV sent onto a machine's lane with less
+    than that to spare, and sent it again after the machine had passed, lap after lap (the
+    "sent back ... machinery ahead" stall, tests/test_stalls.py). It drives on while that
+    margin holds; it still turns back as soon as it does not and turning back is better.
     """
     e = f.edge_index(u, v)
     if not ((e >= 0 and w.blocked[e]) or w.danger[v]):
@@ -97,6 +114,8 @@ def turn_back(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params
     if w.arrival_s is None or p.ugv_speed_mps <= 0:
         return not bool(w.danger[u])
     on, back = transit_margins(f, w, u, v, done_m, p, turn_back_s)
+    if on + (1.0 - UNDER_WAY_SHARE) * p.safety_horizon_s >= 0:
+        return False
     return back > on
 
 
