@@ -406,6 +406,9 @@ class Gateway:
         self.rec = Recorder.open(cfg.record_dir, meta, [
             ("field.geojson", "application/geo+json", self.field_text.encode()),
             ("mission.toml", "application/toml", rendered.encode())])
+        # flush and fsync on a timer; a failure it finds is raised by the next write, which
+        # _write turns into RecordingFailed
+        self.rec.start_autoflush(loop)
         self.rec.declare_topic(TOPIC_PLANNER_STEP, dict)
         if self.resume:
             self.rec.link_previous(self.resume["path"], self.resume.get("last_t_ns"))
