@@ -789,8 +789,26 @@ def _obstacle_batch(f: Field, obstacles: Sequence[Obstacle], pre: np.ndarray, p:
         reach = np.full(len(mv), -np.inf)
     em = e0[mv]
     d_start = np.hypot(f.xy_m[tb.dst[em], 0] - q[mv, 0], f.xy_m[tb.dst[em], 1] - q[mv, 1])
-    w = _walk_batch(tb, em, unit, d_start, reach, np.full(len(mv), N),
-                    np.full(len(mv), 10_000), pre=pre, dp=pre[em], length=f.length_m)
+    m = len(mv)
+    back = np.hypot(f.xy_m[tb.src[em], 0] - q[mv, 0], f.xy_m[tb.src[em], 1] - q[mv, 1])
+    if safety:
+        # the way back past a row's end (safety_path) walks from the reverse edge against
+        # the motion; its edges do not depend on where the forward walk ended, so both walk
+        # together: the way back as far as it could be needed (from 2 * d_start + back,
+        # which is at most where it starts), cut to the exact rule below
+        both = _walk_batch(tb, np.concatenate([em, rev[em]]), np.concatenate([unit, -unit]),
+                           np.concatenate([d_start, 2 * d_start + back]),
+                           np.concatenate([reach, reach]),
+                           np.concatenate([np.full(m, N), np.zeros(m, dtype=np.int64)]),
+                           np.full(2 * m, 10_000), pre=pre,
+                           dp=np.concatenate([pre[em], pre[rev[em]]]), length=f.length_m)
+        fw = both.owner < m
+        w = _Walked(both.owner[fw], both.edge[fw], both.d_in[fw], both.d_out[fw],
+                    both.pre[fw], both.step[fw], both.dead[:m], both.d[:m])
+        b_owner, b_edge, b_step = both.owner[~fw] - m, both.edge[~fw], both.step[~fw]
+    else:
+        w = _walk_batch(tb, em, unit, d_start, reach, np.full(m, N), np.full(m, 10_000),
+                        pre=pre, dp=pre[em], length=f.length_m)
     # weights: per obstacle its edge (factor 1), then its look-ahead edges, in that order
     P = np.array([obstacle_factor(float(s), p) for s in speed])
     look = np.nonzero(w.step <= N)[0]
@@ -818,22 +836,31 @@ def _obstacle_batch(f: Field, obstacles: Sequence[Obstacle], pre: np.ndarray, p:
         nwalk = np.bincount(w.owner, minlength=len(mv))
         bk = np.nonzero(w.dead & (w.d < reach))[0]
         if bk.size:
-            e0b = em[bk]
-            r0 = rev[e0b]
+            r0 = rev[em[bk]]
             d2 = 2 * w.d[bk]
-            back = np.hypot(f.xy_m[tb.src[e0b], 0] - q[mv[bk], 0],
-                            f.xy_m[tb.src[e0b], 1] - q[mv[bk], 1])
             sp_o.append(bk)
             sp_e.append(r0)
             sp_in.append(d2)
-            sp_out.append(d2 + back)
-            wb = _walk_batch(tb, r0, -unit[bk], d2 + back, reach[bk],
-                             np.zeros(len(bk), dtype=np.int64), 10_001 - (nwalk[bk] + 2),
-                             length=f.length_m)
-            sp_o.append(bk[wb.owner])
-            sp_e.append(wb.edge)
-            sp_in.append(wb.d_in)
-            sp_out.append(wb.d_out)
+            sp_out.append(d2 + back[bk])
+            # then the way back, step j while d < reach and j <= 9999 - (forward steps)
+            row = np.full(m, -1, dtype=np.int64)
+            row[bk] = np.arange(len(bk))
+            sel = row[b_owner] >= 0
+            rr, col, ee = row[b_owner[sel]], b_step[sel] - 1, b_edge[sel]
+            if col.size:
+                J = int(col.max()) + 1
+                E = np.full((len(bk), J), -1, dtype=np.int64)
+                E[rr, col] = ee
+                Lm = np.where(E >= 0, f.length_m[np.maximum(E, 0)], 0.0)
+                cs = np.cumsum(np.concatenate([(d2 + back[bk])[:, None], Lm], axis=1), axis=1)
+                jj = np.arange(1, J + 1)[None, :]
+                ok = ((E >= 0) & (cs[:, :-1] < reach[bk][:, None])
+                      & (jj <= 9999 - nwalk[bk][:, None]))
+                rr, col = np.nonzero(np.logical_and.accumulate(ok, axis=1))
+                sp_o.append(bk[rr])
+                sp_e.append(E[rr, col])
+                sp_in.append(cs[rr, col])
+                sp_out.append(cs[rr, col + 1])
         so = np.concatenate(sp_o)
         se = np.concatenate(sp_e)
         s_in = np.concatenate(sp_in)
