@@ -187,12 +187,6 @@ def test_under_the_flood_the_mission_completes_and_the_planner_sees_at_most_max_
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.xfail(strict=True, reason=(
-    "issue #12 targets not met yet: a step with the 64 tracks the cap lets through costs "
-    "~0.35-0.5 ms per obstacle in planner/weights.py (edge_weights: _snap, _near_segments, "
-    "_walk), i.e. 20-50x the one-machine step; the status answer (zenoh thread) waits on the "
-    "same GIL and a few take 100-300 ms, one in ~200 none within 2 s; "
-    "needs a cheaper per-obstacle weight update (planner) or a smaller max_tracks"))
 def test_under_the_flood_steps_stay_within_2x_and_status_within_100_ms(
         flood_run: dict[str, Any]) -> None:
     r = flood_run
