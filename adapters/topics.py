@@ -68,6 +68,7 @@ __all__ = [
     "field_wildcard",
     "STATUS_WILDCARD",
     "parse_ugv_key",
+    "parse_status_key",
 ]
 
 # --------------------------------------------------------------------------------------------
@@ -210,6 +211,21 @@ def field_wildcard(field_id: str) -> str:
 
 STATUS_WILDCARD = f"{KEY_ROOT}/*/status"
 """Every field's status queryable (``fieldgw status``)."""
+_STATUS_KEY_RE = re.compile(rf"^{KEY_ROOT}/({_ID})/status$")
+
+
+def parse_status_key(key: str) -> str | None:
+    """The ``<field>`` of a ``fieldgw/<field>/status`` key, else None.
+
+    Examples
+    --------
+    >>> parse_status_key("fieldgw/north-1/status")
+    'north-1'
+    >>> parse_status_key("fieldgw/a/b/status") is None
+    True
+    """
+    m = _STATUS_KEY_RE.match(str(key))
+    return m.group(1) if m else None
 
 
 def parse_ugv_key(key: str) -> tuple[str, str, UgvKeyKind] | None:

@@ -31,12 +31,24 @@ Examples
 from __future__ import annotations
 
 import math
-import re
 from typing import Any, Literal
 
 import msgspec
 
 from adapters.errors import DecodeError, EncodeError
+from adapters.topics import (  # the keys live with every other name (docs/zenoh.md)
+    STATUS_WILDCARD,
+    alive_key,
+    alive_wildcard,
+    check_id,
+    gateway_alive_key,
+    parse_status_key,
+    parse_ugv_key,
+    plan_key,
+    state_key,
+    status_key,
+    waypoint_key,
+)
 
 __all__ = [
     "Waypoint", "UgvState", "PlanUgv", "Plan", "Status", "UgvJoined", "UgvLeft", "UgvEvent",
@@ -61,11 +73,6 @@ MAX_STATUS_CHARS = 64
 _MAX_SPEED_MPS = 100.0
 _MAX_PATH = 1000
 
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-_UGV_KEY_RE = re.compile(r"^fieldgw/([A-Za-z0-9][A-Za-z0-9_.-]{0,63})/ugv/"
-                         r"([A-Za-z0-9][A-Za-z0-9_.-]{0,63})/(waypoint|state|alive)$")
-
-UgvKeyKind = Literal["waypoint", "state", "alive"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -192,101 +199,9 @@ UgvEvent = UgvState | UgvJoined | UgvLeft
 # Keys
 
 
-def check_id(value: str, what: str = "id") -> str:
-    """Return ``value`` if it is a usable key chunk (field id or UGV id), else raise.
-
-    An id is 1-64 characters of letters, digits, ``_``, ``.``, ``-``, starting with a letter
-    or digit, so it can never widen a key expression (no ``*``, ``$``, ``/``).
-
-    Raises
-    ------
-    EncodeError
-        The id cannot be put in a key.
-    """
-    if not isinstance(value, str) or not _ID_RE.match(value):
-        raise EncodeError(f"{what} {value!r} is not a valid key chunk (1-64 of A-Z a-z 0-9 _ . -,"
-                          " starting with a letter or digit)")
-    return value
-
-
-def _ugv_key(field_id: str, ugv: str, kind: str) -> str:
-    return f"fieldgw/{check_id(field_id, 'field id')}/ugv/{check_id(ugv, 'UGV id')}/{kind}"
-
-
-def waypoint_key(field_id: str, ugv: str) -> str:
-    """``fieldgw/<field>/ugv/<ugv>/waypoint``."""
-    return _ugv_key(field_id, ugv, "waypoint")
-
-
-def state_key(field_id: str, ugv: str) -> str:
-    """``fieldgw/<field>/ugv/<ugv>/state``."""
-    return _ugv_key(field_id, ugv, "state")
-
-
-def alive_key(field_id: str, ugv: str) -> str:
-    """``fieldgw/<field>/ugv/<ugv>/alive`` (the liveliness token)."""
-    return _ugv_key(field_id, ugv, "alive")
-
-
-def alive_wildcard(field_id: str) -> str:
-    """``fieldgw/<field>/ugv/*/alive``: every UGV's token (the gateway's roster subscription)."""
-    return f"fieldgw/{check_id(field_id, 'field id')}/ugv/*/alive"
-
-
-def gateway_alive_key(field_id: str) -> str:
-    """``fieldgw/<field>/gateway/alive``: the gateway's liveliness token (UGVs hold when it
-    drops)."""
-    return f"fieldgw/{check_id(field_id, 'field id')}/gateway/alive"
-
-
-def plan_key(field_id: str) -> str:
-    """``fieldgw/<field>/plan``."""
-    return f"fieldgw/{check_id(field_id, 'field id')}/plan"
-
-
-def status_key(field_id: str) -> str:
-    """``fieldgw/<field>/status``."""
-    return f"fieldgw/{check_id(field_id, 'field id')}/status"
-
-
-#: Every field's status queryable (what ``fieldgw status`` asks).
-STATUS_WILDCARD = "fieldgw/*/status"
-_STATUS_KEY_RE = re.compile(r"^fieldgw/([A-Za-z0-9][A-Za-z0-9_.-]{0,63})/status$")
-
-
-def parse_status_key(key: str) -> str | None:
-    """The ``<field>`` of a ``fieldgw/<field>/status`` key, else None.
-
-    Examples
-    --------
-    >>> parse_status_key("fieldgw/north-1/status")
-    'north-1'
-    >>> parse_status_key("fieldgw/a/b/status") is None
-    True
-    """
-    m = _STATUS_KEY_RE.match(str(key))
-    return m.group(1) if m else None
-
-
 def is_known_status(status: str) -> bool:
     """True if ``status`` is one of :data:`STATUSES`."""
     return status in STATUSES
-
-
-def parse_ugv_key(key: str) -> tuple[str, str, UgvKeyKind] | None:
-    """Split a per-UGV key into ``(field_id, ugv, kind)``; None if it is not one.
-
-    Examples
-    --------
-    >>> parse_ugv_key("fieldgw/demo/ugv/u-2/waypoint")
-    ('demo', 'u-2', 'waypoint')
-    >>> parse_ugv_key("fieldgw/demo/plan") is None
-    True
-    """
-    m = _UGV_KEY_RE.match(str(key))
-    if m is None:
-        return None
-    return m.group(1), m.group(2), m.group(3)  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------
