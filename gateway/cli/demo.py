@@ -61,6 +61,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--survey-miss", type=float, default=0.0, metavar="FRAC",
                    help="with --survey: share of rows the UAV misses on its first pass; they "
                         "come on a second pass during the mission and extend the graph (0)")
+    p.add_argument("--coverage", choices=("nodes", "rows"), default="nodes",
+                   help="mission.coverage: visit every node (default) or drive one long side "
+                        "of every row box")
     p.set_defaults(func=run)
 
 
@@ -164,7 +167,7 @@ class _MissionView:
                 self._log_pos = fh.tell()
         except OSError:
             return None
-        found = re.findall(r"progress: (\d+)% of (\d+) nodes covered, step (\d+)", text)
+        found = re.findall(r"progress: (\d+)% of (\d+) (?:nodes|rows) covered, step (\d+)", text)
         if not found:
             return None
         pct, n, step = found[-1]
@@ -291,6 +294,7 @@ field_id = "demo"
 {field_keys}
 ugvs = ["ugv1", "ugv2", "ugv3"]
 mode = "complete"
+coverage = "{getattr(args, 'coverage', 'nodes')}"
 
 [planner]
 v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock
@@ -400,7 +404,14 @@ dir = "runs"
     for p in plots:
         say(f"plot: {p}")
     print(f"demo {sc.name}: {result.get('reason')}, {100 * float(result.get('covered_fraction', 0)):.0f}% "
-          f"covered, {result.get('distance_m')} m driven, min distance to machinery "
+          f"covered{_rows_text(result)}, {result.get('distance_m')} m driven, min distance to machinery "
           f"{'-' if mo is None else f'{mo:.2f} m'}"
           f"{'' if mf is None or mo is None or mf >= mo else f' ({mf:.2f} m at first sight)'}")
     return 0 if code == 0 and result.get("reason") == "covered" else 1
+
+
+def _rows_text(result: dict[str, Any]) -> str:
+    """`` (16 of 16 rows)`` for a row-coverage mission, else nothing."""
+    if "rows_total" not in result:
+        return ""
+    return f" ({result.get('rows_covered')} of {result.get('rows_total')} rows)"

@@ -187,6 +187,12 @@ class Mission(MissionState):
             self._left(ev.ugv)
         elif isinstance(ev, RoutesDone):
             self._routes_done(ev, now_ns)
+        elif isinstance(ev, Resumed) and self.rows_mode:
+            # the rows driven are not carried over by a resume: refused, not started wrong
+            why = ('run --resume is not supported with mission.coverage = "rows" (the rows '
+                   'driven are not carried over)')
+            self._log(ERROR, why)
+            self.finish("error", now_ns, 2, why)
         elif isinstance(ev, Resumed):
             self.restore(ev.visited, ev.positions)
             self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited")
@@ -382,10 +388,12 @@ class Mission(MissionState):
             e = self.f.edge_index(s.node, node)
             if e >= 0:
                 self.distance_m[s.index] += float(self.f.length_m[e])
+            self.drove(s.node, node)             # coverage "rows": a long side driven
             s.node, s.target = node, None
             self.visited[node] = True
             return True
         if node is not None and s.target is None and node != s.node:
+            self.drove(s.node, node)
             s.node = node
             self.visited[node] = True
             return True
@@ -404,7 +412,9 @@ class Mission(MissionState):
             cov = self.covered_fraction()
             if cov != self._last_cov:
                 self._last_cov = cov
-                self._log(INFO, f"progress: {100 * cov:.0f}% of {int(self.todo.sum())} nodes "
+                what = (f"{self.rows_total} rows" if self.rows_mode
+                        else f"{int(self.todo.sum())} nodes")
+                self._log(INFO, f"progress: {100 * cov:.0f}% of {what} "
                                 f"covered, step {self.step_no}, {len(self.tracks)} machinery "
                                 f"tracks, UAV link {'up' if self.link_up else 'LOST'}")
             self._out.append(RecordVizObstacles(self.obstacles_geojson(), now_ns))
@@ -646,13 +656,16 @@ class Mission(MissionState):
             "min_obstacle_distance_m": _metres(self.min_obstacle_distance_m),
             "min_obstacle_distance_first_sight_m": _metres(self.min_obstacle_distance_any_m),
             "blocked_nodes": {str(v): c for v, c in given_up.items()},
+            **self.rows_summary(),
         }
         if error:
             self.result["error"] = error
         if given_up:
             self._log(ERROR, "nodes left blocked: " + ", ".join(
                 f"{v} ({c})" for v, c in given_up.items()))
-        self._log(INFO, f"mission {reason}: {100 * self.covered_fraction():.0f}% covered, "
+        rows = (f" ({len(self.rows_done)} of {self.rows_total} rows)" if self.rows_mode
+                else "")
+        self._log(INFO, f"mission {reason}: {100 * self.covered_fraction():.0f}% covered{rows}, "
                         f"{sum(self.distance_m):.0f} m driven, {self.step_no} steps")
         self._out.append(Finish(reason, exit_code, self.result, error))
 

@@ -41,9 +41,10 @@ class StepInputs:
     goals: tuple[int | None, ...]
     crossing: tuple[tuple[int, int] | None, ...]
     plan: tuple[int, ...]
+    rows_done: tuple[int, ...] = ()     # coverage "rows": boxes whose long side was driven
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "obstacles": [[o.track_id, o.x_m, o.y_m, o.vx_mps, o.vy_mps] for o in self.obstacles],
             "mud": [{"id": m.patch_id, "severity": m.severity, "polygon_m": m.polygon_m}
                     for m in self.mud],
@@ -53,6 +54,9 @@ class StepInputs:
             "visited": list(self.visited), "goals": list(self.goals),
             "crossing": [list(c) if c else None for c in self.crossing], "plan": list(self.plan),
         }
+        if self.rows_done:                  # absent in node coverage (older records alike)
+            d["rows_done"] = list(self.rows_done)
+        return d
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> StepInputs:
@@ -64,7 +68,7 @@ class StepInputs:
                   for h in d.get("hotspots", [])),
             tuple(d["positions"]), tuple(bool(a) for a in d["active"]), tuple(d["visited"]),
             tuple(d["goals"]), tuple(tuple(c) if c else None for c in d["crossing"]),
-            tuple(d["plan"]))
+            tuple(d["plan"]), tuple(int(b) for b in d.get("rows_done", ())))
 
 
 @dataclass(frozen=True)
@@ -142,7 +146,8 @@ def phi_for(f: Field, hotspots: Sequence[Interest]) -> np.ndarray:
 def _state(f: Field, inp: StepInputs) -> FleetState:
     visited = np.zeros(f.n_nodes, dtype=bool)
     visited[list(inp.visited)] = True
-    return FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing)
+    return FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing,
+                      frozenset(inp.rows_done))
 
 
 def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,

@@ -165,14 +165,43 @@ class MissionState:
         self.blocked_total_ns: dict[int, int] = {}      # earlier spells, summed
         self.blocked_cause: dict[int, str] = {}
         self.given_up: dict[int, str] = {}              # blocked past blocked_timeout_s
+        # coverage "rows": boxes one of whose long sides a UGV drove end to end, learnt from
+        # the nodes each UGV reports reaching (an edge u -> v that is a box's long side)
+        self.rows_mode = self.cfg.coverage == "rows"
+        self.rows_done: set[int] = set()
+        self.rows_total = len(f.boxes) if self.rows_mode else 0
+        self._swath_box: np.ndarray | None = None
+
+    # -- rows (coverage "rows") -------------------------------------------------------------
+
+    def swath_of(self, u: int, v: int) -> int:
+        """The box whose long side edge u -> v drives (-1: none, or node coverage)."""
+        if not self.rows_mode or u == v:
+            return -1
+        if self._swath_box is None:
+            from planner.swaths import swath_box
+
+            self._swath_box = swath_box(self.f)
+        e = self.f.edge_index(int(u), int(v))
+        return int(self._swath_box[e]) if e >= 0 else -1
+
+    def drove(self, u: int, v: int) -> None:
+        """A UGV went from node u to node v: a box's long side counts as driven."""
+        b = self.swath_of(u, v)
+        if b >= 0:
+            self.rows_done.add(b)
 
     # -- progress -------------------------------------------------------------------------
 
     def covered_fraction(self) -> float:
+        if self.rows_mode:
+            return len(self.rows_done) / self.rows_total if self.rows_total else 1.0
         t = self.todo
         return float(self.visited[t].mean()) if t.any() else 1.0
 
     def done(self) -> bool:
+        if self.rows_mode:
+            return len(self.rows_done) >= self.rows_total
         return bool(np.all(self.visited[self.todo]))
 
     def left_to_visit(self) -> list[int]:
@@ -317,6 +346,7 @@ class MissionState:
         active: list[bool] = []
         crossing: list[tuple[int, int] | None] = []
         visited = self.visited.copy()
+        rows = set(self.rows_done)
         for s in self.slots:
             ok = s.present and s.node is not None
             active.append(ok)
@@ -328,6 +358,9 @@ class MissionState:
                 pos.append(s.target)
                 crossing.append((s.node, s.target))
                 visited[s.target] = True
+                b = self.swath_of(s.node, s.target)     # driving a long side now: as done,
+                if b >= 0:                              # like its target counts as visited
+                    rows.add(b)
             else:
                 pos.append(s.node)
                 crossing.append(None)
@@ -340,7 +373,7 @@ class MissionState:
         return StepInputs(tuple(self.obstacles(now_ns)), tuple(self.mud.values()),
                           tuple(self.hotspots.values()), tuple(pos), tuple(active),
                           tuple(int(v) for v in np.nonzero(visited)[0]), tuple(self.goals),
-                          tuple(crossing), tuple(plan))
+                          tuple(crossing), tuple(plan), tuple(sorted(rows)))
 
     def ready(self) -> tuple[list[int], list[int]]:
         """UGVs standing at a node with nothing pending: ``(free, held)``.
@@ -419,4 +452,12 @@ class MissionState:
             "obstacles": len(self.tracks), "uav_link_up": self.link_up,
             "held_by_link": self.held_by_link(),
             "blocked": {str(v): c for v, c in sorted(self.blocked.items())},
+            **self.rows_summary(),
         }
+
+    def rows_summary(self) -> dict[str, Any]:
+        """Coverage "rows": ``rows_covered`` of ``rows_total`` (empty in node coverage)."""
+        if not self.rows_mode:
+            return {}
+        return {"coverage": "rows", "rows_covered": len(self.rows_done),
+                "rows_total": self.rows_total}
