@@ -34,6 +34,9 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(render_config(cfg))
         return 0
+    if args.resume and cfg.coverage == "rows":   # refused before anything is opened
+        raise InputError(cfg.source, "key mission.coverage", 'run --resume is not supported '
+                         'with coverage = "rows" yet (the rows driven are not carried over)')
     if cfg.rows_from_uav:            # the field from the UAV's survey (docs/field-file.md)
         code = _surveyed(cfg, args)
         if code is not None:
