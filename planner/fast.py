@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -63,7 +63,7 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.routes import FAR_FACTOR, RoutePlan, follow
+from planner.routes import FAR_FACTOR, RoutePlan, follow, staging
 from planner.safety import plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.turns import TurnGraph
@@ -806,9 +806,13 @@ class FastPlanner:
                 def direct_ok(v: int, direct: set[int] = direct) -> bool:
                     return v in direct
 
+                def stage(v: int, here: int = here,
+                          hop: Callable[[int], int | None] = hop) -> tuple[bool, int | None]:
+                    return staging(f, w.arrival_s, w.danger, here, v, hop)
+
                 mv, target, bl, left = follow(routes.routes[k], routes.coverage, here,
                                               visited, rows_done, box_of, w.danger,
-                                              direct_ok, hop)
+                                              direct_ok, hop, stage)
                 blocked.update(bl)
                 if bl:
                     far = True          # work pushed back: a new order may do better

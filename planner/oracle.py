@@ -55,7 +55,7 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.routes import FAR_FACTOR, RoutePlan, follow
+from planner.routes import FAR_FACTOR, RoutePlan, follow, staging
 from planner.safety import plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.weights import EdgeWeights
@@ -274,8 +274,12 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             def direct_ok(v: int, direct: set[int] = direct) -> bool:
                 return v in direct
 
+            def stage(v: int, here: int = here) -> tuple[bool, int | None]:
+                return staging(f, w.arrival_s, w.danger, here, v, route_hop)
+
             mv, target, bl, left = follow(routes.routes[k], routes.coverage, here, visited,
-                                          rows_done, box_of, w.danger, direct_ok, route_hop)
+                                          rows_done, box_of, w.danger, direct_ok, route_hop,
+                                          stage)
             blocked.update(bl)
             far |= bool(bl)
             if mv is not None:

@@ -53,7 +53,7 @@ from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
 __all__ = ["RoutePlan", "plan_routes", "follow", "COVERAGES", "route_cost", "check_plan",
-           "FAR_FACTOR", "pending_items"]
+           "FAR_FACTOR", "pending_items", "staging"]
 
 COVERAGES = ("nodes", "rows")
 _SCALE = 1000.0          # OR-tools integer arc costs: millimetres
@@ -823,8 +823,9 @@ def pending_items(f: Field, routes: RoutePlan, k: int, visited: np.ndarray,
 def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
            rows_done: frozenset[int] | set[int], box_of: Callable[[int, int], int],
            danger: np.ndarray, direct: Callable[[int], bool],
-           hop: Callable[[int], int | None]) -> tuple[int | None, int | None, dict[int, str],
-                                                      bool]:
+           hop: Callable[[int], int | None],
+           stage: Callable[[int], tuple[bool, int | None]] | None = None
+           ) -> tuple[int | None, int | None, dict[int, str], bool]:
     """The route-following rule for one UGV (shared by the fast planner and the oracle).
 
     Work left: the route's nodes not visited (nodes), or its swaths whose box is not done
@@ -841,6 +842,10 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
     danger : nodes in danger this step
     direct : ``direct(v)``: the edge here -> v may be taken now (a safe candidate)
     hop : ``hop(goal)``: first node of the least safe path to ``goal``, or None
+    stage : ``stage(v) -> (ok, move)``, optional (nodes coverage): for the *first* item left
+        when a machine only passes it (:func:`staging`): wait next to it (move None) or go
+        there, instead of pushing it back and driving off to a later item, then back again
+        when the machine has passed (the demo's oscillation between two lane targets).
 
     Returns
     -------
@@ -859,6 +864,10 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
             tried += 1
             if danger[v]:
                 blocked[v] = "machinery"
+                if tried == 1 and stage is not None:
+                    ok, u = stage(v)
+                    if ok:
+                        return u, v, blocked, True
                 continue
             u = hop(v)
             if u is not None:
@@ -890,3 +899,34 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
                 return u, entry, blocked, True
             blocked[entry] = "no safe path"
     return None, None, blocked, left
+
+
+def staging(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: int, v: int,
+            hop: Callable[[int], int | None]) -> tuple[bool, int | None]:
+    """Where to wait for route node ``v`` while a *moving* machine passes it.
+
+    Only when a machine's timed path is at or next to v (some node of v and its neighbours
+    has a finite, positive arrival time): a parked machine (no timed path) is pushed back as
+    before, so no UGV waits for ever next to it. Then: hold if ``here`` is next to v; else
+    take the first safe hop toward the safe neighbour of v nearest ``here`` (straight line,
+    ties by id) that a safe path reaches. ``(False, None)``: no staging (push v back).
+    """
+    if arrival is None:
+        return False, None
+    lo, hi = int(f.out_ptr[v]), int(f.out_ptr[v + 1])
+    nbrs = [int(f.dst[e]) for e in range(lo, hi)]
+    near = np.asarray([v] + nbrs, dtype=np.int64)
+    a = arrival[near]
+    if not bool(np.any((a > 0) & np.isfinite(a))):
+        return False, None
+    if here in nbrs:
+        return True, None
+    d = np.hypot(*(f.xy_m[np.asarray(nbrs, dtype=np.int64)] - f.xy_m[here]).T)
+    for i in sorted(range(len(nbrs)), key=lambda i: (round(float(d[i]), 9), nbrs[i])):
+        n = nbrs[i]
+        if danger[n]:
+            continue
+        u = hop(n)
+        if u is not None:
+            return True, u
+    return False, None

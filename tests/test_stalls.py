@@ -20,11 +20,12 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+import planner.fast as fast_mod
 from planner.fast import FastPlanner
 from planner.field import Field, grid_field
 from planner.fleet import FleetState
 from planner.model import Params
-from planner.routes import RoutePlan
+from planner.routes import RoutePlan, staging
 from planner.safety import transit_margins, turn_back
 from planner.weights import EdgeWeights, Obstacle, edge_weights
 
@@ -105,6 +106,7 @@ class _Loop:
         self.period_s, self.delay_s = period_s, turn_s + state_s
         self.done_m, self.wait_s = 0.0, 0.0
         self.sent_back = 0
+        self.metres = 0.0
         self.min_dist = math.inf
 
     def xy(self) -> np.ndarray:
@@ -144,6 +146,7 @@ class _Loop:
                     self.done_m += p.ugv_speed_mps * dt_s
                     e = f.edge_index(self.node, self.target)
                     if self.done_m >= float(f.length_m[e]):
+                        self.metres += float(f.length_m[e])
                         self.node, self.target = self.target, None
                         self.visited[self.node] = True
                         if self.visited.all():
@@ -180,3 +183,54 @@ def test_with_the_old_rule_the_loop_is_sent_back_lap_after_lap() -> None:
         loop.run(12.0)
         worst = max(worst, loop.sent_back)
     assert worst >= 2, worst
+
+
+# Incident 2 (demo --scenario regular after the fix above; /tmp/st/regA-1 and the sudden
+# scenario alike): ugv2 at node 20 with route [35, 37], both on the machine's lane. When 35
+# was in danger the follower pushed it back and headed for 37, 1.5 s later 37 was in danger
+# and 35 free, so it turned round: 20 <-> 21 (a 10 m edge) about 20 times.
+
+
+@pytest.mark.parametrize("phase_s", PHASES)
+def test_two_lane_targets_are_taken_in_turn_without_driving_to_and_fro(phase_s: float
+                                                                       ) -> None:
+    """The first route node, while a machine passes it, is waited for next to it (staging,
+    :func:`planner.routes.staging`) instead of pushed back: both lane nodes are reached
+    within 8 s and 20 m (the direct way is 3 + 11 m plus a step aside), never within
+    clearance, never sent back."""
+    f = grid_field(4, 4)
+    loop = _Loop(f, DEMO, 20, [35, 37], phase_s=phase_s)
+    loop.run(20.0)
+    assert loop.visited[35] and loop.visited[37], "lane nodes not reached"
+    assert loop.reached_s < 8.0, loop.reached_s
+    assert loop.metres <= 20.0, loop.metres
+    assert loop.min_dist >= DEMO.clearance_m - 1e-6, loop.min_dist
+    assert loop.sent_back == 0
+
+
+def test_with_push_back_only_the_ugv_drives_to_and_fro(monkeypatch: pytest.MonkeyPatch
+                                                      ) -> None:
+    """The same loop with the push-back only (the rule before): in 20 s it drives ~94 m
+    to and fro and reaches neither lane node for most phases (what the demo recorded)."""
+    monkeypatch.setattr(fast_mod, "staging", lambda *a, **k: (False, None))
+    f = grid_field(4, 4)
+    stuck = 0
+    for phase_s in PHASES:
+        loop = _Loop(f, DEMO, 20, [35, 37], phase_s=phase_s)
+        loop.run(20.0)
+        stuck += not bool(loop.visited[[35, 37]].all())
+        assert loop.metres > 20.0
+    assert stuck >= 2, stuck
+
+
+def test_no_staging_next_to_a_parked_machine() -> None:
+    """A parked machine (no timed path) on a route node: the node is pushed back as before,
+    so no UGV waits for ever next to it; a moving one on the same node is staged for."""
+    f = grid_field(4, 4)
+    x, y = (float(c) for c in f.xy_m[35])
+    parked = edge_weights(f, [Obstacle(7, x, y, 0.0, 0.0)], [], DEMO)
+    assert parked.danger[35]
+    assert staging(f, parked.arrival_s, parked.danger, 20, 35, lambda g: 28) == (False, None)
+    moving = edge_weights(f, [Obstacle(7, x, y, SPEED, 0.0)], [], DEMO)
+    assert moving.danger[35]
+    assert staging(f, moving.arrival_s, moving.danger, 43, 35, lambda g: None) == (True, None)
