@@ -79,7 +79,7 @@ BAD: list[tuple[str, str]] = [
     ('[gateway]\nmax_ugv_speed_mps = 0', "gateway.max_ugv_speed_mps"),
     ('[gateway]\nstatus_period_s = 0', "gateway.status_period_s"),
     ('[gateway]\nugv_turn_rate_dps = 0', "gateway.ugv_turn_rate_dps"),
-    ('[gateway]\nugv_join_timeout_s = 20', "gateway.ugv_join_timeout_s"),
+    ('[gateway]\nugv_join_timeout_s = 601', "gateway.ugv_join_timeout_s"),
     ('[gateway]\nobstacle_ttl_s = "3"', "gateway.obstacle_ttl_s"),
     ('[mavlink]\nuav_sysid = 0', "mavlink.uav_sysid"),
     ('[mavlink]\nuav_sysid = 256', "mavlink.uav_sysid"),
@@ -509,7 +509,7 @@ def test_docs_list_every_key_with_its_default_unit_and_bounds():
 
 
 def test_every_key_is_read_by_something():
-    """No key that nothing reads (the old mission.scenario, gateway.ugv_join_timeout_s)."""
+    """No key that nothing reads (the old mission.scenario)."""
     import re
 
     texts = [p.read_text(encoding="utf-8") for d in ("gateway", "adapters", "planner")

@@ -80,8 +80,10 @@ def test_a_refresh_on_the_same_edge_waits_for_the_period_another_edge_does_not()
 
 def test_one_plan_in_flight_changes_meanwhile_are_planned_next() -> None:
     rig = CoreRig(auto_plan=False)
-    rig.join_all()
-    assert len(rig.jobs) == 1                       # joins and states during it: no new job
+    rig.join_all()                                  # the first job once all are in
+    rig.tick(300 * MS)                              # a re-plan period during it
+    rig.feed(rig.state("ugv1", 0))
+    assert len(rig.jobs) == 1                       # ticks and states during it: no new job
     acts = rig.answer()
     assert [a for a in acts if isinstance(a, RequestPlan)]   # what came meanwhile
     rig.jobs.clear()

@@ -183,6 +183,9 @@ class GatewaySection(Section, frozen=True, kw_only=True, forbid_unknown_fields=T
     blocked_timeout_s: Annotated[float, Meta(gt=0, le=86_400, extra=_unit(
         "s", "a node no safe path reaches for this long is given up (logged); when only such "
              "nodes are left the mission ends, exit 1"))] = 300.0
+    ugv_join_timeout_s: Annotated[float, Meta(ge=0, le=600, extra=_unit(
+        "s", "the mission starts when every configured UGV has joined and reported a "
+             "position, or this long after the first one joined (the others join later)"))] = 10.0
     max_ugv_speed_mps: Annotated[float, Meta(gt=0, le=1000, extra=_unit(
         "m/s", "UGV states that jump faster than this are rejected (`rej_jump`); at least "
                "`ugv_speed_mps`"))] = 5.0

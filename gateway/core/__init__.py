@@ -68,4 +68,9 @@ def settings_from(cfg: Any, signing_key: bytes | None = None) -> Settings:
         route_budget_s=float(_get(getattr(cfg, "planner", {}), "route_budget_s", 2.0)),
         coverage=str(getattr(cfg, "coverage", "nodes")),
         record_on_error=str(_get(rec, "on_error", "hold")) if rec is not None else "hold",
+        ugv_join_timeout_s=float(_get(g, "ugv_join_timeout_s", 10.0)),
+        # the gateway holds for its first route plan, its budget + 2 s at most (measured:
+        # docs/mission-core.md, "The start")
+        first_routes_wait_s=float(_get(getattr(cfg, "planner", {}), "route_budget_s", 2.0))
+        + 2.0,
     )

@@ -159,6 +159,10 @@ class Mission(MissionState):
         self._next_routes_ns = 0
         self._routes_job = 0
         self._routes_dirty = self.routes_wanted
+        self._first_join_ns: int | None = None    # the start: docs/mission-core.md
+        self._fleet_in_ns: int | None = None
+        self._wait_logged = False
+        self._go = False                          # the first moves may go out
         self.result: dict[str, Any] = {}
         self._out: list[Action] = []
 
@@ -206,9 +210,58 @@ class Mission(MissionState):
             self.finish(ev.reason, now_ns, 0)
         else:
             raise TypeError(f"the mission core cannot handle {type(ev).__name__}")
-        if self.phase == RUNNING:
+        if self._first_join_ns is None and any(s.present for s in self.slots):
+            self._first_join_ns = now_ns        # the start's timeout counts from here
+        if self.phase == RUNNING and self._fleet_in(now_ns):
             self._maybe_plan(now_ns)
         return out
+
+    def _fleet_in(self, now_ns: int) -> bool:
+        """The start: True once every configured UGV has joined and reported a position,
+        or ``ugv_join_timeout_s`` after the first one joined; until then the joined UGVs
+        are told to hold and nothing is planned. The first route plan is asked for then, so
+        it covers the fleet, and (``first_routes_wait_s`` > 0) waited for that long at
+        most, instead of driving the greedy rule meanwhile. Decided from the inputs and
+        their times only, so replay reproduces it (docs/mission-core.md, "The start")."""
+        if self._go:
+            return True
+        if self._first_join_ns is None:
+            return False
+        ready = [s for s in self.slots if s.present and s.node is not None]
+        if self._fleet_in_ns is None:
+            missing = [s.name for s in self.slots if not s.present or s.node is None]
+            left_s = self.cfg.ugv_join_timeout_s - (now_ns - self._first_join_ns) / 1e9
+            if missing and left_s > 0:
+                if ready and not self._wait_logged:      # once, when the first one stands
+                    self._wait_logged = True
+                    self._log(INFO, f"waiting for UGVs: {', '.join(missing)} "
+                                    f"({left_s:.0f} s left)")
+                self._hold_ready(ready, now_ns)
+                return False
+            self._fleet_in_ns = now_ns
+            self.plan_needed = True
+            if missing:
+                self._log(WARNING, f"{', '.join(missing)} not in after "
+                                   f"{self.cfg.ugv_join_timeout_s:.0f} s: mission starts with "
+                                   f"{len(self.slots) - len(missing)} UGVs, the others join "
+                                   "later")
+            else:
+                self._log(INFO, f"all {len(self.slots)} UGVs in: mission starts")
+            wait_s = self.cfg.first_routes_wait_s
+            if self.routes_wanted and wait_s > 0 and self.routes_pending is None:
+                self._request_routes(now_ns)
+        if self.routes is None and self.routes_pending is not None and (
+                now_ns - self._fleet_in_ns < int(self.cfg.first_routes_wait_s * 1e9)):
+            self._hold_ready(ready, now_ns)         # waiting for the first route plan
+            return False
+        self._go = True
+        return True
+
+    def _hold_ready(self, ready: list[UgvSlot], now_ns: int) -> None:
+        for s in ready:
+            if not s.holding and s.node is not None:
+                s.holding = True
+                self._send(s, s.node, now_ns, True)
 
     def _log(self, level: int, text: str) -> None:
         self._out.append(Log(level, text))

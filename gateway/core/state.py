@@ -77,6 +77,12 @@ class Settings:
     record_on_error :
         ``"hold"``: a failed recording write ends the mission (UGVs hold, exit 1);
         ``"continue"``: it goes on (exit 1 at the end).
+    ugv_join_timeout_s :
+        The mission starts when every configured UGV has joined and reported a position,
+        or this long after the first one joined (docs/mission-core.md, "The start").
+    first_routes_wait_s :
+        At the start (mode "complete"), hold for the first route plan at most this long
+        instead of driving the greedy rule until it comes; 0: do not wait.
     """
 
     obstacle_ttl_s: float = 3.0
@@ -97,6 +103,8 @@ class Settings:
     route_budget_s: float = 2.0
     coverage: str = "nodes"
     record_on_error: str = "hold"
+    ugv_join_timeout_s: float = 10.0
+    first_routes_wait_s: float = 0.0
 
 
 class DecisionTimes:
