@@ -311,13 +311,22 @@ def recording_figures(path: Path, changed: list[dict[str, Any]]) -> dict[str, An
     inside: list[float] = []
     to_gw: list[float] = []
     decision: list[float] = []
+    # where the time inside the gateway goes, per changed waypoint (from the step that sent it):
+    # wait = datagram in -> plan job sent (behind the job in flight, plus the core's handling),
+    # worker = job sent -> answer handled minus the step's own weights + step time (IPC,
+    # pickling, the reader thread's hop onto the loop), compute = weights + step in the worker,
+    # after = answer handled -> waypoint published (the loop's handling of the answer)
+    parts: dict[str, list[float]] = {"wait": [], "worker": [], "compute": [], "after": []}
+    last_step: dict[str, Any] | None = None
     with open_recording(path) as r:
         span = r.time_span()
         mav_in = [t for topic, t, _ in r.messages(["/mavlink/in"])]
         mav_in_arr = np.asarray(mav_in, dtype=np.int64)
         for topic, t, data in r.messages():
             if topic == "/planner/step":
-                decision.append(float(json.loads(data)["decision_time_s"]))
+                last_step = json.loads(data)
+                last_step["_log_ns"] = t
+                decision.append(float(last_step["decision_time_s"]))
             elif topic.startswith("/zenoh/out/") and topic.endswith("/waypoint"):
                 ugv = topic.split("/")[-2]
                 wp = json.loads(data)
@@ -329,8 +338,16 @@ def recording_figures(path: Path, changed: list[dict[str, Any]]) -> dict[str, An
                 if i < len(mav_in_arr):
                     to_gw.append((mav_in_arr[i] - c["t_send"]) / 1e9)
                     inside.append((t - mav_in_arr[i]) / 1e9)
+                    st = last_step
+                    if st is not None and "t_request_ns" in st:
+                        tr, td = int(st["t_request_ns"]), int(st["_log_ns"])
+                        dec = float(st["decision_time_s"])
+                        parts["wait"].append(max(0, tr - mav_in_arr[i]) / 1e9)
+                        parts["worker"].append(max(0.0, (td - tr) / 1e9 - dec))
+                        parts["compute"].append(dec)
+                        parts["after"].append((t - td) / 1e9)
     return {"span_s": (span[1] - span[0]) / 1e9 if span else float("nan"),
-            "inside": inside, "to_gateway": to_gw, "decision": decision}
+            "inside": inside, "to_gateway": to_gw, "decision": decision, "parts": parts}
 
 
 def replay_speed(path: Path, span_s: float) -> tuple[float, int, float]:
@@ -382,6 +399,15 @@ def main(argv: list[str] | None = None) -> int:
                   f"{pct(ms, 99):>6.1f} ms {max(ms, default=float('nan')):>6.1f} ms "
                   f"{pct(an, 50):>6.1f} ms {pct(an, 99):>6.1f} ms {pct(ins, 50):>7.1f} ms "
                   f"{pct(ins, 99):>6.1f} ms {pct(de, 50):>7.1f} ms {pct(de, 99):>6.1f} ms")
+        print()
+        print("where the changed-waypoint time goes (ms, p50 / p99 / max): to the gateway "
+              "(sendto -> /mavlink/in), wait (-> plan job sent), worker IPC (round trip minus "
+              "compute), compute (weights + step), after (answer -> waypoint)")
+        for res in results:
+            cols = {"to_gw": res.get("to_gateway", []), **res.get("parts", {})}
+            print(f"{res['field']:>7} " + "  ".join(
+                f"{k} {pct(v, 50) * 1e3:.1f}/{pct(v, 99) * 1e3:.1f}/"
+                f"{max(v, default=float('nan')) * 1e3:.1f}" for k, v in cols.items()))
         print()
         for res, target in zip(results, (TARGET_P99_1K_S, TARGET_P99_5K_S), strict=False):
             p99 = pct(res["changed"], 99)

@@ -233,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'UGV states: status counter rx_state':<40} "
           f"{ctr.get('zenoh_rx_state', ctr.get('zenoh_rejected_rx_state', '?')):>16}")
     print(f"{'  /zenoh/in/.../state recorded':<40} {n_state:>16}")
+    print(f"{'plan jobs replaced by newer (cancelled)':<40} "
+          f"{ctr.get('planner_jobs_replaced', '?'):>16}")
     print(f"{'waypoints: gateway counter':<40} {ctr.get('waypoints', '?'):>16}")
     print(f"{'  /zenoh/out/.../waypoint recorded':<40} {n_wp:>16}")
     print(f"{'  bench subscriber saw (before stop)':<40} {seen_wps:>16}")

@@ -107,6 +107,7 @@ def _metres(d: float) -> float | None:
 class _Pending:
     job: PlanJob
     sent_ns: int
+    supersedes: bool = False        # it replaced a job in flight (so it is not replaced)
 
 
 class Mission(MissionState):
@@ -146,6 +147,7 @@ class Mission(MissionState):
         self._accepted = 0
         self.plan_needed = True
         self.pending: _Pending | None = None
+        self._weights_dirty = False   # a detection changed what the weights would be
         self._job_no = 0
         self._last_job_ns = 0
         self._next_status_ns: int | None = None
@@ -327,6 +329,7 @@ class Mission(MissionState):
         # a refresh that keeps it on the same edge at the same speed waits for the period
         if changed:
             self.plan_needed = True
+            self._weights_dirty = True
 
     def _patch(self, tp: TerrainPatch) -> None:
         if tp.vertices_m:
@@ -357,6 +360,7 @@ class Mission(MissionState):
                                 f"{self.tracks.ttl_ns / 1e9:.0f} s: track dropped")
             self._out.append(Record(TOPIC_OBSTACLES, e, e.t_ns))
             self.plan_needed = True
+            self._weights_dirty = True
 
     def _expire(self, now_ns: int) -> None:
         """Expired tracks, the UAV link timeout, and last-seen reports too old to become
@@ -481,13 +485,26 @@ class Mission(MissionState):
     # Planning
 
     def _maybe_plan(self, now_ns: int) -> None:
-        """Ask for a plan if one is needed and none is in flight."""
+        """Ask for a plan if one is needed and none is in flight.
+
+        A detection that changes the weights (a machine on another edge or at another
+        speed, a track dropped) does not wait for the job in flight, whose answer would be
+        stale: a new job replaces it at once (the runner cancels the old one in the worker;
+        its answer, if it still comes, is ignored as stale). A job that replaced another
+        is not replaced itself, so a stream of detections cannot starve the planner: what
+        comes during it is planned next, as for every other change."""
         if self.routes_wanted and self._routes_dirty and self.routes_pending is None and \
                 now_ns >= self._next_routes_ns:
             self._request_routes(now_ns)
-        if self.pending is not None or not self.plan_needed:
+        if not self.plan_needed:
             return
+        supersede = False
+        if self.pending is not None:
+            if not self._weights_dirty or self.pending.supersedes:
+                return
+            supersede = True
         self.plan_needed = False
+        self._weights_dirty = False
         self._expire(now_ns)
         if self._finished_by_coverage(now_ns):
             return
@@ -499,7 +516,7 @@ class Mission(MissionState):
         job = PlanJob(self._job_no, self.inputs(now_ns, free), tuple(held), tuple(transit),
                       self.cfg.turn_back_s, self.routes,
                       self._routes_job if self.routes is not None else 0)
-        self.pending = _Pending(job, now_ns)
+        self.pending = _Pending(job, now_ns, supersede)
         self._last_job_ns = now_ns
         self._out.append(RequestPlan(job))
 

@@ -199,6 +199,18 @@ class Solver:
         """Run one job (see :func:`solve`)."""
         return solve(self, job)
 
+    def forget(self) -> None:
+        """After a solve was interrupted (the worker cancels a job a newer one replaced):
+        drop what the planner keeps between steps, which may be half updated. Its answers
+        never depend on these caches, only its work does (``planner.fast``), so the next
+        answers are the same as those of a solver that never ran the interrupted job."""
+        pl: Any = self.planner
+        pl._key = None                 # the weights' CSR data: rebuilt at the next step
+        pl._J.clear()                  # the cost-to-go entries
+        pl._route_key = None           # the route mask
+        pl._route_ref = None
+        self._last = None
+
 
 def solve(s: Solver, job: PlanJob) -> PlanOutcome:
     """The weights of this moment, the UGVs to plan (the ready ones, plus held ones standing

@@ -11,6 +11,14 @@ death (``on_died``: EOF on the pipe, with its exit code).
 The same class runs route jobs (``kind="routes"``): ``planner.routes.plan_routes``, slow
 and time-budgeted, in a second process so that a step never waits for a route plan.
 
+A job sent while another is still in flight replaces it (the core only does so when a
+detection changed the weights, ``docs/mission-core.md``): :meth:`PlannerWorker.submit`
+interrupts the old job in the process (SIGUSR1; the job's number in shared memory, so a
+late signal can never interrupt the next job), which drops the planner's caches and goes on
+to the new job at once; the old job's answer never comes. Route plans go to the process
+once per route job: the jobs after carry only its number (``routes_job``) and the process
+puts its copy back (so the planner also keeps its route mask between steps).
+
 Hidden fault hook for the supervision tests: ``FIELDGW_FAULT=planner-exit`` makes the
 worker exit (code 3) on its 12th job.
 """
@@ -18,9 +26,11 @@ worker exit (code 3) on its 12th job.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 import traceback
@@ -36,6 +46,12 @@ __all__ = ["PlannerWorker", "solve_routes"]
 log = logging.getLogger("fieldgw.planner_worker")
 
 _READY = "ready"
+_CANCELLED = "cancelled"
+
+
+class _Cancelled(BaseException):
+    """Raised in the worker by SIGUSR1 while the job it names runs (BaseException, so that
+    no ``except Exception`` in the planner can swallow it)."""
 
 
 def solve_routes(f: Field, p: Params, job: Any) -> tuple[Any, str]:
@@ -60,10 +76,19 @@ def solve_routes(f: Field, p: Params, job: Any) -> tuple[Any, str]:
         return None, f"{type(e).__name__}: {e}"
 
 
-def _main(conn: Connection, f: Field, p: Params, kind: str) -> None:
+def _main(conn: Connection, f: Field, p: Params, kind: str, cancel: Any = None) -> None:
     """The worker process: build once, then answer jobs until the pipe closes."""
     fault = os.environ.get("FIELDGW_FAULT", "")
     solver: Any = None
+    running = [0]                     # the job being solved, 0: none
+    routes: tuple[int, Any] = (0, None)
+
+    def on_cancel(_sig: int, _frame: Any) -> None:
+        if cancel is not None and running[0] and cancel.value == running[0]:
+            raise _Cancelled
+
+    if cancel is not None:
+        signal.signal(signal.SIGUSR1, on_cancel)
     if kind == "routes":
         # the route solver runs for its whole budget: below the step worker and the I/O loop
         with contextlib.suppress(OSError):
@@ -85,12 +110,25 @@ def _main(conn: Connection, f: Field, p: Params, kind: str) -> None:
         n += 1
         if fault == "planner-exit" and n >= 12:
             os._exit(3)
+        if kind == "steps" and job.routes_job:
+            if job.routes is None and routes[0] == job.routes_job:
+                job = dataclasses.replace(job, routes=routes[1])
+            elif job.routes is not None:
+                routes = (job.routes_job, job.routes)
         try:
+            running[0] = job_no
             if kind == "steps":
                 out: Any = solver.solve(job)
             else:
                 out = solve_routes(f, p, job)
+            running[0] = 0
+        except _Cancelled:
+            running[0] = 0
+            solver.forget()
+            conn.send((job_no, None, _CANCELLED))
+            continue
         except Exception:  # noqa: BLE001 - reported to the gateway, which stops safely
+            running[0] = 0
             conn.send((job_no, False, traceback.format_exc()))
             continue
         conn.send((job_no, True, out))
@@ -117,7 +155,11 @@ class PlannerWorker:
         self.kind = kind
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_main, args=(child, f, p, kind),
+        # the job to interrupt (steps only: a route plan is never replaced)
+        self._cancel: Any = ctx.Value("q", 0, lock=False) if kind == "steps" else None
+        self._routes_sent = 0          # the route job whose plan the process holds
+        self.cancelled = 0
+        self.proc = ctx.Process(target=_main, args=(child, f, p, kind, self._cancel),
                                 name=f"fieldgw-{kind}", daemon=True)
         self._on_done = on_done
         self._on_died = on_died
@@ -140,9 +182,22 @@ class PlannerWorker:
         return self.proc.is_alive()
 
     def submit(self, job_no: int, job: Any) -> None:
-        """Send one job (the answer comes through ``on_done``)."""
+        """Send one job (the answer comes through ``on_done``). A step job sent while an
+        older one is in flight replaces it: the old one is interrupted (module docstring)."""
         with self._lock:
+            older = [n for n in self._sent if n < job_no]
             self._sent[job_no] = time.perf_counter()
+        if self._cancel is not None and older:
+            self._cancel.value = max(older)
+            with contextlib.suppress(OSError):
+                if self.proc.pid is not None:
+                    os.kill(self.proc.pid, signal.SIGUSR1)
+        routes_job = int(getattr(job, "routes_job", 0))
+        if self.kind == "steps" and routes_job and job.routes is not None:
+            if routes_job == self._routes_sent:
+                job = dataclasses.replace(job, routes=None)   # the process has it
+            else:
+                self._routes_sent = routes_job
         try:
             self._conn.send((job_no, job))
         except (OSError, ValueError) as e:
@@ -158,6 +213,9 @@ class PlannerWorker:
                 job_no, ok, out = self._conn.recv()
                 with self._lock:
                     t0 = self._sent.pop(job_no, time.perf_counter())
+                if ok is None:                  # interrupted: a newer job replaced it
+                    self.cancelled += 1
+                    continue
                 self._on_done(job_no, out if ok else str(out), time.perf_counter() - t0)
         except (EOFError, OSError):
             pass

@@ -203,8 +203,14 @@ class Gateway:
     # actions -> I/O
 
     def execute(self, actions: Iterable[Action], now_ns: int) -> None:
-        """Carry out the core's actions, in order."""
-        for a in actions:
+        """Carry out the core's actions, in order, except that the waypoints go out first:
+        a step's record (its inputs hold every visited node) and log line are written
+        after its waypoints are on their way (each channel keeps its own order)."""
+        acts = list(actions)
+        if any(isinstance(a, SendWaypoint) for a in acts):
+            acts = ([a for a in acts if isinstance(a, SendWaypoint)]
+                    + [a for a in acts if not isinstance(a, SendWaypoint)])
+        for a in acts:
             if isinstance(a, SendWaypoint):
                 self.counters["waypoints"] += 1
                 try:
@@ -310,7 +316,8 @@ class Gateway:
         return {"t_ns": time.time_ns(),
                 "links": {"uav": "up" if m.link_up else "lost",
                           "ugvs": {s.name: s.present for s in m.slots}},
-                "counters": {**self.counters, **self._link_counters()},
+                "counters": {**self.counters, **self._link_counters(),
+                             "planner_jobs_replaced": getattr(self.worker, "cancelled", 0)},
                 "progress": m.status()}
 
     def _link_counters(self) -> dict[str, int]:
