@@ -183,6 +183,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
     pending_any: list[int] = []
     timeouts = 0
     other_target = 0
+    started = False       # the mission's first move seen (it holds the fleet until it starts)
     stray_moves = 0
     t_start = time.monotonic()
 
@@ -223,6 +224,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
             except queue.Empty:
                 t = 0
             if t:
+                started = started or not wp.get("hold")
                 got = ugvs.get(name)
                 node_of[name] = int(wp["node"])
                 for ts in pending_any:
@@ -255,7 +257,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
                     timeouts += 1
                     u.status, u.release = "held", None
                     u.held_since_ns = time.time_ns()
-            if now < next_probe:
+            if now < next_probe or not started:
                 continue
             next_probe = now + interval_s
             obs = uav.obstacles()
