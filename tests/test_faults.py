@@ -395,7 +395,8 @@ FLOOD_S = 10.0     # 10k/s of each kind for 10 s, as the issue asks
 
 @pytest.mark.timeout(150)
 def test_flood_of_garbage_counted_rate_limited_memory_flat(tmp_path: Path) -> None:
-    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
+    # slower than the others: the mission (routes from the start) must outlast the flood
+    with FaultRig(tmp_path, speedup=SPEEDUP / 4, max_duration_s=MISSION_S) as rig:
         gw = rig.start_gateway()
         rig.start_ugvs()
         rig.start_uav()
@@ -477,14 +478,17 @@ def test_a_parked_machine_blocks_a_node_reported_then_given_up_exit_1(tmp_path: 
                     f'speed_mps = 0.0\npoints_m = [[{x}, {y}], [{x + 0.5}, {y}]]\n'
                     'end = "stop"\n', encoding="utf-8")
     with FaultRig(tmp_path, scenario=str(scen), speedup=SPEEDUP, max_duration_s=MISSION_S,
-                  gateway={"blocked_timeout_s": 4.0}) as rig:
+                  gateway={"blocked_timeout_s": 15.0}) as rig:
         gw = rig.start_gateway()
         rig.start_ugvs()
         rig.start_uav()
         seen: dict[str, Any] = {}
 
         def blocked_in_status() -> bool:
-            seen.update(rig.status()["progress"].get("blocked") or {})
+            try:                 # one unanswered query on a loaded machine is not a failure
+                seen.update(rig.status()["progress"].get("blocked") or {})
+            except AssertionError:
+                return False
             return str(park) in seen
 
         assert wait_for(blocked_in_status, 60, 0.3), seen

@@ -30,7 +30,9 @@ from tests.fault_rig import FaultRig, Rec
 from tests.hostile_mavlink import flood_cmd
 from tests.procs import Proc, start
 
-SPEEDUP = 8.0
+# Slow enough that the mission outlasts the whole flood (route plans finish the demo field in
+# about 20 s at 8x, before the bad and far phases would reach it).
+SPEEDUP = 4.0
 MISSION_S = 150.0
 FLOOD_HZ = 5000.0
 ADSB_S = 10.0

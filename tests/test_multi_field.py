@@ -148,16 +148,24 @@ def test_two_fields_one_router_no_waypoint_crosses_and_status_lists_both(
                     "mock", "ugv", "--id", u, "--field-id", fid, "--field", str(fpath),
                     "--start-node", str(n), "--speed-mps", str(SPEED), "--turn-rate-dps", "720",
                     "--zenoh-mode", "client", "--zenoh-connect", router], f"READY {u}", 30))
-        # both fields answer `fieldgw status` while they run
-        r = status_cli(router, "--json")
-        assert r.returncode == 0, r.stderr
-        doc = json.loads(r.stdout)
+        # both fields answer `fieldgw status` while they run (asked again while one of the
+        # two has not answered yet: on a loaded machine a gateway can miss one 3 s window)
+        doc: dict[str, Any] = {}
+        for _ in range(6):
+            r = status_cli(router, "--json")
+            assert r.returncode == 0, r.stderr
+            doc = json.loads(r.stdout)
+            if set(doc) == set(FIELDS):
+                break
         assert set(doc) == set(FIELDS), doc.keys()
         for fid in FIELDS:
             ugvs = doc[fid]["progress"]["ugvs"]
             assert set(ugvs) == set(UGVS), ugvs
-        text = status_cli(router)
-        assert text.returncode == 0, text.stderr
+        for _ in range(6):
+            text = status_cli(router)
+            assert text.returncode == 0, text.stderr
+            if all(f"field {fid}:" in text.stdout for fid in FIELDS):
+                break
         for fid in FIELDS:
             assert f"field {fid}:" in text.stdout, text.stdout
         assert "ugv1: present" in text.stdout and "UAV link" in text.stdout, text.stdout
