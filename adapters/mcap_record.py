@@ -7,7 +7,7 @@ and handed to the OS at least every ``flush_interval_s`` (0.5 s by default), so 
 SIGKILL stays readable up to its last half second; the file is fsynced every ``fsync_interval_s``
 (off the event loop when :meth:`Recorder.start_autoflush` runs on one) and at :meth:`close`.
 
-Channels (DESIGN.md section 4):
+Channels (docs/mcap.md):
 
 - ``/mavlink/in``: message encoding ``mavlink``, no schema; one raw MAVLink frame per message.
 - ``/uav/state``, ``/obstacles``, ``/terrain``, ``/rows``, ``/hotspots`` (present from the start,

@@ -233,7 +233,7 @@ def _signed_area(xs: np.ndarray, ys: np.ndarray) -> float:
 def gaussian_phi(xy_m: np.ndarray) -> np.ndarray:
     """The paper's density: a Gaussian bump centred on the nodes' bounding box.
 
-    sx and sy are a quarter of the box's width and height (DESIGN.md section 1).
+    sx and sy are a quarter of the box's width and height (docs/planner.md, "The graph").
     """
     lo = xy_m.min(axis=0)
     hi = xy_m.max(axis=0)

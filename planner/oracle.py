@@ -4,7 +4,7 @@ Everything is recomputed from scratch for every candidate: the turn-aware graph,
 every UGV, the partition and H. It is slow on purpose-free, obvious code; the fast planner
 (:mod:`planner.fast`) must make identical decisions.
 
-The step rule (DESIGN.md section 1, both modes):
+The step rule (docs/planner.md, both modes):
 
 For each UGV k that is planned this step, in index order (but see YIELD), with the UGVs before it already
 moved (and their new nodes visited):

@@ -1,6 +1,6 @@
 """Edge weights of Eq. 1-3, rebuilt from the base lengths at every step, and the safety sets.
 
-c = c0 + mud (Eq. 3) + look-ahead (Eq. 2) + obstacle (Eq. 1); see DESIGN.md section 1.
+c = c0 + mud (Eq. 3) + look-ahead (Eq. 2) + obstacle (Eq. 1); see docs/planner.md.
 
 - Mud: ``beta * exp(T)`` on every edge that intersects a patch (the largest T if several).
 - Obstacle: the edge an obstacle is on (the nearest edge within ``obstacle_snap_m``; of

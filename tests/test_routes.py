@@ -136,7 +136,7 @@ def _edges_nx(f):
 
 
 def _check_safe(f, w, state, r):
-    """Every safety rule of the step (DESIGN: safety) on the moves of one step."""
+    """Every safety rule of the step (docs/planner.md: safety) on the moves of one step."""
     taken = set()
     for k, m in enumerate(r.moves):
         if m is None:
