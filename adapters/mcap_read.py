@@ -140,12 +140,15 @@ def decode_json(data: bytes | memoryview, type: Any = Any) -> Any:
     Raises
     ------
     DecodeError
-        ``bad_json`` when the bytes are not valid JSON (or not of ``type``).
+        ``bad_json`` when the bytes are not valid JSON (or not of ``type``), or nest deeper
+        than the decoder's depth limit (``nested too deeply``).
     """
     try:
         return msgspec.json.decode(data, type=type)
     except (msgspec.DecodeError, msgspec.ValidationError) as e:
         raise DecodeError("bad_json", str(e)) from e
+    except RecursionError:
+        raise DecodeError("bad_json", "nested too deeply") from None
 
 
 def _decompress(chunk: Chunk, offset: int) -> bytes:
@@ -290,7 +293,9 @@ class Recording:
         data_end = pos
         while True:
             if pos == size:
-                error = "file ends without a footer (recording not closed)"
+                error = ("file ends without a footer (recording not closed)"
+                         if pos > len(_MAGIC) else
+                         "the file holds only the MCAP magic: no header, nothing recorded")
                 break
             hdr = fh.read(9)
             if len(hdr) < 9:
@@ -472,6 +477,12 @@ class Recording:
         return self._end
 
     # ------------------------------------------------------------------ queries
+    @property
+    def empty(self) -> bool:
+        """Nothing was recorded: no channel, no metadata, no attachment (a file of the MCAP
+        magic alone, or of the magic and a header: a run killed as it started)."""
+        return not (self._channels or self._metadata or self._attachments)
+
     @property
     def end_state(self) -> EndState:
         """Whether the file is complete, or where its intact part ends."""

@@ -278,6 +278,8 @@ def _decode(dec: msgspec.json.Decoder[Any], payload: bytes) -> Any:
         raise DecodeError("wrong_type", msg) from None
     except msgspec.DecodeError as e:
         raise DecodeError("bad_json", str(e)) from None
+    except RecursionError:      # msgspec's depth limit: [[[[...]]]] from a hostile sender
+        raise DecodeError("bad_json", "nested too deeply") from None
 
 
 def _check_num(name: str, v: float | None, lo: float, hi: float) -> None:

@@ -170,6 +170,53 @@ def test_not_mcap_names_the_path_once(tmp_path: Path, capsys: pytest.CaptureFixt
         assert err[0].count(str(bad)) == 1, err
 
 
+@pytest.mark.parametrize("depth", [1_000, 30_000])
+def test_a_deeply_nested_ugv_state_is_skipped_not_a_traceback(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], depth: int) -> None:
+    """A recorded UGV state nested deeper than the decoder's limit (msgspec raises
+    RecursionError) is a rejected sample, as it was live: replay, plot, inspect and resume
+    go on without it."""
+    from adapters.errors import DecodeError
+    from adapters.mcap_read import decode_json
+    from adapters.zenoh_payloads import decode_state
+    from gateway.recordings.resume import resume_state
+    from planner.field import grid_field
+
+    deep = b'{"extra": ' + b"[" * depth + b"]" * depth + b"}"
+    with pytest.raises(DecodeError, match="nested too deeply"):
+        decode_state("fieldgw/t/ugv/ugv1/state", deep)
+    with pytest.raises(DecodeError, match="nested too deeply"):
+        decode_json(deep)
+    m = record_mission(tmp_path, state_override={("ugv1", 0): deep})
+    rc, err, out = _run(_replay_argv(m.path), capsys)
+    assert rc == 0, (out, err)
+    rc, err, out = _run(["plot", str(m.path), "-o", str(tmp_path / "p")], capsys)
+    assert rc == 0 and err == [f"{m.path}: 1 UGV state samples rejected, 0 far off the field: "
+                               "not drawn"], err
+    rc, err, out = _run(["inspect", str(m.path)], capsys)
+    assert rc == 0 and not err
+    got = resume_state(m.path, ["ugv1", "ugv2", "ugv3"], grid_field(3, 3))
+    assert got["positions"]["ugv1"] == m.states["ugv1"][-1]
+
+
+@pytest.mark.parametrize("depth", [1_000, 100_000])
+def test_a_deeply_nested_step_is_one_line_exit_2(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str],
+                                                 depth: int) -> None:
+    deep = b'{"step": 4, "extra": ' + b"[" * depth + b"]" * depth + b"}"
+    m = record_mission(tmp_path, step_override={4: deep})
+    for argv in (_replay_argv(m.path), ["replay", str(m.path), "--check"],
+                 ["plot", str(m.path), "-o", str(tmp_path / "p")]):
+        rc, err, _ = _run(argv, capsys)
+        _one_error_line(rc, err, str(m.path), "/planner/step", "record 4", "nested too deeply")
+    from adapters.errors import BadRecordError
+    from gateway.recordings.resume import resume_state
+    from planner.field import grid_field
+
+    with pytest.raises(BadRecordError, match="record 4.*nested too deeply"):
+        resume_state(m.path, ["ugv1", "ugv2", "ugv3"], grid_field(3, 3))
+
+
 def test_good_recording_passes_all_three(tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     m = record_mission(tmp_path)
@@ -256,7 +303,9 @@ def _base(tmp: Path) -> tuple[list[dict[str, Any]], dict[str, list[dict[str, Any
     return _BASE["steps"], _BASE["states"]
 
 
-@settings(max_examples=60, deadline=None,
+# derandomize: the same 60 examples on every run (a seed from the test's source), so a
+# pass means those payloads are handled, not that a lucky draw missed the deep ones.
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=st.data())
 def test_random_rewrites_never_crash(tmp_path_factory: pytest.TempPathFactory,
@@ -291,3 +340,44 @@ def test_random_rewrites_never_crash(tmp_path_factory: pytest.TempPathFactory,
         resume_state(m.path, ["ugv1", "ugv2", "ugv3"], grid_field(3, 3))
     except BadRecordError as e:
         assert "\n" not in str(e) and all(w in str(e) for w in where), str(e)
+
+
+def _magic_only(tmp: Path) -> Path:
+    p = tmp / "magic.mcap"
+    p.write_bytes(b"\x89MCAP0\r\n")
+    return p
+
+
+def _header_only(tmp: Path) -> Path:
+    from mcap.writer import Writer
+
+    p = tmp / "header.mcap"
+    with open(p, "wb") as fh:
+        Writer(fh).start(profile="", library="test")    # a run killed as it started
+    return p
+
+
+@pytest.mark.parametrize("make", [_magic_only, _header_only], ids=["magic", "header"])
+def test_an_empty_recording_is_one_line_exit_2(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str],
+                                               make: Any) -> None:
+    """A file of the MCAP magic alone (or magic and header): ``replay``, ``plot`` and
+    ``run --resume`` give one line naming the file and exit 2; ``inspect`` describes it."""
+    from planner.field import grid_field
+
+    bad = make(tmp_path)
+    (tmp_path / "field.geojson").write_text(json.dumps(grid_field(2, 2).to_geojson()))
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[mission]\nfield = "field.geojson"\n[record]\ndir = "runs"\n')
+    for argv in (["replay", str(bad), "--check"], ["replay", str(bad), "--check",
+                                                   "--planner-only"],
+                 ["plot", str(bad), "-o", str(tmp_path / "p")],
+                 ["run", "--config", str(cfg), "--resume", str(bad)]):
+        rc, err, out = _run(argv, capsys)
+        _one_error_line(rc, err, str(bad), "empty recording", "nothing to read")
+        assert err[0].count(str(bad)) == 1 and not out, (err, out)
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "p").exists()
+    rc, err, out = _run(["inspect", str(bad)], capsys)
+    assert rc == 0 and not err and "INCOMPLETE" in out and "messages:   0" in out, out
+    if make is _magic_only:
+        assert "only the MCAP magic" in out, out

@@ -179,18 +179,20 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
 
     rec = open_recording(path, verify=True)
     try:
+        # Every check that can refuse the file comes before the fall-back note, so that a
+        # refused file gives one line (exit 2) and nothing else.
+        load_steps(rec, require_decisions=True)   # empty file, hostile steps: exit 2, one line
+        meta = mission_meta(rec)
+        f = recorded_field(rec, meta, first=True)   # a survey may rebuild it (FieldRebuilt)
+        if f is None:
+            raise BadRecordError(str(path), f"attachment {ATTACHMENT_FIELD}", "missing: not a "
+                                 "fieldgw recording")
         topics = {c.topic for c in rec.channels()}
         if TOPIC_GATEWAY_EVENTS not in topics:
             rec.close()
             print(f"{path}: recorded before whole-gateway replay (no {TOPIC_GATEWAY_EVENTS}): "
                   "checking the planner steps only", file=sys.stderr)
             return _planner_only(path, args)
-        load_steps(rec, require_decisions=True)          # hostile steps: exit 2, one line
-        meta = mission_meta(rec)
-        f = recorded_field(rec, meta, first=True)   # a survey may rebuild it (FieldRebuilt)
-        if f is None:
-            raise BadRecordError(str(path), f"attachment {ATTACHMENT_FIELD}", "missing: not a "
-                                 "fieldgw recording")
         att = {a.name: a.data for a in rec.attachments()}
         where = "attachment mission.toml"
         try:
@@ -385,7 +387,7 @@ def _plan_topics(rec: Any) -> tuple[dict[str, str], dict[str, str]]:
 def _alive_of(payload: bytes) -> bool | None:
     try:
         doc = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         return None
     v = doc.get("alive") if isinstance(doc, dict) else None
     return v if isinstance(v, bool) else None

@@ -25,7 +25,7 @@ from typing import Annotated, Any
 import msgspec
 import numpy as np
 
-from adapters.errors import BadRecordError
+from adapters.errors import BadRecordError, RecordingError
 from adapters.mcap_read import Recording
 from adapters.topics import ATTACHMENT_FIELD, METADATA_MISSION, TOPIC_PLANNER_STEP
 from planner.errors import InputError
@@ -38,6 +38,7 @@ __all__ = [
     "MissionMeta",
     "RecordedStep",
     "decode_step",
+    "require_records",
     "read_steps",
     "check_steps",
     "mission_meta",
@@ -215,6 +216,24 @@ def decode_step(data: bytes, path: str, index: int, t_ns: int, *,
         raise BadRecordError(path, TOPIC_PLANNER_STEP, f"inputs.plan names UGV {bad[0]}, "
                              f"there are {n}", index, t_ns)
     return RecordedStep(index, t_ns, rec, raw)
+
+
+def require_records(rec: Recording) -> None:
+    """The recording holds something: a channel, metadata or an attachment.
+
+    Raises
+    ------
+    RecordingError
+        Nothing was recorded (the MCAP magic alone, or a header and no record after it):
+        one line with the path and the file's size.
+    """
+    if not rec.empty:
+        return
+    end = rec.end_state
+    what = ("only the MCAP magic" if end.file_bytes <= 8 else
+            "no channel, metadata or attachment")
+    raise RecordingError(f"{rec.path}: an empty recording ({end.file_bytes} bytes, {what}): "
+                         "nothing to read")
 
 
 def read_steps(rec: Recording, *, require_decisions: bool = False) -> list[RecordedStep]:

@@ -27,6 +27,7 @@ from gateway.recordings.contents import (
     read_steps,
     recorded_field,
     recorded_params,
+    require_records,
     same_graph,
 )
 from planner.field import Field
@@ -51,9 +52,12 @@ def load_steps(rec: Recording, *, with_field: bool = True,
 
     Raises
     ------
+    RecordingError
+        Nothing was recorded (see :func:`~gateway.recordings.contents.require_records`).
     BadRecordError
         One line naming the channel, the record and the problem.
     """
+    require_records(rec)
     steps = read_steps(rec, require_decisions=require_decisions)
     if with_field:
         meta = mission_meta(rec)
