@@ -22,7 +22,8 @@ from planner.errors import InputError
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-_TOP = ["demo", "run", "simulate", "replay", "inspect", "plot", "field", "bridge", "status"]
+_TOP = ["demo", "run", "simulate", "replay", "inspect", "plot", "field", "bridge", "ros2_bridge",
+        "status"]
 _MOCK = ["mock_uav", "mock_ugv"]
 
 

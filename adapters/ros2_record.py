@@ -1,0 +1,139 @@
+"""Record the ROS 2 traffic of the ROS 2 bridge to MCAP, as ``ros2 bag`` would (docs/ros2.md).
+
+One file ``ros2-bridge-YYYYmmdd-HHMMSS.mcap`` (UTC; ``-1``, ``-2``... when taken), profile
+``ros2``, one channel per ROS topic and direction: the topic name as ROS names it
+(``/ugv1/odom``), message encoding ``cdr``, schema encoding ``ros2msg`` named
+``pkg/msg/Type`` with the full definition (rosbags' ``generate_msgdef``), so Foxglove,
+``ros2 bag`` (rosbag2_storage_mcap) and rosbags read it. Each message is the sample's payload
+byte for byte; ``log_time`` is the receive (or send) time, ``publish_time`` the publisher's
+source timestamp from the rmw_zenoh attachment. Channel metadata: ``zenoh_key``,
+``direction`` (``in``/``out``), ``type_hash``. Only samples that decoded are recorded: a
+sample rejected by the bridge is counted and logged, not written under a schema it breaks.
+
+Chunks are zstd-compressed; the open chunk goes to the OS at least every ``flush_interval_s``
+so a killed bridge leaves a readable file up to then. Thread-safe (one lock): zenoh calls it
+from its threads.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+from typing import IO
+
+from mcap.writer import CompressionType, Writer
+
+from adapters.errors import RecordingError
+from adapters.ros2_wire import message_definition, ros_type
+
+__all__ = ["Ros2Recorder"]
+
+
+def _create(folder: Path, t_ns: int) -> tuple[Path, IO[bytes]]:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(t_ns / 1e9))
+    for i in range(1000):
+        path = folder / (f"ros2-bridge-{stamp}" + (f"-{i}" if i else "") + ".mcap")
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise RecordingError(f"{path}: cannot create recording: {e.strerror}") from e
+        return path, os.fdopen(fd, "wb")
+    raise RecordingError(f"{folder}: cannot create recording: too many files named {stamp}")
+
+
+class Ros2Recorder:
+    """One MCAP file of ROS 2 messages. Open with :meth:`open`; :meth:`close` at the end.
+
+    Attributes
+    ----------
+    path : Path
+    counts : dict of str to int
+        Messages written per topic.
+    """
+
+    def __init__(self, path: Path, stream: IO[bytes], writer: Writer,
+                 flush_interval_s: float) -> None:
+        self.path = path
+        self._stream = stream
+        self._writer = writer
+        self._lock = threading.Lock()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._flush_s = flush_interval_s
+        self._next_flush = time.monotonic() + flush_interval_s
+        self._open = True
+        self.counts: dict[str, int] = {}
+
+    @classmethod
+    def open(cls, folder: str | os.PathLike[str], metadata: dict[str, str],
+             flush_interval_s: float = 0.5) -> Ros2Recorder:
+        """Create the file in ``folder`` (made if missing), with ``metadata`` as the
+        ``ros2_bridge`` metadata record."""
+        d = Path(folder)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise RecordingError(f"{d}: cannot create recording folder: {e.strerror}") from e
+        path, stream = _create(d, time.time_ns())
+        try:
+            w = Writer(stream, compression=CompressionType.ZSTD, enable_crcs=True)
+            w.start(profile="ros2", library="fieldgw ros2-bridge")
+            w.add_metadata("ros2_bridge", {str(k): str(v) for k, v in metadata.items()})
+            w.flush()
+        except OSError as e:
+            stream.close()
+            raise RecordingError(f"{path}: cannot write recording: {e.strerror}") from e
+        return cls(path, stream, w, flush_interval_s)
+
+    def _channel(self, topic: str, typename: str, direction: str, key: str) -> int:
+        ck = (topic, direction)
+        cid = self._channels.get(ck)
+        if cid is None:
+            sid = self._schemas.get(typename)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=typename, encoding="ros2msg",
+                    data=message_definition(typename).encode())
+                self._schemas[typename] = sid
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding="cdr", schema_id=sid,
+                metadata={"zenoh_key": key, "direction": direction,
+                          "type_hash": ros_type(typename).hash})
+            self._channels[ck] = cid
+        return cid
+
+    def write(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
+              log_time_ns: int, publish_time_ns: int) -> None:
+        """Record one sample (dropped after :meth:`close`)."""
+        with self._lock:
+            if not self._open:
+                return
+            cid = self._channel(topic, typename, direction, key)
+            try:
+                self._writer.add_message(cid, log_time_ns, payload, publish_time_ns)
+                self.counts[topic] = self.counts.get(topic, 0) + 1
+                if time.monotonic() >= self._next_flush:
+                    self._next_flush = time.monotonic() + self._flush_s
+                    self._writer.flush()
+            except OSError as e:
+                self._open = False
+                raise RecordingError(f"{self.path}: write failed: {e.strerror}") from e
+
+    def close(self) -> None:
+        """Write the summary and close the file. Idempotent."""
+        with self._lock:
+            if not self._open:
+                return
+            self._open = False
+            try:
+                self._writer.finish()
+                self._stream.flush()
+                os.fsync(self._stream.fileno())
+            except OSError as e:
+                raise RecordingError(f"{self.path}: cannot finish: {e.strerror}") from e
+            finally:
+                self._stream.close()
