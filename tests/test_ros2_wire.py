@@ -3,6 +3,7 @@ the robot translator on fake time (adapters/ros2_nav.py) and the ROS 2 recording
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import pytest
@@ -182,10 +183,8 @@ def test_cdr_round_trips_and_bad_input() -> None:
 @given(st.binary(max_size=900))
 def test_random_bytes_decode_or_raise_decode_error(data: bytes) -> None:
     for dec in (decode_odom, decode_fix, decode_goal):
-        try:
+        with contextlib.suppress(DecodeError):
             dec(b"\x00\x01\x00\x00" + data)
-        except DecodeError:
-            pass
 
 
 def test_ros_type_names() -> None:
