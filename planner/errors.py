@@ -14,7 +14,9 @@ Every ``InputError`` renders as one line that names the file, the location in it
 
 from __future__ import annotations
 
-__all__ = ["PlannerError", "InputError", "FieldError", "ScenarioError", "PlanningError"]
+import re
+
+__all__ = ["PlannerError", "InputError", "one_line", "FieldError", "ScenarioError", "PlanningError"]
 
 
 class PlannerError(Exception):
@@ -39,7 +41,16 @@ class InputError(PlannerError):
         self.where = where
         self.problem = problem
         loc = f"{source}: {where}: " if where else f"{source}: "
-        super().__init__(loc + problem)
+        super().__init__(one_line(loc + problem))
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def one_line(text: str) -> str:
+    """``text`` with every control character escaped (``\\n``, ``\\x1f``), so that a key or
+    value taken from a hostile file cannot break the message over several lines."""
+    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], text)
 
 
 class FieldError(InputError):

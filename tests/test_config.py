@@ -13,7 +13,7 @@ from typing import Any, get_type_hints
 
 import msgspec
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from gateway.config import (
@@ -549,6 +549,10 @@ def _docs(draw: Any) -> dict[str, Any]:
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(_docs())
+# found by hypothesis: a key with a newline, a TOML date, a control character zenoh echoes
+@example(doc={"zenoh": {"access_control": {"\n": dt.date(2000, 1, 1)}}})
+@example(doc={"zenoh": {"access_control": {"\n": 0}}})
+@example(doc={"zenoh": {"access_control": {"\x1f": 0}}})
 def test_random_configs_parse_or_raise_input_error(tmp_path_factory, doc):
     d = tmp_path_factory.getbasetemp()
     try:

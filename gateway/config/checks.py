@@ -9,6 +9,7 @@ caller turns into the one :class:`~planner.errors.InputError` line.
 from __future__ import annotations
 
 import ipaddress
+import json
 import math
 import re
 from collections.abc import Callable
@@ -205,7 +206,11 @@ def _tidy_zenoh(problem: str) -> str:
     if m is None:
         return problem
     head = problem.split(": Json5Err", 1)[0].split(": Str(", 1)[0]
-    return f"{head}: {m.group(1).encode().decode('unicode_escape')}"
+    try:
+        msg = json.loads(f'"{m.group(1)}"')     # Rust's debug escapes are JSON's, mostly
+    except ValueError:
+        msg = m.group(1)
+    return f"{head}: {msg}"
 
 
 def _zenoh_settings(z: ZenohSection) -> dict[str, Any]:
