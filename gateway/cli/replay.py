@@ -27,7 +27,10 @@ def add_parser(sub: Any) -> None:
                        description="--check: feed the recorded inputs (MAVLink datagrams, UGV "
                                    "states and presence, timer ticks, plan completions, route "
                                    "plans) through the same mission core with the recorded "
-                                   "clock and compare every waypoint and every planner step "
+                                   "clock, solve every plan job again, take the route plans "
+                                   "(OR-tools, not reproducible) from the recording after "
+                                   "checking each against the field and the replayed request, "
+                                   "and compare every waypoint and every planner step "
                                    "(exit 1 at the first divergence, naming the message and "
                                    "the field; --planner-only: re-run the planner steps "
                                    "alone). --live: re-send, in one time-ordered "
@@ -174,14 +177,15 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
     from gateway.core.mission import Mission
     from gateway.core.planning import Solver
     from gateway.core.replay import Recorded, merge_inputs, replay
-    from gateway.recordings.contents import mission_meta, recorded_field
+    from gateway.recordings.contents import mission_meta, recorded_field, require_records
     from gateway.recordings.resume import load_steps
 
+    t0 = time.perf_counter()
     rec = open_recording(path, verify=True)
     try:
         # Every check that can refuse the file comes before the fall-back note, so that a
         # refused file gives one line (exit 2) and nothing else.
-        load_steps(rec, require_decisions=True)   # empty file, hostile steps: exit 2, one line
+        require_records(rec)
         meta = mission_meta(rec)
         f = recorded_field(rec, meta, first=True)   # a survey may rebuild it (FieldRebuilt)
         if f is None:
@@ -189,6 +193,7 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
                                  "fieldgw recording")
         topics = {c.topic for c in rec.channels()}
         if TOPIC_GATEWAY_EVENTS not in topics:
+            load_steps(rec, require_decisions=True)   # hostile steps: exit 2, one line
             rec.close()
             print(f"{path}: recorded before whole-gateway replay (no {TOPIC_GATEWAY_EVENTS}): "
                   "checking the planner steps only", file=sys.stderr)
@@ -212,33 +217,41 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
             from adapters.mavlink_signing import load_signing_key
 
             key = load_signing_key(args.signing_key)
-        mission = Mission(f, cfg.ugvs, cfg.params, cfg.starts, settings_from(cfg, key))
-        solver = Solver(f, cfg.params)
-        datagrams = [(t, bytes(d)) for _tp, t, d in rec.messages([TOPIC_MAVLINK])]
+        # One pass over the file for every channel the check reads (each pass decompresses
+        # and parses every chunk: nine passes took as long as the replay itself).
+        wp_of = {ugv_waypoint_topic(cfg.field_id, u): u for u in cfg.ugvs}
+        read: dict[str, list[tuple[int, bytes]]] = {
+            t: [] for t in (TOPIC_MAVLINK, TOPIC_GATEWAY_EVENTS, TOPIC_PLANNER_ROUTES,
+                            TOPIC_PLANNER_STEP, *wp_of)}
+        for tp, t, d in rec.messages(list(read)):
+            read[tp].append((t, bytes(d)))
+        load_steps(rec, require_decisions=True, data=read[TOPIC_PLANNER_STEP])
         events = []
-        for i, (_tp, t, d) in enumerate(rec.messages([TOPIC_GATEWAY_EVENTS])):
+        for i, (t, d) in enumerate(read[TOPIC_GATEWAY_EVENTS]):
             try:
-                events.append(decode_record(bytes(d)))
+                events.append(decode_record(d))
             except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as e:
                 raise BadRecordError(str(path), TOPIC_GATEWAY_EVENTS, str(e), i, t) from None
         routes: dict[int, tuple[Any, str]] = {}
-        for i, (_tp, t, d) in enumerate(rec.messages([TOPIC_PLANNER_ROUTES])):
+        for i, (t, d) in enumerate(read[TOPIC_PLANNER_ROUTES]):
             try:
-                r = msgspec.json.decode(bytes(d))
+                r = msgspec.json.decode(d)
                 routes[int(r["job"])] = (r.get("routes"), str(r.get("error") or ""))
             except (msgspec.DecodeError, KeyError, TypeError, ValueError, RecursionError) as e:
                 raise BadRecordError(str(path), TOPIC_PLANNER_ROUTES, f"not a route record "
                                      f"({e})", i, t) from None
-        waypoints = {u: [Recorded(tp, i, t, bytes(d)) for i, (tp, t, d) in enumerate(
-            rec.messages([ugv_waypoint_topic(cfg.field_id, u)]))] for u in cfg.ugvs}
-        steps = [Recorded(tp, i, t, bytes(d)) for i, (tp, t, d) in
-                 enumerate(rec.messages([TOPIC_PLANNER_STEP]))]
+        waypoints = {u: [Recorded(tp, i, t, d) for i, (t, d) in enumerate(read[tp])]
+                     for tp, u in wp_of.items()}
+        steps = [Recorded(TOPIC_PLANNER_STEP, i, t, d)
+                 for i, (t, d) in enumerate(read[TOPIC_PLANNER_STEP])]
+        datagrams = read[TOPIC_MAVLINK]
         result = rec.metadata().get("result", {})
         span = rec.time_span()
         end = rec.end_state
     finally:
         rec.close()
-    t0 = time.perf_counter()
+    mission = Mission(f, cfg.ugvs, cfg.params, cfg.starts, settings_from(cfg, key))
+    solver = Solver(f, cfg.params)
     rep = replay(mission, solver, merge_inputs(datagrams, events), waypoints, steps, routes,
                  cfg.field_id)
     wall = time.perf_counter() - t0
@@ -254,8 +267,8 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
         return 1
     real = (span[1] - span[0]) / 1e9 if span else 0.0
     speed = f", {real / wall:.0f}x real time" if wall > 0 and real > 0 else ""
-    print(f"{path}: whole gateway replayed, {what} identical ({wall:.2f} s for {real:.1f} s "
-          f"of mission{speed}){_partial_note(end)}")
+    print(f"{path}: whole gateway replayed, {what} identical; {rep.checked()} ({wall:.2f} s "
+          f"for {real:.1f} s of mission{speed}, reading the file included){_partial_note(end)}")
     return _partial_exit(path, end, args, what)
 
 

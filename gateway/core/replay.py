@@ -9,9 +9,11 @@ to compare: every waypoint of ``/zenoh/out/.../waypoint`` and every ``/planner/s
 The core is fed with the recorded clock. Its plan requests are solved here, in process, with
 :func:`gateway.core.planning.solve` (the planner worker's code) and answered at the recorded
 completion time with the recorded decision time; route requests are answered with the
-recorded route plans (OR-tools is time-budgeted, so it is not re-run). Each waypoint must be
+recorded route plans (OR-tools is time-budgeted, so it is not re-run), each checked first
+against the field and the replayed request (:func:`check_route_plan`). Each waypoint must be
 byte-identical to the recorded one, each step record too; the first difference stops the
-check, naming the message and the field.
+check, naming the message and the field. :meth:`ReplayReport.checked` says in words what was
+solved again and what was taken from the recording.
 """
 
 from __future__ import annotations
@@ -22,16 +24,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import msgspec
+import numpy as np
 
-from adapters.topics import TOPIC_PLANNER_STEP, ugv_waypoint_topic
+from adapters.topics import TOPIC_PLANNER_ROUTES, TOPIC_PLANNER_STEP, ugv_waypoint_topic
 from adapters.zenoh_payloads import encode_waypoint
 
-from .actions import FieldChanged, Finish, Record, RequestPlan, SendWaypoint
+from .actions import FieldChanged, Finish, Record, RequestPlan, RequestRoutes, SendWaypoint
 from .events import EventRecord, MavlinkIn, PlanDone, RoutesDone
 from .mission import Mission
-from .planning import PlanJob, Solver
+from .planning import PlanJob, RouteJob, Solver
 
-__all__ = ["Recorded", "Divergence", "ReplayReport", "replay", "merge_inputs"]
+__all__ = ["Recorded", "Divergence", "ReplayReport", "replay", "merge_inputs",
+           "check_route_plan"]
 
 _json = msgspec.json.Encoder()
 _any = msgspec.json.Decoder()
@@ -70,9 +74,16 @@ class ReplayReport:
     waypoints: int = 0
     steps: int = 0
     plans_solved: int = 0
+    routes_checked: int = 0
     divergence: Divergence | None = None
     unmatched: list[str] = field(default_factory=list)   # outputs one side has, not the other
     finished: str = ""
+
+    def checked(self) -> str:
+        """What was re-computed and what was taken from the recording, in words."""
+        return (f"{self.plans_solved} plan jobs solved again; {self.routes_checked} route "
+                "plans taken from the recording and checked against the field and the "
+                "replayed route requests (not solved again)")
 
 
 def _short(v: Any, n: int = 120) -> str:
@@ -137,6 +148,61 @@ def _compare(message: str, recorded: bytes, replayed: bytes) -> Divergence | Non
     return Divergence(message, d[0], d[1], d[2])
 
 
+_ROUTE_COST_TOL_M = 1e-3        # the recorded costs are rounded to 0.1 mm
+_ROUTE_COST_WORK = 20_000_000   # sources x nodes above which the cost bound is straight-line
+
+
+def check_route_plan(routes_json: Any, job: RouteJob, solver: Solver) -> str:
+    """What is wrong with a recorded route plan as the answer to the replayed ``job``
+    ("" when nothing is), without solving it again (OR-tools is time-budgeted: its answer
+    is not reproducible, so replay takes the recorded plan and checks it instead):
+
+    - it parses (``RoutePlan.from_json``) and fits the field (``check_plan``: a route per
+      UGV, every node on the field, every rows swath an edge);
+    - it was planned from the request's state: the same coverage, starts and active UGVs,
+      and no route for an inactive UGV;
+    - every route's recorded cost is no less than the metres of shortest paths through its
+      nodes under the request's weights (recomputed from the graph: the cost is J, metres
+      plus turns under those weights, so it cannot be less). On a large field, where those
+      shortest paths would cost more than the check saves, the bound is the straight-line
+      metres between the route's nodes (every edge is at least as long).
+    """
+    from planner.errors import PlanningError
+    from planner.routes import RoutePlan, check_plan, route_cost
+
+    f = solver.f
+    inp = job.inputs
+    try:
+        plan = RoutePlan.from_json(routes_json)
+        check_plan(plan, f, len(inp.positions))
+    except (PlanningError, TypeError) as e:
+        return str(e)
+    if plan.coverage != job.coverage:
+        return f"coverage {plan.coverage!r}, the request's is {job.coverage!r}"
+    if plan.starts != inp.positions:
+        return f"planned from nodes {list(plan.starts)}, the UGVs were at {list(inp.positions)}"
+    if plan.active != inp.active:
+        return f"active UGVs {list(plan.active)}, the request's {list(inp.active)}"
+    for k, r in enumerate(plan.routes):
+        if r and not inp.active[k]:
+            return f"a route for UGV {k}, which was not active"
+    if plan.cost_m and any(plan.routes):
+        w = solver.weights(inp)
+        for k, r in enumerate(plan.routes):
+            if not r:
+                continue
+            pts = [inp.positions[k], *r]
+            if len(set(pts)) * f.n_nodes <= _ROUTE_COST_WORK:
+                low = route_cost(f, w.c, inp.positions[k], r)
+            else:
+                xy = f.xy_m[np.asarray(pts, dtype=np.int64)]
+                low = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+            if plan.cost_m[k] < low - _ROUTE_COST_TOL_M - 1e-9 * low:
+                return (f"route {k} costs {plan.cost_m[k]:.4f} m as recorded, less than the "
+                        f"{low:.4f} m of its shortest paths on the graph")
+    return ""
+
+
 def replay(mission: Mission, solver: Solver, inputs: Iterable[tuple[int, Any]],
            waypoints: dict[str, list[Recorded]], steps: list[Recorded],
            routes: dict[int, tuple[Any, str]], field_id: str) -> ReplayReport:
@@ -161,6 +227,7 @@ def replay(mission: Mission, solver: Solver, inputs: Iterable[tuple[int, Any]],
     """
     rep = ReplayReport()
     jobs: dict[int, tuple[PlanJob, Solver]] = {}      # each job solved on its own field
+    route_jobs: dict[int, tuple[RouteJob, Solver]] = {}
     wp_left = {u: deque(v) for u, v in waypoints.items()}
     st_left = deque(steps)
     for now_ns, ev in inputs:
@@ -182,9 +249,20 @@ def replay(mission: Mission, solver: Solver, inputs: Iterable[tuple[int, Any]],
             got = routes.get(ev.job)
             ev = RoutesDone(ev.job, got[0] if got else None,
                             got[1] if got else ev.error or "route plan not recorded")
+            asked = route_jobs.pop(ev.job, None)
+            if ev.routes is not None and asked is not None:   # else the core drops it
+                why = check_route_plan(ev.routes, asked[0], asked[1])
+                if why:
+                    rep.divergence = Divergence(
+                        f"{TOPIC_PLANNER_ROUTES} route plan of job {ev.job}", "routes",
+                        "a plan that answers the replayed request", why)
+                    return rep
+                rep.routes_checked += 1
         for a in mission.handle(ev, now_ns):
             if isinstance(a, RequestPlan):
                 jobs[a.job.job] = (a.job, solver)
+            elif isinstance(a, RequestRoutes):
+                route_jobs[a.job.job] = (a.job, solver)
             elif isinstance(a, FieldChanged):      # a survey rebuilt the field
                 solver = Solver(a.field, solver.p)
             elif isinstance(a, SendWaypoint):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import math
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -236,11 +237,18 @@ def require_records(rec: Recording) -> None:
                          "nothing to read")
 
 
-def read_steps(rec: Recording, *, require_decisions: bool = False) -> list[RecordedStep]:
-    """Every ``/planner/step`` of the intact part, validated (see :func:`decode_step`)."""
+def read_steps(rec: Recording, *, require_decisions: bool = False,
+               data: Iterable[tuple[int, bytes]] | None = None) -> list[RecordedStep]:
+    """Every ``/planner/step`` of the intact part, validated (see :func:`decode_step`).
+
+    ``data``: the channel's ``(log time, payload)`` pairs when the caller has read them
+    already (in one pass with other channels), else they are read here.
+    """
     path = str(rec.path)
-    return [decode_step(data, path, i, t, require_decisions=require_decisions)
-            for i, (_topic, t, data) in enumerate(rec.messages([TOPIC_PLANNER_STEP]))]
+    if data is None:
+        data = ((t, d) for _topic, t, d in rec.messages([TOPIC_PLANNER_STEP]))
+    return [decode_step(d, path, i, t, require_decisions=require_decisions)
+            for i, (t, d) in enumerate(data)]
 
 
 def check_steps(steps: list[RecordedStep], n_nodes: int, path: str) -> None:

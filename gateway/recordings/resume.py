@@ -8,6 +8,7 @@ with one line. See docs/mcap.md.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -42,13 +43,15 @@ class _StateNode(msgspec.Struct):
 _STATE = msgspec.json.Decoder(_StateNode)
 
 
-def load_steps(rec: Recording, *, with_field: bool = True,
-               require_decisions: bool = False) -> list[RecordedStep]:
+def load_steps(rec: Recording, *, with_field: bool = True, require_decisions: bool = False,
+               data: Iterable[tuple[int, bytes]] | None = None) -> list[RecordedStep]:
     """The validated ``/planner/step`` records of an open recording.
 
     With ``with_field`` and a ``field.geojson`` attachment, the field, the origin and the
     ``mission.toml`` planner table are validated too, and every node a step names must exist
     in that field. ``require_decisions``: every step must carry ``moves`` and ``reasons``.
+``data``: the steps' ``(log time, payload)`` pairs, if read already (see
+:func:`~gateway.recordings.contents.read_steps`).
 
     Raises
     ------
@@ -58,7 +61,7 @@ def load_steps(rec: Recording, *, with_field: bool = True,
         One line naming the channel, the record and the problem.
     """
     require_records(rec)
-    steps = read_steps(rec, require_decisions=require_decisions)
+    steps = read_steps(rec, require_decisions=require_decisions, data=data)
     if with_field:
         meta = mission_meta(rec)
         f = recorded_field(rec, meta)
