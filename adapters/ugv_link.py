@@ -53,6 +53,7 @@ from adapters.zenoh_payloads import (
     encode_status,
     encode_waypoint,
     gateway_alive_key,
+    is_away,
     is_known_status,
     parse_ugv_key,
     plan_key,
@@ -378,6 +379,7 @@ class UgvLink:
         self._rlog.reject(where, err)
 
     def _on_state_sample(self, sample: zenoh.Sample) -> None:
+        self._counters.add("rx_samples")
         t_ns = self._clock()
         key = str(sample.key_expr)
         try:
@@ -395,7 +397,9 @@ class UgvLink:
         except DecodeError as e:
             self._reject(key, e)
             return
-        why = self.guard.check(st.ugv, st, t_ns)
+        # a UGV that is away (starting, unavailable, manual) reports no position the gateway
+        # uses (it may have no fix yet): its states are not part of its track
+        why = None if is_away(st.status) else self.guard.check(st.ugv, st, t_ns)
         if why is not None:
             self._reject(key, DecodeError(why, "state moves faster than max_ugv_speed_mps "
                                           f"({self.guard.max_speed_mps:g} m/s) from the last "
@@ -581,6 +585,10 @@ class UgvEndpoint:
         gateway is already up) or drops (False: the gateway closed its link, or it froze or
         lost the network for longer than the lease *its* session announced); called on a
         zenoh thread.
+    alive : bool
+        Declare the UGV's liveliness token now (default). False: publish states only, and
+        declare the token with :meth:`set_alive` once the UGV can drive (the rover bridge
+        during its bring-up, docs/rover-bridge.md).
 
     Attributes
     ----------
@@ -593,7 +601,9 @@ class UgvEndpoint:
     def __init__(self, session: zenoh.Session, field_id: str, ugv: str,
                  on_waypoint: Callable[[Waypoint], None], tap: Tap | None = None,
                  clock: Callable[[], int] = time.time_ns,
-                 on_gateway: Callable[[bool], None] | None = None) -> None:
+                 on_gateway: Callable[[bool], None] | None = None,
+                 alive: bool = True) -> None:
+        self._session = session
         self.field_id = check_id(field_id, "field id")
         self.ugv = check_id(ugv, "UGV id")
         self._on_waypoint = on_waypoint
@@ -614,7 +624,10 @@ class UgvEndpoint:
                                                   encoding=zenoh.Encoding(ENCODING), express=True)
             self._sub = session.declare_subscriber(waypoint_key(self.field_id, self.ugv),
                                                    self._on_sample)
-            self._token = session.liveliness().declare_token(alive_key(self.field_id, self.ugv))
+            self._token: Any = None
+            if alive:
+                self._token = session.liveliness().declare_token(
+                    alive_key(self.field_id, self.ugv))
             self._gw_sub = session.liveliness().declare_subscriber(
                 gateway_alive_key(self.field_id), self._on_gateway_sample, history=True)
         except zenoh.ZError as e:
@@ -623,6 +636,36 @@ class UgvEndpoint:
     @property
     def counters(self) -> dict[str, int]:
         return self._counters.snapshot()
+
+    @property
+    def alive(self) -> bool:
+        """The UGV's liveliness token is declared."""
+        return self._token is not None
+
+    def set_alive(self, alive: bool) -> None:
+        """Declare (True) or undeclare (False) the UGV's liveliness token: the gateway sees
+        the UGV join or leave.
+
+        Raises
+        ------
+        TransportError
+            The session cannot declare it (closed).
+        """
+        if self._closed or alive == (self._token is not None):
+            return
+        if alive:
+            try:
+                self._token = self._session.liveliness().declare_token(
+                    alive_key(self.field_id, self.ugv))
+            except zenoh.ZError as e:
+                raise TransportError(f"zenoh: cannot declare UGV {self.ugv}'s token: "
+                                     f"{e}") from None
+            self._counters.add("token_declared")
+        else:
+            token, self._token = self._token, None
+            with contextlib.suppress(zenoh.ZError):
+                token.undeclare()
+            self._counters.add("token_undeclared")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         t_ns = self._clock()

@@ -58,7 +58,7 @@ __all__ = [
     "decode_waypoint", "decode_state", "decode_plan", "decode_status",
     "payload_schema", "ENCODING", "MAX_PAYLOAD_BYTES", "MAX_FUTURE_NS", "STATUSES",
     "MAX_STATUS_CHARS", "gateway_alive_key", "STATUS_WILDCARD", "parse_status_key",
-    "is_known_status",
+    "is_known_status", "AWAY_STATUSES", "MAX_REASON_CHARS", "is_away",
 ]
 
 ENCODING = "application/json"
@@ -67,9 +67,16 @@ MAX_PAYLOAD_BYTES = 64 * 1024
 #: A sample stamped further than this ahead of the receiver's clock is rejected (``future``).
 MAX_FUTURE_NS = 5_000_000_000
 #: The ``status`` values a UGV may report (docs/zenoh.md). Others are kept and counted.
-STATUSES = frozenset({"idle", "driving", "holding", "fault", "manual"})
+STATUSES = frozenset({"idle", "driving", "holding", "fault", "manual", "starting",
+                      "unavailable"})
+#: Statuses of a UGV that is not the gateway's to drive: not joined yet (``starting``), never
+#: became ready (``unavailable``), taken over by a person (``manual``). The gateway plans
+#: without it while it reports one of them (docs/zenoh.md, "UGV state").
+AWAY_STATUSES = frozenset({"starting", "unavailable", "manual"})
 #: A longer ``status`` string is cut to this many characters.
 MAX_STATUS_CHARS = 64
+#: A longer ``reason`` string is cut to this many characters.
+MAX_REASON_CHARS = 256
 _MAX_SPEED_MPS = 100.0
 _MAX_PATH = 1000
 
@@ -127,13 +134,19 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
     node : int or None
         The node the UGV stands on (reached), else None.
     status : str
-        One of :data:`STATUSES` (``idle``, ``driving``, ``holding``, ``fault``, ``manual``).
-        Any other value is kept as given (the receiver counts it as ``unknown_status``).
+        One of :data:`STATUSES` (``idle``, ``driving``, ``holding``, ``fault``, ``manual``,
+        ``starting``, ``unavailable``). Any other value is kept as given (the receiver counts
+        it as ``unknown_status``). In one of :data:`AWAY_STATUSES` the UGV is not available
+        to the gateway, and ``lat``/``lon`` may be 0 (no fix yet): they are not used then.
     x_m, y_m : float or None
         Position in the field's ENU frame, if the UGV knows it.
     ugv : str
         The UGV id. Optional on the wire (the key names the UGV); when present it must match
         the key. :func:`decode_state` always fills it from the key.
+    reason : str
+        Why the UGV is in its status, in words (``starting``: what it waits for, the
+        autopilot's last refusal; ``manual``: who took it; ``unavailable``: the last reason).
+        Optional (``""``, not sent); cut to :data:`MAX_REASON_CHARS`.
     """
 
     t_ns: int
@@ -146,6 +159,7 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
     x_m: float | None = None
     y_m: float | None = None
     ugv: str = ""
+    reason: str = ""
 
 
 class PlanUgv(msgspec.Struct, frozen=True, forbid_unknown_fields=False):
@@ -202,6 +216,12 @@ UgvEvent = UgvState | UgvJoined | UgvLeft
 def is_known_status(status: str) -> bool:
     """True if ``status`` is one of :data:`STATUSES`."""
     return status in STATUSES
+
+
+def is_away(status: str) -> bool:
+    """True if a UGV reporting ``status`` is not available to the gateway
+    (:data:`AWAY_STATUSES`)."""
+    return status in AWAY_STATUSES
 
 
 # --------------------------------------------------------------------------------------------
@@ -351,7 +371,9 @@ def decode_state(key: str, payload: bytes, now_ns: int | None = None) -> UgvStat
     # counts it (``unknown_status``, see :func:`is_known_status`). Only its length is bounded.
     status = st.status if len(st.status) <= MAX_STATUS_CHARS else st.status[:MAX_STATUS_CHARS]
     heading = st.heading_deg % 360.0
-    return msgspec.structs.replace(st, ugv=ugv, heading_deg=heading, status=status)
+    reason = st.reason if len(st.reason) <= MAX_REASON_CHARS else st.reason[:MAX_REASON_CHARS]
+    return msgspec.structs.replace(st, ugv=ugv, heading_deg=heading, status=status,
+                                   reason=reason)
 
 
 def decode_waypoint(key: str, payload: bytes, now_ns: int | None = None) -> Waypoint:

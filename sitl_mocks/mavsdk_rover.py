@@ -11,6 +11,8 @@ server component sends its HEARTBEAT (``MAV_AUTOPILOT_GENERIC``), TelemetryServe
 - ``COMMAND_LONG`` / ``COMMAND_INT`` ``MAV_CMD_DO_SET_MODE``: custom mode 15 GUIDED, 4 HOLD,
   0 MANUAL (ArduPilot Rover's numbers: a generic autopilot gets the ArduPilot dialogue),
   acknowledged with ``COMMAND_ACK``;
+- ``COMMAND_LONG`` ``MAV_CMD_COMPONENT_ARM_DISARM``: armed or disarmed (acknowledged; MAVSDK's
+  own HEARTBEAT does not show it, so the bridge takes the accepted ARM for it);
 - ``COMMAND_INT`` ``MAV_CMD_DO_REPOSITION``: drive there (acknowledged);
 - ``MISSION_ITEM_INT`` with ``current=2`` in GUIDED: drive there (``MISSION_ACK``).
 
@@ -38,7 +40,7 @@ __all__ = ["MavsdkRover", "main"]
 
 GUIDED, HOLD, MANUAL = 15, 4, 0
 _MODES = {GUIDED, HOLD, MANUAL}
-_CMD_DO_SET_MODE, _CMD_DO_REPOSITION = 176, 192
+_CMD_DO_SET_MODE, _CMD_DO_REPOSITION, _CMD_ARM_DISARM = 176, 192, 400
 _RESULT_ACCEPTED, _RESULT_DENIED = 0, 2
 _MISSION_ACCEPTED, _MISSION_DENIED = 0, 1
 
@@ -66,6 +68,7 @@ class MavsdkRover:
         self.v_mps = 0.0
         self.speed_mps = speed_mps
         self.mode = MANUAL
+        self.armed = False
         self.target: tuple[float, float] | None = None
         self.stop = threading.Event()
         self._lock = threading.Lock()        # MAVSDK calls back on its own threads
@@ -73,6 +76,7 @@ class MavsdkRover:
         self.commands = 0
         self.direct.subscribe_command(_CMD_DO_SET_MODE, self._on_command)
         self.direct.subscribe_command(_CMD_DO_REPOSITION, self._on_command)
+        self.direct.subscribe_command(_CMD_ARM_DISARM, self._on_command)
         self.direct.subscribe_message("MISSION_ITEM_INT", self._on_mission_item)
 
     # -- commands (MAVSDK's threads) --------------------------------------------------------
@@ -96,6 +100,11 @@ class MavsdkRover:
                 ok = mode in _MODES
                 if ok:
                     self._set_mode(mode)
+            elif cmd == _CMD_ARM_DISARM:
+                self.armed = bool(f.get("param1"))
+                if not self.armed:
+                    self.target = None
+                ok = True
             elif cmd == _CMD_DO_REPOSITION:
                 lat, lon = f.get("x"), f.get("y")
                 if msg.message_name == "COMMAND_INT" and isinstance(lat, int | float) \
@@ -133,7 +142,7 @@ class MavsdkRover:
         """Drive toward the target (GUIDED only)."""
         with self._lock:
             self.v_mps = 0.0
-            if self.mode != GUIDED or self.target is None:
+            if self.mode != GUIDED or self.target is None or not self.armed:
                 return
             dx, dy = self.target[0] - self.x_m, self.target[1] - self.y_m
             d = math.hypot(dx, dy)

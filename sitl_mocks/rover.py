@@ -5,15 +5,26 @@ HEARTBEAT at 1 Hz and GLOBAL_POSITION_INT at 10 Hz to the URL (MAVLink 2, sysid 
 accepts from whoever talks back:
 
 - ``SET_MODE`` and ``COMMAND_LONG`` ``MAV_CMD_DO_SET_MODE`` (custom modes 15 GUIDED, 4 HOLD,
-  0 MANUAL), acknowledged with ``COMMAND_ACK``;
+  0 MANUAL, 1 ACRO), acknowledged with ``COMMAND_ACK``; GUIDED is refused
+  (``MAV_RESULT_FAILED``, with a ``STATUSTEXT``) until its EKF uses GPS, as ArduPilot does;
+- ``MAV_CMD_COMPONENT_ARM_DISARM``: refused (``MAV_RESULT_FAILED`` and ``STATUSTEXT``
+  ``Arm: ...``) until its sensors are up, then armed (the HEARTBEAT's
+  ``MAV_MODE_FLAG_SAFETY_ARMED``);
 - ``MISSION_ITEM_INT`` with ``current=2`` (a guided target), acknowledged with
   ``MISSION_ACK`` (accepted in GUIDED, else ``MAV_MISSION_DENIED``);
-- ``COMMAND_INT`` ``MAV_CMD_DO_REPOSITION``, acknowledged with ``COMMAND_ACK``.
+- ``COMMAND_INT`` ``MAV_CMD_DO_REPOSITION``, acknowledged with ``COMMAND_ACK``;
+- ``MAV_CMD_DO_CHANGE_SPEED`` (sets its speed), ``MAV_CMD_SET_MESSAGE_INTERVAL`` (accepted,
+  rates unchanged) and ``PARAM_REQUEST_READ`` of ``WP_RADIUS`` (3 m).
 
-In GUIDED it drives straight toward its target at ``--speed-mps``. ``--ignore-first N`` drops
-the first N commands unanswered (to test the bridge's retries). Prints ``READY rover``, and
-``PEER <sysid> <compid> type=<MAV_TYPE>`` the first time it hears a component's HEARTBEAT
-(the bridge's, for instance).
+It boots like ArduPilot, only faster: ``GPS_RAW_INT`` (no fix, then a 3D fix at 40 % of
+``--boot-s``), ``EKF_STATUS_REPORT`` (constant-position mode, then using GPS at ``--boot-s``)
+and ``SYS_STATUS`` (GPS, AHRS and pre-arm bits) at 2 Hz; it starts in MANUAL, disarmed. It
+drives (straight toward its target at ``--speed-mps``) only in GUIDED and armed.
+``--ignore-first N`` drops the first N mode, arm and target commands unanswered (to test the
+bridge's retries). Prints ``READY rover``, and ``PEER <sysid> <compid> type=<MAV_TYPE>`` the
+first time it hears a component's HEARTBEAT (the bridge's, for instance). Another
+ground station may switch its mode (``SET_MODE`` / ``DO_SET_MODE``) or disarm it, as on a
+real rover.
 
 ``--autopilot px4`` speaks PX4's dialect instead: HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``
 and custom modes as main mode << 16 | sub mode << 24; ``DO_SET_MODE`` takes the main mode in
@@ -42,8 +53,12 @@ from planner.geo import LocalFrame  # noqa: E402
 
 __all__ = ["MockRover", "main", "GUIDED", "HOLD", "MANUAL"]
 
-GUIDED, HOLD, MANUAL = 15, 4, 0
-_MODES = {GUIDED, HOLD, MANUAL}
+GUIDED, HOLD, MANUAL, ACRO = 15, 4, 0, 1
+_MODES = {GUIDED, HOLD, MANUAL, ACRO}
+# EKF_STATUS_REPORT flags: booting (constant-position mode) and using GPS (as ArduPilot SITL)
+_EKF_BOOTING, _EKF_GPS = 0xA7, 0x33F
+# SYS_STATUS sensors: GPS, AHRS, pre-arm check
+_SYS_GPS, _SYS_AHRS, _SYS_PREARM = 0x20, 0x200000, 0x10000000
 #: PX4 custom modes: main mode in bits 16-23, sub mode in bits 24-31.
 PX4_MANUAL, PX4_AUTO, PX4_AUTO_LOITER = 1, 4, 3
 
@@ -57,7 +72,8 @@ class MockRover:
     """The rover's state and its MAVLink handling (one thread)."""
 
     def __init__(self, url: str, lat: float, lon: float, speed_mps: float,
-                 ignore_first: int = 0, sysid: int = 1, autopilot: str = "ardupilot") -> None:
+                 ignore_first: int = 0, sysid: int = 1, autopilot: str = "ardupilot",
+                 boot_s: float = 1.0) -> None:
         self.px4 = autopilot == "px4"
         self.mav = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.m = self.mav.mav
@@ -67,12 +83,26 @@ class MockRover:
         self.v_mps = 0.0
         self.speed_mps = speed_mps
         self.mode = MANUAL
+        self.armed = False
+        self.boot_s = boot_s
         self.target: tuple[float, float] | None = None
         self.ignore_left = ignore_first
         self.stop = threading.Event()
         self.t0 = time.monotonic()
         #: (sysid, compid) -> MAV_TYPE of every component heard by its HEARTBEAT
         self.peers: dict[tuple[int, int], int] = {}
+
+    def booted_s(self) -> float:
+        return time.monotonic() - self.t0
+
+    def gps_fix(self) -> int:
+        return 3 if self.booted_s() >= 0.4 * self.boot_s else 0
+
+    def ekf_ok(self) -> bool:
+        return self.booted_s() >= self.boot_s
+
+    def _text(self, severity: int, text: str) -> None:
+        self.m.statustext_send(severity, text.encode()[:50])
 
     def _ignored(self) -> bool:
         if self.ignore_left > 0:
@@ -90,24 +120,49 @@ class MockRover:
                 self.peers[peer] = int(msg.type)  # type: ignore[attr-defined]
                 print(f"PEER {peer[0]} {peer[1]} type={self.peers[peer]}", flush=True)
             return
-        if t in ("SET_MODE", "COMMAND_LONG", "MISSION_ITEM_INT", "COMMAND_INT") and self._ignored():
+        cmd = getattr(msg, "command", None)
+        if t == "COMMAND_LONG" and cmd == mv.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.m.command_ack_send(cmd, mv.MAV_RESULT_ACCEPTED)
+            return
+        if t == "PARAM_REQUEST_READ":
+            name = str(msg.param_id).strip("\x00")  # type: ignore[attr-defined]
+            if name == "WP_RADIUS":
+                self.m.param_value_send(b"WP_RADIUS", 3.0, mv.MAV_PARAM_TYPE_REAL32, 1, 0)
+            return
+        if (t in ("SET_MODE", "MISSION_ITEM_INT", "COMMAND_INT") or (
+                t == "COMMAND_LONG" and cmd in (mv.MAV_CMD_DO_SET_MODE,
+                                                mv.MAV_CMD_COMPONENT_ARM_DISARM))) \
+                and self._ignored():
             return
         if t == "SET_MODE":
             cm = int(msg.custom_mode)  # type: ignore[attr-defined]
             mode = self._from_px4(cm >> 16 & 0xFF, cm >> 24 & 0xFF) if self.px4 else cm
-            ok = mode in _MODES
-            if ok:
-                self._set_mode(mode)
-            self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE,
-                                    mv.MAV_RESULT_ACCEPTED if ok else mv.MAV_RESULT_DENIED)
-        elif t == "COMMAND_LONG" and msg.command == mv.MAV_CMD_DO_SET_MODE:  # type: ignore[attr-defined]
+            self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE, self._mode_request(mode))
+        elif t == "COMMAND_LONG" and cmd == mv.MAV_CMD_DO_SET_MODE:
             p2, p3 = int(msg.param2), int(msg.param3)  # type: ignore[attr-defined]
             mode = self._from_px4(p2, p3) if self.px4 else p2   # PX4: main, sub mode
-            ok = mode in _MODES
-            if ok:
-                self._set_mode(mode)
-            self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE,
-                                    mv.MAV_RESULT_ACCEPTED if ok else mv.MAV_RESULT_DENIED)
+            self.m.command_ack_send(mv.MAV_CMD_DO_SET_MODE, self._mode_request(mode))
+        elif t == "COMMAND_LONG" and cmd == mv.MAV_CMD_COMPONENT_ARM_DISARM:
+            if msg.param1 == 0:  # type: ignore[attr-defined]
+                self.armed, self.target = False, None
+                self._text(mv.MAV_SEVERITY_INFO, "Disarming motors")
+                res = mv.MAV_RESULT_ACCEPTED
+            elif self.gps_fix() < 3 or not self.ekf_ok():
+                res = mv.MAV_RESULT_FAILED
+                self.m.command_ack_send(cmd, res)
+                self._text(mv.MAV_SEVERITY_CRITICAL, "Arm: AHRS: not using configured AHRS "
+                                                     "type" if self.gps_fix() >= 3 else
+                           "Arm: GPS 1: Bad fix")
+                return
+            else:
+                self.armed = True
+                self._text(mv.MAV_SEVERITY_INFO, "Throttle armed")
+                res = mv.MAV_RESULT_ACCEPTED
+            self.m.command_ack_send(cmd, res)
+        elif t == "COMMAND_LONG" and cmd == mv.MAV_CMD_DO_CHANGE_SPEED:
+            if msg.param2 > 0:  # type: ignore[attr-defined]
+                self.speed_mps = float(msg.param2)  # type: ignore[attr-defined]
+            self.m.command_ack_send(cmd, mv.MAV_RESULT_ACCEPTED)
         elif t == "MISSION_ITEM_INT":
             src = (msg.get_srcSystem(), msg.get_srcComponent())  # type: ignore[attr-defined]
             if self.px4:    # PX4 has no guided mission item: use DO_REPOSITION
@@ -121,10 +176,25 @@ class MockRover:
                 res = mv.MAV_MISSION_DENIED
             self.m.mission_ack_send(src[0], src[1], res, mv.MAV_MISSION_TYPE_MISSION)
         elif t == "COMMAND_INT" and msg.command == mv.MAV_CMD_DO_REPOSITION:  # type: ignore[attr-defined]
+            if not self.ekf_ok():
+                self.m.command_ack_send(mv.MAV_CMD_DO_REPOSITION, mv.MAV_RESULT_FAILED)
+                return
             if self.mode != GUIDED:
                 self._set_mode(GUIDED)
             self._goto(msg.x / 1e7, msg.y / 1e7)  # type: ignore[attr-defined]
             self.m.command_ack_send(mv.MAV_CMD_DO_REPOSITION, mv.MAV_RESULT_ACCEPTED)
+
+    def _mode_request(self, mode: int) -> int:
+        """Switch to ``mode`` if it may be; the COMMAND_ACK result."""
+        mv = mavutil.mavlink
+        if mode not in _MODES:
+            return int(mv.MAV_RESULT_DENIED)
+        if mode == GUIDED and not self.ekf_ok():
+            self._text(mv.MAV_SEVERITY_WARNING, "Mode change to GUIDED failed: requires "
+                                                "position")
+            return int(mv.MAV_RESULT_FAILED)
+        self._set_mode(mode)
+        return int(mv.MAV_RESULT_ACCEPTED)
 
     @staticmethod
     def _from_px4(main: int, sub: int) -> int:
@@ -140,7 +210,7 @@ class MockRover:
         to a DO_REPOSITION target is AUTO.LOITER there too)."""
         if not self.px4:
             return self.mode
-        if self.mode == MANUAL:
+        if self.mode in (MANUAL, ACRO):
             return px4_mode(PX4_MANUAL)
         return px4_mode(PX4_AUTO, PX4_AUTO_LOITER)
 
@@ -156,7 +226,7 @@ class MockRover:
     def step(self, dt_s: float) -> None:
         """Drive toward the target (GUIDED only)."""
         self.v_mps = 0.0
-        if self.mode != GUIDED or self.target is None:
+        if self.mode != GUIDED or self.target is None or not self.armed:
             return
         dx, dy = self.target[0] - self.x_m, self.target[1] - self.y_m
         d = math.hypot(dx, dy)
@@ -184,12 +254,27 @@ class MockRover:
         mv = mavutil.mavlink
         self.m.heartbeat_send(mv.MAV_TYPE_GROUND_ROVER,
                               mv.MAV_AUTOPILOT_PX4 if self.px4 else mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                              mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mv.MAV_MODE_FLAG_SAFETY_ARMED,
-                              self.custom_mode(), mv.MAV_STATE_ACTIVE)
+                              mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                              | (mv.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0),
+                              self.custom_mode(),
+                              mv.MAV_STATE_ACTIVE if self.armed else mv.MAV_STATE_STANDBY)
+
+    def send_health(self) -> None:
+        """GPS_RAW_INT, EKF_STATUS_REPORT, SYS_STATUS: what the bridge's bring-up waits on."""
+        fix, ekf = self.gps_fix(), self.ekf_ok()
+        lat, lon = self.frame.to_geodetic(self.x_m, self.y_m)
+        t_us = int(self.booted_s() * 1e6)
+        self.m.gps_raw_int_send(t_us, fix, int(float(lat) * 1e7) if fix else 0,
+                                int(float(lon) * 1e7) if fix else 0, 0, 65535, 65535, 0,
+                                65535, 10 if fix else 0)
+        self.m.ekf_status_report_send(_EKF_GPS if ekf else _EKF_BOOTING, 0, 0, 0, 0, 0)
+        sensors = _SYS_GPS | _SYS_AHRS | _SYS_PREARM
+        health = (_SYS_GPS if fix else 0) | (_SYS_AHRS | _SYS_PREARM if ekf else 0)
+        self.m.sys_status_send(sensors, sensors, health, 0, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
 
     def run(self) -> None:
         """10 Hz loop until :attr:`stop` is set."""
-        nxt_hb = nxt_pos = last = time.monotonic()
+        nxt_hb = nxt_pos = nxt_health = last = time.monotonic()
         while not self.stop.is_set():
             now = time.monotonic()
             self.step(now - last)
@@ -198,8 +283,12 @@ class MockRover:
                 self.send_heartbeat()
                 nxt_hb += 1.0
             if now >= nxt_pos:
-                self.send_position()
+                if self.ekf_ok():       # like ArduPilot: no position before the EKF has one
+                    self.send_position()
                 nxt_pos += 0.1
+            if now >= nxt_health:
+                self.send_health()
+                nxt_health += 0.5
             while True:
                 msg = self.mav.recv_match(blocking=False)
                 if msg is None:
@@ -218,9 +307,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                    help="which autopilot's modes and commands to speak")
+    p.add_argument("--boot-s", type=float, default=1.0,
+                   help="seconds until the EKF uses GPS (the GPS fix comes at 40 %% of it); "
+                        "ArduPilot SITL needs about 42 s at speedup 1")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
-    rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot)
+    rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
+                      a.boot_s)
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())
     signal.signal(signal.SIGINT, lambda *_: rover.stop.set())
     rover.send_heartbeat()

@@ -7,6 +7,7 @@ MAVSDK's C++ MAVLink), which also shows that MAVSDK discovers the bridge by its 
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -49,9 +50,13 @@ def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_fir
                         "--field-id", "t1", "--mavlink", f"udpin:127.0.0.1:{udp}",
                         "--zenoh-connect", ep, "--ack-timeout-s", "0.3", *flags],
                        "READY ugv1", 30)
-        assert wait_for(lambda: gw.last_state("ugv1") is not None, 10), gw.link.counters
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10), gw.link.counters
         # the bridge is a MAVLink component of its own: the rover hears its HEARTBEAT
         assert rover.wait_line(r"^PEER 250 192 type=18$", 5), rover.history
+        # bring-up: starting (GPS, EKF, ARM) before ready
+        assert bridge.history.index("READY ugv1") > max(
+            i for i, ln in enumerate(bridge.history) if ln.startswith("STATUS ugv1 starting"))
         st0 = gw.last_state("ugv1")
         assert st0.lat == pytest.approx(START[0], abs=1e-6) and st0.status == "idle"
         gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 8.0))
@@ -59,7 +64,7 @@ def test_waypoint_drives_rover_and_state_comes_back(flags: list[str], ignore_fir
         assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
         st = gw.last_state("ugv1")
         x, y = FRAME.to_enu(st.lat, st.lon)
-        assert abs(float(x)) < 0.6 and abs(float(y) - 8.0) < 0.6
+        assert math.hypot(float(x), float(y) - 8.0) <= 1.0     # --arrive-m 1
         assert any(abs(s.heading_deg) < 1 or abs(s.heading_deg - 360) < 1
                    for s in gw.states("ugv1") if s.status == "driving")   # drove north
         # hold: HOLD mode, status holding
@@ -95,7 +100,8 @@ def test_bridge_drives_a_rover_built_on_mavsdk(flags: list[str]) -> None:
                         "--field-id", "t1", "--mavlink", f"udpin:127.0.0.1:{udp}",
                         "--zenoh-connect", ep, "--ack-timeout-s", "0.3", *flags],
                        "READY ugv1", 30)
-        assert wait_for(lambda: gw.last_state("ugv1") is not None, 10), gw.link.counters
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10), gw.link.counters
         assert rover.wait_line(r"^PEER 250 192$", 8), (rover.history, rover.stderr_text()[-800:])
         st0 = gw.last_state("ugv1")
         assert st0.lat == pytest.approx(START[0], abs=1e-6) and st0.status == "idle"
@@ -103,7 +109,7 @@ def test_bridge_drives_a_rover_built_on_mavsdk(flags: list[str]) -> None:
         assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
         st = gw.last_state("ugv1")
         x, y = FRAME.to_enu(st.lat, st.lon)
-        assert abs(float(x) - 6.0) < 0.6 and abs(float(y) - 8.0) < 0.6
+        assert math.hypot(float(x) - 6.0, float(y) - 8.0) <= 1.0
         gw.link.publish_waypoint("ugv1", _wp(2, 5, 6.0, 8.0, hold=True))
         assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
     finally:
@@ -133,3 +139,80 @@ def test_heartbeats_of_ground_stations_and_companions_are_not_taken_for_the_rove
         assert bridge.counters["rx_heartbeat"] == 0
     finally:
         bridge.mav.close()
+
+
+# -- the gateway core's side: a UGV that is starting, unavailable or manual is not the
+# gateway's (docs/zenoh.md, "UGV state"), on fake time
+
+
+def _away_state(rig: object, ugv: str, status: str, reason: str, node: int | None = None) -> object:
+    from adapters.zenoh_payloads import UgvState
+    from gateway.core.events import StateIn
+
+    if node is None:        # no fix yet: lat/lon 0, never used
+        return StateIn(UgvState(rig.now, 0.0, 0.0, 0.0, 0.0, None, status,  # type: ignore[attr-defined]
+                                ugv=ugv, reason=reason))
+    st = rig.state(ugv, node).state  # type: ignore[attr-defined]
+    import msgspec
+    return StateIn(msgspec.structs.replace(st, status=status, reason=reason))
+
+
+def test_core_a_manual_ugv_leaves_its_cells_go_to_the_others_and_it_rejoins_when_driving() -> None:
+    from core_rig import CoreRig
+
+    from gateway.core.events import Joined
+
+    rig = CoreRig()
+    rig.join_all()
+    rig.tick()
+    why = "mode changed to MANUAL (not by the bridge)"
+    acts = rig.feed(_away_state(rig, "ugv2", "manual", why, node=24))
+    assert any(t.startswith(f"ugv2 left (manual: {why})") for t in rig.logs(acts)), rig.logs(acts)
+    s2 = rig.m.by_name["ugv2"]
+    assert not s2.present and s2.away == "manual"
+    st = rig.m.status()["ugvs"]["ugv2"]
+    assert st["present"] is False and st["away"] == "manual" and why in st["reason"]
+    n_logs = len(rig.logs(rig.log))
+    acts = rig.leave("ugv2") + rig.feed(_away_state(rig, "ugv2", "manual", why, node=24))
+    assert len(rig.logs(rig.log)) == n_logs                  # no second "left", no repeat
+    # while manual nothing is sent to it; the cells are the others'
+    t_manual = len(rig.log)
+
+    def drive(rounds: int, who: tuple[str, ...]) -> None:
+        for _ in range(rounds):
+            for ugv in who:
+                s = rig.m.by_name[ugv]
+                if s.present and s.target is not None:
+                    rig.arrive(ugv, s.target)
+            rig.tick()
+            if rig.finish(rig.log):
+                return
+
+    drive(6, ("ugv1", "ugv3"))
+    assert not [w for u, w in rig.waypoints(rig.log[t_manual:]) if u == "ugv2"]
+    assert rig.m.cells.get("ugv2") == 0 and rig.finish(rig.log) is None, rig.m.cells
+    # the token comes back while it still says manual: not planned
+    rig.feed(Joined("ugv2"))
+    assert not rig.m.by_name["ugv2"].present
+    # the operator returns it to GUIDED: the bridge reports idle, it rejoins
+    acts = rig.feed(rig.state("ugv2", 24))
+    assert rig.m.by_name["ugv2"].present and rig.m.by_name["ugv2"].away == ""
+    assert any("ugv2 reports 'idle' again (was manual)" in t for t in rig.logs(acts))
+    drive(400, ("ugv1", "ugv2", "ugv3"))
+    fin = rig.finish(rig.log)
+    assert fin is not None and fin.reason == "covered", rig.logs(rig.log)[-5:]
+    assert [w for u, w in rig.waypoints(rig.log[t_manual:]) if u == "ugv2"]
+
+
+def test_core_a_starting_ugv_is_not_joined_and_does_not_start_the_join_timer() -> None:
+    from core_rig import CoreRig
+
+    rig = CoreRig()
+    acts = rig.feed(_away_state(rig, "ugv1", "starting", "waiting for a 3D GPS fix"))
+    acts += rig.tick(5_000_000_000) + rig.tick(6_000_000_000)
+    assert not rig.m.by_name["ugv1"].present
+    assert not rig.waypoints(acts) and rig.m._first_join_ns is None
+    assert rig.m.status()["ugvs"]["ugv1"]["reason"] == "starting: waiting for a 3D GPS fix"
+    acts = rig.feed(_away_state(rig, "ugv1", "unavailable", "not ready after 120 s"))
+    assert "ugv1 is unavailable: not ready after 120 s" in rig.logs(acts)
+    assert not rig.m.by_name["ugv1"].present

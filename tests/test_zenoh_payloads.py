@@ -98,7 +98,7 @@ def test_unknown_status_keeps_the_state(status: str) -> None:
     assert st.status == status[:MAX_STATUS_CHARS]
     assert not is_known_status(st.status)
     assert all(is_known_status(s) for s in STATUSES)
-    assert {"idle", "driving", "holding", "fault", "manual"} == STATUSES
+    assert {"idle", "driving", "holding", "fault", "manual", "starting", "unavailable"} == STATUSES
 
 
 def test_gateway_and_status_keys() -> None:

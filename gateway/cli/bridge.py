@@ -1,11 +1,15 @@
 """``fieldgw ugv-bridge``: drive a MAVLink rover (ArduPilot / PX4) from its Zenoh waypoints.
 
-Prints ``READY <ugv>`` once the rover was heard and the UGV's token is declared.
+Prints ``READY <ugv>`` once the rover is ready (sensors up, GUIDED, armed) and the UGV's
+token is declared, and ``STATUS <ugv> <status>[: <reason>]`` at every change of the UGV's
+status (``starting``, ``unavailable``, ``manual``, ``idle``, ...). SIGUSR1 asks a rover in
+``manual`` or ``unavailable`` to rejoin (bring-up again). docs/rover-bridge.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -20,10 +24,12 @@ def add_parser(subparsers: Any) -> None:
     """Add ``ugv-bridge``."""
     p = subparsers.add_parser(
         "ugv-bridge", help="drive a MAVLink rover from its Zenoh waypoints",
-        description="Subscribe to fieldgw/<field>/ugv/<ugv>/waypoint, drive the rover over "
-                    "MAVLink (GUIDED + MISSION_ITEM_INT current=2, or DO_REPOSITION; "
-                    "acknowledged, retried), publish its position as the UGV's state and hold "
-                    "its liveliness token while its HEARTBEAT comes.")
+        description="Bring the rover up (3D GPS fix and EKF, then GUIDED and ARM, refusals "
+                    "retried with backoff), hold the UGV's liveliness token while it is ready, "
+                    "drive it to the waypoints on fieldgw/<field>/ugv/<ugv>/waypoint (GUIDED + "
+                    "MISSION_ITEM_INT current=2, or DO_REPOSITION), publish its state, and let "
+                    "go of it (status manual) when someone else changes its mode or disarms "
+                    "it. SIGUSR1: rejoin. See docs/rover-bridge.md.")
     p.add_argument("--ugv", required=True, help="UGV id")
     p.add_argument("--field-id", required=True, help="the mission's field id")
     p.add_argument("--mavlink", required=True, metavar="URL",
@@ -44,8 +50,22 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--ack-timeout-s", type=float, default=0.5)
     p.add_argument("--retries", type=int, default=5)
     p.add_argument("--heartbeat-timeout-s", type=float, default=3.0)
-    p.add_argument("--arrive-m", type=float, default=0.5,
-                   help="report the waypoint's node when this close")
+    p.add_argument("--arrive-m", type=float, default=1.0,
+                   help="report the waypoint's node when the rover's own GLOBAL_POSITION_INT "
+                        "is this close (m; 1)")
+    p.add_argument("--ready-timeout-s", type=float, default=120.0,
+                   help="a rover not ready (GPS, EKF, GUIDED, armed) this long after its first "
+                        "HEARTBEAT is reported unavailable, with the last reason (bring-up "
+                        "goes on; 120)")
+    p.add_argument("--speed-mps", type=float, default=0.0,
+                   help="ground speed set with DO_CHANGE_SPEED each time the rover enters "
+                        "GUIDED (0: its own WP_SPEED / CRUISE_SPEED)")
+    p.add_argument("--backoff-s", type=float, default=1.0,
+                   help="wait after a refused GUIDED or ARM, doubled per refusal (1)")
+    p.add_argument("--backoff-max-s", type=float, default=8.0,
+                   help="the longest wait between bring-up attempts (8)")
+    p.add_argument("--state-hz", type=float, default=10.0,
+                   help="UGV states published per second at most (10)")
     add_zenoh_flags(p)
     p.set_defaults(func=run)
 
@@ -67,20 +87,35 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"{flag} must be {'0' if flag == '--sysid' else '1'}..255, not {v}")
     if not 0 <= args.heartbeat_hz <= 50:
         raise UsageError(f"--heartbeat-hz must be 0..50, not {args.heartbeat_hz}")
+    for flag, v in (("--arrive-m", args.arrive_m), ("--ready-timeout-s", args.ready_timeout_s),
+                    ("--backoff-s", args.backoff_s), ("--backoff-max-s", args.backoff_max_s),
+                    ("--state-hz", args.state_hz)):
+        if not (v > 0 and math.isfinite(v)):
+            raise UsageError(f"{flag} must be > 0, not {v}")
+    if not (0 <= args.speed_mps <= 50):
+        raise UsageError(f"--speed-mps must be 0..50, not {args.speed_mps}")
     opts = BridgeOptions(args.ugv, args.field_id, args.mavlink, args.sysid, args.use_reposition,
                          args.ack_timeout_s, args.retries, args.heartbeat_timeout_s,
                          args.arrive_m, source_system=args.source_sysid,
-                         source_component=args.source_compid, heartbeat_hz=args.heartbeat_hz)
+                         source_component=args.source_compid, heartbeat_hz=args.heartbeat_hz,
+                         ready_timeout_s=args.ready_timeout_s, speed_mps=args.speed_mps,
+                         backoff_s=args.backoff_s, backoff_max_s=args.backoff_max_s,
+                         state_hz=args.state_hz)
     settings = zenoh_settings_from_args(args)
     warning = exposure_warning(settings)
     if warning:
         print(f"fieldgw ugv-bridge: warning: {warning}", file=sys.stderr, flush=True)
     session = open_session(settings, source="--zenoh-* flags")
     try:
+        def on_status(status: str, reason: str) -> None:
+            print(f"STATUS {args.ugv} {status}" + (f": {reason}" if reason else ""), flush=True)
+
         bridge = RoverBridge(session, opts,
-                             on_ready=lambda: print(f"READY {args.ugv}", flush=True))
+                             on_ready=lambda: print(f"READY {args.ugv}", flush=True),
+                             on_status=on_status)
         signal.signal(signal.SIGTERM, lambda *_: bridge.stop())
         signal.signal(signal.SIGINT, lambda *_: bridge.stop())
+        signal.signal(signal.SIGUSR1, lambda *_: bridge.rejoin())
         worker = threading.Thread(target=bridge.run, daemon=True)
         worker.start()
         while worker.is_alive():

@@ -58,7 +58,7 @@ from adapters.topics import (
     TOPIC_UAV_STATE,
 )
 from adapters.tracks import TrackTable
-from adapters.zenoh_payloads import Plan, PlanUgv, UgvState
+from adapters.zenoh_payloads import Plan, PlanUgv, UgvState, is_away
 from planner.field import Field
 from planner.fleet import Reason
 from planner.model import Interest, MudPatch, Params
@@ -380,6 +380,10 @@ class Mission(MissionState):
         s = self.by_name.get(name)
         if s is None:
             return
+        if s.away:        # its token, but it still says it is not ours: its state decides
+            self._log(INFO, f"{name}'s token is back, but it reports {s.away}: not planned "
+                            "until it reports a driving status")
+            return
         back = s.left_before
         s.present = True
         self._log(INFO, f"{name} {'is back: told to hold, then rejoins' if back else 'joined'}")
@@ -388,16 +392,16 @@ class Mission(MissionState):
         self._routes_dirty = self.routes_wanted
         self.plan_needed = True
 
-    def _left(self, name: str) -> None:
+    def _left(self, name: str, why: str = "lost") -> None:
         s = self.by_name.get(name)
-        if s is None:
-            return
+        if s is None or (s.away and not s.present):
+            return                   # already out (it said it is away): nothing to share again
         s.present = False
         s.target = None
         s.node = None            # where it is when it comes back is learnt again
         s.left_before = True
         self.goals[s.index] = None
-        self._log(WARNING, f"{name} left (lost); its cell is shared among the others")
+        self._log(WARNING, f"{name} left ({why}); its cell is shared among the others")
         self._routes_dirty = self.routes_wanted
         self.plan_needed = True
 
@@ -406,12 +410,38 @@ class Mission(MissionState):
         if s is None:
             return
         s.last_t_ns = now_ns
+        if is_away(st.status):
+            self._ugv_away(s, st, now_ns)
+            return
+        if s.away:                  # back from starting / unavailable / manual: it rejoins
+            self._log(INFO, f"{s.name} reports {st.status!r} again (was {s.away})")
+            s.away = s.away_reason = ""
+            if not s.present:
+                self._joined(s.name, now_ns)
         self.position_of(s, st)
         s.present = True
         if self._arrived(s, st, now_ns):
             self.plan_needed = True
         self.note_clearance(s, now_ns)
         self._out.append(RecordVizUgv(s.name, st.lat, st.lon, st.heading_deg, now_ns))
+
+    def _ugv_away(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
+        """A UGV that says it is not the gateway's to drive (``starting``: not joined yet;
+        ``unavailable``; ``manual``: a person took it): it counts as gone, its cell goes to the
+        others, and nothing is sent to it until it reports a driving status again
+        (docs/zenoh.md, "UGV state")."""
+        if st.status != s.away or (st.status != "starting" and st.reason != s.away_reason):
+            level = INFO if st.status == "starting" else WARNING
+            self._log(level, f"{s.name} is {st.status}" + (f": {st.reason}" if st.reason
+                                                            else ""))
+        s.away, s.away_reason = st.status, st.reason
+        if s.present:
+            s.away = ""                          # so that _left does its work once
+            self._left(s.name, f"{st.status}: {st.reason}" if st.reason else st.status)
+            s.away = st.status
+        if st.status == "manual" and (st.lat, st.lon) != (0.0, 0.0):
+            self.position_of(s, st)              # where a person drives it, for the views
+            self._out.append(RecordVizUgv(s.name, st.lat, st.lon, st.heading_deg, now_ns))
 
     def _arrived(self, s: UgvSlot, st: UgvState, now_ns: int) -> bool:
         """Where the UGV stands now; True if it reached a node (it needs a plan)."""

@@ -53,6 +53,8 @@ class UgvSlot:
     holding: bool = False
     reason: str = ""
     left_before: bool = False      # it left once: it is told to hold when it comes back
+    away: str = ""                 # it reports starting / unavailable / manual: not planned
+    away_reason: str = ""          # why, in the UGV's words
 
 
 @dataclass(frozen=True)
@@ -454,8 +456,12 @@ class MissionState:
             "step": self.step_no, "H": self.last_H, "covered_fraction": self.covered_fraction(),
             "visited": int(self.visited[self.todo].sum()), "to_visit": int(self.todo.sum()),
             "ugvs": {s.name: {"present": s.present, "node": s.node, "target": s.target,
-                              "reason": s.reason, "distance_m": round(self.distance_m[s.index], 2),
-                              "cell_size": self.cells.get(s.name)}
+                              "reason": (f"{s.away}: {s.away_reason}" if s.away and
+                                         s.away_reason else s.away or s.reason),
+                              "distance_m": round(self.distance_m[s.index], 2),
+                              "cell_size": self.cells.get(s.name),
+                              **({"away": s.away, "away_reason": s.away_reason}
+                                 if s.away else {})}
                      for s in self.slots},
             "obstacles": len(self.tracks), "uav_link_up": self.link_up,
             "held_by_link": self.held_by_link(),

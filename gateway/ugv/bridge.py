@@ -1,33 +1,37 @@
 """The MAVLink rover bridge: a UGV on Zenoh whose body is an ArduPilot (or PX4) rover.
 
-It listens for the rover's MAVLink (pymavlink ``mavutil`` in one thread), and while the rover's
-HEARTBEAT keeps coming it holds the UGV's liveliness token, publishes each
-GLOBAL_POSITION_INT as the UGV's state, and drives the rover to each waypoint it receives on
-``fieldgw/<field>/ugv/<ugv>/waypoint``:
+The whole behaviour, for users, is in docs/rover-bridge.md; in short, per phase (the UGV's
+``status`` on Zenoh in brackets):
 
-1. GUIDED mode (``COMMAND_LONG MAV_CMD_DO_SET_MODE``, custom mode 15), until COMMAND_ACK;
-2. the target as ``MISSION_ITEM_INT`` with ``current=2`` until MISSION_ACK (or, with
-   ``use_reposition``, ``COMMAND_INT MAV_CMD_DO_REPOSITION`` until COMMAND_ACK).
+1. **connecting** (``starting``): no HEARTBEAT of an autopilot yet (ground stations and
+   companions are never taken for the rover). On a TCP link that closes, the bridge
+   reconnects every second.
+2. **bring-up** (``starting``, then ``unavailable`` after ``ready_timeout_s``): it asks for
+   the streams it needs (``SET_MESSAGE_INTERVAL``), reads ``WP_RADIUS`` and waits until the
+   autopilot reports a 3D GPS fix and an EKF that uses it (:class:`~gateway.ugv.autopilot.Health`).
+   No ARM goes out before that (an ARM that reaches ArduPilot SITL with its first HEARTBEAT
+   crashes it). Then GUIDED (ArduPilot), ``DO_CHANGE_SPEED`` if a speed is set, ARM; each
+   refusal (``COMMAND_ACK`` result, the autopilot's ``STATUSTEXT``) is logged with its reason,
+   carried in the state's ``reason`` and retried with a backoff that doubles up to
+   ``backoff_max_s``. Only when the HEARTBEAT shows the rover armed (and in GUIDED) is the
+   UGV's liveliness token declared: the gateway sees it join.
+3. **ready** (``idle`` / ``driving`` / ``holding``): waypoints drive it (ArduPilot: guided
+   ``MISSION_ITEM_INT`` or ``DO_REPOSITION``; PX4: ``DO_REPOSITION``); the node is reported
+   when the rover's own ``GLOBAL_POSITION_INT`` is within ``arrive_m`` of it. ``hold=true``,
+   and the gateway's liveliness token dropping, put it in HOLD (PX4: AUTO.LOITER) at once.
+4. **manual** (``manual``): someone else changed the mode (MANUAL, ACRO, HOLD the bridge did
+   not set, RTL of a failsafe, ...) or disarmed it. The bridge stops commanding it, drops the
+   token (the gateway shares its cells among the others) and never switches it back. It
+   rejoins when the operator returns it to GUIDED, armed (ArduPilot), or on :meth:`rejoin`
+   (``kill -USR1`` to ``fieldgw ugv-bridge``), which repeats the bring-up.
 
-Each step is retried (``retries`` times, ``ack_timeout_s`` apart) when no answer comes.
-``hold=true`` sets HOLD mode (4).
+A rover whose HEARTBEAT stops for ``heartbeat_timeout_s``, or that rebooted
+(``time_boot_ms`` went back), leaves (token dropped) and goes through bring-up again.
 
 The bridge is a MAVLink component of its own: it sends a HEARTBEAT (``MAV_TYPE_ONBOARD_CONTROLLER``,
 ``MAV_AUTOPILOT_INVALID``; system 250, component 192 by default) at ``heartbeat_hz``, so MAVProxy,
-mavlink-router and MAVSDK list and route to it and the rover's GCS-loss failsafe sees a peer;
-heartbeats of ground stations and other companions are not taken for the rover's
-(docs/mavlink.md).
-
-A PX4 rover (HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``) is driven the PX4 way, which has no
-GUIDED mode and no guided mission item: each waypoint is a ``MAV_CMD_DO_REPOSITION`` (which
-switches the mode itself), and ``hold=true`` sets AUTO.LOITER (``DO_SET_MODE`` with main
-mode 4 in param2 and sub mode 3 in param3). The node reached is reported when the rover is within
-``arrive_m`` of the waypoint. If the heartbeat stops for ``heartbeat_timeout_s`` the token is
-dropped (the gateway sees the UGV leave), and declared again when heartbeats return.
-
-When the gateway's liveliness token ``fieldgw/<field>/gateway/alive`` drops, the rover is put
-in HOLD (PX4: AUTO.LOITER) at once, as for a ``hold=true`` waypoint; it drives again on the
-next waypoint (docs/zenoh.md).
+mavlink-router and MAVSDK list and route to it and the rover's GCS-loss failsafe sees a peer
+(docs/mavlink.md, docs/rover-bridge.md).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import contextlib  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
 import queue  # noqa: E402
@@ -54,16 +59,27 @@ from adapters.ugv_link import UgvEndpoint  # noqa: E402
 from adapters.zenoh_payloads import UgvState, Waypoint  # noqa: E402
 from planner.geo import LocalFrame  # noqa: E402
 
-__all__ = ["BridgeOptions", "RoverBridge", "GUIDED", "HOLD", "PX4_HOLD"]
+from .autopilot import GUIDED, HOLD, Health, mode_name, takeover_reason  # noqa: E402
+
+__all__ = ["BridgeOptions", "RoverBridge", "GUIDED", "HOLD", "PX4_HOLD", "CONNECTING",
+           "STARTING", "READY", "MANUAL"]
 
 log = logging.getLogger(__name__)
-GUIDED, HOLD = 15, 4                    # ArduPilot Rover custom modes
 PX4_HOLD = (4, 3)                       # PX4 main mode AUTO, sub mode LOITER
+CONNECTING, STARTING, READY, MANUAL = "connecting", "starting", "ready", "manual"
+_ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+#: Streams asked for at bring-up (message id -> Hz of the autopilot's clock).
+_STREAMS = {33: 10.0, 24: 2.0, 193: 2.0, 1: 2.0}   # GLOBAL_POSITION_INT, GPS_RAW_INT, EKF, SYS
+#: An autopilot that sent no GPS, EKF or SYS_STATUS report by this many HEARTBEATs is taken
+#: as ready on its position alone (a minimal autopilot; ArduPilot and PX4 send all three).
+_NO_HEALTH_HEARTBEATS = 3
+_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+            4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
 
 @dataclass(frozen=True)
 class BridgeOptions:
-    """Settings of :class:`RoverBridge`."""
+    """Settings of :class:`RoverBridge` (the CLI flags of ``fieldgw ugv-bridge``)."""
 
     ugv: str
     field_id: str
@@ -73,10 +89,16 @@ class BridgeOptions:
     ack_timeout_s: float = 0.5
     retries: int = 5
     heartbeat_timeout_s: float = 3.0
-    arrive_m: float = 0.5
+    arrive_m: float = 1.0            # the node is reached within this of the rover's position
     source_system: int = 250
     source_component: int = 192      # MAV_COMP_ID_ONBOARD_COMPUTER2 (the gateway is 191)
     heartbeat_hz: float = 1.0        # our own HEARTBEAT toward the rover (0: none)
+    ready_timeout_s: float = 120.0   # not ready by then: reported unavailable (still tried)
+    speed_mps: float = 0.0           # DO_CHANGE_SPEED after GUIDED (0: the autopilot's own)
+    backoff_s: float = 1.0           # first wait after a refusal; doubles per refusal
+    backoff_max_s: float = 8.0
+    state_hz: float = 10.0           # UGV states published per second (at most)
+    request_streams: bool = True     # SET_MESSAGE_INTERVAL for the streams bring-up needs
 
 
 class RoverBridge:
@@ -88,34 +110,61 @@ class RoverBridge:
         An open session (with a short ``lease_ms``).
     opts : BridgeOptions
     on_ready : callable, optional
-        Called once the rover was heard and the UGV endpoint declared.
+        Called once, the first time the rover is ready (armed, GUIDED) and the UGV's token
+        declared.
+    on_status : callable, optional
+        ``on_status(status, reason)`` at each change of the UGV's status or reason
+        (``starting``, ``unavailable``, ``manual``, ``idle``, ...).
     """
 
     def __init__(self, session: zenoh.Session, opts: BridgeOptions,
-                 on_ready: Callable[[], None] | None = None) -> None:
+                 on_ready: Callable[[], None] | None = None,
+                 on_status: Callable[[str, str], None] | None = None) -> None:
         self.session = session
         self.opts = opts
         self.on_ready = on_ready
-        try:
-            self.mav = mavutil.mavlink_connection(opts.mavlink_url,
-                                                  source_system=opts.source_system,
-                                                  source_component=opts.source_component)
-        except OSError as e:
-            raise TransportError(f"mavlink: cannot open {opts.mavlink_url}: {e}") from None
+        self.on_status = on_status
         self.counters: Counter[str] = Counter()
         self._wps: queue.Queue[Waypoint] = queue.Queue()
         self._stop = threading.Event()
+        self._rejoin = threading.Event()
         self._endpoint: UgvEndpoint | None = None
         self._sysid = opts.target_sysid
         self._last_hb = 0.0
         self._next_own_hb = 0.0
+        self._link_dead = False
+        self._next_connect = 0.0
+        self.mav: Any = None
+        self._open_link(raise_errors=True)
         self.mode: int | None = None
+        self.armed = False
+        self._was_armed = False          # the HEARTBEAT showed it armed since we armed it
+        self._arm_acked = False          # an ARM was accepted (autopilots that never say)
         self.px4 = False
+        self.autopilot = -1
+        self.health = Health()
+        self.phase = CONNECTING
+        self.reason = f"no HEARTBEAT from an autopilot on {opts.mavlink_url} yet"
+        self.unavailable = False
+        self._phase_t = time.monotonic()
+        self._bringup_t = time.monotonic()
+        self._next_try = 0.0
+        self._refusals = 0
+        self._hb_count = 0
+        self._commanding = False         # our own command in flight: HEARTBEATs not judged
+        self._takeover: str | None = None
         self.target: Waypoint | None = None
         self.node: int | None = None
         self.holding = False
         self._frame: LocalFrame | None = None
+        self._pos: Any = None
+        self._next_state = 0.0
+        self._published: tuple[str, str] | None = None
         self._gateway_lost = threading.Event()
+        self.wp_radius_m: float | None = None
+        self.ready_s: float | None = None    # bring-up time of the last bring-up
+
+    # -- control from other threads -----------------------------------------------------------
 
     def _on_gateway(self, alive: bool) -> None:
         """The gateway's token (zenoh thread): a drop asks the main loop to hold the rover."""
@@ -125,7 +174,49 @@ class RoverBridge:
     def stop(self) -> None:
         self._stop.set()
 
-    # -- MAVLink in ------------------------------------------------------------------------
+    def rejoin(self) -> None:
+        """A person says the rover is the bridge's again (``kill -USR1``): from ``manual`` or
+        ``unavailable``, bring-up is repeated (GUIDED, arm) and the UGV rejoins."""
+        self._rejoin.set()
+
+    # -- the MAVLink link --------------------------------------------------------------------
+
+    def _open_link(self, raise_errors: bool = False) -> bool:
+        url = self.opts.mavlink_url
+        try:
+            self.mav = mavutil.mavlink_connection(url, source_system=self.opts.source_system,
+                                                  source_component=self.opts.source_component,
+                                                  retries=0)
+        except (OSError, ConnectionError) as e:
+            if raise_errors and not url.startswith("tcp:"):
+                raise TransportError(f"mavlink: cannot open {url}: {e}") from None
+            self.counters["connect_failed"] += 1
+            self.mav = None
+            return False
+        # pymavlink would print and loop on a closed TCP link: we reconnect ourselves
+        if isinstance(self.mav, mavutil.mavtcp):
+            self.mav.handle_eof = self.mav.handle_disconnect = self._on_link_closed
+        self._link_dead = False
+        return True
+
+    def _on_link_closed(self) -> None:
+        if not self._link_dead:
+            log.warning("mavlink: %s closed by the autopilot", self.opts.mavlink_url)
+            self.counters["link_closed"] += 1
+        self._link_dead = True
+
+    def _reconnect(self, now: float) -> None:
+        """A closed TCP link: close it and try again once a second."""
+        if now < self._next_connect:
+            return
+        self._next_connect = now + 1.0
+        if self.mav is not None:
+            with contextlib.suppress(OSError):
+                self.mav.close()
+            self.mav = None
+        if self._open_link():
+            log.info("mavlink: %s connected again", self.opts.mavlink_url)
+            self.counters["reconnected"] += 1
 
     def _send_heartbeat(self) -> None:
         """Our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) at ``heartbeat_hz``: routers and MAVSDK
@@ -133,7 +224,7 @@ class RoverBridge:
         from :meth:`_recv`, so also while a command waits for its answer."""
         hz = self.opts.heartbeat_hz
         now = time.monotonic()
-        if hz <= 0 or now < self._next_own_hb:
+        if hz <= 0 or now < self._next_own_hb or self.mav is None or self._link_dead:
             return
         self._next_own_hb = max(self._next_own_hb + 1.0 / hz, now)
         mv = mavutil.mavlink
@@ -146,8 +237,16 @@ class RoverBridge:
             log.debug("heartbeat not sent: %s", e)
 
     def _recv(self, timeout_s: float) -> Any:
+        if self.mav is None or self._link_dead:
+            time.sleep(min(timeout_s, 0.05))
+            return None
         self._send_heartbeat()
-        msg = self.mav.recv_match(blocking=True, timeout=min(timeout_s, 0.2))
+        try:
+            msg = self.mav.recv_match(blocking=True, timeout=min(timeout_s, 0.2))
+        except OSError as e:
+            log.warning("mavlink: %s: %s", self.opts.mavlink_url, e)
+            self._on_link_closed()
+            return None
         if msg is None or msg.get_type() == "BAD_DATA":
             return None
         if self._sysid and msg.get_srcSystem() != self._sysid:
@@ -156,42 +255,260 @@ class RoverBridge:
         self._dispatch(msg)
         return msg
 
+    def _send(self, what: str, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+            self.counters[f"tx_{what}"] += 1
+        except OSError as e:
+            self.counters[f"tx_{what}_failed"] += 1
+            log.debug("%s not sent: %s", what, e)
+
     def _dispatch(self, msg: Any) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT":
-            if (msg.type in (mavutil.mavlink.MAV_TYPE_GCS,
-                             mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
-                    or msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID):
-                return                 # a ground station or a companion (another bridge)
-            if not self._sysid:
-                self._sysid = msg.get_srcSystem()
-            self.mav.target_system = self._sysid
-            self.mav.target_component = msg.get_srcComponent()
-            self._last_hb = time.monotonic()
-            self.mode = int(msg.custom_mode)
-            px4 = msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
-            if px4 != self.px4:
-                self.px4 = px4
-                log.info("rover sysid %d is %s", msg.get_srcSystem(),
-                         "PX4: waypoints as DO_REPOSITION, hold as AUTO.LOITER" if px4
-                         else "ArduPilot")
-            self.counters["rx_heartbeat"] += 1
-            if self._endpoint is None:
-                self._endpoint = UgvEndpoint(self.session, self.opts.field_id, self.opts.ugv,
-                                             self._wps.put, on_gateway=self._on_gateway)
-                log.info("rover sysid %d heard: UGV %s is alive", self._sysid, self.opts.ugv)
-                if self.on_ready is not None:
-                    self.on_ready()
-                    self.on_ready = None
-        elif t == "GLOBAL_POSITION_INT" and self._endpoint is not None:
+            self._on_heartbeat(msg)
+            return
+        if self.phase == CONNECTING:
+            return
+        text = self.health.update(msg, time.monotonic())
+        if text is not None:
+            log.info("autopilot says: %s", text)
+            self.counters["rx_statustext"] += 1
+        if t == "GLOBAL_POSITION_INT":
             self.counters["rx_position"] += 1
-            self._publish(msg)
+            self._position(msg)
+        elif t == "PARAM_VALUE":
+            name = str(msg.param_id).strip("\x00")
+            if name == "WP_RADIUS":
+                self.wp_radius_m = float(msg.param_value)
+                log.info("rover WP_RADIUS %.2f m; the bridge reports a node reached within "
+                         "%.2f m of the rover's own position (--arrive-m)", self.wp_radius_m,
+                         self.opts.arrive_m)
 
-    def _publish(self, msg: Any) -> None:
+    def _on_heartbeat(self, msg: Any) -> None:
+        mv = mavutil.mavlink
+        if (msg.type in (mv.MAV_TYPE_GCS, mv.MAV_TYPE_ONBOARD_CONTROLLER)
+                or msg.autopilot == mv.MAV_AUTOPILOT_INVALID):
+            return                 # a ground station or a companion (another bridge)
+        if not self._sysid:
+            self._sysid = msg.get_srcSystem()
+        self.mav.target_system = self._sysid
+        self.mav.target_component = msg.get_srcComponent()
+        self._last_hb = time.monotonic()
+        self._hb_count += 1
+        self.autopilot = int(msg.autopilot)
+        # ArduPilot's and PX4's HEARTBEAT tell their mode; another autopilot's custom_mode
+        # means what it likes: there the mode is the one the bridge last set
+        if self._known() or self.mode is None:
+            self.mode = int(msg.custom_mode)
+        self.armed = bool(msg.base_mode & _ARMED)
+        if self.armed and self._arm_acked:
+            self._was_armed = True
+        px4 = msg.autopilot == mv.MAV_AUTOPILOT_PX4
+        if px4 != self.px4:
+            self.px4 = px4
+            log.info("rover sysid %d is PX4: waypoints as DO_REPOSITION, hold as AUTO.LOITER",
+                     msg.get_srcSystem())
+        self.counters["rx_heartbeat"] += 1
+        if self.phase == CONNECTING:
+            log.info("rover sysid %d heard (%s, %s, %s): bring-up", self._sysid,
+                     "PX4" if px4 else "ArduPilot" if msg.autopilot == 3 else
+                     f"autopilot {msg.autopilot}", mode_name(px4, self.mode),
+                     "armed" if self.armed else "disarmed")
+            self._start_bringup()
+        elif self.phase == READY and not self._commanding and self._takeover is None \
+                and self._known():
+            self._takeover = takeover_reason(self.px4, self.mode, self.armed, self.holding,
+                                             self._was_armed)
+
+    def _known(self) -> bool:
+        """ArduPilot or PX4: an autopilot whose HEARTBEAT reports its mode and arming."""
+        return self.autopilot in (mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                  mavutil.mavlink.MAV_AUTOPILOT_PX4)
+
+    # -- phases ------------------------------------------------------------------------------
+
+    def _set_phase(self, phase: str, reason: str) -> None:
+        if phase != self.phase:
+            log.info("UGV %s: %s -> %s%s", self.opts.ugv, self.phase, phase,
+                     f" ({reason})" if reason else "")
+            self.phase = phase
+            self._phase_t = time.monotonic()
+        self.reason = reason
+        alive = phase == READY
+        if self._endpoint is not None and self._endpoint.alive != alive:
+            try:
+                self._endpoint.set_alive(alive)
+            except TransportError as e:
+                log.warning("%s", e)
+        self._next_state = 0.0             # publish the change at once
+
+    def _start_bringup(self) -> None:
+        self.health.reset()
+        self._bringup_t = time.monotonic()
+        self._next_try = 0.0
+        self._refusals = 0
+        self._hb_count = 1
+        self._arm_acked = self._was_armed = False
+        self.unavailable = False
+        self.target, self.node, self.holding = None, None, False
+        self._takeover = None
+        with self._wps.mutex:
+            self._wps.queue.clear()
+        self._set_phase(STARTING, "waiting for the autopilot's GPS and EKF")
+        mv = mavutil.mavlink
+        if self.opts.request_streams and self._known():
+            for msg_id, hz in _STREAMS.items():
+                def ask(m: int = msg_id, h: float = hz) -> None:
+                    self.mav.mav.command_long_send(self._sysid, self.mav.target_component,
+                                                   mv.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m,
+                                                   1e6 / h, 0, 0, 0, 0, 0)
+                self._send("message_interval", ask)
+            if not self.px4:
+                self._send("param_read", lambda: self.mav.mav.param_request_read_send(
+                    self._sysid, self.mav.target_component, b"WP_RADIUS", -1))
+
+    def _leave(self, why: str) -> None:
+        """The rover is gone (heartbeat lost, link closed) or rebooted."""
+        log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
+        self.target, self.holding = None, False
+        self._bringup_t = time.monotonic()      # the ready timeout counts again
+        self.unavailable = False
+        self._set_phase(CONNECTING, why)
+
+    def _refused(self, what: str, result: int | None, since: float) -> None:
+        """Log a refusal with the autopilot's reason and schedule the retry."""
+        # the autopilot's STATUSTEXT comes just after its COMMAND_ACK: wait for it a moment
+        deadline = time.monotonic() + 0.3
+        while time.monotonic() < deadline and not self.health.last_text(since):
+            self._recv(deadline - time.monotonic())
+        text = self.health.last_text(since)
+        delay = min(self.opts.backoff_s * 2 ** self._refusals, self.opts.backoff_max_s)
+        self._refusals += 1
+        self._next_try = time.monotonic() + delay
+        res = "no answer" if result is None else _RESULTS.get(result, f"result {result}")
+        why = f"{what} refused ({res})" + (f": {text}" if text else "")
+        log.warning("rover %s; retry in %.1f s", why, delay)
+        self.counters[f"refused_{what.split()[0].lower()}"] += 1
+        self._set_phase(STARTING, why)
+
+    def _check_timeout(self, now: float) -> None:
+        if not self.unavailable and now - self._bringup_t > self.opts.ready_timeout_s:
+            self.unavailable = True
+            log.error("UGV %s unavailable: not ready after %.0f s (%s); still trying",
+                      self.opts.ugv, self.opts.ready_timeout_s, self.reason)
+            self.counters["unavailable"] += 1
+            self._next_state = 0.0
+
+    def _bringup_step(self, now: float) -> None:
+        """One step of bring-up: sensors, GUIDED, speed, ARM; READY when the HEARTBEAT says so."""
+        self._check_timeout(now)
+        if now < self._next_try:
+            return
+        ok, why = self.health.sensors_ready(self._pos is not None)
+        if not ok and not self.health.heard and self._hb_count >= _NO_HEALTH_HEARTBEATS \
+                and self._pos is not None:
+            ok = True            # an autopilot that reports no health at all: its position
+        if not ok:
+            if why != self.reason:
+                log.info("UGV %s starting: %s", self.opts.ugv, why)
+                self._set_phase(STARTING, why)
+            return
+        t0 = time.monotonic()
+        mode = self.mode or 0
+        persons = takeover_reason(self.px4, mode, armed=True, bridge_holds=True,
+                                  was_armed=False)
+        if self.armed and not self._arm_acked and persons is not None and self._known() and \
+                (self.px4 or mode != HOLD):
+            self._enter_manual(f"armed in {mode_name(self.px4, mode)} when the bridge came: "
+                               "someone drives it")
+            return
+        if self.px4 and persons is not None:       # PX4: out of a person's mode, into Hold
+            ok, res = self._set_mode(*PX4_HOLD)
+            if not ok:
+                self._refused("AUTO.LOITER", res, t0)
+                return
+        elif not self.px4 and mode != GUIDED:
+            ok, res = self._set_mode(GUIDED)
+            if not ok:
+                self._refused("GUIDED", res, t0)
+                return
+            self._change_speed()
+        if not self.armed and not self._arm_acked:
+            ok, res = self._arm()
+            if not ok:
+                self._refused("ARM", res, t0)
+                return
+            self._arm_acked = True
+            self._next_try = time.monotonic() + 0.1
+            self._set_phase(STARTING, "armed: waiting for the HEARTBEAT to show it")
+            return
+        if not self.armed and self._known():
+            if now - self._phase_t > 3.0:     # accepted but not armed: try again
+                self._arm_acked = False
+                self._refused("ARM (accepted, HEARTBEAT still disarmed)", None, t0)
+            return
+        self._was_armed = self.armed
+        self._ready(now)
+
+    def _ready(self, now: float) -> None:
+        self.ready_s = now - self._bringup_t
+        self.holding, self.target, self.node = False, None, None
+        self._takeover = None
+        with self._wps.mutex:               # waypoints sent before it was ready are void
+            self._wps.queue.clear()
+        self._set_phase(READY, "")
+        log.info("UGV %s ready (%s, %s) %.1f s after its first HEARTBEAT: token declared",
+                 self.opts.ugv, mode_name(self.px4, self.mode or 0),
+                 "armed" if self.armed else "arm accepted", self.ready_s)
+        self.counters["ready"] += 1
+        if self.on_ready is not None:
+            self.on_ready()
+            self.on_ready = None
+
+    def _enter_manual(self, why: str) -> None:
+        text = self.health.last_text(time.monotonic() - 3.0)
+        if text and text not in why:
+            why += f"; autopilot: {text}"
+        log.warning("UGV %s taken over: %s. The bridge stops commanding it and leaves the "
+                    "mission; it rejoins when the rover is back in GUIDED and armed (or on "
+                    "SIGUSR1)", self.opts.ugv, why)
+        self.counters["taken_over"] += 1
+        self.target, self.holding = None, False
+        with self._wps.mutex:
+            self._wps.queue.clear()
+        self._set_phase(MANUAL, why)
+
+    def _manual_step(self) -> None:
+        if self._rejoin.is_set():
+            self._rejoin.clear()
+            log.info("UGV %s: rejoin asked: bring-up again", self.opts.ugv)
+            self._start_bringup()
+            return
+        if not self.px4 and self.mode == GUIDED and self.armed:
+            log.info("UGV %s: the operator returned the rover to GUIDED, armed: rejoining",
+                     self.opts.ugv)
+            self._was_armed = self._arm_acked = True
+            self._ready(time.monotonic())
+            self.ready_s = None
+            return
+        why = self.reason
+        if not self.px4 and self.mode == GUIDED and not self.armed and "GUIDED" not in why:
+            self._set_phase(MANUAL, why.split(";")[0] + "; in GUIDED but disarmed: arm it "
+                                                       "to rejoin")
+        with self._wps.mutex:
+            dropped = len(self._wps.queue)
+            self._wps.queue.clear()
+        self.counters["waypoints_dropped_manual"] += dropped
+
+    # -- position and state ------------------------------------------------------------------
+
+    def _position(self, msg: Any) -> None:
         lat, lon = msg.lat / 1e7, msg.lon / 1e7
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (msg.lat == 0 and msg.lon == 0):
             self.counters["rej_bad_position"] += 1
             return
+        self._pos = msg
         if self._frame is None:
             self._frame = LocalFrame(lat, lon)
         if self.target is not None:
@@ -199,61 +516,114 @@ class RoverBridge:
             x, y = self._frame.to_enu(lat, lon)
             if math.hypot(float(tx) - float(x), float(ty) - float(y)) <= self.opts.arrive_m:
                 self.node, self.target = self.target.node, None
-        hdg = msg.hdg / 100.0 if msg.hdg != 65535 else 0.0
-        speed = math.hypot(msg.vx, msg.vy) / 100.0
-        status = ("holding" if self.holding else
-                  "driving" if self.target is not None else "idle")
+                self._next_state = 0.0
+
+    def status(self) -> str:
+        if self.phase == READY:
+            return ("holding" if self.holding else
+                    "driving" if self.target is not None else "idle")
+        if self.phase == MANUAL:
+            return "manual"
+        return "unavailable" if self.unavailable else "starting"
+
+    def _publish_state(self, now: float) -> None:
+        if self._endpoint is None or now < self._next_state:
+            return
+        status, reason = self.status(), self.reason
+        if self._published != (status, reason):
+            self._published = (status, reason)
+            if self.on_status is not None:
+                self.on_status(status, reason)
+        if self.phase == CONNECTING and self._last_hb == 0.0 and self._pos is None:
+            self._next_state = now + 1.0          # no rover yet: a state a second
+        else:
+            self._next_state = now + 1.0 / self.opts.state_hz
+        msg = self._pos
+        if msg is None or self.phase == CONNECTING:
+            lat = lon = hdg = speed = 0.0         # no fix (yet): not used by the gateway
+            if msg is not None:
+                lat, lon = msg.lat / 1e7, msg.lon / 1e7
+        else:
+            lat, lon = msg.lat / 1e7, msg.lon / 1e7
+            hdg = msg.hdg / 100.0 if msg.hdg != 65535 else 0.0
+            speed = math.hypot(msg.vx, msg.vy) / 100.0
         st = UgvState(t_ns=time.time_ns(), lat=lat, lon=lon, heading_deg=hdg % 360.0,
-                      speed_mps=speed, node=self.node, status=status, ugv=self.opts.ugv)
-        assert self._endpoint is not None
-        self._endpoint.publish_state(st)
+                      speed_mps=speed, node=self.node if self.phase == READY else None,
+                      status=status, ugv=self.opts.ugv, reason=reason)
+        try:
+            self._endpoint.publish_state(st)
+        except TransportError as e:
+            log.debug("state not published: %s", e)
 
     # -- commands ------------------------------------------------------------------------------
 
-    def _until_ack(self, send: Callable[[], None], is_ack: Callable[[Any], bool | None],
-                   what: str) -> bool:
-        """Send, wait for the answer, retry; True if accepted."""
-        for attempt in range(self.opts.retries):
-            send()
-            self.counters[f"tx_{what}"] += 1
-            deadline = time.monotonic() + self.opts.ack_timeout_s
-            while (left := deadline - time.monotonic()) > 0:
-                msg = self._recv(left)
-                if msg is None:
-                    continue
-                verdict = is_ack(msg)
-                if verdict is None:
-                    continue
-                if verdict:
-                    return True
-                log.warning("rover refused %s", what)
-                self.counters[f"refused_{what}"] += 1
-                return False
-            if attempt + 1 < self.opts.retries:
-                self.counters[f"retry_{what}"] += 1
-        log.warning("rover did not answer %s after %d tries", what, self.opts.retries)
-        self.counters[f"timeout_{what}"] += 1
-        return False
+    def _until_ack(self, send: Callable[[], None], is_ack: Callable[[Any], int | None],
+                   what: str) -> tuple[bool, int | None]:
+        """Send, wait for the answer, retry; (accepted, the autopilot's result or None)."""
+        self._commanding = True
+        try:
+            for attempt in range(self.opts.retries):
+                if self.mav is None or self._link_dead:
+                    break
+                self._send(what, send)
+                deadline = time.monotonic() + self.opts.ack_timeout_s
+                while (left := deadline - time.monotonic()) > 0:
+                    msg = self._recv(left)
+                    if msg is None:
+                        continue
+                    result = is_ack(msg)
+                    if result is None:
+                        continue
+                    if result == 0:
+                        return True, 0
+                    if result == mavutil.mavlink.MAV_RESULT_IN_PROGRESS:
+                        deadline = time.monotonic() + self.opts.ack_timeout_s
+                        continue
+                    log.warning("rover refused %s (%s)", what, _RESULTS.get(result, result))
+                    self.counters[f"refused_{what}"] += 1
+                    return False, result
+                if attempt + 1 < self.opts.retries:
+                    self.counters[f"retry_{what}"] += 1
+            log.warning("rover did not answer %s after %d tries", what, self.opts.retries)
+            self.counters[f"timeout_{what}"] += 1
+            return False, None
+        finally:
+            self._commanding = False
 
-    def _set_mode(self, mode: int, sub_mode: int = 0) -> bool:
-        """``DO_SET_MODE``: ArduPilot's custom mode, or PX4's main mode and sub mode."""
-        mv = mavutil.mavlink
+    def _command_long(self, what: str, cmd: int, *params: float) -> tuple[bool, int | None]:
+        p = (list(params) + [0.0] * 7)[:7]
 
         def send() -> None:
-            self.mav.mav.command_long_send(self._sysid, self.mav.target_component,
-                                           mv.MAV_CMD_DO_SET_MODE, 0,
-                                           mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
-                                           sub_mode, 0, 0, 0, 0)
+            self.mav.mav.command_long_send(self._sysid, self.mav.target_component, cmd, 0, *p)
 
-        def ack(m: Any) -> bool | None:
-            if m.get_type() == "COMMAND_ACK" and m.command == mv.MAV_CMD_DO_SET_MODE:
-                return bool(m.result == mv.MAV_RESULT_ACCEPTED)
+        def ack(m: Any) -> int | None:
+            if m.get_type() == "COMMAND_ACK" and m.command == cmd:
+                return int(m.result)
             return None
+        return self._until_ack(send, ack, what)
 
-        ok = self._until_ack(send, ack, "set_mode")
+    def _set_mode(self, mode: int, sub_mode: int = 0) -> tuple[bool, int | None]:
+        """``DO_SET_MODE``: ArduPilot's custom mode, or PX4's main mode and sub mode."""
+        mv = mavutil.mavlink
+        ok, res = self._command_long("set_mode", mv.MAV_CMD_DO_SET_MODE,
+                                     mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, sub_mode)
         if ok:
             self.mode = (mode << 16 | sub_mode << 24) if self.px4 else mode
-        return ok
+        return ok, res
+
+    def _arm(self) -> tuple[bool, int | None]:
+        return self._command_long("arm", mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def _change_speed(self) -> None:
+        """``DO_CHANGE_SPEED`` (ground speed) after each switch to GUIDED, which resets it."""
+        if self.opts.speed_mps <= 0:
+            return
+        ok, res = self._command_long("change_speed", mavutil.mavlink.MAV_CMD_DO_CHANGE_SPEED,
+                                     1, self.opts.speed_mps, -1)
+        if not ok:
+            log.warning("rover did not take DO_CHANGE_SPEED %.2f m/s (%s): it drives at its "
+                        "own speed", self.opts.speed_mps,
+                        "no answer" if res is None else _RESULTS.get(res, res))
 
     def _goto(self, wp: Waypoint) -> bool:
         mv = mavutil.mavlink
@@ -266,11 +636,11 @@ class RoverBridge:
                                               mv.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0,
                                               math.nan, lat_i, lon_i, 0)
 
-            def ack(m: Any) -> bool | None:
+            def ack(m: Any) -> int | None:
                 if m.get_type() == "COMMAND_ACK" and m.command == mv.MAV_CMD_DO_REPOSITION:
-                    return bool(m.result == mv.MAV_RESULT_ACCEPTED)
+                    return int(m.result)
                 return None
-            return self._until_ack(send, ack, "reposition")
+            return self._until_ack(send, ack, "reposition")[0]
 
         def send_item() -> None:
             self.mav.mav.mission_item_int_send(self._sysid, self.mav.target_component, 0,
@@ -278,53 +648,107 @@ class RoverBridge:
                                                mv.MAV_CMD_NAV_WAYPOINT, 2, 1, 0, 0, 0, 0,
                                                lat_i, lon_i, 0, mv.MAV_MISSION_TYPE_MISSION)
 
-        def ack_item(m: Any) -> bool | None:
+        def ack_item(m: Any) -> int | None:
             if m.get_type() == "MISSION_ACK":
-                return bool(m.type == mv.MAV_MISSION_ACCEPTED)
+                return 0 if m.type == mv.MAV_MISSION_ACCEPTED else 2
             return None
-        return self._until_ack(send_item, ack_item, "mission_item")
+        return self._until_ack(send_item, ack_item, "mission_item")[0]
+
+    def _hold(self) -> None:
+        ok, _ = self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD)
+        if ok:
+            self.holding, self.target = True, None
 
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
-            if self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD):
-                self.holding, self.target = True, None
+            self._hold()
             return
-        if (not self.px4 and self.mode != GUIDED and not self.opts.use_reposition
-                and not self._set_mode(GUIDED)):
-            return
+        if not self.px4 and self.mode != GUIDED and not self.opts.use_reposition:
+            # only out of the bridge's own HOLD: any other mode is a person's (manual)
+            if not self.holding or self.mode != HOLD:
+                return
+            ok, _ = self._set_mode(GUIDED)
+            if not ok:
+                return
+            self._change_speed()
+        was = self.mode
         if self._goto(wp):
             self.counters["waypoints_driven"] += 1
             self.holding, self.target, self.node = False, wp, None
+            if self.opts.use_reposition and not self.px4 and was != GUIDED:
+                self.mode = GUIDED           # DO_REPOSITION switched it to GUIDED itself
+                self._change_speed()
+
+    def _ready_step(self) -> None:
+        if self._rejoin.is_set():
+            self._rejoin.clear()             # already in
+        if self._takeover is not None:
+            self._enter_manual(self._takeover)
+            return
+        if self._gateway_lost.is_set():
+            self._gateway_lost.clear()
+            with self._wps.mutex:     # waypoints sent before it went are void
+                self._wps.queue.clear()
+            log.warning("gateway gone: holding the rover until the next waypoint")
+            self.counters["gateway_lost_hold"] += 1
+            self._hold()
+            return
+        try:
+            wp = self._wps.get_nowait()
+        except queue.Empty:
+            return
+        while not self._wps.empty():   # only the newest waypoint matters
+            wp = self._wps.get_nowait()
+        self._apply(wp)
 
     # -- main loop -----------------------------------------------------------------------------
 
+    def _on_waypoint(self, wp: Waypoint) -> None:
+        if self.phase != READY:
+            self.counters["waypoints_dropped_not_ready"] += 1
+            return
+        self._wps.put(wp)
+
     def run(self) -> None:
         """Process MAVLink and waypoints until :meth:`stop`."""
+        if self.session is not None:
+            self._endpoint = UgvEndpoint(self.session, self.opts.field_id, self.opts.ugv,
+                                         self._on_waypoint, on_gateway=self._on_gateway,
+                                         alive=False)
         try:
             while not self._stop.is_set():
+                now = time.monotonic()
+                if self.mav is None or self._link_dead:
+                    if self.phase != CONNECTING:
+                        self._leave("the link to the autopilot closed; reconnecting")
+                    self._reconnect(now)
                 self._recv(0.05)
-                if (self._endpoint is not None
-                        and time.monotonic() - self._last_hb > self.opts.heartbeat_timeout_s):
-                    log.warning("rover heartbeat lost: dropping UGV %s's token", self.opts.ugv)
-                    self._endpoint.close()
-                    self._endpoint = None
+                now = time.monotonic()
+                if self.phase == CONNECTING:
+                    self._check_timeout(now)
+                if self.phase != CONNECTING and now - self._last_hb > self.opts.heartbeat_timeout_s:
                     self.counters["heartbeat_lost"] += 1
-                if self._gateway_lost.is_set():
+                    self._leave(f"no HEARTBEAT from the rover for "
+                                f"{self.opts.heartbeat_timeout_s:g} s")
+                elif self.phase != CONNECTING and self.health.rebooted:
+                    self.health.rebooted = False
+                    self.counters["autopilot_rebooted"] += 1
+                    log.warning("UGV %s: the autopilot rebooted: bring-up again", self.opts.ugv)
+                    self._start_bringup()
+                elif self.phase == STARTING:
+                    if self._rejoin.is_set():
+                        self._rejoin.clear()
+                        self._next_try = 0.0
+                    self._bringup_step(now)
+                elif self.phase == READY:
+                    self._ready_step()
+                elif self.phase == MANUAL:
+                    self._manual_step()
+                if self.phase != READY:
                     self._gateway_lost.clear()
-                    with self._wps.mutex:     # waypoints sent before it went are void
-                        self._wps.queue.clear()
-                    log.warning("gateway gone: holding the rover until the next waypoint")
-                    self.counters["gateway_lost_hold"] += 1
-                    self._apply(Waypoint(seq=0, t_ns=time.time_ns(), node=self.node or 0,
-                                         lat=0.0, lon=0.0, x_m=0.0, y_m=0.0, hold=True))
-                try:
-                    wp = self._wps.get_nowait()
-                except queue.Empty:
-                    continue
-                while not self._wps.empty():   # only the newest waypoint matters
-                    wp = self._wps.get_nowait()
-                self._apply(wp)
+                self._publish_state(time.monotonic())
         finally:
             if self._endpoint is not None:
                 self._endpoint.close()
-            self.mav.close()
+            if self.mav is not None:
+                self.mav.close()
