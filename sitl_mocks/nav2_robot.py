@@ -225,6 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("connect/endpoints", f"{args.connect!r}".replace("'", '"'))
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')   # rmw_zenoh: localhost:0
     conf.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(conf)
     robot = FakeNav2Robot(session, args.ns, args.domain_id, origin, (float(sx), float(sy)),

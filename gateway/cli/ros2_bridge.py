@@ -58,7 +58,13 @@ def add_parser(subparsers: Any) -> None:
                    help="endpoint of the robots' router (default tcp/localhost:7447, as "
                         "rmw_zenoh's sessions); repeatable")
     g.add_argument("--ros-mode", choices=["peer", "client"], default="peer",
-                   help="peer, as rmw_zenoh's sessions (default), or client")
+                   help="peer, as rmw_zenoh's sessions (default; listens on --ros-listen so "
+                        "that the robots' nodes on this host connect to it, as they do to "
+                        "each other), or client (everything through the router: use it when "
+                        "the bridge runs on another host than the router)")
+    g.add_argument("--ros-listen", action="append", default=[], metavar="EP",
+                   help="peer mode: where to listen (default tcp/127.0.0.1:0, as rmw_zenoh's "
+                        "tcp/localhost:0)")
     g.add_argument("--ros-zenoh-config", metavar="FILE.json5",
                    help="a JSON object of [zenoh] keys for the ROS side (tls, usrpwd, ...)")
     add_zenoh_flags(p)
@@ -118,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
                      args.odom_timeout_s), args.rate_hz, args.record_dir)
     settings = zenoh_settings_from_args(args)
     default_ep = None if args.ros_zenoh_config else ["tcp/localhost:7447"]
-    ros_settings = settings_from_flags(args.ros_mode, [], args.ros_connect or default_ep,
+    listen = (args.ros_listen or ["tcp/127.0.0.1:0"]) if args.ros_mode == "peer" else []
+    ros_settings = settings_from_flags(args.ros_mode, listen, args.ros_connect or default_ep,
                                       args.ros_zenoh_config, None)
     for s in (settings, ros_settings):
         warning = exposure_warning(s)
