@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import OrderedDict
 
 from adapters.events import LinkHealth, ObstacleLost, ObstacleTrack
 from planner.model import Obstacle
@@ -36,6 +37,8 @@ class TrackTable:
     field_bounds : (xmin, ymin, xmax, ymax), optional
         The field's extent in ENU metres; a track's distance to it decides who is kept when
         the table is full. None: every track counts as on the field.
+    memory_s : float, optional
+        How long a lost track keeps its seniority (default ``max(30 s, 10 * ttl_s)``).
 
     Notes
     -----
@@ -43,11 +46,20 @@ class TrackTable:
     within ``ttl_s`` are dropped first (they would expire at the next :meth:`expire`). If it is
     still full, the track **nearest to the field** is kept: the newcomer replaces the held
     track farthest from the field if it is strictly nearer, and is dropped otherwise. At
-    equal distance (on the field, for instance) the tracks already held win: a flood of new
-    track ids cannot push out a machine that is being tracked. Each newcomer dropped is
-    counted in :attr:`dropped_by_cap`, each held track replaced in :attr:`evicted_by_cap`; a
-    warning is logged at most every 5 s of report time. Replaced and dropped-as-stale tracks
-    are handed out by :meth:`take_lost`.
+    equal distance (on the field, for instance) the **senior** track wins, the one first
+    seen earlier: a flood of new track ids cannot push out a machine that is being tracked.
+
+    Seniority outlives a short gap. A track that expired (or was dropped as stale) is
+    remembered, with the time it was first seen, for ``memory_s`` (at most ``4 *
+    max_tracks`` of them): when it is reported again it comes back with its seniority and
+    replaces the junior held track. Without this a machine whose reports were delayed
+    behind a flood long enough to expire came back as a newcomer, lost to the flood's
+    tracks, and stayed out of the planner's view while the flood lasted.
+
+    Each newcomer dropped is counted in :attr:`dropped_by_cap`, each held track replaced in
+    :attr:`evicted_by_cap`, each senior track taken back in :attr:`readmitted`; a warning is
+    logged at most every 5 s of report time. Replaced and dropped-as-stale tracks are handed
+    out by :meth:`take_lost`.
 
     Examples
     --------
@@ -70,7 +82,8 @@ class TrackTable:
     """
 
     def __init__(self, ttl_s: float = 3.0, max_tracks: int = DEFAULT_MAX_TRACKS,
-                 field_bounds: tuple[float, float, float, float] | None = None) -> None:
+                 field_bounds: tuple[float, float, float, float] | None = None,
+                 memory_s: float | None = None) -> None:
         if not ttl_s > 0:
             raise ValueError("ttl_s must be > 0")
         if isinstance(max_tracks, bool) or not isinstance(max_tracks, int) or max_tracks < 1:
@@ -80,6 +93,10 @@ class TrackTable:
         self._bounds = field_bounds
         self._tracks: dict[int, ObstacleTrack] = {}
         self._dist: dict[int, float] = {}
+        self._first: dict[int, int] = {}        # held track -> first seen (ns)
+        # lost track -> (first seen, lost at) (ns), oldest loss first
+        self._recent: OrderedDict[int, tuple[int, int]] = OrderedDict()
+        self.memory_ns = int((max(30.0, 10 * ttl_s) if memory_s is None else memory_s) * 1e9)
         self._lost: list[ObstacleLost] = []
         #: Reports of new tracks dropped because the table was full of nearer tracks.
         self.dropped_by_cap = 0
@@ -87,6 +104,8 @@ class TrackTable:
         self.evicted_by_cap = 0
         #: Held tracks dropped (as stale) to make room for a newcomer.
         self.dropped_stale = 0
+        #: Lost tracks reported again and taken back with their seniority over a junior one.
+        self.readmitted = 0
         self._last_log_ns: int | None = None
         self._unlogged = 0
         # (oldest report time, the held track to replace first), valid until the table changes
@@ -120,6 +139,10 @@ class TrackTable:
             self._full_cache = None
             return True
         d = self.distance_to_field_m(track.x_m, track.y_m)
+        first = track.t_ns
+        back = self._recent.get(tid)
+        if back is not None and track.t_ns - back[1] <= self.memory_ns:
+            first = min(back[0], track.t_ns)
         # O(1) per dropped newcomer while the table does not change (a flood)
         if len(self._tracks) >= self.max_tracks and track.t_ns - self._full()[0] > self.ttl_ns:
             self._drop_stale(track.t_ns)
@@ -127,24 +150,31 @@ class TrackTable:
             worst = self._full()[1]
             if d < self._dist[worst]:
                 what = f"track {worst} ({self._dist_text(worst)}) replaced by the nearer {tid}"
-                self._remove(worst, track.t_ns)
-                self.evicted_by_cap += 1
-                self._note_cap(track, what)
+            elif d == self._dist[worst] and first < self._first[worst]:
+                what = f"track {worst} replaced by {tid}, tracked before it and seen again"
+                self.readmitted += 1
             else:
                 self.dropped_by_cap += 1
                 self._note_cap(track, f"new track {tid} dropped")
                 return False
+            self._remove(worst, track.t_ns)
+            self.evicted_by_cap += 1
+            self._note_cap(track, what)
+        self._recent.pop(tid, None)
         self._tracks[tid] = track
         self._dist[tid] = d
+        self._first[tid] = first
         self._full_cache = None
         return True
 
     def _full(self) -> tuple[int, int]:
-        """(oldest report time, the held track to replace first: farthest, then stalest)."""
+        """(oldest report time, the held track to replace first: farthest, then junior,
+        then stalest)."""
         if self._full_cache is None:
             self._full_cache = (
                 min(tr.t_ns for tr in self._tracks.values()),
-                max(self._dist, key=lambda k: (self._dist[k], -self._tracks[k].t_ns)))
+                max(self._dist, key=lambda k: (self._dist[k], self._first[k],
+                                               -self._tracks[k].t_ns)))
         return self._full_cache
 
     def _dist_text(self, tid: int) -> str:
@@ -157,10 +187,19 @@ class TrackTable:
             self.dropped_stale += 1
 
     def _remove(self, tid: int, now_ns: int) -> None:
+        self._forget(tid, now_ns)
+        self._lost.append(ObstacleLost(now_ns, tid))
+
+    def _forget(self, tid: int, now_ns: int) -> None:
+        """Take a held track out, remembering its seniority (:attr:`memory_ns`)."""
         del self._tracks[tid]
         del self._dist[tid]
+        self._recent.pop(tid, None)
+        self._recent[tid] = (self._first.pop(tid), now_ns)
+        while self._recent and (len(self._recent) > 4 * self.max_tracks or now_ns - next(
+                iter(self._recent.values()))[1] > self.memory_ns):
+            self._recent.popitem(last=False)
         self._full_cache = None
-        self._lost.append(ObstacleLost(now_ns, tid))
 
     def _note_cap(self, track: ObstacleTrack, what: str) -> None:
         now = track.t_ns
@@ -181,19 +220,18 @@ class TrackTable:
         return out
 
     def counters(self) -> dict[str, int]:
-        """``tracks``, ``dropped_by_cap``, ``evicted_by_cap`` and ``dropped_stale``."""
+        """``tracks``, ``dropped_by_cap``, ``evicted_by_cap``, ``dropped_stale`` and
+        ``readmitted``."""
         return {"tracks": len(self._tracks), "dropped_by_cap": self.dropped_by_cap,
-                "evicted_by_cap": self.evicted_by_cap, "dropped_stale": self.dropped_stale}
+                "evicted_by_cap": self.evicted_by_cap, "dropped_stale": self.dropped_stale,
+                "readmitted": self.readmitted}
 
     def expire(self, now_ns: int) -> list[ObstacleLost]:
         """Drop the tracks not refreshed within the TTL; one :class:`ObstacleLost` each."""
         lost = [ObstacleLost(now_ns, tid) for tid, tr in self._tracks.items()
                 if now_ns - tr.t_ns > self.ttl_ns]
         for e in lost:
-            del self._tracks[e.track_id]
-            del self._dist[e.track_id]
-        if lost:
-            self._full_cache = None
+            self._forget(e.track_id, now_ns)
         return lost
 
     def tracks(self) -> list[ObstacleTrack]:

@@ -1,4 +1,7 @@
-"""Complete mode (routes) covers 100% on random fields up to 8x8 boxes with 2-10 UGVs."""
+"""Complete mode (routes) covers 100% on random fields up to 8x8 boxes with 2-10 UGVs.
+
+The default suite runs the first ten fields (every scenario twice); ``pytest -m soak`` runs
+all fifty."""
 
 import numpy as np
 import pytest
@@ -21,9 +24,11 @@ def _case(i):
 
 
 @pytest.mark.timeout(600)
-def test_fifty_random_fields_are_fully_covered():
+@pytest.mark.parametrize("cases", [pytest.param(range(10), id="ten"),
+                                   pytest.param(range(50), id="fifty", marks=pytest.mark.soak)])
+def test_random_fields_are_fully_covered(cases):
     ratios = []
-    for i in range(50):
+    for i in cases:
         f, starts, scen = _case(i)
         sc = resolve(load_scenario(scen), f)
         r = simulate(f, sc, Params(), starts, max_steps=20 * f.n_nodes, route_solution_limit=10)

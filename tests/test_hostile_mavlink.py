@@ -115,7 +115,48 @@ def test_a_full_table_keeps_the_nearest_to_the_field() -> None:
     assert {o.track_id for o in t.current()} == {5, 7}
     assert t.dropped_stale == 2 and {e.track_id for e in t.take_lost()} == {1, 6}
     assert t.counters() == {"tracks": 2, "dropped_by_cap": 2, "evicted_by_cap": 2,
-                            "dropped_stale": 2}
+                            "dropped_stale": 2, "readmitted": 0}
+
+
+def test_a_tracked_machine_that_lapses_under_a_flood_comes_back_at_its_next_report() -> None:
+    """The defect of issue #17: under the flood the machine's reports queue behind thousands
+    of frames; once it went a TTL without one it expired, and its next report, a newcomer
+    to a table full of the flood's tracks on the field, was dropped for as long as the flood
+    lasted. Now it keeps its seniority: its next report takes the junior track's place."""
+    ttl = 3 * S
+    t = TrackTable(ttl_s=3.0, max_tracks=4, field_bounds=BOUNDS)
+    assert t.update(_track(101, 0, 5.0))                         # the machine, first
+    for k in range(3):                                           # the flood fills the table
+        assert t.update(_track(1000 + k, 10 + k, 6.0 + k))
+    for lap in (1, 2, 3):                                        # flood refreshed, machine late
+        for k in range(3):
+            t.update(_track(1000 + k, lap * S, 6.0 + k))
+        assert not t.update(_track(2000 + lap, lap * S, 9.0))   # a new flood id: dropped
+    now = 4 * S                                                  # 4 s without the machine:
+    for k in range(3):
+        t.update(_track(1000 + k, now, 6.0 + k))
+    assert t.update(_track(2004, now, 9.0))                      # stale, it makes room
+    assert t.dropped_stale == 1 and [e.track_id for e in t.take_lost()] == [101]
+    assert 101 not in {o.track_id for o in t.current()}
+    assert t.update(_track(101, now + 1, 5.5))                   # seen again: back at once
+    assert 101 in {o.track_id for o in t.current()} and len(t) == 4
+    assert t.readmitted == 1 and [e.track_id for e in t.take_lost()] == [2004]   # the junior
+    # a flood id that never held a place cannot do the same, nor one that came after it
+    assert not t.update(_track(3000, now + 2, 7.0))
+    assert not t.update(_track(2004, now + 3, 7.0))
+    assert {o.track_id for o in t.current()} == {101, 1000, 1001, 1002}
+
+
+def test_seniority_is_forgotten_after_memory_s() -> None:
+    t = TrackTable(ttl_s=1.0, max_tracks=2, field_bounds=BOUNDS, memory_s=10.0)
+    assert t.update(_track(1, 0, 5.0))
+    assert t.update(_track(2, 1, 6.0))
+    t.update(_track(2, 2 * S, 6.0))
+    assert [e.track_id for e in t.expire(2 * S)] == [1]
+    assert t.update(_track(3, 2 * S + 1, 7.0))                  # room: 3 takes 1's place
+    t.update(_track(2, 13 * S, 6.0))
+    t.update(_track(3, 13 * S, 7.0))
+    assert not t.update(_track(1, 13 * S + 1, 5.0))             # lost 11 s ago: a newcomer
 
 
 @settings(max_examples=200, deadline=None)

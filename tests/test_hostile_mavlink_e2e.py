@@ -12,6 +12,11 @@ The targets:
   a complete recording that an independent MCAP reader reads to the end.
 
 The figures are printed (``pytest -s``): FIGURE lines.
+
+The whole flood (a mission under 10 s of 5,000 frames/s and the bad and far phases) is a
+soak, ``pytest -m soak``: its step-time and status targets are measured with nothing else
+on the cores. The default suite keeps the SIGINT-during-the-flood test; the track table's
+rules under the same flood are unit tests in tests/test_hostile_mavlink.py.
 """
 
 from __future__ import annotations
@@ -167,6 +172,7 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             "recording": rec.end, "log_tail": gw_log[-40:], "last_steps": last_steps}
 
 
+@pytest.mark.soak
 @pytest.mark.timeout(300)
 def test_under_the_flood_the_mission_completes_and_the_planner_sees_at_most_max_tracks(
         flood_run: dict[str, Any]) -> None:
@@ -188,6 +194,7 @@ def test_under_the_flood_the_mission_completes_and_the_planner_sees_at_most_max_
     assert len(r["status"]) >= 10, r["status"]
 
 
+@pytest.mark.soak
 @pytest.mark.timeout(300)
 def test_under_the_flood_steps_stay_within_2x_and_status_within_100_ms(
         flood_run: dict[str, Any]) -> None:
