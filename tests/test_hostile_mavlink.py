@@ -123,7 +123,6 @@ def test_a_tracked_machine_that_lapses_under_a_flood_comes_back_at_its_next_repo
     of frames; once it went a TTL without one it expired, and its next report, a newcomer
     to a table full of the flood's tracks on the field, was dropped for as long as the flood
     lasted. Now it keeps its seniority: its next report takes the junior track's place."""
-    ttl = 3 * S
     t = TrackTable(ttl_s=3.0, max_tracks=4, field_bounds=BOUNDS)
     assert t.update(_track(101, 0, 5.0))                         # the machine, first
     for k in range(3):                                           # the flood fills the table
