@@ -303,14 +303,33 @@ def _base(tmp: Path) -> tuple[list[dict[str, Any]], dict[str, list[dict[str, Any
     return _BASE["steps"], _BASE["states"]
 
 
-# derandomize: the same 60 examples on every run (a seed from the test's source), so a
-# pass means those payloads are handled, not that a lucky draw missed the deep ones.
-@settings(max_examples=60, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+# derandomize: the same examples on every run (a seed from the test's source), so a pass
+# means those payloads are handled, not that a lucky draw missed the deep ones. Each example
+# records a mission and replays it (about 2 s): 15 in the default suite, 60 in the soak.
+_REWRITES = dict(deadline=None, derandomize=True, database=None,
+                 suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                        HealthCheck.too_slow])
+
+
+@settings(max_examples=15, **_REWRITES)
 @given(data=st.data())
 def test_random_rewrites_never_crash(tmp_path_factory: pytest.TempPathFactory,
                                      capsys: pytest.CaptureFixture[str],
                                      data: st.DataObject) -> None:
+    _random_rewrite(tmp_path_factory, capsys, data)
+
+
+@pytest.mark.soak
+@settings(max_examples=60, **_REWRITES)
+@given(data=st.data())
+def test_random_rewrites_never_crash_soak(tmp_path_factory: pytest.TempPathFactory,
+                                          capsys: pytest.CaptureFixture[str],
+                                          data: st.DataObject) -> None:
+    _random_rewrite(tmp_path_factory, capsys, data)
+
+
+def _random_rewrite(tmp_path_factory: pytest.TempPathFactory,
+                    capsys: pytest.CaptureFixture[str], data: st.DataObject) -> None:
     from adapters.errors import BadRecordError
     from gateway.recordings.resume import resume_state
     from planner.field import grid_field
