@@ -5,6 +5,7 @@ speed-up, mixed fleets, lost robots and hostile input from the robot side."""
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -32,7 +33,7 @@ from adapters.ros2_wire import (
 from adapters.zenoh_session import open_session
 from planner.geo import LocalFrame
 from tests.fault_rig import CMD, STARTS, FaultRig, Rec
-from tests.procs import Proc, free_tcp_port, stop, wait_for
+from tests.procs import Proc, free_tcp_port, wait_for
 
 SPEEDUP = 16.0     # twice the demo's --speedup 8: the two missions take about 15 s each
 MISSION_S = 60.0
@@ -211,7 +212,7 @@ def test_mixed_fleet_and_a_lost_ros2_robot(tmp_path) -> None:
             rig.start_uav()
             rig.wait_progress(0.3, 40)
             t_kill = time.time_ns()
-            stop(r2.robot_procs["ugv1"])
+            r2.robot_procs["ugv1"].signal(signal.SIGKILL)     # no goodbye: the router notices
             result = rig.result(MISSION_S + 20)
             log, glog = br.stderr_text(), gw.stderr_text()
         finally:
