@@ -1,5 +1,8 @@
 """Command-line values that used to be accepted but wrong are refused with one line, exit 2."""
 
+import subprocess
+import sys
+
 import pytest
 
 from gateway.cli import main
@@ -21,3 +24,32 @@ def test_resume_in_rows_mode_is_refused_before_anything_is_opened(tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "coverage" in err[0] and "--resume" in err[0], err
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_command_table_matches_what_the_modules_register() -> None:
+    """gateway.cli.COMMANDS (which module to import for a command line) names every command
+    the modules add, and a command line imports only its own module."""
+    import argparse
+
+    from gateway.cli import COMMANDS, MOCKS, build_parser
+
+    def choices(p: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+        sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+        return dict(sub.choices)
+
+    full = choices(build_parser())
+    assert set(full) == set(COMMANDS) | {"mock"}
+    assert set(choices(full["mock"])) == set(MOCKS)
+    for name in COMMANDS:
+        assert set(choices(build_parser([name, "--help"]))) == {name, "mock"}
+    assert set(choices(choices(build_parser(["mock", "ugv"]))["mock"])) == {"ugv"}
+    assert set(choices(build_parser(["nosuch"]))) == set(full)
+
+
+def test_a_mock_ugv_starts_without_the_planner() -> None:
+    code = ("import sys; from gateway.cli import build_parser; build_parser(['mock', 'ugv']); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'ortools', "
+            "'matplotlib', 'rasterio'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]", out

@@ -22,9 +22,15 @@ from planner.errors import InputError
 
 __all__ = ["main", "build_parser", "UsageError"]
 
-_TOP = ["demo", "run", "simulate", "replay", "inspect", "plot", "field", "bridge", "ros2_bridge",
-        "status"]
-_MOCK = ["mock_uav", "mock_ugv"]
+#: command -> the module that defines it (``fieldgw mock VEHICLE``: ``mock_<vehicle>``). Only
+#: the module of the command given is imported (a mock UGV starts without the planner);
+#: tests/test_cli_inputs.py checks this table against what the modules register.
+COMMANDS = {"demo": "demo", "run": "run", "simulate": "simulate", "replay": "replay",
+            "inspect": "inspect", "plot": "plot", "field": "field", "ugv-bridge": "bridge",
+            "ros2-bridge": "ros2_bridge", "status": "status"}
+MOCKS = {"uav": "mock_uav", "ugv": "mock_ugv"}
+_TOP = list(COMMANDS.values())
+_MOCK = list(MOCKS.values())
 
 
 class UsageError(Exception):
@@ -49,8 +55,26 @@ def _load(name: str) -> object | None:
         raise
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser."""
+def _wanted(argv: Sequence[str]) -> tuple[list[str], list[str]] | None:
+    """The modules a command line needs (top level, mock), or None for all of them (no
+    command, a help request at the top, or a command not in :data:`COMMANDS`)."""
+    words = [a for a in argv if not a.startswith("-")]
+    if not words and "--version" in argv:
+        return [], []
+    if not words or words[0] not in COMMANDS and words[0] != "mock":
+        return None
+    if words[0] != "mock":
+        return [COMMANDS[words[0]]], []
+    if len(words) < 2 or words[1] not in MOCKS:
+        return [], _MOCK
+    return [], [MOCKS[words[1]]]
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser: every command, or (given the command line) only the module of
+    the command it names, so that a command does not import what the others need."""
+    wanted = None if argv is None else _wanted(argv)
+    top, mocks = (_TOP, _MOCK) if wanted is None else wanted
     p = argparse.ArgumentParser(
         prog="fieldgw",
         description="Field gateway for UAV-UGV robot fleets: plans coverage from what the "
@@ -60,14 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for name in _TOP:
+    for name in top:
         mod = _load(name)
         if mod is not None:
             mod.add_parser(sub)  # type: ignore[attr-defined]
     mock = sub.add_parser("mock", help="run a mock vehicle (real MAVLink / Zenoh on loopback)",
                           description="Mock vehicles for tests and demos.")
     msub = mock.add_subparsers(dest="vehicle", metavar="VEHICLE")
-    for name in _MOCK:
+    for name in mocks:
         mod = _load(name)
         if mod is not None:
             mod.add_parser(msub)  # type: ignore[attr-defined]
@@ -87,7 +111,7 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fieldgw`` console script; returns the exit code."""
-    parser = build_parser()
+    parser = build_parser(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
