@@ -50,8 +50,8 @@ class TrackTable:
     seen earlier: a flood of new track ids cannot push out a machine that is being tracked.
 
     Seniority outlives a short gap. A track that expired (or was dropped as stale) is
-    remembered, with the time it was first seen, for ``memory_s`` (at most ``4 *
-    max_tracks`` of them): when it is reported again it comes back with its seniority and
+    remembered, with the time it was first seen, for ``memory_s`` (the ``4 * max_tracks``
+    most senior of them): when it is reported again it comes back with its seniority and
     replaces the junior held track. Without this a machine whose reports were delayed
     behind a flood long enough to expire came back as a newcomer, lost to the flood's
     tracks, and stayed out of the planner's view while the flood lasted.
@@ -196,9 +196,11 @@ class TrackTable:
         del self._dist[tid]
         self._recent.pop(tid, None)
         self._recent[tid] = (self._first.pop(tid), now_ns)
-        while self._recent and (len(self._recent) > 4 * self.max_tracks or now_ns - next(
-                iter(self._recent.values()))[1] > self.memory_ns):
+        while self._recent and now_ns - next(iter(self._recent.values()))[1] > self.memory_ns:
             self._recent.popitem(last=False)
+        if len(self._recent) > 4 * self.max_tracks:
+            # full: forget the junior one (a flood's churn must not wash out the machine)
+            del self._recent[max(self._recent, key=lambda k: self._recent[k][0])]
         self._full_cache = None
 
     def _note_cap(self, track: ObstacleTrack, what: str) -> None:

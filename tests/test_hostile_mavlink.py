@@ -146,6 +146,23 @@ def test_a_tracked_machine_that_lapses_under_a_flood_comes_back_at_its_next_repo
     assert {o.track_id for o in t.current()} == {101, 1000, 1001, 1002}
 
 
+def test_a_flood_churning_through_the_table_does_not_wash_out_the_machines_seniority() -> None:
+    """Under the flood thousands of tracks go stale and are dropped (and remembered); the
+    memory keeps the senior ones, so the machine still comes back after all of them."""
+    t = TrackTable(ttl_s=1.0, max_tracks=4, field_bounds=BOUNDS, memory_s=1e6)
+    assert t.update(_track(101, 0, 5.0))
+    now = 0
+    for k in range(2000):                    # each flood id held once, then stale
+        now = (k + 2) * 2 * S
+        t.update(_track(5000 + k, now, 6.0))
+    assert len(t._recent) <= 16
+    assert 101 not in {o.track_id for o in t.current()}
+    for k in range(3):                       # the table full of fresh flood tracks
+        t.update(_track(9000 + k, now + 1, 6.0))
+    assert len(t) == 4
+    assert t.update(_track(101, now + 2, 5.0)) and t.readmitted >= 1
+
+
 def test_seniority_is_forgotten_after_memory_s() -> None:
     t = TrackTable(ttl_s=1.0, max_tracks=2, field_bounds=BOUNDS, memory_s=10.0)
     assert t.update(_track(1, 0, 5.0))
