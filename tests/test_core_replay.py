@@ -251,3 +251,30 @@ def test_a_tampered_route_plan_stops_the_replay() -> None:
     assert rep.divergence is not None
     assert rep.divergence.message == "/planner/routes route plan of job 7"
     assert "route 1 costs 0.5000 m as recorded, less than" in rep.divergence.describe()
+
+
+def test_a_route_record_that_is_no_plan_is_one_line_exit_2(tmp_path, capsys) -> None:
+    """A /planner/routes record whose plan does not parse is a hostile record (exit 2, one
+    line naming the channel and the record), not a check that failed."""
+    from adapters.mcap_record import Recorder
+    from adapters.topics import TOPIC_GATEWAY_EVENTS, TOPIC_PLANNER_ROUTES
+    from gateway.cli import main
+    from gateway.config import load_config, render_config
+    from planner.field import grid_field
+
+    f = grid_field(2, 2)
+    cfg = render_config(load_config(None))
+    rec = Recorder.open(tmp_path, {"field_id": "demo", "ugvs": "ugv1,ugv2,ugv3",
+                                   "mode": "complete"},
+                        [("field.geojson", "application/geo+json",
+                          json.dumps(f.to_geojson()).encode()),
+                         ("mission.toml", "application/toml", cfg.encode())])
+    rec.write_event(TOPIC_GATEWAY_EVENTS, decode_record(encode_record(0, 5, Tick())), 5)
+    rec.write_event(TOPIC_PLANNER_ROUTES, {"job": 1, "routes": '{"routes": 7}', "error": ""}, 6)
+    rec.close()
+    capsys.readouterr()
+    rc = main(["replay", str(rec.path), "--check"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == 2, err
+    assert len(err) == 1 and TOPIC_PLANNER_ROUTES in err[0] and "record 0" in err[0], err
+    assert "routes" in err[0], err

@@ -179,6 +179,8 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
     from gateway.core.replay import Recorded, merge_inputs, replay
     from gateway.recordings.contents import mission_meta, recorded_field, require_records
     from gateway.recordings.resume import load_steps
+    from planner.errors import PlanningError
+    from planner.routes import RoutePlan
 
     t0 = time.perf_counter()
     rec = open_recording(path, verify=True)
@@ -237,7 +239,10 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
             try:
                 r = msgspec.json.decode(d)
                 routes[int(r["job"])] = (r.get("routes"), str(r.get("error") or ""))
-            except (msgspec.DecodeError, KeyError, TypeError, ValueError, RecursionError) as e:
+                if r.get("routes") is not None:          # parses: checked in the replay
+                    RoutePlan.from_json(r["routes"])
+            except (msgspec.DecodeError, KeyError, TypeError, ValueError, RecursionError,
+                    PlanningError) as e:
                 raise BadRecordError(str(path), TOPIC_PLANNER_ROUTES, f"not a route record "
                                      f"({e})", i, t) from None
         waypoints = {u: [Recorded(tp, i, t, d) for i, (t, d) in enumerate(read[tp])]
