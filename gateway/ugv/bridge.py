@@ -73,6 +73,8 @@ _STREAMS = {33: 10.0, 24: 2.0, 193: 2.0, 1: 2.0}   # GLOBAL_POSITION_INT, GPS_RA
 #: An autopilot that sent no GPS, EKF or SYS_STATUS report by this many HEARTBEATs is taken
 #: as ready on its position alone (a minimal autopilot; ArduPilot and PX4 send all three).
 _NO_HEALTH_HEARTBEATS = 3
+#: The loop reads the link at least every 0.2 s: a longer gap means the bridge stood still.
+_STALL_S = 1.0
 _RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
             4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
@@ -94,7 +96,7 @@ class BridgeOptions:
     source_component: int = 192      # MAV_COMP_ID_ONBOARD_COMPUTER2 (the gateway is 191)
     heartbeat_hz: float = 1.0        # our own HEARTBEAT toward the rover (0: none)
     ready_timeout_s: float = 120.0   # not ready by then: reported unavailable (still tried)
-    speed_mps: float = 0.0           # DO_CHANGE_SPEED after GUIDED (0: the autopilot's own)
+    speed_mps: float = 0.0           # DO_CHANGE_SPEED per target (0: the autopilot's own)
     backoff_s: float = 1.0           # first wait after a refusal; doubles per refusal
     backoff_max_s: float = 8.0
     state_hz: float = 10.0           # UGV states published per second (at most)
@@ -131,6 +133,7 @@ class RoverBridge:
         self._endpoint: UgvEndpoint | None = None
         self._sysid = opts.target_sysid
         self._last_hb = 0.0
+        self._last_recv = 0.0
         self._next_own_hb = 0.0
         self._link_dead = False
         self._next_connect = 0.0
@@ -140,6 +143,7 @@ class RoverBridge:
         self.armed = False
         self._was_armed = False          # the HEARTBEAT showed it armed since we armed it
         self._arm_acked = False          # an ARM was accepted (autopilots that never say)
+        self._arm_t = 0.0
         self.px4 = False
         self.autopilot = -1
         self.health = Health()
@@ -240,6 +244,19 @@ class RoverBridge:
         if self.mav is None or self._link_dead:
             time.sleep(min(timeout_s, 0.05))
             return None
+        now = time.monotonic()
+        if now - self._last_recv > _STALL_S and self._last_recv and self.phase != CONNECTING:
+            # the bridge itself stood still (SIGSTOP, a swapped-out machine): what the rover
+            # said meanwhile is in the socket; read it all, so that a takeover or a failsafe
+            # meanwhile is known before the bridge acts on anything (the gateway's token
+            # may have dropped meanwhile, too)
+            log.warning("the bridge stalled for %.1f s: reading what the rover said meanwhile",
+                        now - self._last_recv)
+            self.counters["bridge_stalled"] += 1
+            self._last_recv = now
+            self._drain()
+            self._last_hb = max(self._last_hb, time.monotonic() - 1.0)
+        self._last_recv = now
         self._send_heartbeat()
         try:
             msg = self.mav.recv_match(blocking=True, timeout=min(timeout_s, 0.2))
@@ -254,6 +271,23 @@ class RoverBridge:
             return None
         self._dispatch(msg)
         return msg
+
+    def _drain(self, max_msgs: int = 20000) -> None:
+        """Read every message waiting in the link (after a stall: the rover's mode now, a
+        takeover meanwhile, is known before the bridge acts on anything)."""
+        if self.mav is None or self._link_dead:
+            return
+        for _ in range(max_msgs):
+            try:
+                msg = self.mav.recv_match(blocking=False)
+            except OSError:
+                self._on_link_closed()
+                return
+            if msg is None:
+                return
+            if msg.get_type() != "BAD_DATA" and not (
+                    self._sysid and msg.get_srcSystem() != self._sysid):
+                self._dispatch(msg)
 
     def _send(self, what: str, fn: Callable[[], None]) -> None:
         try:
@@ -418,10 +452,12 @@ class RoverBridge:
         mode = self.mode or 0
         persons = takeover_reason(self.px4, mode, armed=True, bridge_holds=True,
                                   was_armed=False)
-        if self.armed and not self._arm_acked and persons is not None and self._known() and \
-                (self.px4 or mode != HOLD):
-            self._enter_manual(f"armed in {mode_name(self.px4, mode)} when the bridge came: "
-                               "someone drives it")
+        # found armed in a mode the bridge did not set (ArduPilot: anything but GUIDED, the
+        # HOLD of a failsafe or a person too; PX4: a manual mode): not the bridge's to take
+        if self.armed and not self._arm_acked and self._known() and \
+                (persons is not None if self.px4 else mode != GUIDED):
+            self._enter_manual(f"found armed in {mode_name(self.px4, mode)}: a person or a "
+                               "failsafe put it there")
             return
         if self.px4 and persons is not None:       # PX4: out of a person's mode, into Hold
             ok, res = self._set_mode(*PX4_HOLD)
@@ -433,18 +469,18 @@ class RoverBridge:
             if not ok:
                 self._refused("GUIDED", res, t0)
                 return
-            self._change_speed()
         if not self.armed and not self._arm_acked:
             ok, res = self._arm()
             if not ok:
                 self._refused("ARM", res, t0)
                 return
             self._arm_acked = True
+            self._arm_t = time.monotonic()
             self._next_try = time.monotonic() + 0.1
             self._set_phase(STARTING, "armed: waiting for the HEARTBEAT to show it")
             return
         if not self.armed and self._known():
-            if now - self._phase_t > 3.0:     # accepted but not armed: try again
+            if now - self._arm_t > 3.0:       # accepted but not armed: try again
                 self._arm_acked = False
                 self._refused("ARM (accepted, HEARTBEAT still disarmed)", None, t0)
             return
@@ -615,8 +651,9 @@ class RoverBridge:
         return self._command_long("arm", mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
     def _change_speed(self) -> None:
-        """``DO_CHANGE_SPEED`` (ground speed) after each switch to GUIDED, which resets it."""
-        if self.opts.speed_mps <= 0:
+        """``DO_CHANGE_SPEED`` (ground speed) after each new target: ArduPilot Rover starts a
+        guided leg at its default speed (WP_SPEED, else CRUISE_SPEED)."""
+        if self.opts.speed_mps <= 0 or self.px4:     # PX4: the speed goes in DO_REPOSITION
             return
         ok, res = self._command_long("change_speed", mavutil.mavlink.MAV_CMD_DO_CHANGE_SPEED,
                                      1, self.opts.speed_mps, -1)
@@ -632,7 +669,8 @@ class RoverBridge:
             def send() -> None:
                 self.mav.mav.command_int_send(self._sysid, self.mav.target_component,
                                               mv.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                                              mv.MAV_CMD_DO_REPOSITION, 0, 0, -1,
+                                              mv.MAV_CMD_DO_REPOSITION, 0, 0,
+                                              self.opts.speed_mps or -1,
                                               mv.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0,
                                               math.nan, lat_i, lon_i, 0)
 
@@ -670,14 +708,12 @@ class RoverBridge:
             ok, _ = self._set_mode(GUIDED)
             if not ok:
                 return
-            self._change_speed()
-        was = self.mode
         if self._goto(wp):
             self.counters["waypoints_driven"] += 1
             self.holding, self.target, self.node = False, wp, None
-            if self.opts.use_reposition and not self.px4 and was != GUIDED:
+            if self.opts.use_reposition and not self.px4:
                 self.mode = GUIDED           # DO_REPOSITION switched it to GUIDED itself
-                self._change_speed()
+            self._change_speed()
 
     def _ready_step(self) -> None:
         if self._rejoin.is_set():
