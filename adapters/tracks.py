@@ -15,13 +15,16 @@ from collections import OrderedDict
 from adapters.events import LinkHealth, ObstacleLost, ObstacleTrack
 from planner.model import Obstacle
 
-__all__ = ["TrackTable", "LinkMonitor", "DEFAULT_MAX_TRACKS"]
+__all__ = ["TrackTable", "LinkMonitor", "DEFAULT_MAX_TRACKS", "FLOOD_FRAMES_PER_S"]
 
 log = logging.getLogger(__name__)
 
 #: ``gateway.max_tracks`` by default.
 DEFAULT_MAX_TRACKS = 64
 _LOG_INTERVAL_NS = 5_000_000_000
+#: Datagrams per second on the UAV link above which it counts as flooded (the gateway then
+#: holds tracks longer, :class:`TrackTable`): a UAV sends tens to a few hundred a second.
+FLOOD_FRAMES_PER_S = 2000.0
 
 
 class TrackTable:
@@ -39,6 +42,9 @@ class TrackTable:
         the table is full. None: every track counts as on the field.
     memory_s : float, optional
         How long a lost track keeps its seniority (default ``max(30 s, 10 * ttl_s)``).
+    flood_hold_s : float, optional
+        How long a held track lasts without a report while the link is congested (default
+        ``max(10 s, 10 * ttl_s)``).
 
     Notes
     -----
@@ -55,6 +61,13 @@ class TrackTable:
     replaces the junior held track. Without this a machine whose reports were delayed
     behind a flood long enough to expire came back as a newcomer, lost to the flood's
     tracks, and stayed out of the planner's view while the flood lasted.
+
+    A flood also delays and loses the machine's own reports (the kernel drops datagrams the
+    gateway cannot read in time). While the link is **congested** (a newcomer dropped by the
+    cap, or the caller's :meth:`note_congestion`, within the last ``ttl_s``) a held track
+    does not expire for want of a report until ``flood_hold_s`` without one: the planner
+    keeps the machine, predicted along its lane from its last report, rather than losing it
+    to the flood (the safe side: a machine that did leave is kept a little longer).
 
     Each newcomer dropped is counted in :attr:`dropped_by_cap`, each held track replaced in
     :attr:`evicted_by_cap`, each senior track taken back in :attr:`readmitted`; a warning is
@@ -83,7 +96,7 @@ class TrackTable:
 
     def __init__(self, ttl_s: float = 3.0, max_tracks: int = DEFAULT_MAX_TRACKS,
                  field_bounds: tuple[float, float, float, float] | None = None,
-                 memory_s: float | None = None) -> None:
+                 memory_s: float | None = None, flood_hold_s: float | None = None) -> None:
         if not ttl_s > 0:
             raise ValueError("ttl_s must be > 0")
         if isinstance(max_tracks, bool) or not isinstance(max_tracks, int) or max_tracks < 1:
@@ -97,6 +110,9 @@ class TrackTable:
         # lost track -> (first seen, lost at) (ns), oldest loss first
         self._recent: OrderedDict[int, tuple[int, int]] = OrderedDict()
         self.memory_ns = int((max(30.0, 10 * ttl_s) if memory_s is None else memory_s) * 1e9)
+        self.flood_hold_ns = int((max(10.0, 10 * ttl_s) if flood_hold_s is None
+                                  else flood_hold_s) * 1e9)
+        self._congested_ns: int | None = None
         self._lost: list[ObstacleLost] = []
         #: Reports of new tracks dropped because the table was full of nearer tracks.
         self.dropped_by_cap = 0
@@ -144,7 +160,8 @@ class TrackTable:
         if back is not None and track.t_ns - back[1] <= self.memory_ns:
             first = min(back[0], track.t_ns)
         # O(1) per dropped newcomer while the table does not change (a flood)
-        if len(self._tracks) >= self.max_tracks and track.t_ns - self._full()[0] > self.ttl_ns:
+        if len(self._tracks) >= self.max_tracks and (
+                track.t_ns - self._full()[0] > self._ttl(track.t_ns)):
             self._drop_stale(track.t_ns)
         if len(self._tracks) >= self.max_tracks:
             worst = self._full()[1]
@@ -155,6 +172,7 @@ class TrackTable:
                 self.readmitted += 1
             else:
                 self.dropped_by_cap += 1
+                self.note_congestion(track.t_ns)
                 self._note_cap(track, f"new track {tid} dropped")
                 return False
             self._remove(worst, track.t_ns)
@@ -181,8 +199,13 @@ class TrackTable:
         d = self._dist[tid]
         return "on the field" if d == 0 else f"{d:.0f} m off the field"
 
+    def _ttl(self, now_ns: int) -> int:
+        """A held track's life without a report (ns): ``flood_hold_s`` while congested."""
+        return self.flood_hold_ns if self.congested(now_ns) else self.ttl_ns
+
     def _drop_stale(self, now_ns: int) -> None:
-        for tid in [k for k, tr in self._tracks.items() if now_ns - tr.t_ns > self.ttl_ns]:
+        ttl = self._ttl(now_ns)
+        for tid in [k for k, tr in self._tracks.items() if now_ns - tr.t_ns > ttl]:
             self._remove(tid, now_ns)
             self.dropped_stale += 1
 
@@ -228,10 +251,21 @@ class TrackTable:
                 "evicted_by_cap": self.evicted_by_cap, "dropped_stale": self.dropped_stale,
                 "readmitted": self.readmitted}
 
+    def note_congestion(self, now_ns: int) -> None:
+        """The link carrying the reports is flooded at ``now_ns`` (see the class notes)."""
+        if self._congested_ns is None or now_ns > self._congested_ns:
+            self._congested_ns = now_ns
+
+    def congested(self, now_ns: int) -> bool:
+        """Whether the link was congested within the last ``ttl_s``."""
+        return self._congested_ns is not None and now_ns - self._congested_ns <= self.ttl_ns
+
     def expire(self, now_ns: int) -> list[ObstacleLost]:
-        """Drop the tracks not refreshed within the TTL; one :class:`ObstacleLost` each."""
+        """Drop the tracks not refreshed within the TTL (``flood_hold_s`` while the link is
+        congested); one :class:`ObstacleLost` each."""
+        ttl = self._ttl(now_ns)
         lost = [ObstacleLost(now_ns, tid) for tid, tr in self._tracks.items()
-                if now_ns - tr.t_ns > self.ttl_ns]
+                if now_ns - tr.t_ns > ttl]
         for e in lost:
             self._forget(e.track_id, now_ns)
         return lost

@@ -118,32 +118,47 @@ def test_a_full_table_keeps_the_nearest_to_the_field() -> None:
                             "dropped_stale": 2, "readmitted": 0}
 
 
-def test_a_tracked_machine_that_lapses_under_a_flood_comes_back_at_its_next_report() -> None:
+def test_a_tracked_machine_is_kept_through_a_flood_and_comes_back_at_its_next_report() -> None:
     """The defect of issue #17: under the flood the machine's reports queue behind thousands
-    of frames; once it went a TTL without one it expired, and its next report, a newcomer
-    to a table full of the flood's tracks on the field, was dropped for as long as the flood
-    lasted. Now it keeps its seniority: its next report takes the junior track's place."""
-    t = TrackTable(ttl_s=3.0, max_tracks=4, field_bounds=BOUNDS)
+    of frames or are lost; once it went a TTL without one it expired, and its next report,
+    a newcomer to a table full of the flood's tracks on the field, was dropped for as long as
+    the flood lasted. Now, while the flood goes on, it is kept up to ``flood_hold_s`` without
+    a report; and should it be lost even so, it keeps its seniority: its next report takes
+    the junior track's place."""
+    t = TrackTable(ttl_s=3.0, max_tracks=4, field_bounds=BOUNDS, flood_hold_s=6.0)
     assert t.update(_track(101, 0, 5.0))                         # the machine, first
     for k in range(3):                                           # the flood fills the table
         assert t.update(_track(1000 + k, 10 + k, 6.0 + k))
-    for lap in (1, 2, 3):                                        # flood refreshed, machine late
+    for lap in (1, 2, 3, 4, 5):                                  # flood refreshed, machine late
         for k in range(3):
             t.update(_track(1000 + k, lap * S, 6.0 + k))
         assert not t.update(_track(2000 + lap, lap * S, 9.0))   # a new flood id: dropped
-    now = 4 * S                                                  # 4 s without the machine:
+        assert t.congested(lap * S) and t.expire(lap * S) == []
+    assert 101 in {o.track_id for o in t.current()}              # 5 s without a report: kept
+    now = 7 * S                                                  # past flood_hold_s:
     for k in range(3):
         t.update(_track(1000 + k, now, 6.0 + k))
-    assert t.update(_track(2004, now, 9.0))                      # stale, it makes room
+    assert t.update(_track(2007, now, 9.0))                      # stale, it makes room
     assert t.dropped_stale == 1 and [e.track_id for e in t.take_lost()] == [101]
-    assert 101 not in {o.track_id for o in t.current()}
     assert t.update(_track(101, now + 1, 5.5))                   # seen again: back at once
     assert 101 in {o.track_id for o in t.current()} and len(t) == 4
-    assert t.readmitted == 1 and [e.track_id for e in t.take_lost()] == [2004]   # the junior
+    assert t.readmitted == 1 and [e.track_id for e in t.take_lost()] == [2007]   # the junior
     # a flood id that never held a place cannot do the same, nor one that came after it
     assert not t.update(_track(3000, now + 2, 7.0))
-    assert not t.update(_track(2004, now + 3, 7.0))
+    assert not t.update(_track(2007, now + 3, 7.0))
     assert {o.track_id for o in t.current()} == {101, 1000, 1001, 1002}
+
+
+def test_without_a_flood_a_track_expires_after_its_ttl() -> None:
+    t = TrackTable(ttl_s=3.0, max_tracks=4, field_bounds=BOUNDS, flood_hold_s=6.0)
+    assert t.update(_track(1, 0, 5.0))
+    assert not t.congested(S) and t.expire(3 * S) == []
+    assert [e.track_id for e in t.expire(3 * S + 1)] == [1]
+    t.update(_track(2, 4 * S, 5.0))
+    t.note_congestion(5 * S)                                     # the caller saw a flood
+    assert t.expire(7 * S + 1) == [] and t.congested(7 * S + 1)
+    assert not t.congested(8 * S + 1)
+    assert [e.track_id for e in t.expire(8 * S + 1)] == [2]
 
 
 def test_a_flood_churning_through_the_table_does_not_wash_out_the_machines_seniority() -> None:

@@ -57,7 +57,7 @@ from adapters.topics import (
     TOPIC_TERRAIN,
     TOPIC_UAV_STATE,
 )
-from adapters.tracks import TrackTable
+from adapters.tracks import FLOOD_FRAMES_PER_S, TrackTable
 from adapters.zenoh_payloads import Plan, PlanUgv, UgvState, is_away
 from planner.field import Field
 from planner.fleet import Reason
@@ -145,6 +145,8 @@ class Mission(MissionState):
             uav_timeout_s=cfg.uav_timeout_s, emit_raw=False)
         self.phase = phase
         self._accepted = 0
+        self._frames = 0                    # datagrams since _frames_t0 (the flood check)
+        self._frames_t0: int | None = None
         self.plan_needed = True
         self.pending: _Pending | None = None
         self._weights_dirty = False   # a detection changed what the weights would be
@@ -275,6 +277,7 @@ class Mission(MissionState):
     # MAVLink: datagram -> domain events -> the world model
 
     def _datagram(self, data: bytes, now_ns: int) -> None:
+        self._frames += 1
         dec = self.decoder
         recv = dec.receive_stream if self.cfg.mavlink_stream else dec.receive_datagram
         events = recv(data, now_ns)
@@ -365,6 +368,7 @@ class Mission(MissionState):
     def _expire(self, now_ns: int) -> None:
         """Expired tracks, the UAV link timeout, and last-seen reports too old to become
         ghosts (so nothing grows with every track ever heard)."""
+        self._flood_check(now_ns)
         self._lost(self.expire_tracks(now_ns), now_ns)
         for ev in self.decoder.tick(now_ns):
             self._link(ev, now_ns)
@@ -372,6 +376,19 @@ class Mission(MissionState):
             window = self.uav_timeout_ns + self.tracks.ttl_ns
             for tid in [k for k, tr in self.last_seen.items() if now_ns - tr.t_ns > window]:
                 del self.last_seen[tid]
+
+    def _flood_check(self, now_ns: int) -> None:
+        """More datagrams than any UAV sends (:data:`FLOOD_FRAMES_PER_S`): the link is
+        flooded, its reports late or lost, so tracks are held longer (TrackTable notes)."""
+        if self._frames_t0 is None:
+            self._frames_t0, self._frames = now_ns, 0
+            return
+        dt_ns = now_ns - self._frames_t0
+        if dt_ns < 250_000_000:
+            return
+        if self._frames * 1e9 / dt_ns > FLOOD_FRAMES_PER_S:
+            self.tracks.note_congestion(now_ns)
+        self._frames_t0, self._frames = now_ns, 0
 
     # =====================================================================================
     # UGVs: presence and states
