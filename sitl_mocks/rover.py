@@ -21,10 +21,12 @@ It boots like ArduPilot, only faster: ``GPS_RAW_INT`` (no fix, then a 3D fix at 
 and ``SYS_STATUS`` (GPS, AHRS and pre-arm bits) at 2 Hz; it starts in MANUAL, disarmed. It
 drives (straight toward its target at ``--speed-mps``) only in GUIDED and armed.
 ``--ignore-first N`` drops the first N mode, arm and target commands unanswered (to test the
-bridge's retries). Prints ``READY rover``, and ``PEER <sysid> <compid> type=<MAV_TYPE>`` the
-first time it hears a component's HEARTBEAT (the bridge's, for instance). Another
-ground station may switch its mode (``SET_MODE`` / ``DO_SET_MODE``) or disarm it, as on a
-real rover.
+bridge's retries); ``--refuse-arm N`` refuses the first N ARMs after boot (``MAV_RESULT_FAILED``
+and ``STATUSTEXT`` ``PreArm: Hardware safety switch``). Prints ``READY rover``,
+``PEER <sysid> <compid> type=<MAV_TYPE>`` the first time it hears a component's HEARTBEAT
+(the bridge's, for instance), and ``MODE <custom mode> armed=<0|1>`` at each change of mode
+or arming. An operator takes it like this: SIGUSR1 switches it to MANUAL, SIGUSR2 back to
+GUIDED (as a ground station or an RC mode switch would).
 
 ``--autopilot px4`` speaks PX4's dialect instead: HEARTBEAT autopilot ``MAV_AUTOPILOT_PX4``
 and custom modes as main mode << 16 | sub mode << 24; ``DO_SET_MODE`` takes the main mode in
@@ -73,7 +75,7 @@ class MockRover:
 
     def __init__(self, url: str, lat: float, lon: float, speed_mps: float,
                  ignore_first: int = 0, sysid: int = 1, autopilot: str = "ardupilot",
-                 boot_s: float = 1.0) -> None:
+                 boot_s: float = 1.0, refuse_arm: int = 0) -> None:
         self.px4 = autopilot == "px4"
         self.mav = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.m = self.mav.mav
@@ -85,6 +87,9 @@ class MockRover:
         self.mode = MANUAL
         self.armed = False
         self.boot_s = boot_s
+        self.refuse_arm = refuse_arm
+        self.operator: int | None = None     # a mode an operator asked for (signal)
+        self._shown: tuple[int, bool] | None = None
         self.target: tuple[float, float] | None = None
         self.ignore_left = ignore_first
         self.stop = threading.Event()
@@ -147,6 +152,11 @@ class MockRover:
                 self.armed, self.target = False, None
                 self._text(mv.MAV_SEVERITY_INFO, "Disarming motors")
                 res = mv.MAV_RESULT_ACCEPTED
+            elif self.ekf_ok() and self.refuse_arm > 0:
+                self.refuse_arm -= 1
+                self.m.command_ack_send(cmd, mv.MAV_RESULT_FAILED)
+                self._text(mv.MAV_SEVERITY_CRITICAL, "PreArm: Hardware safety switch")
+                return
             elif self.gps_fix() < 3 or not self.ekf_ok():
                 res = mv.MAV_RESULT_FAILED
                 self.m.command_ack_send(cmd, res)
@@ -277,6 +287,13 @@ class MockRover:
         nxt_hb = nxt_pos = nxt_health = last = time.monotonic()
         while not self.stop.is_set():
             now = time.monotonic()
+            if self.operator is not None:
+                self._set_mode(self.operator)
+                self.operator = None
+            shown = (self.mode, self.armed)
+            if shown != self._shown:
+                self._shown = shown
+                print(f"MODE {self.mode} armed={int(self.armed)}", flush=True)
             self.step(now - last)
             last = now
             if now >= nxt_hb:
@@ -307,13 +324,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                    help="which autopilot's modes and commands to speak")
+    p.add_argument("--refuse-arm", type=int, default=0, metavar="N",
+                   help="refuse the first N ARMs after boot (a pre-arm check failing)")
     p.add_argument("--boot-s", type=float, default=1.0,
                    help="seconds until the EKF uses GPS (the GPS fix comes at 40 %% of it); "
                         "ArduPilot SITL needs about 42 s at speedup 1")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
     rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
-                      a.boot_s)
+                      a.boot_s, a.refuse_arm)
+    signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
+    signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())
     signal.signal(signal.SIGINT, lambda *_: rover.stop.set())
     rover.send_heartbeat()

@@ -8,6 +8,7 @@ MAVSDK's C++ MAVLink), which also shows that MAVSDK discovers the bridge by its 
 from __future__ import annotations
 
 import math
+import signal
 import sys
 import time
 
@@ -15,7 +16,7 @@ import pytest
 
 from adapters.zenoh_payloads import Waypoint
 from planner.geo import LocalFrame
-from tests.procs import free_port, free_tcp_port, start, stop, wait_for
+from tests.procs import Proc, free_port, free_tcp_port, start, stop, wait_for
 from tests.test_ugv_link import close_gateway, open_gateway
 
 START = (38.5382, -121.7617)
@@ -116,6 +117,114 @@ def test_bridge_drives_a_rover_built_on_mavsdk(flags: list[str]) -> None:
         for p in (bridge, rover):
             if p is not None:
                 stop(p)
+        close_gateway(gw)
+
+
+def _mock_and_bridge(gw_ep: str, rover_flags: list[str], bridge_flags: list[str],
+                     ready: str = "READY ugv1") -> tuple[Proc, Proc]:
+    udp = free_port()
+    rover = start([sys.executable, "-m", "sitl_mocks.rover", "--mavlink",
+                   f"udpout:127.0.0.1:{udp}", "--start", f"{START[0]},{START[1]}",
+                   "--speed-mps", "5", *rover_flags], "READY", 20)
+    try:
+        bridge = start([sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", "ugv1",
+                        "--field-id", "t1", "--mavlink", f"udpin:127.0.0.1:{udp}",
+                        "--zenoh-connect", gw_ep, "--ack-timeout-s", "0.3", *bridge_flags],
+                       ready, 30)
+    except Exception:
+        stop(rover)
+        raise
+    return rover, bridge
+
+
+@pytest.mark.timeout(60)
+def test_refused_arm_is_shown_with_the_autopilots_reason_and_retried_with_backoff() -> None:
+    """The mock refuses two ARMs (``PreArm: Hardware safety switch``): each refusal reaches
+    the gateway as the UGV's reason while it is ``starting``, and the third try arms it."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--refuse-arm", "2", "--boot-s", "2"],
+                                  ["--backoff-s", "0.3"])
+        bridge = procs[1]
+        refusals = [ln for ln in bridge.history
+                    if ln.startswith("STATUS ugv1 starting: ARM refused (FAILED): PreArm: "
+                                     "Hardware safety switch")]
+        assert refusals, bridge.history
+        assert bridge.stderr_text().count("retry in") >= 2, bridge.stderr_text()[-2000:]
+        assert "retry in 0.3 s" in bridge.stderr_text() and "retry in 0.6 s" in \
+            bridge.stderr_text()                                  # doubled
+        seen = [s for s in gw.states("ugv1") if s.status == "starting"]
+        assert any("PreArm: Hardware safety switch" in s.reason for s in seen), \
+            {s.reason for s in seen}
+        assert wait_for(lambda: gw.last_state("ugv1").status == "idle", 5)
+        assert procs[0].wait_line(r"^MODE 15 armed=1$", 2)
+    finally:
+        for p in reversed(procs):
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
+def test_a_rover_not_ready_in_time_is_reported_unavailable_and_never_joins() -> None:
+    """No GPS fix within --ready-timeout-s: ``unavailable`` with the last reason, no token
+    (the gateway never sees the UGV join), no ARM sent."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--boot-s", "60"], ["--ready-timeout-s", "1.5"],
+                                  ready=r"^STATUS ugv1 unavailable")
+        bridge = procs[1]
+        assert "waiting for a 3D GPS fix" in bridge.line, bridge.line
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "unavailable", 5), gw.last_state("ugv1")
+        assert "GPS" in gw.last_state("ugv1").reason
+        time.sleep(0.5)
+        assert not gw.presence("ugv1")                     # never joined
+        assert not [ln for ln in procs[0].history if ln.startswith("MODE 15")]
+        assert "ARM" not in bridge.stderr_text()
+    finally:
+        for p in reversed(procs):
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
+def test_an_operators_manual_is_not_fought_and_guided_gives_the_rover_back() -> None:
+    """The operator switches the driving rover to MANUAL (SIGUSR1 to the mock): the bridge
+    reports ``manual``, drops the token, drops the waypoints (the mock never goes back to
+    GUIDED); the operator's GUIDED (SIGUSR2) makes it rejoin and drive."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--speed-mps", "2"], [])
+        rover, bridge = procs
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 30.0))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "driving", 5)
+        n = len(rover.history)
+        rover.signal(signal.SIGUSR1)
+        assert rover.wait_line(r"^MODE 0 armed=1$", 3, n)
+        assert wait_for(lambda: gw.last_state("ugv1").status == "manual", 3)
+        assert gw.last_state("ugv1").reason.startswith("mode changed to MANUAL")
+        assert wait_for(lambda: gw.presence("ugv1")[-1][0] == "UgvLeft", 3)
+        for k in range(2, 6):                                 # the gateway insists
+            gw.link.publish_waypoint("ugv1", _wp(k, 5, 0.0, 30.0))
+            time.sleep(0.3)
+        assert not [ln for ln in rover.history[n:] if ln.startswith("MODE 15")]
+        rover.signal(signal.SIGUSR2)                           # the operator's GUIDED
+        assert wait_for(lambda: gw.last_state("ugv1").status == "idle", 5)
+        assert wait_for(lambda: gw.presence("ugv1")[-1][0] == "UgvJoined", 3)
+        gw.link.publish_waypoint("ugv1", _wp(9, 6, 0.0, 2.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 6, 15), gw.last_state("ugv1")
+        assert "taken over" in bridge.stderr_text()
+    finally:
+        for p in reversed(procs):
+            stop(p)
         close_gateway(gw)
 
 
