@@ -325,3 +325,74 @@ def test_core_a_starting_ugv_is_not_joined_and_does_not_start_the_join_timer() -
     acts = rig.feed(_away_state(rig, "ugv1", "unavailable", "not ready after 120 s"))
     assert "ugv1 is unavailable: not ready after 120 s" in rig.logs(acts)
     assert not rig.m.by_name["ugv1"].present
+
+
+# -- the autopilot rules, sans I/O (gateway/ugv/autopilot.py) ---------------------------------
+
+
+class _Msg:
+    def __init__(self, kind: str, **fields: object) -> None:
+        self._kind = kind
+        self.__dict__.update(fields)
+
+    def get_type(self) -> str:
+        return self._kind
+
+
+def test_health_needs_positive_evidence_of_a_3d_fix_and_an_ekf_using_it() -> None:
+    """As ArduRover SITL boots: SYS_STATUS first (pre-arm bit set, AHRS not healthy), then
+    GPS_RAW_INT without a fix, EKF in constant-position mode (0xa7), finally 0x33f."""
+    from gateway.ugv.autopilot import Health
+
+    h = Health()
+    assert h.sensors_ready() == (False, "no GPS, EKF or SYS_STATUS report from the autopilot yet")
+    h.update(_Msg("SYS_STATUS", onboard_control_sensors_present=0x1331DC2F,
+                  onboard_control_sensors_enabled=0x1221802F,
+                  onboard_control_sensors_health=0x1311812F), 0.0)
+    ok, why = h.sensors_ready()
+    assert not ok and "AHRS" in why, why                      # SYS_STATUS alone is not enough
+    h.update(_Msg("GPS_RAW_INT", fix_type=1, satellites_visible=4), 0.1)
+    assert h.sensors_ready() == (False, "waiting for a 3D GPS fix (GPS_RAW_INT fix_type 1, 4 "
+                                        "satellites)")
+    h.update(_Msg("GPS_RAW_INT", fix_type=6, satellites_visible=10), 0.2)
+    h.update(_Msg("EKF_STATUS_REPORT", flags=0xA7), 0.2)
+    ok, why = h.sensors_ready()
+    assert not ok and "constant-position mode" in why and "no absolute position" in why
+    h.update(_Msg("EKF_STATUS_REPORT", flags=0x33F), 0.3)
+    assert h.sensors_ready() == (True, "")
+    h.update(_Msg("SYS_STATUS", onboard_control_sensors_present=0x1331DC2F,
+                  onboard_control_sensors_enabled=0x1321DC2F,
+                  onboard_control_sensors_health=0x0331DD2F), 0.4)       # pre-arm failing
+    h.update(_Msg("STATUSTEXT", severity=2, text="PreArm: Hardware safety switch"), 0.4)
+    assert h.sensors_ready() == (False, "pre-arm checks failing: PreArm: Hardware safety switch")
+    assert h.last_text(0.35) == "PreArm: Hardware safety switch" and h.last_text(0.5) == ""
+
+
+def test_health_sees_a_reboot_by_time_boot_ms_going_back() -> None:
+    from gateway.ugv.autopilot import Health
+
+    h = Health()
+    for t_ms in (5000, 5100, 5200):
+        h.update(_Msg("GLOBAL_POSITION_INT", time_boot_ms=t_ms), 0.0)
+    assert not h.rebooted
+    h.update(_Msg("GLOBAL_POSITION_INT", time_boot_ms=300), 0.0)
+    assert h.rebooted
+
+
+@pytest.mark.parametrize(("px4", "mode", "armed", "bridge_holds", "taken"), [
+    (False, 15, True, False, None),                 # GUIDED: the bridge's
+    (False, 4, True, True, None),                   # its own HOLD
+    (False, 4, True, False, "mode changed to HOLD (not by the bridge)"),
+    (False, 0, True, False, "mode changed to MANUAL (not by the bridge)"),
+    (False, 1, True, False, "mode changed to ACRO (not by the bridge)"),
+    (False, 11, True, False, "mode changed to RTL (not by the bridge)"),
+    (False, 15, False, False, "disarmed (not by the bridge)"),
+    (True, (4 << 16) | (3 << 24), True, False, None),          # AUTO.LOITER
+    (True, 1 << 16, True, False, "mode changed to MANUAL (not by the bridge)"),
+    (True, 3 << 16, True, False, "mode changed to POSCTL (not by the bridge)"),
+])
+def test_takeover_rules(px4: bool, mode: int, armed: bool, bridge_holds: bool,
+                        taken: str | None) -> None:
+    from gateway.ugv.autopilot import takeover_reason
+
+    assert takeover_reason(px4, mode, armed, bridge_holds) == taken
