@@ -41,6 +41,9 @@ UGV = "ugv1"
 SPEEDUP = 5
 HOME = (52.0, 5.0)
 SPEED_MPS = 2.0          # DO_CHANGE_SPEED (the defaults would drive at up to 5 m/s)
+#: ``rover`` (car-like, ArduPilot's SITL default) or ``rover-skid`` (skid steering, turns on
+#: the spot): FIELDGW_SITL_ROVER_MODEL=rover-skid runs the same tests on the other model
+MODEL = os.environ.get("FIELDGW_SITL_ROVER_MODEL", "rover")
 GUIDED, HOLD, MANUAL = 15, 4, 0
 
 
@@ -327,8 +330,10 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
                     "to the folder holding ardurover and rover.parm)")
     n = free_instance()
     wd = tmp_path_factory.mktemp(f"ardurover{n}")
-    cmd = ["stdbuf", "-oL", str(binary), "-S", "--model", "rover", "--speedup", str(SPEEDUP),
-           "--defaults", str(sitl / "rover.parm"), f"-I{n}", "--sysid", "1",
+    defaults = str(sitl / "rover.parm") + (
+        f",{sitl / 'rover-skid.parm'}" if MODEL == "rover-skid" else "")
+    cmd = ["stdbuf", "-oL", str(binary), "-S", "--model", MODEL, "--speedup", str(SPEEDUP),
+           "--defaults", defaults, f"-I{n}", "--sysid", "1",
            "--home", f"{HOME[0]},{HOME[1]},0,0", "--wipe", "--serial0", "tcp:0"]
     r = Rig(cmd, wd, n, LocalFrame(*HOME))
     cwd = os.getcwd()

@@ -244,19 +244,8 @@ class RoverBridge:
         if self.mav is None or self._link_dead:
             time.sleep(min(timeout_s, 0.05))
             return None
-        now = time.monotonic()
-        if now - self._last_recv > _STALL_S and self._last_recv and self.phase != CONNECTING:
-            # the bridge itself stood still (SIGSTOP, a swapped-out machine): what the rover
-            # said meanwhile is in the socket; read it all, so that a takeover or a failsafe
-            # meanwhile is known before the bridge acts on anything (the gateway's token
-            # may have dropped meanwhile, too)
-            log.warning("the bridge stalled for %.1f s: reading what the rover said meanwhile",
-                        now - self._last_recv)
-            self.counters["bridge_stalled"] += 1
-            self._last_recv = now
-            self._drain()
-            self._last_hb = max(self._last_hb, time.monotonic() - 1.0)
-        self._last_recv = now
+        self._check_stall()
+        self._last_recv = time.monotonic()
         self._send_heartbeat()
         try:
             msg = self.mav.recv_match(blocking=True, timeout=min(timeout_s, 0.2))
@@ -271,6 +260,21 @@ class RoverBridge:
             return None
         self._dispatch(msg)
         return msg
+
+    def _check_stall(self) -> None:
+        """The bridge itself stood still (SIGSTOP, a swapped-out machine) since it last read
+        the link: what the rover said meanwhile is in the socket. Read it all, so that a
+        takeover or a failsafe meanwhile is known before the bridge acts on anything (the
+        gateway's token may have dropped meanwhile, too)."""
+        now = time.monotonic()
+        if not self._last_recv or now - self._last_recv <= _STALL_S or self.phase == CONNECTING:
+            return
+        log.warning("the bridge stalled for %.1f s: reading what the rover said meanwhile",
+                    now - self._last_recv)
+        self.counters["bridge_stalled"] += 1
+        self._last_recv = now
+        self._drain()
+        self._last_hb = max(self._last_hb, time.monotonic() - 1.0)
 
     def _drain(self, max_msgs: int = 20000) -> None:
         """Read every message waiting in the link (after a stall: the rover's mode now, a
@@ -718,6 +722,9 @@ class RoverBridge:
     def _ready_step(self) -> None:
         if self._rejoin.is_set():
             self._rejoin.clear()             # already in
+        self._check_stall()
+        if self._gateway_lost.is_set() or not self._wps.empty():
+            self._drain()                    # the rover's latest word first (a takeover?)
         if self._takeover is not None:
             self._enter_manual(self._takeover)
             return
