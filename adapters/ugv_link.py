@@ -2,9 +2,21 @@
 
 Zenoh runs its callbacks on its own threads. :class:`UgvLink` decodes and validates there,
 counts rejections, and hands every valid event to the asyncio loop with
-``loop.call_soon_threadsafe``, so ``on_event`` always runs on the loop. Subscriptions are
-declared on the exact per-UGV keys, never on a wider wildcard: under access control a
-subscriber wider than its allowed keys is itself denied. The roster comes from a
+``loop.call_soon_threadsafe``, so ``on_event`` always runs on the loop.
+
+Zenoh's receive task is never made to wait for Python. A state sample is counted
+(``rx_state_samples``) and put in its UGV's bounded inbox (:class:`_Inbox`) on zenoh's own
+thread; one thread per UGV decodes and validates from there. A full inbox drops the sample
+and counts it (``rx_state_dropped``). The alternative, a plain callable (zenoh-python runs it
+on a thread fed by zenoh's FIFO of 256 samples, which *blocks* zenoh's receive task when
+full), pushes a flood back through TCP, but a gateway whose Python stalls for longer than a
+peer's lease (1 s) while blocked there stops reading that peer's keep-alives and drops its
+link: under a flood on ugv1's key, the flooder's link and ugv1's own (docs/zenoh.md, "Where
+samples can be lost"). So every state sample handed over is, once its inbox is empty,
+accepted (``rx_state``), rejected (``rej_<reason>``) or dropped (``rx_state_dropped``).
+
+Subscriptions are declared on the exact per-UGV keys, never on a wider wildcard: under access
+control a subscriber wider than its allowed keys is itself denied. The roster comes from a
 liveliness subscriber with history on ``fieldgw/<field>/ugv/*/alive``.
 
 Every sample in and out is also given to ``tap(direction, key, payload, t_ns)`` (direction
@@ -27,7 +39,7 @@ import logging
 import math
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from typing import Any, NamedTuple
 
@@ -70,6 +82,10 @@ Tap = Callable[[str, str, bytes, int], None]
 """``tap(direction, key, payload, t_ns)``: direction is ``"in"`` or ``"out"``."""
 
 _STATUS_TIMEOUT_S = 1.0
+#: A UGV's state inbox holds at most this many samples and bytes (payloads of up to 64 KiB
+#: are read; 2048 samples is ~0.3 s of a 10k/s flood, 200 s of a UGV's 10 Hz states).
+INBOX_SAMPLES = 2048
+INBOX_BYTES = 4 * 1024 * 1024
 
 
 class RateLimitedLog:
@@ -276,6 +292,65 @@ def _bytes(sample: zenoh.Sample) -> bytes:
     return sample.payload.to_bytes()
 
 
+class _Inbox:
+    """A bounded hand-off from zenoh's receive threads to one worker thread.
+
+    :meth:`offer` runs on zenoh's thread and never waits for the worker: a sample that does
+    not fit (``max_samples`` queued, or ``max_bytes`` of payload) is dropped and counted as
+    ``rx_state_dropped``. The worker calls ``handle(sample, rx_ns)`` in arrival order.
+    """
+
+    def __init__(self, name: str, handle: Callable[[zenoh.Sample, int], None],
+                 counters: _Counters, clock: Callable[[], int],
+                 max_samples: int = INBOX_SAMPLES, max_bytes: int = INBOX_BYTES) -> None:
+        self._handle = handle
+        self._counters = counters
+        self._clock = clock
+        self._max_samples = max_samples
+        self._max_bytes = max_bytes
+        self._q: deque[tuple[zenoh.Sample, int, int]] = deque()
+        self._bytes = 0
+        self._closed = False
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def offer(self, sample: zenoh.Sample) -> None:
+        """Queue one sample (zenoh's thread): counted first, dropped (and counted) if full."""
+        rx_ns = self._clock()
+        self._counters.add("rx_state_samples")
+        n = len(sample.payload)
+        with self._cond:
+            if (not self._closed and len(self._q) < self._max_samples
+                    and self._bytes + n <= self._max_bytes):
+                self._q.append((sample, rx_ns, n))
+                self._bytes += n
+                self._cond.notify()
+                return
+        self._counters.add("rx_state_dropped")
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._q and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                sample, rx_ns, n = self._q.popleft()
+                self._bytes -= n
+            try:
+                self._handle(sample, rx_ns)
+            except Exception:  # a bug here must not stop the UGV's states
+                log.exception("state sample handler failed")
+
+    def close(self) -> None:
+        """Stop the worker; what is still queued is discarded (the link is closing)."""
+        with self._cond:
+            self._closed = True
+            self._q.clear()
+            self._cond.notify_all()
+
+
 def _alive_payload(t_ns: int, alive: bool) -> bytes:
     return b'{"t_ns":%d,"alive":%s}' % (t_ns, b"true" if alive else b"false")
 
@@ -315,7 +390,10 @@ class UgvLink:
     Attributes
     ----------
     counters : dict of str to int
-        A snapshot: ``rx_state``, ``tx_waypoint``, ``tx_resend``, ``tx_plan``,
+        A snapshot: ``rx_state_samples`` (every sample the state subscribers were handed,
+        counted before anything else), ``rx_state_dropped`` (of those, dropped because the
+        UGV's inbox was full: the gateway reads slower than states come),
+        ``rx_state``, ``tx_waypoint``, ``tx_resend``, ``tx_plan``,
         ``status_queries``, ``unknown_status`` (states kept whose status is not one of
         :data:`~adapters.zenoh_payloads.STATUSES`), ``track_switch`` (:class:`JumpGuard`
         followed another run of states) and one key per rejection reason (``rej_<reason>``,
@@ -346,10 +424,16 @@ class UgvLink:
         self.guard = JumpGuard(max_ugv_speed_mps, on_switch=self._on_track_switch)
         self._resend_ns = None if resend_after_s is None else int(resend_after_s * 1e9)
         self._last_wp: dict[str, tuple[Waypoint, int]] = {}   # ugv -> (waypoint, sent at)
+        self._inboxes: list[_Inbox] = []
         try:
             for u in self.ugv_ids:
                 key = state_key(self.field_id, u)
-                self._decls.append(session.declare_subscriber(key, self._on_state_sample))
+                inbox = _Inbox(f"fieldgw-state-{u}", self._on_state_sample, self._counters,
+                               clock)
+                self._inboxes.append(inbox)
+                # indirect=False: offer() runs on zenoh's receive thread (never blocks it)
+                self._decls.append(session.declare_subscriber(
+                    key, zenoh.handlers.Callback(inbox.offer, indirect=False)))
                 self._wp_pubs[u] = session.declare_publisher(
                     waypoint_key(self.field_id, u), encoding=zenoh.Encoding(ENCODING),
                     express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
@@ -378,9 +462,8 @@ class UgvLink:
         self._counters.add(f"rej_{err.reason}")
         self._rlog.reject(where, err)
 
-    def _on_state_sample(self, sample: zenoh.Sample) -> None:
-        self._counters.add("rx_samples")
-        t_ns = self._clock()
+    def _on_state_sample(self, sample: zenoh.Sample, t_ns: int) -> None:
+        """One state sample (the UGV's inbox thread); ``t_ns``: when it arrived."""
         key = str(sample.key_expr)
         try:
             payload = _bytes(sample)
@@ -557,6 +640,8 @@ class UgvLink:
                 continue
             with contextlib.suppress(zenoh.ZError):
                 o.undeclare()
+        for inbox in self._inboxes:
+            inbox.close()
 
 
 class UgvEndpoint:

@@ -29,7 +29,7 @@ import re
 import socket
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -328,43 +328,89 @@ def _mavlink_garbage(rng: random.Random) -> bytes:
     return b"\xfe" + body                               # MAVLink 1-looking noise
 
 
-def flood(mav_port: int, z_ep: str, ugv: str, rate_hz: float, seconds: float) -> dict[str, int]:
-    """Send MAVLink garbage datagrams and malformed Zenoh state samples, each at ``rate_hz``."""
-    from adapters.zenoh_session import open_session
-
-    rng = random.Random(7)
-    garbage = [_mavlink_garbage(rng) for _ in range(512)]
-    sess = open_session({"mode": "peer", "connect": [z_ep]})
-    pub = sess.declare_publisher(f"fieldgw/demo/ugv/{ugv}/state")
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sent = {"mavlink": 0, "zenoh": 0, "mavlink_errors": 0}
-    print("READY flood", flush=True)
+def _paced(rate_hz: float, seconds: float, count: int | None, send: Callable[[int], None]
+           ) -> float:
+    """Call ``send(i)`` for i = 0, 1, ... at ``rate_hz`` for ``seconds`` (or, with ``count``,
+    until ``count`` calls, however long it takes); returns the seconds it took."""
     t0 = time.monotonic()
     batch = max(1, int(rate_hz / 200))
     i = 0
+    while True:
+        el = time.monotonic() - t0
+        if (i >= count) if count is not None else (el >= seconds):
+            break
+        due = int(el * rate_hz) if count is None else min(count, int(el * rate_hz))
+        while i < due:
+            for _ in range(min(batch, due - i)):
+                send(i)
+                i += 1
+        time.sleep(0.002)
+    return time.monotonic() - t0
+
+
+def flood(mav_port: int, z_ep: str, ugv: str, rate_hz: float, seconds: float,
+          congestion: str = "drop", zenoh_count: int | None = None,
+          linger_s: float = 0.0) -> dict[str, Any]:
+    """Send MAVLink garbage datagrams and malformed Zenoh state samples, each at ``rate_hz``
+    (two threads), for ``seconds``.
+
+    ``congestion`` is the Zenoh publisher's congestion control. ``"drop"`` (zenoh's default
+    for data): when this session's transmission queue is full a sample is discarded inside
+    ``put``, which does not say so. ``"block"``: ``put`` waits for room, so every sample is
+    handed to the link, and a receiver that reads slower than ``rate_hz`` slows the sender
+    down (``put_wait_s``: how long the puts waited in all). ``zenoh_count``: send exactly
+    this many Zenoh samples (at most ``rate_hz``), however long it takes, instead of for
+    ``seconds``. ``linger_s``: keep the session open this long after the ``SENT`` line, so
+    what is still on its way (this session's queue, both TCP buffers, the receiver's
+    subscriber queue) reaches the receiver: closing at once resets the connection, and the
+    receiver loses whatever it has not read yet.
+    """
+    import zenoh
+
+    from adapters.zenoh_session import open_session
+
+    cc = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
+    rng = random.Random(7)
+    garbage = [_mavlink_garbage(rng) for _ in range(512)]
+    sess = open_session({"mode": "peer", "connect": [z_ep]})
+    pub = sess.declare_publisher(f"fieldgw/demo/ugv/{ugv}/state",
+                                 congestion_control=cc[congestion])
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent: dict[str, Any] = {"mavlink": 0, "zenoh": 0, "mavlink_errors": 0, "zenoh_errors": 0}
+    put_wait_s = 0.0
+
+    def mav(i: int) -> None:
+        try:
+            sock.sendto(garbage[i % len(garbage)], ("127.0.0.1", mav_port))
+            sent["mavlink"] += 1
+        except OSError:
+            sent["mavlink_errors"] += 1
+
+    def put(i: int) -> None:
+        nonlocal put_wait_s
+        t = time.monotonic()
+        try:
+            pub.put(_BAD_STATES[i % len(_BAD_STATES)])
+            sent["zenoh"] += 1
+        except zenoh.ZError:
+            sent["zenoh_errors"] += 1
+        put_wait_s += time.monotonic() - t
+
+    print("READY flood", flush=True)
     try:
-        while True:
-            el = time.monotonic() - t0
-            if el >= seconds:
-                break
-            due = int(el * rate_hz)
-            while i < due:
-                for _ in range(min(batch, due - i)):
-                    try:
-                        sock.sendto(garbage[i % len(garbage)], ("127.0.0.1", mav_port))
-                        sent["mavlink"] += 1
-                    except OSError:
-                        sent["mavlink_errors"] += 1
-                    pub.put(_BAD_STATES[i % len(_BAD_STATES)])
-                    sent["zenoh"] += 1
-                    i += 1
-            time.sleep(0.002)
+        with concurrent.futures.ThreadPoolExecutor(2) as ex:
+            fm = ex.submit(_paced, rate_hz, seconds, None, mav)
+            fz = ex.submit(_paced, rate_hz, seconds, zenoh_count, put)
+            sent["seconds"] = round(fm.result(), 2)
+            sent["zenoh_seconds"] = round(fz.result(), 2)
+        sent["put_wait_s"] = round(put_wait_s, 2)
+        sent["congestion"] = congestion
+        print("SENT " + json.dumps(sent), flush=True)
+        time.sleep(linger_s)
     finally:
         sock.close()
         pub.undeclare()
         sess.close()
-    print("SENT " + json.dumps({**sent, "seconds": round(time.monotonic() - t0, 2)}),
-          flush=True)
     return sent
 
 
@@ -377,8 +423,15 @@ def _main(argv: Sequence[str] | None = None) -> int:
     f.add_argument("--ugv", default="ugv1", help="whose state key gets the bad samples")
     f.add_argument("--rate-hz", type=float, default=10_000.0)
     f.add_argument("--seconds", type=float, default=5.0)
+    f.add_argument("--congestion", choices=("drop", "block"), default="drop",
+                   help="the Zenoh publisher's congestion control (see flood())")
+    f.add_argument("--zenoh-count", type=int, default=None,
+                   help="send exactly this many Zenoh samples, however long it takes")
+    f.add_argument("--linger-s", type=float, default=0.0,
+                   help="keep the session open this long after the SENT line")
     a = p.parse_args(argv)
-    flood(a.mavlink_port, a.zenoh, a.ugv, a.rate_hz, a.seconds)
+    flood(a.mavlink_port, a.zenoh, a.ugv, a.rate_hz, a.seconds, a.congestion, a.zenoh_count,
+          a.linger_s)
     return 0
 
 

@@ -391,46 +391,140 @@ def test_secure_demo_completes_and_refuses_foreign_clients(tmp_path: Path) -> No
 
 FLOOD_HZ = 10_000.0
 FLOOD_S = 10.0     # 10k/s of each kind for 10 s, as the issue asks
+FLOOD_N = int(FLOOD_HZ * FLOOD_S)
+
+
+def _udp_drops(port: int) -> int:
+    """Datagrams the kernel dropped at the UDP socket bound to ``port`` (its receive buffer
+    was full): the ``drops`` column of /proc/net/udp and udp6."""
+    total = 0
+    for name in ("udp", "udp6"):
+        for line in Path(f"/proc/net/{name}").read_text(encoding="ascii").splitlines()[1:]:
+            f = line.split()
+            if int(f[1].rsplit(":", 1)[1], 16) == port:
+                total += int(f[-1])
+    return total
+
+
+def _delta(c1: dict[str, Any], c0: dict[str, Any], prefix: str) -> int:
+    """How much the counters named ``prefix...`` grew from ``c0`` to ``c1``; a name ending in
+    ``$`` is that one counter."""
+    if prefix.endswith("$"):
+        return int(c1.get(prefix[:-1], 0)) - int(c0.get(prefix[:-1], 0))
+    return sum(v - c0.get(k, 0) for k, v in c1.items() if k.startswith(prefix))
 
 
 @pytest.mark.timeout(150)
 def test_flood_of_garbage_counted_rate_limited_memory_flat(tmp_path: Path) -> None:
-    # slower than the others: the mission (routes from the start) must outlast the flood
-    with FaultRig(tmp_path, speedup=SPEEDUP / 4, max_duration_s=MISSION_S) as rig:
+    """Issue #17: 100,000 malformed Zenoh states and 100,000 MAVLink garbage datagrams, each
+    at 10k/s; every input is accounted for where it can be lost (docs/zenoh.md, "Where
+    samples can be lost"), the log stays rate-limited, memory stays flat and the flooded UGV
+    drives on.
+
+    Zenoh: the sender publishes with congestion control BLOCK and keeps its session open
+    until the gateway has handled everything. With zenoh's default DROP its own ``put``
+    silently discarded samples once the connection pushed back (the gateway handles ~4-8k
+    states/s on 2 cores, its GIL shared with the MAVLink flood and the recording), and its
+    close reset the connection with ~25,000 samples in the TCP buffers: 35-80 % were counted.
+    The gateway's side then blocked zenoh's receive task on a full FIFO, and a stall longer
+    than the flooder's lease (1 s) closed the link: the rest lost uncounted. Now each UGV's
+    inbox takes samples without waiting and drops (and counts) what does not fit, so every
+    sample sent is handed over (``rx_state_samples``) and then accepted, rejected or dropped
+    (``rx_state_dropped``): sent = rejected + dropped, within the real UGVs' few. MAVLink
+    over UDP: a datagram the gateway has not read when its socket buffer is full is dropped
+    by the kernel, which counts it (/proc/net/udp ``drops``); sent = read + kernel drops, and
+    the read ones are counted as rejected.
+
+    The checks wait for the counts, not a fixed time, and the mission is stopped (SIGINT,
+    exit 0) once the flooded UGV is seen driving on, instead of waiting for it to finish
+    (other tests finish missions): ~30 s instead of ~57 s. Still lost, and failing the test:
+    a link that resets mid-flood (the gateway's process frozen for longer than the flooder's
+    lease).
+    """
+    t_start = time.monotonic()
+    # the mission only has to outlast the flood (it is stopped after the checks): 1x clock
+    with FaultRig(tmp_path, speedup=1.0, max_duration_s=300.0) as rig:
         gw = rig.start_gateway()
         rig.start_ugvs()
         rig.start_uav()
-        rig.wait_progress(0.05, 30)
+        c0 = rig.wait_progress(0.03, 40)["counters"]
+        drops0 = _udp_drops(rig.mav_port)
         rss0 = rss_kb(gw.pid)
         lines0 = len(gw.stderr_text().splitlines())
+        t_flood = time.monotonic()
         fl = start([sys.executable, "-m", "tests.fault_rig", "flood", "--mavlink-port",
                     str(rig.mav_port), "--zenoh", rig.z_ep, "--ugv", "ugv1", "--rate-hz",
-                    str(FLOOD_HZ), "--seconds", str(FLOOD_S)], "READY flood", 30)
+                    str(FLOOD_HZ), "--seconds", str(FLOOD_S), "--congestion", "block",
+                    "--zenoh-count", str(FLOOD_N), "--linger-s", "90"], "READY flood", 30)
         rig.procs.append(fl)
-        sent_line = fl.wait_line(r"^SENT ", FLOOD_S + 30)
-        assert sent_line is not None
+        sent_line = fl.wait_line(r"^SENT ", FLOOD_S + 60)
+        assert sent_line is not None, fl.stderr_text()[-2000:]
         sent = json.loads(sent_line.split(" ", 1)[1])
-        time.sleep(1.0)
+        t_sent = time.monotonic()
+        c1: dict[str, Any] = {}
+
+        def read_or_dropped() -> bool:
+            """Every Zenoh sample sent was handed to the gateway and handled (the UGV inbox
+            is empty); every datagram sent was read or dropped by the kernel."""
+            nonlocal c1
+            c1 = rig.status()["counters"]
+            handed = _delta(c1, c0, "zenoh_rx_state_samples$")
+            done = (_delta(c1, c0, "zenoh_rx_state$") + _delta(c1, c0, "zenoh_rej_")
+                    + _delta(c1, c0, "zenoh_rx_state_dropped$"))
+            z = handed - _delta(c1, c0, "zenoh_rx_state$")
+            m = _delta(c1, c0, "datagrams$") + _udp_drops(rig.mav_port) - drops0
+            return z >= sent["zenoh"] and done == handed and m >= sent["mavlink"]
+
+        drained = wait_for(read_or_dropped, 60, 0.25)
+        t_drained = time.monotonic()
+        kernel_drops = _udp_drops(rig.mav_port) - drops0
+        stop(fl)
         rss1 = rss_kb(gw.pid)
-        counters = rig.status()["counters"]
         log_lines = gw.stderr_text().splitlines()[lines0:]
-        result = rig.result(MISSION_S + 20)
-    _covered(result)
-    rej_mav = sum(v for k, v in counters.items() if k.startswith("mavlink_rejected_"))
-    # UgvLink's rejection counters (rej_<reason>) under the status's zenoh_ prefix
-    rej_z = sum(v for k, v in counters.items() if k.startswith("zenoh_") and "rej_" in k)
+        # the flooded UGV's own states are still taken: it drives on
+        d1 = float(rig.status()["progress"]["ugvs"]["ugv1"]["distance_m"])
+        moved = wait_for(lambda: float(rig.status()["progress"]["ugvs"]["ugv1"]["distance_m"])
+                         > d1 + 0.5, 20, 0.25)
+        gw.popen.send_signal(signal.SIGINT)
+        result = rig.result(30)
+    rx_z = _delta(c1, c0, "zenoh_rx_state_samples$")
+    ok_z = _delta(c1, c0, "zenoh_rx_state$")
+    rej_z = _delta(c1, c0, "zenoh_rej_")
+    drop_z = _delta(c1, c0, "zenoh_rx_state_dropped$")
+    read_mav = _delta(c1, c0, "datagrams$")
+    rej_mav = _delta(c1, c0, "mavlink_rejected_")
+    reasons = sum(1 for k, v in c1.items() if k.startswith(("zenoh_rej_", "mavlink_rejected_"))
+                  and v > c0.get(k, 0))
     rejected_lines = [ln for ln in log_lines if "rejected" in ln]
+    window_s = t_drained - t_flood
     _figure("flood sent", sent)
-    _figure("rejections counted (MAVLink, Zenoh)", (rej_mav, rej_z))
-    _figure("rejection log lines during the flood", len(rejected_lines))
+    _figure("Zenoh: sent / handed to the gateway / accepted / rejected / dropped (inbox full)",
+            (sent["zenoh"], rx_z, ok_z, rej_z, drop_z))
+    _figure("MAVLink: sent / read / dropped by the kernel / rejections counted",
+            (sent["mavlink"], read_mav, kernel_drops, rej_mav))
+    _figure("read or dropped within (s) after SENT", round(t_drained - t_sent, 2))
+    _figure("rejection log lines during the flood / reasons / window (s)",
+            (len(rejected_lines), reasons, round(window_s, 1)))
     _figure("gateway VmRSS before / after (kB)", (rss0, rss1))
-    assert sent["mavlink"] >= 0.8 * FLOOD_HZ * FLOOD_S and sent["zenoh"] >= 0.8 * FLOOD_HZ * FLOOD_S
-    # every datagram is garbage, so nearly all must be counted (UDP may drop some under load)
-    assert rej_mav >= 0.5 * sent["mavlink"], counters
-    assert rej_z >= 0.5 * sent["zenoh"], counters
-    # one line per reason per 5 s interval (a dozen reasons at most), not one per input
-    assert len(rejected_lines) <= 60, rejected_lines[:20]
+    _figure("test duration (s)", round(time.monotonic() - t_start, 1))
+    assert drained, (sent, c1)
+    assert sent["zenoh"] == FLOOD_N and sent["zenoh_errors"] == 0, sent
+    assert sent["mavlink"] >= 0.8 * FLOOD_N, sent
+    # Zenoh: nothing lost on the way; each sample handed over accepted, rejected or dropped
+    # and counted; the garbage is all of the not accepted but the real UGVs' few jumps,
+    # stale states or drops (3 UGVs at 10 Hz); most of it read and rejected
+    assert rx_z == ok_z + rej_z + drop_z, (rx_z, ok_z, rej_z, drop_z, c1)
+    assert 0 <= rej_z + drop_z - sent["zenoh"] <= 1_000, (rej_z, drop_z, sent, c1)
+    assert rej_z >= 0.2 * sent["zenoh"], (rej_z, drop_z, sent, c1)
+    # MAVLink: the gateway read a real share of the flood, and counted what it read
+    assert read_mav >= 0.1 * sent["mavlink"], (read_mav, sent)
+    assert rej_mav >= 0.5 * read_mav, (rej_mav, read_mav, c1)
+    # one line per reason per 5 s interval, not one per input
+    assert len(rejected_lines) <= reasons * (window_s / 5.0 + 2), rejected_lines[:20]
     assert rss1 <= rss0 * 1.15 + 10_000, (rss0, rss1)
+    assert moved, "ugv1 stopped driving after the flood"
+    assert result["exit_code"] == 0 and result["reason"].startswith("stopped by operator"), \
+        result
 
 
 @pytest.mark.timeout(120)
