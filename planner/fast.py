@@ -63,8 +63,8 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.routes import FAR_FACTOR, RoutePlan, follow, staging
-from planner.safety import plan_order, refuge_forbidden
+from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
+from planner.safety import make_way, plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
@@ -96,6 +96,24 @@ def _far(f: Field, here: int, target: int, cost: float, scale: float) -> bool:
     the state, a new one is wanted."""
     d = float(np.hypot(*(f.xy_m[target] - f.xy_m[here])))
     return cost > FAR_FACTOR * d * math.sqrt(2) + 2 * scale
+
+
+def _safe_edges(f: Field, w: EdgeWeights, state: FleetState, pos: Sequence[int], k: int
+                ) -> tuple[list[int], set[int], set[tuple[int, int]]]:
+    """UGV k's safe first edges (by head node), the nodes others hold or leave, and the
+    edges others cross (reversed: head-on for k), with the fleet at ``pos``."""
+    here = pos[k]
+    active = state.active
+    reserved = {pos[j] for j in range(len(pos)) if j != k and active[j]}
+    if not w.danger[here]:  # a UGV in danger may take a node another is leaving
+        reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+    head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
+    lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
+    no_way_out = refuge_forbidden(f, w, pos, active, k)
+    edges = [e for e in range(lo, hi)           # sorted by dst already
+             if not (w.blocked[e] or w.danger[f.dst[e]] or int(f.dst[e]) in reserved
+                     or int(f.dst[e]) in no_way_out or (here, int(f.dst[e])) in head_on)]
+    return edges, reserved, head_on
 
 
 def _causes(nodes: np.ndarray, w: EdgeWeights) -> dict[int, str]:
@@ -743,6 +761,8 @@ class FastPlanner:
         H_start = self._dot(phi, m0, need)
         moves: list[int | None] = [None] * n
         decisions: list[Decision | None] = [None] * n
+        idle: list[int] = []                # on route, nothing left, holding
+        needs_way: list[tuple[int, list[int]]] = []     # on route, blocked at these nodes
         order, must_yield = plan_order(f, w, pos, active, sorted(todo))
         for k in order:
             if k not in todo or not active[k]:
@@ -753,18 +773,7 @@ class FastPlanner:
             others = [pos[j] for j in act if j != k]
             on_route = following and _has_route(routes, k)
             escape = bool(w.danger[here]) or k in must_yield
-            reserved = set(others)
-            if not w.danger[here]:  # a UGV in danger may take a node another is leaving
-                reserved |= {c[0] for j, c in enumerate(state.crossing)
-                             if j != k and c and active[j]}
-            head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
-            lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
-            no_way_out = refuge_forbidden(f, w, pos, active, k)
-            cand_edges = [e for e in range(lo, hi)           # sorted by dst already
-                          if not (w.blocked[e] or w.danger[f.dst[e]]
-                                  or int(f.dst[e]) in reserved
-                                  or int(f.dst[e]) in no_way_out
-                                  or (here, int(f.dst[e])) in head_on)]
+            cand_edges, reserved, head_on = _safe_edges(f, w, state, pos, k)
             cands = [int(f.dst[e]) for e in cand_edges]
             best_u, best_s = None, math.inf
             H_cur = math.nan
@@ -816,6 +825,11 @@ class FastPlanner:
                 blocked.update(bl)
                 if bl:
                     far = True          # work pushed back: a new order may do better
+                    stuck = [v for v, c in bl.items() if c == "no safe path"]
+                    if stuck:
+                        needs_way.append((k, stuck))
+                elif mv is None and not left:
+                    idle.append(k)
                 if mv is not None:
                     move, reason = mv, Reason.ROUTE
                     goals[k] = target
@@ -872,14 +886,32 @@ class FastPlanner:
                 if goals[k] == move:
                     goals[k] = None
             decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
+        if idle and needs_way:
+            qs0 = [pos[k] if active[k] else None for k in range(n)]
+            assert routes is not None
+            work = work_nodes(f, routes, active, visited, rows_done)
+            for chain in make_way(f, w, qs0, sorted(idle), sorted(needs_way), work):
+                for k, u in chain:
+                    if u not in {int(f.dst[e]) for e in _safe_edges(f, w, state, pos, k)[0]}:
+                        break               # the rest of the chain holds
+                    e = f.edge_index(pos[k], u)
+                    if sbox[e] >= 0:
+                        swaths.append(int(sbox[e]))
+                        rows_done.add(int(sbox[e]))
+                    pos[k] = u
+                    self._ensure(u, [pos[j] for j in act])
+                    visited[u] = True
+                    phi[u] = 0.0
+                    need[u] = False
+                    moves[k] = u
+                    decisions[k] = Decision(k, u, Reason.YIELD)
         fleet = [pos[k] for k in act]
         self._seed(fleet)       # a no-op unless a UGV moved to a node without an entry
         qs = [pos[k] if active[k] else None for k in range(n)]
         owner, m = self._exact_partition(qs, np.ones(f.n_nodes, dtype=bool), fleet)
         H_after = self._dot(phi, m, need)
-        for v in list(blocked):
-            if visited[v]:
-                del blocked[v]
+        blocked = open_blocked(f, blocked, routes.coverage if following and routes else "nodes",
+                               visited, rows_done)
         needs = p.mode == "complete" and (
             routes is None or far
             or self._uncovered(routes, state, visited, phi0, rows_done, owner, blocked))

@@ -18,7 +18,8 @@ class Reason:
     GOAL = "goal"           # greedy rule: following the turn-aware path to its goal
     ROUTE = "route"         # complete mode: driving to the next node of its route
     EVADE = "evade"         # standing on an obstacle's predicted path: moving off it
-    YIELD = "yield"         # making way for a UGV in an obstacle's path
+    YIELD = "yield"         # making way: for a UGV in an obstacle's path, or (route done)
+                            # for a UGV blocked on its route (planner.safety.make_way)
     HOLD = "hold"           # no move lowers H (paper mode) / nothing left to do / route done
     BLOCKED = "blocked"     # a move was wanted but none is safe
     IDLE = "idle"           # not planned this step (in transit, or inactive)
@@ -116,7 +117,8 @@ class StepResult:
     blocked : dict of int to str
         Nodes (work still to do) that no safe path reaches this step, and why:
         ``"machinery"`` (a machine is on or next to the node, or will be within the
-        look-ahead) or ``"no safe path"`` (every way there is closed).
+        look-ahead) or ``"no safe path"`` (every way there is closed). Row coverage: ends
+        of swaths, kept while their box is not done (visited or not).
     needs_routes : bool
         Mode ``complete``: a new route plan is wanted (none yet, a UGV left or joined, work
         that no route covers, or a UGV far from its plan); the old plan or the greedy

@@ -39,6 +39,10 @@ moved (and their new nodes visited):
    target: BLOCKED if work is left on the route, else HOLD. ``needs_routes``: no plan,
    a UGV left or joined, open work (reached by some UGV, not blocked) on no active
    route, or a leg dearer than ``FAR_FACTOR`` x the straight line x sqrt(2) + 2 scale.
+7. After every UGV's decision: UGVs that hold with nothing left on their route make way for
+   UGVs whose route nodes no safe path reaches (:func:`planner.safety.make_way`; YIELD),
+   each move checked by rule 1 with the fleet as it is then. ``blocked`` keeps what is
+   still work after the moves (:func:`planner.routes.open_blocked`).
 
 Ties: candidates whose scores are equal within ``tol_rel`` go to the lowest node id; a node
 whose J from two UGVs is equal within ``tol_rel`` goes to the lower UGV index.
@@ -55,8 +59,8 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult
 from planner.model import Params
-from planner.routes import FAR_FACTOR, RoutePlan, follow, staging
-from planner.safety import plan_order, refuge_forbidden
+from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
+from planner.safety import make_way, plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.weights import EdgeWeights
 
@@ -210,9 +214,23 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
     def H_of(positions: Sequence[int]) -> float:
         return coverage_cost(Js_for(positions), phi0 * ~visited, tol)
 
+    def safe_heads(k: int) -> set[int]:
+        """Nodes UGV k may move to now (rule 1), with the fleet at ``pos``."""
+        here = pos[k]
+        res = {pos[j] for j in range(n) if j != k and active[j]}
+        if not w.danger[here]:
+            res |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+        ho = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
+        nwo = refuge_forbidden(f, w, pos, active, k)
+        return {int(f.dst[e]) for e in range(f.n_edges) if int(f.src[e]) == here
+                and not (w.blocked[e] or w.danger[f.dst[e]] or int(f.dst[e]) in res
+                         or int(f.dst[e]) in nwo or (here, int(f.dst[e])) in ho)}
+
     H_start = H_of(pos)
     moves: list[int | None] = [None] * n
     decisions: list[Decision | None] = [None] * n
+    idle: list[int] = []
+    needs_way: list[tuple[int, list[int]]] = []
     order, must_yield = plan_order(f, w, pos, active, sorted(todo))
     for k in order:
         if k not in todo or not active[k]:
@@ -282,6 +300,11 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
                                           stage)
             blocked.update(bl)
             far |= bool(bl)
+            stuck = [v for v, c in bl.items() if c == "no safe path"]
+            if stuck:
+                needs_way.append((k, stuck))
+            elif mv is None and not left:
+                idle.append(k)
             if mv is not None:
                 move, reason = mv, Reason.ROUTE
                 goals[k] = target
@@ -340,10 +363,28 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             if goals[k] == move:
                 goals[k] = None
         decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
+    # rule 7: idle UGVs make way for blocked ones
+    work = (work_nodes(f, routes, active, visited, rows_done)
+            if routes is not None and idle and needs_way else set())
+    chains = make_way(f, w, [pos[k] if active[k] else None for k in range(n)], sorted(idle),
+                      sorted(needs_way), work)
+    for chain in chains:
+        for k, u in chain:
+            if u not in safe_heads(k):
+                break
+            e = f.edge_index(pos[k], u)
+            if sbox[e] >= 0:
+                swaths.append(int(sbox[e]))
+                rows_done.add(int(sbox[e]))
+            pos[k] = u
+            visited[u] = True
+            moves[k] = u
+            decisions[k] = Decision(k, u, Reason.YIELD)
     Js = Js_for(pos)
     owner = partition(Js, tol)
     H_after = coverage_cost(Js, phi0 * ~visited, tol)
-    blocked = {v: c for v, c in blocked.items() if not visited[v]}
+    blocked = open_blocked(f, blocked, routes.coverage if following and routes else "nodes",
+                           visited, rows_done)
     needs = p.mode == "complete" and (
         routes is None or far
         or _uncovered(f, routes, state, visited, phi0, rows_done, owner, blocked, sbox))

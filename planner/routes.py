@@ -53,7 +53,7 @@ from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
 __all__ = ["RoutePlan", "plan_routes", "follow", "COVERAGES", "route_cost", "check_plan",
-           "FAR_FACTOR", "pending_items", "staging"]
+           "FAR_FACTOR", "pending_items", "staging", "open_blocked", "work_nodes"]
 
 COVERAGES = ("nodes", "rows")
 _SCALE = 1000.0          # OR-tools integer arc costs: millimetres
@@ -899,6 +899,44 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
                 return u, entry, blocked, True
             blocked[entry] = "no safe path"
     return None, None, blocked, left
+
+
+def work_nodes(f: Field, routes: RoutePlan, active: Sequence[bool], visited: np.ndarray,
+               rows_done: frozenset[int] | set[int]) -> set[int]:
+    """Nodes of the work left on the active UGVs' routes: unvisited route nodes (nodes),
+    both ends of every swath whose box is not done (rows)."""
+    out: set[int] = set()
+    sbox = swath_box(f)
+    for k, r in enumerate(routes.routes):
+        if k >= len(active) or not active[k]:
+            continue
+        if routes.coverage == "nodes":
+            out.update(int(v) for v in r if not visited[v])
+        else:
+            for a, b in routes.swaths(k):
+                if int(sbox[f.edge_index(a, b)]) not in rows_done:
+                    out.update((int(a), int(b)))
+    return out
+
+
+def open_blocked(f: Field, blocked: dict[int, str], coverage: str, visited: np.ndarray,
+                 rows_done: frozenset[int] | set[int]) -> dict[int, str]:
+    """The entries of a step's ``blocked`` report that are still work after its moves.
+
+    Nodes coverage: the nodes not visited. Rows coverage: the nodes that are a corner of a
+    box not done (a swath's end is often visited, by the UGV that drove there or one that
+    holds it; dropping it hid why a UGV stalled); a node of no box as in nodes coverage.
+    """
+    if coverage != "rows":
+        return {v: c for v, c in blocked.items() if not visited[v]}
+    sbox = swath_box(f)
+    out = {}
+    for v, c in blocked.items():
+        lo, hi = int(f.out_ptr[v]), int(f.out_ptr[v + 1])
+        boxes = {int(b) for b in sbox[lo:hi] if b >= 0}
+        if any(b not in rows_done for b in boxes) or (not boxes and not visited[v]):
+            out[v] = c
+    return out
 
 
 def staging(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: int, v: int,

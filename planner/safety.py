@@ -6,6 +6,10 @@ make way first (YIELD): they are planned before everyone else in the step and mo
 best safe neighbour even if H does not fall, so the escape is free when the UGV in danger
 is planned.
 
+An idle UGV (nothing left on its route) that stands in the way of a UGV blocked on its
+route moves aside (:func:`make_way`), through a chain of idle UGVs if its own neighbours
+are held: a UGV that has finished never keeps another from its work.
+
 A UGV between two nodes when its way becomes unsafe drives on while that still leaves it
 time to spare, else drives on or turns back (:func:`turn_back`), whichever leaves it more
 time to spare before the machinery arrives.
@@ -13,16 +17,19 @@ time to spare before the machinery arrives.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import heapq
+from collections.abc import Collection, Sequence
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 from planner.field import Field
 from planner.model import Params
 from planner.weights import EdgeWeights
 
-__all__ = ["yielders", "plan_order", "transit_margins", "turn_back", "refuge_forbidden",
-           "UNDER_WAY_SHARE"]
+__all__ = ["yielders", "plan_order", "make_way", "transit_margins", "turn_back",
+           "refuge_forbidden", "UNDER_WAY_SHARE"]
 
 #: Share of the fixed part of the safety horizon (``safety_horizon_s``: two half turns and
 #: two planning periods) a UGV already under way still needs when it drives on: one
@@ -64,6 +71,129 @@ def plan_order(f: Field, w: EdgeWeights, positions: Sequence[int], active: Seque
     y = yielders(f, w, positions, active, plan)
     rest = [k for k in range(len(positions)) if k not in y]
     return y + rest, set(y)
+
+
+def make_way(f: Field, w: EdgeWeights, positions: Sequence[int | None],
+             idle: Sequence[int], needs: Sequence[tuple[int, Sequence[int]]],
+             work: Collection[int] = ()) -> list[list[tuple[int, int]]]:
+    """Moves of idle UGVs that clear the way of UGVs blocked on their routes.
+
+    The route model does not see the fleet, and a UGV with nothing left to do holds where
+    it finished: on the end of another UGV's swath, or, with others, across the only way
+    to another UGV's work. Such a UGV makes way (the rule shared by the fast planner and
+    the oracle, run after every UGV's own decision of the step):
+
+    1. For each blocked UGV k (``needs``, in order) that no path (no blocked edge, no
+       danger node, no node of an idle UGV) takes to any of its blocked route nodes, its
+       *way*: the least path (weights ``w.c``) by the same rule but through the nodes of
+       idle UGVs, to the nearest of them (ties to the lowest node id). UGVs at work count
+       as passing: a UGV held up only by them (they drive on) needs nobody to make way.
+    2. Each idle UGV on a way (in that order) moves to the nearest node that no UGV holds
+       and that is on no way, by the same edge rule; a node of ``work`` (what is left on
+       the routes) only if no other is within reach, so that it does not park on the
+       next swath of the UGV it made way for. If its neighbours are held by idle
+       UGVs, the way there may lead through them: each UGV of that chain moves one edge
+       along it, the last one first, so every move goes to a node free at that moment.
+
+    A way with no idle UGV on it (machinery, or UGVs still at work) moves nobody. The
+    caller still applies every safety rule of the step to each move, in order, and drops
+    the rest of a chain at the first move that is not allowed.
+
+    Parameters
+    ----------
+    f : Field
+    w : EdgeWeights
+    positions : sequence of (int or None)
+        Each UGV's node after this step's moves (None: inactive).
+    idle : sequence of int
+        UGVs that hold this step with nothing left on their routes.
+    needs : sequence of (int, sequence of int)
+        Blocked UGVs and their route nodes that no safe path reaches ("no safe path").
+    work : collection of int, optional
+        Nodes of the work left on the routes (:func:`planner.routes.work_nodes`).
+
+    Returns
+    -------
+    list of list of (int, int)
+        Chains of (UGV, node it moves to), each in the order the moves are to be made.
+    """
+    idle_set = set(idle)
+    held = {int(v): k for k, v in enumerate(positions) if v is not None}
+    if not idle_set or not needs:
+        return []
+    parked = np.zeros(f.n_nodes, dtype=bool)
+    parked[[v for v, k in held.items() if k in idle_set]] = True
+    ok = ~w.blocked & ~w.danger[f.dst]
+
+    def graph(m: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix((w.c[m], (f.src[m], f.dst[m])), shape=(f.n_nodes, f.n_nodes))
+
+    A0, A = graph(ok & ~parked[f.dst]), graph(ok)
+    ways: list[list[int]] = []
+    for k, targets in needs:
+        here = positions[k]
+        if here is None or not targets:
+            continue
+        d0 = dijkstra(A0, directed=True, indices=int(here))
+        if np.isfinite(d0[np.asarray(targets, dtype=np.int64)]).any():
+            continue
+        dist, pred = dijkstra(A, directed=True, indices=int(here), return_predecessors=True)
+        reach = [int(t) for t in targets if np.isfinite(dist[t])]
+        if not reach:
+            continue
+        t = min(reach, key=lambda t: (float(dist[t]), t))
+        way = [t]
+        while way[-1] != here:
+            way.append(int(pred[way[-1]]))
+        ways.append(way[-2::-1])       # from the first node after ``here`` to t
+    keep = {v for way in ways for v in way}
+    moved: set[int] = set()
+    chains: list[list[tuple[int, int]]] = []
+    for way in ways:
+        for v in way:
+            j = held.get(v)
+            if j is None or j not in idle_set or j in moved:
+                continue
+            chain = (_aside(f, w, ok, v, held, idle_set - moved, keep | set(work))
+                     or _aside(f, w, ok, v, held, idle_set - moved, keep))
+            if not chain:
+                continue
+            links = [(held[a], b) for a, b in zip(chain, chain[1:], strict=False)][::-1]
+            for (k, b), a in zip(links, chain[-2::-1], strict=True):
+                del held[a]
+                held[b] = k
+                moved.add(k)
+            chains.append(links)
+    return chains
+
+
+def _aside(f: Field, w: EdgeWeights, ok: np.ndarray, start: int, held: dict[int, int],
+           idle: set[int], keep: set[int]) -> list[int]:
+    """Nodes from ``start`` to the nearest free node off ``keep`` (least ``w.c``, ties to
+    the lowest id), through nodes held by UGVs in ``idle`` only; [] if there is none."""
+    dist = {start: 0.0}
+    prev: dict[int, int] = {}
+    heap = [(0.0, start)]
+    while heap:
+        d, v = heapq.heappop(heap)
+        if d > dist[v]:
+            continue
+        if v != start and v not in held:
+            out = [v]
+            while out[-1] != start:
+                out.append(prev[out[-1]])
+            return out[::-1]
+        lo, hi = int(f.out_ptr[v]), int(f.out_ptr[v + 1])
+        for e in range(lo, hi):
+            u = int(f.dst[e])
+            if not ok[e] or u in keep or (u in held and held[u] not in idle):
+                continue
+            du = d + float(w.c[e])
+            if du < dist.get(u, np.inf):
+                dist[u] = du
+                prev[u] = v
+                heapq.heappush(heap, (du, u))
+    return []
 
 
 def transit_margins(f: Field, w: EdgeWeights, u: int, v: int, done_m: float, p: Params,

@@ -7,7 +7,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from planner.errors import FieldError
@@ -41,6 +41,9 @@ def _long_sides_driven(f, positions):
 @given(st.integers(1, 4), st.integers(1, 4), st.sampled_from([0.0, 25.0, -60.0]),
        st.sampled_from([0.0, 0.2]), st.integers(1, 4),
        st.sampled_from([(10.0, 2.0, 1.0), (30.0, 1.5, 0.75)]))
+# idle UGVs on 0 and 8 held the end of UGV 1's swath 1 -> 0: stalled at 0.75 before they
+# made way (tests/test_make_way.py)
+@example(rows=1, cols=4, angle=0.0, missing=0.0, n=4, box=(10.0, 2.0, 1.0))
 def test_rows_mode_drives_every_row(rows, cols, angle, missing, n, box):
     try:
         f = grid_field(rows, cols, *box, angle_deg=angle, missing=missing, seed=rows + cols)
