@@ -18,10 +18,12 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from tests.fault_rig import FaultRig, Rec
+from tests.procs import wait_for
 
 _FAULTS = {
     "tick-raise": "injected fault: tick-raise",
@@ -272,3 +274,27 @@ def _alive(pid: int) -> bool:
     except (OSError, IndexError):
         return False
     return state != "Z"
+
+
+@pytest.mark.timeout(180)
+def test_a_dead_planner_worker_is_restarted_counted_and_the_mission_completes(
+        tmp_path: Path) -> None:
+    """The step worker exits on its 12th job, once: it is restarted, the job it had is asked
+    for again, the status and the RESULT count the restart, and the field is covered."""
+    with FaultRig(tmp_path, scenario="regular", max_duration_s=120) as rig:
+        gw = rig.start_gateway(env={"FIELDGW_FAULT": "planner-exit-once"})
+        rig.start_ugvs()
+        rig.start_uav()
+        seen: dict[str, Any] = {}
+
+        def restarted() -> bool:
+            seen.update(rig.status())
+            return bool(seen["progress"].get("worker_restarts"))
+
+        assert wait_for(restarted, 60, 0.2), seen
+        res = rig.result(timeout=120)
+        err = gw.stderr_text()
+    assert res["reason"] == "covered" and res["exit_code"] == 0, (res, err[-3000:])
+    assert "planner worker died (exit code 3); restarted" in err, err[-3000:]
+    assert res["counters"]["worker_restarts"] == 1, res["counters"]
+    assert seen["progress"]["worker_restarts"] == {"planner worker": 1}, seen

@@ -14,7 +14,8 @@ from typing import Any
 from adapters.zenoh_payloads import Plan, Waypoint
 
 __all__ = ["SendWaypoint", "PublishPlan", "Record", "RecordVizUgv", "RecordVizObstacles",
-           "Log", "RequestPlan", "RequestRoutes", "Finish", "FieldChanged", "Action"]
+           "Log", "RequestPlan", "RequestRoutes", "RestartWorker", "Finish", "FieldChanged",
+           "Action"]
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,14 @@ class FieldChanged:
 
 
 @dataclass(frozen=True)
+class RestartWorker:
+    """A planner process died: start a new one (``what``: ``"planner worker"`` or ``"route
+    worker"``); the job it had is asked for again by the core."""
+
+    what: str
+
+
+@dataclass(frozen=True)
 class Finish:
     """The mission is over: stop, close, print ``RESULT`` and exit with ``exit_code``.
 
@@ -109,4 +118,4 @@ class Finish:
 
 
 Action = (SendWaypoint | PublishPlan | Record | RecordVizUgv | RecordVizObstacles | Log
-          | RequestPlan | RequestRoutes | Finish | FieldChanged)
+          | RequestPlan | RequestRoutes | RestartWorker | Finish | FieldChanged)

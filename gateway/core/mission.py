@@ -73,6 +73,7 @@ from .actions import (
     RecordVizUgv,
     RequestPlan,
     RequestRoutes,
+    RestartWorker,
     SendWaypoint,
 )
 from .events import (
@@ -97,6 +98,9 @@ __all__ = ["Mission", "UgvSlot", "StepInputs", "Settings", "run_step", "phi_for"
 
 INFO, WARNING, ERROR = logging.INFO, logging.WARNING, logging.ERROR
 RUNNING, SURVEYING, FINISHED = "running", "surveying", "finished"
+#: A planner process that dies this many times within this window stops the mission; fewer
+#: deaths are restarted (Mission._worker_died).
+WORKER_DEATHS, WORKER_DEATHS_WINDOW_S = 3, 60.0
 
 
 def _metres(d: float) -> float | None:
@@ -163,6 +167,7 @@ class Mission(MissionState):
         self._next_routes_ns = 0
         self._routes_job = 0
         self._routes_dirty = self.routes_wanted
+        self._deaths: dict[str, list[int]] = {}   # worker -> its deaths (ns) in the window
         self._first_join_ns: int | None = None    # the start: docs/mission-core.md
         self._fleet_in_ns: int | None = None
         self._wait_logged = False
@@ -205,7 +210,7 @@ class Mission(MissionState):
             self.restore(ev.visited, ev.positions)
             self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited")
         elif isinstance(ev, WorkerDied):
-            self.fail(f"{ev.what} died ({ev.detail})", now_ns)
+            self._worker_died(ev, now_ns)
         elif isinstance(ev, FieldRebuilt):
             self._field_rebuilt(ev, now_ns)
         elif isinstance(ev, RecordingFailed):
@@ -398,8 +403,8 @@ class Mission(MissionState):
         if s is None:
             return
         if s.away:        # its token, but it still says it is not ours: its state decides
-            self._log(INFO, f"{name}'s token is back, but it reports {s.away}: not planned "
-                            "until it reports a driving status")
+            self._log(INFO, f"{name}'s token is there, but it last reported {s.away}: not "
+                            "planned until it reports a driving status")
             return
         back = s.left_before
         s.present = True
@@ -750,6 +755,34 @@ class Mission(MissionState):
         self._log(ERROR, f"recording failed: {error}; the UGVs hold "
                          "(record.on_error = \"hold\")")
         self.finish("recording failed", now_ns, 1, error)
+
+    def _worker_died(self, ev: WorkerDied, now_ns: int) -> None:
+        """A planner process died (or a job raised in it): restarted, and the job it had is
+        asked for again, unless it is the ``WORKER_DEATHS``-th death of that worker within
+        ``WORKER_DEATHS_WINDOW_S``: then the mission stops safely (every UGV holds, exit 1)
+        with the reason (docs/mission-core.md, "Planner processes")."""
+        window_ns = int(WORKER_DEATHS_WINDOW_S * 1e9)
+        recent = [t for t in self._deaths.get(ev.what, []) if now_ns - t < window_ns]
+        recent.append(now_ns)
+        self._deaths[ev.what] = recent
+        self.worker_restarts[ev.what] = self.worker_restarts.get(ev.what, 0) + 1
+        detail = ev.detail.strip().splitlines()[-1] if ev.detail.strip() else "no detail"
+        if len(recent) >= WORKER_DEATHS:
+            self.fail(f"{ev.what} died {len(recent)} times within "
+                      f"{WORKER_DEATHS_WINDOW_S:.0f} s (last: {detail})", now_ns)
+            return
+        self._log(WARNING, f"{ev.what} died ({detail}); restarted "
+                           f"({len(recent)} of {WORKER_DEATHS} deaths allowed within "
+                           f"{WORKER_DEATHS_WINDOW_S:.0f} s); the mission goes on")
+        self._out.append(RestartWorker(ev.what))
+        if ev.what == "route worker":
+            if self.routes_pending is not None:
+                self.routes_pending = None
+                self._routes_dirty = self.routes_wanted
+                self._next_routes_ns = now_ns
+        elif self.pending is not None:
+            self.pending = None
+            self.plan_needed = True
 
     def fail(self, error: str, now_ns: int) -> None:
         """A fault ends the mission: every UGV holds, exit 1."""

@@ -175,6 +175,7 @@ class MissionState:
         self.blocked_total_ns: dict[int, int] = {}      # earlier spells, summed
         self.blocked_cause: dict[int, str] = {}
         self.given_up: dict[int, str] = {}              # blocked past blocked_timeout_s
+        self.worker_restarts: dict[str, int] = {}       # planner process -> times restarted
         # coverage "rows": boxes one of whose long sides a UGV drove end to end, learnt from
         # the nodes each UGV reports reaching (an edge u -> v that is a box's long side)
         self.rows_mode = self.cfg.coverage == "rows"
@@ -466,6 +467,7 @@ class MissionState:
             "obstacles": len(self.tracks), "uav_link_up": self.link_up,
             "held_by_link": self.held_by_link(),
             "blocked": {str(v): c for v, c in sorted(self.blocked.items())},
+            "worker_restarts": dict(sorted(self.worker_restarts.items())),
             **self.rows_summary(),
         }
 

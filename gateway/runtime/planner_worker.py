@@ -19,8 +19,9 @@ to the new job at once; the old job's answer never comes. Route plans go to the 
 once per route job: the jobs after carry only its number (``routes_job``) and the process
 puts its copy back (so the planner also keeps its route mask between steps).
 
-Hidden fault hook for the supervision tests: ``FIELDGW_FAULT=planner-exit`` makes the
-worker exit (code 3) on its 12th job.
+Hidden fault hook for the supervision tests: ``FIELDGW_FAULT=planner-exit`` makes every
+step worker exit (code 3) on its 12th job (so the restarted ones die too, and the mission
+stops); ``planner-exit-once`` only the first one (the restart is seen to work).
 """
 
 from __future__ import annotations
@@ -76,9 +77,9 @@ def solve_routes(f: Field, p: Params, job: Any) -> tuple[Any, str]:
         return None, f"{type(e).__name__}: {e}"
 
 
-def _main(conn: Connection, f: Field, p: Params, kind: str, cancel: Any = None) -> None:
+def _main(conn: Connection, f: Field, p: Params, kind: str, cancel: Any = None,
+          fault: str = "") -> None:
     """The worker process: build once, then answer jobs until the pipe closes."""
-    fault = os.environ.get("FIELDGW_FAULT", "")
     solver: Any = None
     running = [0]                     # the job being solved, 0: none
     routes: tuple[int, Any] = (0, None)
@@ -108,13 +109,16 @@ def _main(conn: Connection, f: Field, p: Params, kind: str, cancel: Any = None) 
             return
         job_no, job = msg
         n += 1
-        if fault == "planner-exit" and n >= 12:
+        if kind == "steps" and fault in ("planner-exit", "planner-exit-once") and n >= 12:
             os._exit(3)
         if kind == "steps" and job.routes_job:
             if job.routes is None and routes[0] == job.routes_job:
                 job = dataclasses.replace(job, routes=routes[1])
             elif job.routes is not None:
                 routes = (job.routes_job, job.routes)
+        if cancel is not None and job_no <= cancel.value:     # replaced before it started
+            conn.send((job_no, None, _CANCELLED))
+            continue
         try:
             running[0] = job_no
             if kind == "steps":
@@ -148,10 +152,12 @@ class PlannerWorker:
         ``on_died(detail)`` on the reader thread when the process is gone.
     kind : str
         ``"steps"`` (planner steps) or ``"routes"``.
+    fault : str
+        The supervision tests' fault hook (module docstring); "" in a mission.
     """
 
     def __init__(self, f: Field, p: Params, on_done: Callable[[int, Any, float], None],
-                 on_died: Callable[[str], None], kind: str = "steps") -> None:
+                 on_died: Callable[[str], None], kind: str = "steps", fault: str = "") -> None:
         self.kind = kind
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
@@ -159,7 +165,7 @@ class PlannerWorker:
         self._cancel: Any = ctx.Value("q", 0, lock=False) if kind == "steps" else None
         self._routes_sent = 0          # the route job whose plan the process holds
         self.cancelled = 0
-        self.proc = ctx.Process(target=_main, args=(child, f, p, kind, self._cancel),
+        self.proc = ctx.Process(target=_main, args=(child, f, p, kind, self._cancel, fault),
                                 name=f"fieldgw-{kind}", daemon=True)
         self._on_done = on_done
         self._on_died = on_died
@@ -189,8 +195,10 @@ class PlannerWorker:
             self._sent[job_no] = time.perf_counter()
         if self._cancel is not None and older:
             self._cancel.value = max(older)
+            # not before the process is ready: until it has set its handler, SIGUSR1 would
+            # kill it (a job not started yet is skipped by its number instead)
             with contextlib.suppress(OSError):
-                if self.proc.pid is not None:
+                if self.proc.pid is not None and self._ready.is_set():
                     os.kill(self.proc.pid, signal.SIGUSR1)
         routes_job = int(getattr(job, "routes_job", 0))
         if self.kind == "steps" and routes_job and job.routes is not None:

@@ -10,14 +10,17 @@ Every input is recorded before the core sees it: datagrams on ``/mavlink/in``, e
 else on ``/gateway/events`` (with its place in the input order and its time), so that
 ``fieldgw replay --check`` can feed the same inputs through the same core.
 
-Supervision: the loops run in one :class:`asyncio.TaskGroup`. A crash anywhere (a loop
-raising, a callback raising, the planner worker dying) ends them all and runs one clean-up:
+Supervision: the loops run in one :class:`asyncio.TaskGroup`. A planner process that dies
+is restarted (the core decides: :meth:`gateway.core.mission.Mission._worker_died`; its third
+death within a minute stops the mission as a crash does). A crash anywhere else (a loop
+raising, a callback raising) ends them all and runs one clean-up:
 the traceback is logged, every UGV is told to hold, the recording is closed with the error
 in its ``result`` metadata, and the process exits 1.
 
 Hidden fault hooks for the supervision tests (``FIELDGW_FAULT``): ``tick-raise`` (the timer
 loop raises after its 20th tick), ``handle-raise`` (a callback raises on the 50th datagram),
-``planner-exit`` (the worker process exits, see :mod:`gateway.runtime.planner_worker`).
+``planner-exit`` / ``planner-exit-once`` (every / the first step worker process exits, see
+:mod:`gateway.runtime.planner_worker`).
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ from gateway.core.actions import (
     RecordVizUgv,
     RequestPlan,
     RequestRoutes,
+    RestartWorker,
     SendWaypoint,
 )
 from gateway.core.events import (
@@ -244,6 +248,8 @@ class Gateway:
                 if self.route_worker is None:
                     self._start_route_worker()
                 self.route_worker.submit(a.job.job, a.job)
+            elif isinstance(a, RestartWorker):
+                self._restart_worker(a.what)
             elif isinstance(a, Finish):
                 self.result = {**a.result, "reason": a.reason}
                 self.exit_code = a.exit_code
@@ -362,10 +368,24 @@ class Gateway:
     def _start_worker(self) -> None:
         from gateway.runtime.planner_worker import PlannerWorker
 
+        restarted = self.counters.get("worker_restarts", 0) > 0
         self.worker = PlannerWorker(
             self.f, self.params,
             lambda j, out, dt: self._from_thread(self._plan_done, j, out, dt),
-            lambda why: self._from_thread(self._worker_died, "planner worker", why))
+            lambda why: self._from_thread(self._worker_died, "planner worker", why),
+            fault="" if restarted and self._fault.endswith("-once") else self._fault)
+
+    def _restart_worker(self, what: str) -> None:
+        """A new process for the one that died (the core asks for its job again)."""
+        self.counters["worker_restarts"] = self.counters.get("worker_restarts", 0) + 1
+        old = self.route_worker if what == "route worker" else self.worker
+        if old is not None:
+            old._closing = True               # its reader reports no second death
+            threading.Thread(target=old.close, args=(1.0,), daemon=True).start()
+        if what == "route worker":
+            self.route_worker = None          # started again with the next route job
+        else:
+            self._start_worker()
 
     def _start_route_worker(self) -> None:
         from gateway.runtime.planner_worker import PlannerWorker
