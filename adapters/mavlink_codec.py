@@ -28,8 +28,22 @@ Encoding (:class:`MavlinkEncoder`)
     SI values and degrees in, complete MAVLink 2 frames out (signed when given a key); used by
     the mock UAV, the tests and the benchmark.
 
+Who is heard: frames of the UAV's system id only (``uav_sysid``), from any of its components
+(the autopilot, a companion computer, a camera). The UAV's own state (GLOBAL_POSITION_INT) is
+taken from its autopilot component only (``autopilot_compid``, 1): another component's is
+``wrong_compid`` (a companion or a camera that sends one would make the UAV jump between two
+positions). Detections (ADSB_VEHICLE, CAMERA_TRACKING_GEO_STATUS, the field dialect) come from
+any component. A HEARTBEAT of the autopilot brings the link up; one of another component keeps
+an up link up, as any other authentic frame does, but does not bring it up.
+
+Message ids in no known dialect (PX4 v1.16 sends LINK_NODE_STATUS 8, TIME_ESTIMATE_TO_TARGET
+380, EVENT 410, CURRENT_EVENT_SEQUENCE 411, CURRENT_MODE 436; ArduPilot its ardupilotmega
+messages) are counted (``unknown_msgid``, and by id in :attr:`MavlinkDecoder.unknown_ids`) and
+skipped; each new id is logged once, at INFO, since a real autopilot sends them all the time.
+
 Rejection reasons: ``garbage`` (bytes that are no frame), ``truncated`` (a datagram ends inside
-a frame), ``bad_crc``, ``unknown_msgid``, ``wrong_sysid``, ``unsigned``, ``bad_signature``,
+a frame), ``bad_crc``, ``unknown_msgid``, ``wrong_sysid``, ``wrong_compid``, ``unsigned``,
+``bad_signature``,
 ``replay``, ``nan`` (a NaN or infinite value), ``out_of_range``, ``too_fast``,
 ``outside_field``, ``not_obstacle`` (ADSB traffic of another emitter type), ``not_tracking``
 (camera not in active tracking), ``bad_radius`` (a disc of radius 0 or less),
@@ -76,7 +90,7 @@ __all__ = ["MavlinkDecoder", "MavlinkEncoder", "RawFrame", "FastEnu", "REASONS",
            "MSG_FIELD_HOTSPOT", "MSG_FIELD_SURVEY_STATUS", "ADSB_EMITTER_SERVICE_SURFACE",
            "ADSB_EMITTER_POINT_OBSTACLE",
            "MAX_HOTSPOT_WEIGHT", "DEFAULT_MAX_IDS", "field_extent_m", "encode_heartbeat", "HeartbeatEncoder",
-           "MAV_TYPE_GCS", "MAV_TYPE_ONBOARD_CONTROLLER", "MAV_AUTOPILOT_INVALID",
+           "MAV_TYPE_GCS", "MAV_TYPE_ONBOARD_CONTROLLER", "MAV_AUTOPILOT_INVALID", "AUTOPILOT_COMPID",
            "GATEWAY_SYSID", "GATEWAY_COMPID"]
 
 log = logging.getLogger(__name__)
@@ -95,7 +109,8 @@ _ADSB_FLAGS_VALID_VELOCITY = 8
 _ADSB_ALTITUDE_TYPE_GEOMETRIC = 1
 _CAMERA_TRACKING_STATUS_ACTIVE = 1
 
-REASONS = ("garbage", "truncated", "bad_crc", "unknown_msgid", "wrong_sysid", "unsigned",
+REASONS = ("garbage", "truncated", "bad_crc", "unknown_msgid", "wrong_sysid", "wrong_compid",
+           "unsigned",
            "bad_signature", "replay", "nan", "out_of_range", "too_fast", "outside_field",
            "not_obstacle", "not_tracking", "bad_radius", "too_large", "bad_weight",
            "too_many_ids")
@@ -111,6 +126,11 @@ MAX_HOTSPOT_WEIGHT = 1000.0
 DEFAULT_MAX_IDS = 64
 _MAX_UAV_SPEED_MPS = 100.0
 _LOG_INTERVAL_S = 5.0
+#: MAV_COMP_ID_AUTOPILOT1: the component ArduPilot and PX4 send their own telemetry from.
+AUTOPILOT_COMPID = 1
+#: Distinct unknown message ids counted one by one (and logged once each); the rest are
+#: counted under -1 (a sender of random ids must not grow the table).
+_MAX_UNKNOWN_IDS = 64
 
 
 def _crc16_slow(data: Any, initial: int | None = None) -> int:
@@ -249,6 +269,10 @@ class MavlinkDecoder:
         The field's ENU frame; every position is converted into it.
     uav_sysid : int
         The only system id accepted; frames of others are counted as ``wrong_sysid``.
+    autopilot_compid : int
+        The UAV's autopilot component (1, MAV_COMP_ID_AUTOPILOT1, as ArduPilot and PX4 use):
+        its GLOBAL_POSITION_INT is the UAV's state and its HEARTBEAT brings the link up.
+        Another component's GLOBAL_POSITION_INT is ``wrong_compid``. 0: any component.
     signing_key : bytes, optional
         32-byte MAVLink 2 signing key. When set, unsigned frames are rejected (``unsigned``),
         as are wrongly signed (``bad_signature``) and replayed ones (``replay``).
@@ -289,8 +313,10 @@ class MavlinkDecoder:
                  field_margin_m: float = 50.0, uav_range_m: float = 5000.0,
                  max_obstacle_speed_mps: float = 15.0, uav_timeout_s: float = 5.0,
                  clock: Callable[[], int] | None = None, emit_raw: bool = True,
-                 max_patches: int = DEFAULT_MAX_IDS, max_hotspots: int = DEFAULT_MAX_IDS) -> None:
+                 max_patches: int = DEFAULT_MAX_IDS, max_hotspots: int = DEFAULT_MAX_IDS,
+                 autopilot_compid: int = AUTOPILOT_COMPID) -> None:
         self._dialect = load_dialect()
+        self.autopilot_compid = int(autopilot_compid)
         self.frame = frame
         self._enu = FastEnu(frame)
         self.uav_sysid = int(uav_sysid)
@@ -311,6 +337,8 @@ class MavlinkDecoder:
         self.rejected: Counter[str] = Counter()
         #: Frames accepted (intact, from the UAV, authentic), by message id.
         self.accepted: Counter[int] = Counter()
+        #: Frames of message ids in no known dialect, by id (at most 64 ids; the rest under -1).
+        self.unknown_ids: Counter[int] = Counter()
         self._out: list[Any] = []
         self._t_ns = 0
         handlers: dict[int, Callable[[tuple[Any, ...], int, int], Any]] = {
@@ -415,6 +443,20 @@ class MavlinkDecoder:
         self.rejected[reason] += 1
         self._log(reason, detail)
 
+    def _unknown(self, msgid: int, sysid: int, compid: int) -> None:
+        """Count a frame of an unknown message id; log each new id once (INFO), not as a
+        warning: ArduPilot and PX4 send such messages all the time."""
+        self.rejected["unknown_msgid"] += 1
+        ids = self.unknown_ids
+        if msgid in ids:
+            ids[msgid] += 1
+        elif len(ids) < _MAX_UNKNOWN_IDS:
+            ids[msgid] = 1
+            log.info("MAVLink message id %d (from %d/%d) is in no known dialect: counted as "
+                     "unknown_msgid and skipped (no CRC check possible)", msgid, sysid, compid)
+        else:
+            ids[-1] += 1
+
     def _garbage(self, detail: str) -> None:
         """Count a run of skipped bytes once."""
         if not self._in_garbage:
@@ -474,8 +516,7 @@ class MavlinkDecoder:
             nxt = pos + n
             if nxt < end and buf[nxt] != 0xFD and buf[nxt] != 0xFE:
                 return False
-            self._reject("unknown_msgid", f"message id {msgid} from {sysid}/{compid} is in "
-                         "no known dialect (no CRC check possible)")
+            self._unknown(msgid, sysid, compid)
             return True
         extra, unpack, size, handler = spec
         pend = pos + hl + buf[pos + 1]
@@ -496,7 +537,7 @@ class MavlinkDecoder:
                 self._reject(why, f"message id {msgid} from {sysid}/{compid}")
                 return True
         self.accepted[msgid] += 1
-        if msgid != MSG_HEARTBEAT:
+        if msgid != MSG_HEARTBEAT or not self._from_autopilot(compid):
             self.link.heard(self._t_ns)
         if self._emit_raw:
             self._out.append(RawFrame(self._t_ns, msgid, sysid, compid, frame))
@@ -530,10 +571,19 @@ class MavlinkDecoder:
         return (x < bb[0] - margin or y < bb[1] - margin or x > bb[2] + margin
                 or y > bb[3] + margin)
 
+    def _from_autopilot(self, compid: int) -> bool:
+        return self.autopilot_compid == 0 or compid == self.autopilot_compid
+
     def _heartbeat(self, t: tuple[Any, ...], sysid: int, compid: int) -> LinkHealth | None:
+        if not self._from_autopilot(compid):
+            return None            # a companion's or camera's: heard, but not the autopilot
         return self.link.heartbeat(self._t_ns)
 
     def _global_position_int(self, t: tuple[Any, ...], sysid: int, compid: int) -> UavState:
+        if not self._from_autopilot(compid):
+            raise _Reject("wrong_compid", f"GLOBAL_POSITION_INT from component {compid} of the "
+                          f"UAV (its state is taken from the autopilot, component "
+                          f"{self.autopilot_compid})")
         il, io, ia, ivx, ivy, ivz, ih = self._gpi
         lat, lon = self._latlon(t[il], t[io], "GLOBAL_POSITION_INT")
         alt_m = t[ia] * 1e-3

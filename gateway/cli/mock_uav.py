@@ -67,6 +67,13 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--duration", type=_positive, default=None, metavar="S",
                    help="stop after S wall seconds (default: run until killed)")
     p.add_argument("--sysid", type=_sysid, default=1, help="system id (1)")
+    p.add_argument("--compid", type=_sysid, default=None,
+                   help="component id (1, the autopilot's; 191 with --companion)")
+    p.add_argument("--companion", action="store_true",
+                   help="be the UAV's companion computer, not the UAV: send the scenario's "
+                        "detections and a companion's HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER), "
+                        "no GLOBAL_POSITION_INT; with the --sysid of a real autopilot whose "
+                        "own telemetry gives the UAV's position (see sitl_mocks.companion)")
     p.add_argument("--signing-key-file", metavar="F", help="sign frames with this key file")
     p.add_argument("--altitude-m", type=_positive, default=30.0, help="survey height (30)")
     p.add_argument("--rows-at-start", action="store_true",
@@ -133,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
     from adapters.mavlink_transport import parse_url
     from planner.field import load_field
     from planner.scenario import load_scenario, resolve
+    from sitl_mocks.companion import COMPANION_COMPID, Companion
     from sitl_mocks.uav import MockUav, MockUavConfig
 
     link = parse_url(args.mavlink)
@@ -144,7 +152,10 @@ def run(args: argparse.Namespace) -> int:
     field = load_field(args.field) if args.field else _grid(args)
     scenario = resolve(load_scenario(args.scenario), field)
     key = load_signing_key(args.signing_key_file) if args.signing_key_file else None
-    cfg = MockUavConfig(host=link.host, port=link.port, sysid=args.sysid, signing_key=key,
+    compid = args.compid if args.compid is not None else (
+        COMPANION_COMPID if args.companion else 1)
+    cfg = MockUavConfig(host=link.host, port=link.port, sysid=args.sysid, compid=compid,
+                        signing_key=key,
                         altitude_m=args.altitude_m, rows_at_start=args.rows_at_start,
                         time_scale=args.time_scale, duration_s=args.duration,
                         drop_share=args.drop_share, corrupt_share=args.corrupt_share,
@@ -155,4 +166,4 @@ def run(args: argparse.Namespace) -> int:
                         survey_miss=args.survey_miss, survey_dup=args.survey_dup,
                         survey_false=args.survey_false, survey_rows_per_s=args.survey_rate,
                         survey_repass_s=args.survey_repass_s)
-    return MockUav(field, scenario, cfg).run()
+    return (Companion if args.companion else MockUav)(field, scenario, cfg).run()
