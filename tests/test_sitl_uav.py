@@ -19,6 +19,7 @@ absent.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -42,6 +43,9 @@ from planner.geo import LocalFrame
 from tests.procs import Proc, start, stop, wait_for
 
 os.environ.setdefault("MAVLINK20", "1")
+
+#: one worker runs the firmware tests, in file order, on one PX4 instance (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("sitl_uav")
 
 ROOT = Path(__file__).resolve().parent.parent
 CAPTURES = Path(__file__).resolve().parent / "sitl_captures"
@@ -327,6 +331,60 @@ def _uav_states(rec: Any, sysid: int) -> list[tuple[int, dict[str, Any]]]:
     return out
 
 
+FIELD_IDS = {52500, 52501, 52502, 52503}
+
+
+class RoutingProbe:
+    """A companion (the UAV's system id, component 191) talking to the autopilot, not to the
+    gateway: HEARTBEAT, ADSB_VEHICLE, CAMERA_TRACKING_GEO_STATUS and one of each ``field``
+    message every 0.2 s, from a thread. What the autopilot forwards to the gateway's link
+    shows in the gateway's recording (docs/mavlink.md, "MAVLink routing and real UAVs")."""
+
+    def __init__(self, sock: socket.socket, target: tuple[str, int], sysid: int) -> None:
+        self.sock, self.target = sock, target
+        self.enc = MavlinkEncoder(sysid, 191)
+        self.rounds = 0
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        e, (lat, lon) = self.enc, HOME[:2]
+        box = [(lat, lon), (lat, lon + 1e-5), (lat + 1e-5, lon + 1e-5), (lat + 1e-5, lon)]
+        while not self.done.is_set():
+            for fr in (e.heartbeat(18, 8, 0, 0, 4), e.adsb_vehicle(4242, lat, lon, 0, 0.5, 0.0),
+                       e.camera_tracking_geo_status(1, lat, lon, 0, 0.5, 0.0),
+                       e.terrain_patch(7, lat, lon, 3.0, 2.0), e.row_box(3, box),
+                       e.hotspot(2, lat, lon, 3.0, 5.0), e.survey_status(1, 10, 3, False)):
+                with contextlib.suppress(OSError):      # nobody there yet (ICMP)
+                    self.sock.sendto(fr, self.target)
+            self.rounds += 1
+            self.done.wait(0.2)
+
+    def close(self) -> int:
+        self.done.set()
+        self.thread.join(2)
+        self.sock.close()
+        return self.rounds
+
+
+def _forwarded(rec: Any, sysid: int, rounds: int, what: str) -> dict[int, int]:
+    """The probe's frames the gateway got through the autopilot: common ones, never the
+    ``field`` dialect."""
+    got: dict[int, int] = {}
+    for m in rec.topic("/mavlink/in"):
+        d = m.data
+        if d[:1] == b"\xfd" and (d[5], d[6]) == (sysid, 191):
+            got[_msgid(d)] = got.get(_msgid(d), 0) + 1
+    _figure(f"{what}: the companion's frames forwarded to the gateway's link, of {rounds} "
+            "of each sent", {k: got.get(k, 0) for k in (0, 246, 276, *sorted(FIELD_IDS))})
+    assert rounds >= 5
+    for k in (0, 246, 276):
+        assert got.get(k, 0) >= rounds // 2, (what, k, got)
+    assert not FIELD_IDS & set(got), (what, got)
+    return got
+
+
 def _stop_gateway(rig: Any) -> dict[str, Any]:
     import signal
 
@@ -411,15 +469,24 @@ def test_px4_uav_state_follows_the_autopilot_link_up_unknown_ids_counted(
                   max_duration_s=120) as rig:
         rig.start_gateway()
         truth, _th = _open_truth(f"udpout:127.0.0.1:{18570 + n}", px4.sysid, hello=True)
+        probe = None
         try:
             t_arm = _px4_takeoff(px4, truth)
+            psock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            psock.bind(("127.0.0.1", 0))
+            probe = RoutingProbe(psock, ("127.0.0.1", 14280 + n), px4.sysid)   # payload link
             assert wait_for(lambda: bool(truth.pos) and truth.pos[-1][3] > HOME[2]
                             + TAKEOFF_M - 1.5, 25), (truth.pos[-1:], truth.texts[-5:])
             st = rig.status()
+            rounds = probe.close()
+            time.sleep(0.3)
             result = _stop_gateway(rig)
         finally:
             truth.close()
+            if probe is not None:
+                probe.close()
         rec = Rec(rig.recordings()[-1])
+    _forwarded(rec, px4.sysid, rounds, "PX4 v1.16, payload link -> API/onboard link")
     _figure("PX4 armed after (s)", round(t_arm, 1))
     assert st["links"]["uav"] == "up", st["links"]
     health = [m.json() for m in rec.topic("/uav/state") if m.json().get("type") == "LinkHealth"]
@@ -465,14 +532,21 @@ def test_arducopter_uav_state_follows_the_autopilot(tmp_path: Path) -> None:
         extra = wd / "telemetry.parm"
         extra.write_text("SR1_POSITION 10\nSR1_EXTRA1 4\nSR1_EXT_STAT 2\n", encoding="ascii")
         rig.start_gateway()
+        psock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        psock.bind(("127.0.0.1", 0))
+        psock.settimeout(10)
         cmd = ["stdbuf", "-oL", str(binary), "-S", "--model", "+", "--speedup", str(AP_SPEEDUP),
                "--defaults", f"{parm},{extra}", f"-I{n}", "--sysid", "1", "--home",
                f"{HOME[0]},{HOME[1]},{HOME[2]},0", "--wipe", "--serial0", "tcp:0",
-               "--serial1", f"udpclient:127.0.0.1:{rig.mav_port}"]
+               "--serial1", f"udpclient:127.0.0.1:{rig.mav_port}",
+               "--serial2", f"udpclient:127.0.0.1:{psock.getsockname()[1]}"]
         sitl = subprocess.Popen(cmd, cwd=wd, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL, start_new_session=True)
         truth: Truth | None = None
+        probe = None
         try:
+            _d, ap_addr = psock.recvfrom(2048)       # SERIAL2 speaks first: its address
+            probe = RoutingProbe(psock, ap_addr, 1)
             deadline = time.monotonic() + 10
             while truth is None:
                 try:
@@ -491,14 +565,20 @@ def test_arducopter_uav_state_follows_the_autopilot(tmp_path: Path) -> None:
                                                  TAKEOFF_M), 45)
             assert wait_for(lambda: tr.pos[-1][3] > HOME[2] + TAKEOFF_M - 1.5, 20), (
                 tr.pos[-1:], tr.texts[-5:], tr.acks[-5:])
+            rounds = probe.close()
+            time.sleep(0.3)
             st = rig.status()
             result = _stop_gateway(rig)
         finally:
             if truth is not None:
                 truth.close()
+            if probe is not None:
+                probe.close()
+            psock.close()
             from tests.procs import stop_popen
             stop_popen(sitl)  # type: ignore[arg-type]
         rec = Rec(rig.recordings()[-1])
+    _forwarded(rec, 1, rounds, "ArduCopter 4.6.2, SERIAL2 -> SERIAL1")
     _figure(f"ArduCopter (speedup {AP_SPEEDUP}) armed after (s)", round(t_arm, 1))
     assert st["links"]["uav"] == "up", st["links"]
     health = [m.json() for m in rec.topic("/uav/state") if m.json().get("type") == "LinkHealth"]
@@ -513,3 +593,48 @@ def test_arducopter_uav_state_follows_the_autopilot(tmp_path: Path) -> None:
     # (wrong_sysid: the autopilot forwards the ground station's frames, system 255)
     for k in ("bad_crc", "truncated", "wrong_compid"):
         assert flat.get(f"mavlink_rejected_{k}", 0) == 0, (k, flat)
+
+
+@pytest.mark.timeout(120)
+def test_mission_with_px4_as_the_uav_and_the_companion_s_machinery(px4: Px4,
+                                                                   tmp_path: Path) -> None:
+    """The demo mission (3 mock UGVs, the ``regular`` machinery) with the real PX4 as the
+    UAV and the companion, same system id, component 191, sending the machinery straight to
+    the gateway's port: covered, every machine report from the companion, the UAV's state
+    from the autopilot, the link never lost."""
+    from tests.fault_rig import CMD, FaultRig, Rec
+
+    n, speedup = px4.instance, 8.0
+    port = 14540 + n
+    with FaultRig(tmp_path, scenario="regular", speedup=speedup, max_duration_s=90,
+                  mavlink={"url": f"udpin:127.0.0.1:{port}", "uav_sysid": px4.sysid}) as rig:
+        rig.start_gateway()
+        rig.start_ugvs()
+        rig._start(CMD + ["mock", "uav", "--companion", "--sysid", str(px4.sysid),
+                          "--mavlink", f"udpout:127.0.0.1:{port}", "--field",
+                          str(rig.field_path), "--scenario", "regular", "--time-scale",
+                          str(speedup)])
+        result = rig.result(110)
+        rec = Rec(rig.recordings()[-1])
+    _figure("PX4 + companion mission", {k: result.get(k) for k in
+                                        ("reason", "covered_fraction", "steps", "distance_m")})
+    assert result["reason"] == "covered" and result["exit_code"] == 0, result
+    assert float(result["covered_fraction"]) == 1.0
+    raw = [m.data for m in rec.topic("/mavlink/in")]
+    by = {}
+    for d in raw:
+        if d[:1] == b"\xfd":
+            by.setdefault(_msgid(d), set()).add((d[5], d[6]))
+    assert by.get(246) == {(px4.sysid, 191)}, by.get(246)          # machinery: the companion
+    assert by.get(33) == {(px4.sysid, 1)}, by.get(33)              # position: the autopilot
+    assert (px4.sysid, 191) in by[0] and (px4.sysid, 1) in by[0]
+    tracks = [m.json() for m in rec.topic("/obstacles") if m.json().get("type") == "ObstacleTrack"]
+    assert tracks, "no machinery reached the planner"
+    health = [m.json() for m in rec.topic("/uav/state") if m.json().get("type") == "LinkHealth"]
+    assert health and all(h["up"] for h in health), health
+    assert _uav_states(rec, px4.sysid)
+    flat = dict(_walk(result))
+    _figure("PX4 + companion mission, gateway MAVLink counters",
+            {k: v for k, v in flat.items() if k.startswith("mavlink_") and v})
+    assert flat.get("mavlink_rejected_unknown_msgid", 0) > 0
+    assert flat.get("mavlink_rejected_wrong_compid", 0) == 0
