@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import re
 import signal
 import socket
 import sys
@@ -109,6 +110,8 @@ class Observer:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.1)
+        # pymavlink would print and spin on a closed link (the autopilot killed): stop instead
+        self.mav.handle_eof = self.mav.handle_disconnect = self.stop.set
         self.stop.clear()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -575,3 +578,92 @@ if __name__ == "__main__":
     if sys.argv[1:2] == ["token"]:
         sys.exit(_token_holder(sys.argv[2]))
     sys.exit(f"usage: python -m tests.test_sitl_ardurover token ROUTER (got {sys.argv[1:]})")
+
+
+@pytest.mark.timeout(90)
+def test_the_gateway_shares_the_cells_of_a_rover_taken_in_manual(rig: Rig, tmp_path: Path) -> None:
+    """``fieldgw run`` with the SITL rover (through a new bridge) and a mock UGV: the rover
+    joins, is planned, is switched to MANUAL by a ground station; the gateway logs it as left
+    (manual, with the reason), shows it in its status, plans the mock UGV alone and sends the
+    rover nothing; GUIDED from the ground station brings it back into the mission."""
+    import json
+    import subprocess
+
+    from planner.field import parse_field
+    from planner.geo import LocalFrame
+    from tests.procs import free_port, free_tcp_port, start, stop, wait_for
+
+    rig.wait_ready()
+    obs = rig.obs
+    assert obs is not None
+    stop(rig.procs.pop("bridge"))          # this test's own bridge, to the real gateway
+    _t, lat, lon = obs.pos[-1]
+    cmd = [sys.executable, "-m", "gateway"]
+    field_file = tmp_path / "field.geojson"
+
+    def grid(origin: tuple[float, float]) -> Any:
+        subprocess.run(cmd + ["field", "grid", "--rows", "2", "--cols", "2", "--origin",
+                              f"{origin[0]},{origin[1]}", "-o", str(field_file), "--force"],
+                       check=True, capture_output=True, cwd=ROOT)
+        return parse_field(json.loads(field_file.read_text()), str(field_file))
+
+    f = grid((lat, lon))                   # then shifted so that node 0 is where the rover is
+    here = LocalFrame(lat, lon)
+    x0, y0 = (float(v) for v in here.to_enu(*f.frame.to_geodetic(*f.xy_m[0])))
+    o = here.to_geodetic(-x0, -y0)
+    f = grid((float(o[0]), float(o[1])))
+    assert math.hypot(*(float(v) for v in here.to_enu(*f.frame.to_geodetic(*f.xy_m[0])))) < 0.5
+    ep, mav = f"tcp/127.0.0.1:{free_tcp_port()}", free_port()
+    cfg = tmp_path / "mission.toml"
+    cfg.write_text(f'[mission]\nfield_id = "{FIELD_ID}"\nfield = "{field_file}"\n'
+                   f'ugvs = ["{UGV}", "ugv2"]\n[gateway]\nmax_ugv_speed_mps = 60.0\n'
+                   f'ugv_join_timeout_s = 20.0\n[mavlink]\nurl = "udpin:127.0.0.1:{mav}"\n'
+                   f'[zenoh]\nlisten = ["{ep}"]\n[record]\ndir = "{tmp_path / "runs"}"\n')
+    procs = []
+    try:
+        gw = start(cmd + ["run", "--config", str(cfg)], r"^READY gateway", 60)
+        procs.append(gw)
+        rig.procs["bridge"] = start(
+            cmd + ["ugv-bridge", "--ugv", UGV, "--field-id", FIELD_ID, "--mavlink",
+                   f"tcp:127.0.0.1:{5760 + 10 * rig.instance}", "--zenoh-connect", ep,
+                   "--heartbeat-hz", "10", "--speed-mps", "1"], r"^READY ugv1", 30)
+        procs.append(start(cmd + ["mock", "ugv", "--id", "ugv2", "--field-id", FIELD_ID,
+                                  "--field", str(field_file), "--start-node",
+                                  str(f.n_nodes - 1), "--zenoh-connect", ep, "--speed-mps",
+                                  "5", "--turn-rate-dps", "720"], "READY", 30))
+
+        def log_has(text: str) -> bool:
+            return text in gw.stderr_text()
+
+        assert wait_for(lambda: log_has("ugv1 joined"), 15), gw.stderr_text()[-2000:]
+        assert wait_for(lambda: re.search(r"step \d+: .*ugv1->", gw.stderr_text()), 15), \
+            gw.stderr_text()[-2000:]
+        t_take = time.monotonic()
+        obs.set_mode(MANUAL)
+        # the state with the reason and the token's drop come on two channels: either first
+        assert wait_for(lambda: log_has("ugv1 is manual: mode changed to MANUAL (not by the "
+                                        "bridge)") and log_has("ugv1 left ("), 5), \
+            gw.stderr_text()[-2000:]
+        n_log = len(gw.stderr_text())
+        r = subprocess.run(cmd + ["status", "--connect", ep, "--json", "--timeout", "3"],
+                           capture_output=True, text=True, cwd=ROOT)
+        u1 = json.loads(r.stdout)[FIELD_ID]["progress"]["ugvs"][UGV]
+        assert u1["present"] is False and u1["away"] == "manual", u1
+        assert "MANUAL" in u1["away_reason"], u1
+        # the other UGV is planned, the rover is not, and it stays in MANUAL
+        assert wait_for(lambda: re.search(r"step \d+: .*ugv2->", gw.stderr_text()[n_log:]), 15)
+        time.sleep(2.0)
+        later = gw.stderr_text()[n_log:]
+        assert not re.search(r"ugv1->", later), later
+        assert {m for t, m, _a in obs.hb if t > t_take + 0.5} == {MANUAL}
+        t_back = time.monotonic()
+        obs.set_mode(GUIDED)                                  # given back
+        assert wait_for(lambda: log_has("ugv1 reports 'idle' again (was manual)"), 8), \
+            gw.stderr_text()[-2000:]
+        print(f"FIGURE fieldgw run + ArduRover SITL: the rover in MANUAL for "
+              f"{t_back - t_take:.1f} s; the gateway shared ugv1's cells (status away=manual, "
+              f"{u1['away_reason']!r}), planned ugv2 alone meanwhile and took ugv1 back on "
+              "the operator's GUIDED")
+    finally:
+        for p in reversed(procs):
+            stop(p)

@@ -431,6 +431,9 @@ class Mission(MissionState):
         s = self.by_name.get(st.ugv)
         if s is None:
             return
+        if st.t_ns < s.state_t_ns:
+            return       # older than the last one taken (a late sample: a stale "starting")
+        s.state_t_ns = st.t_ns
         s.last_t_ns = now_ns
         if is_away(st.status):
             self._ugv_away(s, st, now_ns)

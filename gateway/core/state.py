@@ -55,6 +55,7 @@ class UgvSlot:
     left_before: bool = False      # it left once: it is told to hold when it comes back
     away: str = ""                 # it reports starting / unavailable / manual: not planned
     away_reason: str = ""          # why, in the UGV's words
+    state_t_ns: int = 0            # the UGV's own stamp of the last state taken
 
 
 @dataclass(frozen=True)

@@ -374,12 +374,15 @@ class RoverBridge:
             self._phase_t = time.monotonic()
         self.reason = reason
         alive = phase == READY
+        self._next_state = 0.0             # publish the change at once
         if self._endpoint is not None and self._endpoint.alive != alive:
+            if not alive:                  # the reason first, then the token goes
+                self._publish_state(time.monotonic())
             try:
                 self._endpoint.set_alive(alive)
             except TransportError as e:
                 log.warning("%s", e)
-        self._next_state = 0.0             # publish the change at once
+            self._next_state = 0.0
 
     def _start_bringup(self) -> None:
         self.health.reset()
