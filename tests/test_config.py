@@ -248,10 +248,6 @@ def test_derived_planner_values_follow_the_gateway(tmp_path):
     # the printed config carries them and parses back unchanged
     again = parse_config(tomllib.loads(render_config(cfg)), "printed", tmp_path)
     assert again.params == cfg.params
-    # and the mission core's own derivation agrees
-    from gateway.core import params_from
-
-    assert params_from(cfg) == cfg.params
 
 
 def test_planner_aliases_and_modes(tmp_path):

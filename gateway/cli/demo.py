@@ -294,7 +294,7 @@ field_id = "demo"
 {field_keys}
 ugvs = ["ugv1", "ugv2", "ugv3"]
 mode = "complete"
-coverage = "{getattr(args, 'coverage', 'nodes')}"
+coverage = "{args.coverage}"
 
 [planner]
 v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock

@@ -212,7 +212,7 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
         except InputError as e:
             raise BadRecordError(str(path), where, f"{e.where}: {e.problem}") from None
         key = None
-        if cfg.mavlink["signing_key_file"]:
+        if cfg.mavlink.signing_key_file:
             if not args.signing_key:
                 raise InputError(str(path), "mavlink.signing_key_file", "the mission was "
                                  "signed: pass its key with --signing-key FILE")

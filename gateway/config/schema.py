@@ -213,6 +213,11 @@ class MavlinkSection(Section, frozen=True, kw_only=True, forbid_unknown_fields=T
     heartbeat_hz: Annotated[float, Meta(ge=0.1, le=10, extra=_unit(
         "Hz", "rate of the gateway's HEARTBEAT (type MAV_TYPE_ONBOARD_CONTROLLER)"))] = 1.0
 
+    @property
+    def stream(self) -> bool:
+        """The link is a byte stream (serial, TCP), not UDP datagrams."""
+        return not self.url.startswith("udp")
+
 
 _FilePath = Annotated[str, Meta(min_length=1, max_length=4096)]
 

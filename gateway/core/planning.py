@@ -161,18 +161,8 @@ def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,
 
 def _step(planner: FastPlanner, f: Field, w: EdgeWeights, inp: StepInputs,
           routes: Any) -> StepResult:
-    state = _state(f, inp)
-    phi = phi_for(f, inp.hotspots)
-    if routes is not None and _takes_routes(planner):
-        return planner.step(w, phi, state, plan=list(inp.plan),
-                            routes=routes)  # type: ignore[call-arg]
-    return planner.step(w, phi, state, plan=list(inp.plan))
-
-
-def _takes_routes(planner: FastPlanner) -> bool:
-    import inspect
-
-    return "routes" in inspect.signature(planner.step).parameters
+    return planner.step(w, phi_for(f, inp.hotspots), _state(f, inp), plan=list(inp.plan),
+                        routes=routes)
 
 
 class Solver:
@@ -238,10 +228,9 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
                            float("nan"), (), w.key, back, decision_time_s=dt)
     cells = tuple(int(c) for c in np.bincount(res.owner[res.owner >= 0], minlength=n)[:n]) \
         if res.owner.size else (0,) * n
-    blocked = getattr(res, "blocked", None) or {}
     return PlanOutcome(
         job.job, inp.plan, True, tuple(res.moves),
         tuple((d.ugv, d.move, str(d.reason)) for d in res.decisions), tuple(res.goals),
         float(res.H), float(res.H_after), cells, w.key, back,
-        tuple(sorted((int(k), str(v)) for k, v in dict(blocked).items())),
-        bool(getattr(res, "needs_routes", False)), dt)
+        tuple(sorted((int(k), str(v)) for k, v in res.blocked.items())),
+        res.needs_routes, dt)

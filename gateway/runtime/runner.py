@@ -34,8 +34,7 @@ import signal
 import threading
 import time
 import traceback
-from collections.abc import Iterable
-from dataclasses import replace
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import msgspec
@@ -46,7 +45,7 @@ from adapters.mcap_record import Recorder
 from adapters.topics import TOPIC_GATEWAY_EVENTS, TOPIC_PLANNER_STEP
 from adapters.zenoh_payloads import UgvJoined, UgvLeft, UgvState
 from gateway.config import MissionConfig, render_config
-from gateway.core import params_from, settings_from
+from gateway.core import settings_from
 from gateway.core.actions import (
     Action,
     Finish,
@@ -76,20 +75,13 @@ from gateway.core.events import (
 )
 from gateway.core.mission import Mission
 from planner.field import Field
-from planner.model import Params
 
-__all__ = ["Gateway", "run_gateway", "safety_params", "install_stop_signals"]
+__all__ = ["Gateway", "run_gateway", "install_stop_signals"]
 
 log = logging.getLogger("fieldgw.gateway")
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 _WORKER_START_S = 120.0
-
-
-def safety_params(cfg: MissionConfig, field: Field | None = None) -> Params:
-    """The planner parameters with the safety horizon (see :func:`gateway.core.params_from`)."""
-    del field
-    return params_from(cfg)
 
 
 class _Crash(Exception):
@@ -104,7 +96,7 @@ class Gateway:
         self.cfg = cfg
         self.f = field
         self.field_text = field_text
-        self.params = params_from(cfg)
+        self.params = cfg.params        # the safety horizon derived by load_config
         self.resume = resume
         self.rec: Recorder | None = None
         self.link: Any = None
@@ -272,7 +264,7 @@ class Gateway:
     # the loops
 
     async def _tick_loop(self) -> None:
-        period = float(self.cfg.gateway["replan_period_s"])
+        period = self.cfg.gateway.replan_period_s
         n = 0
         while not self._stop.is_set():
             await asyncio.sleep(period)
@@ -283,7 +275,7 @@ class Gateway:
             self._write(lambda r: r.maybe_flush())    # a failed flush is noticed here
 
     async def _status_loop(self) -> None:
-        period = float(self.cfg.gateway["status_period_s"])
+        period = self.cfg.gateway.status_period_s
         while not self._stop.is_set():
             await asyncio.sleep(period)
             if self.console is not None:
@@ -292,9 +284,7 @@ class Gateway:
     async def _heartbeat_loop(self) -> None:
         """The gateway's own HEARTBEAT on the UAV link (MAV_TYPE_ONBOARD_CONTROLLER)."""
         enc = _heartbeat_encoder(self.cfg)
-        if enc is None:
-            return
-        hz = float(_cfg(self.cfg.mavlink, "heartbeat_hz", 1.0))
+        hz = self.cfg.mavlink.heartbeat_hz
         while not self._stop.is_set():
             if self.mav is not None:
                 with contextlib.suppress(OSError, AdapterError):
@@ -410,21 +400,21 @@ class Gateway:
         cfg = self.cfg
         loop = asyncio.get_running_loop()
         key = None
-        if cfg.mavlink["signing_key_file"]:
+        if cfg.mavlink.signing_key_file:
             from adapters.mavlink_signing import load_signing_key
 
-            key = load_signing_key(str(cfg.path(cfg.mavlink["signing_key_file"])))
+            key = load_signing_key(str(cfg.path(cfg.mavlink.signing_key_file)))
         self.core = Mission(self.f, cfg.ugvs, self.params, cfg.starts, settings_from(cfg, key))
         self._start_worker()       # builds its planner while the links open
         # the sockets first: a port in use leaves no recording behind (datagrams that come
         # before the recording is open are dropped, see feed)
         # (a survey, gateway.runtime.survey_stage, opened them before the field existed)
         if self.mav is None:
-            self.mav = await MavlinkTransport(cfg.mavlink["url"], self._on_datagram).open()
+            self.mav = await MavlinkTransport(cfg.mavlink.url, self._on_datagram).open()
         if self.session is None:
             self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
         self._warn_exposure()
-        rendered = render_config(replace(cfg, params=self.params))
+        rendered = render_config(cfg)
         meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
                 "config": rendered, "field": cfg.field,
                 "origin": f"{self.f.frame.lat0_deg},{self.f.frame.lon0_deg}",
@@ -447,13 +437,13 @@ class Gateway:
         if self.link is None:           # (or the survey stage's)
             self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
                                 self._on_ugv_event, tap=self._tap_any_thread,
-                                **_link_kwargs(cfg))
+                                max_ugv_speed_mps=cfg.gateway.max_ugv_speed_mps)
         self.link.serve_status(self.status)
         ok = await asyncio.to_thread(self.worker.wait_ready, _WORKER_START_S)
         if not ok or not self.worker.alive:
             raise RuntimeError("the planner worker did not start")
         log.info("gateway up: MAVLink %s, Zenoh %s %s, field %s (%d nodes), UGVs %s",
-                 cfg.mavlink["url"], cfg.zenoh.get("mode"), cfg.zenoh.get("listen"),
+                 cfg.mavlink.url, cfg.zenoh.mode, cfg.zenoh.listen,
                  self.f.name, self.f.n_nodes, ", ".join(cfg.ugvs))
         print(f"READY gateway {json.dumps({'mavlink': self.mav.local_address})}", flush=True)
 
@@ -588,43 +578,18 @@ def install_stop_signals(loop: asyncio.AbstractEventLoop, on_signal: Any) -> Non
         signal.set_wakeup_fd(-1)
 
 
-def _cfg(section: Any, key: str, default: Any) -> Any:
-    try:
-        return section[key]
-    except (KeyError, TypeError, AttributeError):
-        return getattr(section, key, default)
-
-
 def _zenoh_table(cfg: MissionConfig) -> dict[str, Any]:
-    z: Any = cfg.zenoh
-    return dict(z) if isinstance(z, dict) else dict(msgspec.to_builtins(z))
-
-
-def _link_kwargs(cfg: MissionConfig) -> dict[str, Any]:
-    """``max_ugv_speed_mps`` for a UGV link that takes it."""
-    import inspect
-
-    from adapters.ugv_link import UgvLink
-
-    params = inspect.signature(UgvLink).parameters
-    out: dict[str, Any] = {}
-    v = _cfg(cfg.gateway, "max_ugv_speed_mps", None)
-    if v is not None and "max_ugv_speed_mps" in params:
-        out["max_ugv_speed_mps"] = float(v)
+    """The ``[zenoh]`` table as plain values (unset keys left out), as zenoh_session reads it."""
+    out: dict[str, Any] = msgspec.to_builtins(cfg.zenoh)
     return out
 
 
-def _heartbeat_encoder(cfg: MissionConfig) -> Any:
+def _heartbeat_encoder(cfg: MissionConfig) -> Callable[[], bytes]:
     """``() -> bytes``: the next HEARTBEAT frame with the gateway's identity."""
-    from adapters import mavlink_codec
+    from adapters.mavlink_codec import encode_heartbeat
 
-    sysid = int(_cfg(cfg.mavlink, "sysid", 250))
-    compid = int(_cfg(cfg.mavlink, "compid", 191))
-    fn = getattr(mavlink_codec, "encode_heartbeat", None)
-    if fn is not None:
-        return lambda: fn(sysid, compid, MAV_TYPE_ONBOARD_CONTROLLER)
-    enc = mavlink_codec.MavlinkEncoder(sysid=sysid, compid=compid)
-    return lambda: enc.heartbeat(mav_type=MAV_TYPE_ONBOARD_CONTROLLER, autopilot=8)
+    sysid, compid = cfg.mavlink.sysid, cfg.mavlink.compid
+    return lambda: encode_heartbeat(sysid, compid, MAV_TYPE_ONBOARD_CONTROLLER)
 
 
 def _versions() -> str:

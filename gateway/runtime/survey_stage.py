@@ -30,7 +30,7 @@ from adapters.topics import TOPIC_ROWS, TOPIC_SURVEY_STATUS
 from adapters.zenoh_payloads import UgvState, Waypoint
 from gateway.config import MissionConfig
 from gateway.core.survey import SurveyField, SurveyPhase
-from gateway.runtime.runner import Gateway, _link_kwargs, _zenoh_table
+from gateway.runtime.runner import Gateway, _zenoh_table
 from planner.field import DEFAULT_ORIGIN, Field
 from planner.geo import LocalFrame
 from planner.survey import MergeParams
@@ -43,32 +43,23 @@ _MAX_KEPT_EVENTS = 500_000          # rows/statuses kept for the recording (then
 _REBUILD_MIN_S = 5.0                # at most one rebuild per this long (and 3x its own time)
 
 
-def _get(section: Any, key: str, default: Any) -> Any:
-    try:
-        v = section[key]
-    except (KeyError, TypeError, AttributeError):
-        v = getattr(section, key, default)
-    return default if v is None else v
-
-
 class SurveyStage:
     """The links open, the survey collected, the UGVs held (see the module docstring)."""
 
     def __init__(self, cfg: MissionConfig, base: Field | None,
                  signing_key: bytes | None = None) -> None:
         self.cfg = cfg
-        m: Any = cfg.mission if hasattr(cfg, "mission") else {}
+        m, mav = cfg.mission, cfg.mavlink
         self.phase = SurveyPhase(
-            MergeParams(merge_iou=float(_get(m, "row_merge_iou", 0.5)),
-                        min_confidence=float(_get(m, "min_row_confidence", 0.5))),
-            rows_wait_s=float(cfg.rows_wait_s), base=base, origin=cfg.origin)
+            MergeParams(merge_iou=m.row_merge_iou, min_confidence=m.min_row_confidence),
+            rows_wait_s=cfg.rows_wait_s, base=base, origin=cfg.origin)
         frame = base.frame if base is not None else LocalFrame(*(cfg.origin or DEFAULT_ORIGIN))
-        mav = cfg.mavlink
         self.decoder = MavlinkDecoder(
-            frame, int(_get(mav, "uav_sysid", 1)), signing_key, field_bounds=None,
-            max_obstacle_speed_mps=float(_get(cfg.gateway, "max_obstacle_speed_mps", 15.0)),
-            uav_timeout_s=float(_get(mav, "uav_timeout_s", 5.0)), emit_raw=False)
-        self.stream = not str(_get(mav, "url", "udpin:")).startswith(("udp", "udpin", "udpout"))
+            frame, mav.uav_sysid, signing_key, field_bounds=None,
+            field_margin_m=cfg.gateway.outside_margin_m,
+            max_obstacle_speed_mps=cfg.gateway.max_obstacle_speed_mps,
+            uav_timeout_s=mav.uav_timeout_s, emit_raw=False)
+        self.stream = mav.stream
         self.kept: list[tuple[int, Any]] = []
         self.dropped_events = 0
         self.held: set[str] = set()
@@ -90,12 +81,13 @@ class SurveyStage:
         cfg = self.cfg
         loop = asyncio.get_running_loop()
         self.mav = await MavlinkTransport(
-            cfg.mavlink["url"], lambda d, t: self._on_datagram(d, t)).open()
+            cfg.mavlink.url, lambda d, t: self._on_datagram(d, t)).open()
         self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
         self.link = UgvLink(self.session, cfg.field_id, list(cfg.ugvs), loop,
-                            lambda ev: self._on_ugv(ev), tap=self._tap, **_link_kwargs(cfg))
+                            lambda ev: self._on_ugv(ev), tap=self._tap,
+                            max_ugv_speed_mps=cfg.gateway.max_ugv_speed_mps)
         log.info("surveying: waiting for the UAV's rows (MAVLink %s); the mission starts on "
-                 "FIELD_SURVEY_STATUS done or %.0f s without a new row", cfg.mavlink["url"],
+                 "FIELD_SURVEY_STATUS done or %.0f s without a new row", cfg.mavlink.url,
                  self.phase.rows_wait_ns / 1e9)
         print(f"READY gateway {json.dumps({'mavlink': self.mav.local_address, 'phase': 'survey'})}",
               flush=True)
@@ -154,8 +146,8 @@ class SurveyStage:
 
     async def wait(self) -> SurveyField | None:
         """Until the start rule holds (None: stopped by a signal first)."""
-        period = float(_get(self.cfg.gateway, "replan_period_s", 0.5))
-        status_period = float(_get(self.cfg.gateway, "status_period_s", 1.0))
+        period = self.cfg.gateway.replan_period_s
+        status_period = self.cfg.gateway.status_period_s
         next_status = 0.0
         last_seen = -1
         loop = asyncio.get_running_loop()
@@ -232,7 +224,7 @@ class SurveyedGateway(Gateway):
         from gateway.recordings.contents import graph_hash
         from planner.errors import FieldError
 
-        period = max(float(_get(self.cfg.gateway, "status_period_s", 1.0)), 0.5)
+        period = max(self.cfg.gateway.status_period_s, 0.5)     # at most twice a second
         ph = self.stage.phase
         next_ok = 0.0
         while not self._stop.is_set():
@@ -357,10 +349,10 @@ def run_surveyed_gateway(cfg: MissionConfig, base: Field | None,
                          foxglove_port: int | None = None) -> int:
     """Survey, then run the mission on the surveyed field; returns the exit code."""
     key = None
-    if cfg.mavlink["signing_key_file"]:
+    if cfg.mavlink.signing_key_file:
         from adapters.mavlink_signing import load_signing_key
 
-        key = load_signing_key(str(cfg.path(cfg.mavlink["signing_key_file"])))
+        key = load_signing_key(str(cfg.path(cfg.mavlink.signing_key_file)))
 
     async def main() -> int:
         stage = SurveyStage(cfg, base, key)
