@@ -16,7 +16,6 @@ from gateway.core.events import (
     RecordingFailed,
     Stop,
     Tick,
-    WorkerDied,
     decode_record,
     encode_record,
 )
@@ -229,9 +228,10 @@ def test_resume_counts_restored_nodes_as_visited() -> None:
     assert math.isclose(rig.m.covered_fraction(), 40 / 64)
 
 
+# a dead planner worker is restarted; its third death within a minute stops the mission like
+# these: tests/test_core_workers.py
 @pytest.mark.parametrize("ev, code, reason", [
     (Stop(), 0, "stopped by operator"),
-    (WorkerDied("planner worker", "exit code 3"), 1, "error"),
     (RecordingFailed("disk full"), 1, "recording failed"),
 ])
 def test_stop_and_faults_hold_every_ugv_and_set_the_exit_code(ev: object, code: int,

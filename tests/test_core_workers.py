@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from gateway.core.actions import Finish, RequestPlan, RestartWorker, SendWaypoint
 from gateway.core.events import WorkerDied
-from tests.core_rig import MS, S, CoreRig
+from tests.core_rig import MS, CoreRig, S
 
 
 def _rig() -> CoreRig:
