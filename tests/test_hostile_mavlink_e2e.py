@@ -42,7 +42,7 @@ MISSION_S = 150.0
 FLOOD_HZ = 5000.0
 ADSB_S = 10.0
 MACHINE = 101          # the 'regular' scenario's machine, seen from the start
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("flood")]
 
 
 def _figure(name: str, value: object) -> None:

@@ -29,6 +29,9 @@ from adapters.mcap_read import decode_json, open_recording
 from adapters.mcap_record import EVENT_TOPICS, Recorder, recording_name
 from gateway.cli import main as cli_main
 
+# its module fixtures are costly: every test of the file on one xdist worker
+pytestmark = pytest.mark.xdist_group("mcap_record")
+
 T0 = 1_750_000_000_000_000_000
 FIELD = {"type": "FeatureCollection", "features": [
     {"type": "Feature", "properties": {"kind": "row"},

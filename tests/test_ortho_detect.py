@@ -27,6 +27,9 @@ from planner.row_detect import (
     otsu_threshold,
 )
 
+# its module fixtures are costly: every test of the file on one xdist worker
+pytestmark = pytest.mark.xdist_group("ortho_detect")
+
 SIZE = 1600          # 32 x 32 m at 2 cm/px: about 120 boxes per image
 
 SCENES = {

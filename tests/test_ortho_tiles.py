@@ -14,6 +14,9 @@ import rasterio
 from adapters.orthomosaic import detect_rows, open_orthomosaic
 from bench.ortho_detect import evaluate, make_scene, write_scene
 
+# its module fixtures are costly: every test of the file on one xdist worker
+pytestmark = pytest.mark.xdist_group("ortho_tiles")
+
 SCENE = {"size_px": 720, "pixel_m": 0.02, "angle_deg": 71.0, "seed": 21, "weeds_per_m2": 3.0}
 
 

@@ -23,6 +23,9 @@ from pathlib import Path
 
 import pytest
 
+# the wheel and its venv are built once (a module fixture): every test here on one worker
+pytestmark = pytest.mark.xdist_group("wheel")
+
 ROOT = Path(__file__).resolve().parent.parent
 SECURE_FILES = {"credentials.txt", "gateway.json5", "make-certs.sh", "ugv1.json5",
                 "ugv2.json5", "zenoh-router.json5", "monitor.json5"}

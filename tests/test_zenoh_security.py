@@ -31,6 +31,9 @@ from adapters.zenoh_payloads import (
 from adapters.zenoh_session import open_session, settings_from_flags
 from tests.procs import free_tcp_port, start, stop, wait_for
 
+# its module fixtures are costly: every test of the file on one xdist worker
+pytestmark = pytest.mark.xdist_group("zenoh_security")
+
 SECURE = Path(__file__).resolve().parent.parent / "gateway" / "data" / "secure"
 F = "demo"   # the field id the shipped ACL is written for
 
