@@ -406,7 +406,7 @@ def flood(mav_port: int, z_ep: str, ugv: str, rate_hz: float, seconds: float,
         sent["put_wait_s"] = round(put_wait_s, 2)
         sent["congestion"] = congestion
         print("SENT " + json.dumps(sent), flush=True)
-        time.sleep(linger_s)
+        time.sleep(linger_s)      # --linger-s: the session stays open till the gateway read all
     finally:
         sock.close()
         pub.undeclare()

@@ -130,7 +130,7 @@ def _freeze_mid_mission(rig: FaultRig, ugv: str, frozen_s: float) -> tuple[int, 
     frozen.signal(signal.SIGSTOP)
     try:
         seen = wait_for(lambda: rig.status()["links"]["ugvs"][ugv] is False, 5)
-        time.sleep(frozen_s)
+        time.sleep(frozen_s)  # the fault itself: the UGV stays frozen this long
     finally:
         frozen.signal(signal.SIGCONT)
     return t_stop, bool(seen), time.time_ns()

@@ -226,7 +226,7 @@ def test_mavproxy_lists_the_heartbeat_sender_as_a_vehicle(tmp_path: Path) -> Non
         assert mp.stdin is not None
         for cmd, wait_s in (("", 6.0), ("link", 1.0), ("vehicle 250", 1.0),
                             ("status HEARTBEAT", 1.0), ("exit", 1.5)):
-            time.sleep(wait_s)
+            time.sleep(wait_s)  # MAVProxy answers each command on its own clock
             mp.stdin.write(cmd + "\n")
             mp.stdin.flush()
         out, _ = mp.communicate(timeout=30)

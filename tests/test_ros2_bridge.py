@@ -274,7 +274,7 @@ def test_bad_input_from_the_robot_side_is_logged_and_changes_nothing(tmp_path) -
         _inject(s, gkey, goal, None)
         _inject(s, gkey, encode_goal(Goal("odom", 0.0, 0.0, 0.0, 1)),
                 encode_attachment(1, 1, b"\x01" * 16))
-        time.sleep(1.5)
+        time.sleep(1.5)  # nothing may happen: time for the bridge to (wrongly) act
         log = br.stderr_text()
         for _key, _payload, _a, reason in bad:
             assert f": {reason}:" in log, (reason, log[-3000:])

@@ -419,7 +419,7 @@ def test_a_waypoint_is_driven_and_reached_within_1_m_at_the_set_speed(rig: Rig) 
     assert d <= 1.0, d
     vmax = max(v for t, v in obs.speed if t >= t0)
     assert 0.5 * SPEED_MPS < vmax < SPEED_MPS + 0.6, vmax
-    time.sleep(1.0)
+    time.sleep(1.0)  # the rover must stay put: watch it
     x, y = obs.xy(rig.frame)
     assert math.hypot(x - x0, y - y0 - 15.0) < 1.5, (x - x0, y - y0)   # it stopped there
     assert rig.gw is not None and rig.gw.last().status == "idle"
@@ -454,7 +454,7 @@ def test_gateway_frozen_puts_the_rover_in_hold_within_2_5_s_and_it_drives_on(rig
     assert latency < 2.5, latency
     x1, _ = obs.xy(rig.frame)
     assert x1 - x0 < 38.0                                    # stopped short of the target
-    time.sleep(1.5)
+    time.sleep(1.5)  # watch that it stays held
     assert obs.mode() == (HOLD, True), obs.mode()              # the token's return: no move
     assert rig.wait_status("holding", 1).status == "holding"
     d = rig.drive_to(2, x0 + 40.0, y0, timeout_s=30)
@@ -512,7 +512,7 @@ def test_gcs_failsafe_holds_a_rover_whose_bridge_froze_and_the_bridge_does_not_u
     assert obs is not None and gw is not None
     for name, v in (("SYSID_MYGCS", 250), ("FS_GCS_TIMEOUT", 5), ("FS_GCS_ENABLE", 1)):
         obs.set_param(name, v)
-    time.sleep(1.0)
+    time.sleep(1.0)  # the rover must stay put: watch it
     x0, y0 = obs.xy(rig.frame)
     gw.send(rig.frame, 5, x0 + 30.0, y0)
     assert wait_for(lambda: obs.speed and obs.speed[-1][1] > 1.0, 10), obs.speed[-3:]
@@ -527,7 +527,7 @@ def test_gcs_failsafe_holds_a_rover_whose_bridge_froze_and_the_bridge_does_not_u
     texts = [x for t, x in obs.texts if t > t_freeze]
     st = rig.wait_status("manual", 8, t_freeze)
     assert "HOLD" in st.reason, (st, texts)
-    time.sleep(1.5)
+    time.sleep(1.5)  # watch that nobody undoes the HOLD
     assert obs.mode() == (HOLD, True), obs.mode()
     texts = [x for t, x in obs.texts if t > t_freeze]
     for name, v in (("FS_GCS_ENABLE", 0), ("SYSID_MYGCS", 255)):
@@ -652,7 +652,7 @@ def test_the_gateway_shares_the_cells_of_a_rover_taken_in_manual(rig: Rig, tmp_p
         assert "MANUAL" in u1["away_reason"], u1
         # the other UGV is planned, the rover is not, and it stays in MANUAL
         assert wait_for(lambda: re.search(r"step \d+: .*ugv2->", gw.stderr_text()[n_log:]), 15)
-        time.sleep(2.0)
+        time.sleep(2.0)  # watch that the rover stays in MANUAL
         later = gw.stderr_text()[n_log:]
         assert not re.search(r"ugv1->", later), later
         assert {m for t, m, _a in obs.hb if t > t_take + 0.5} == {MANUAL}

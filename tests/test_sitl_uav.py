@@ -284,7 +284,7 @@ def _take_off(tr: Truth, arm_ready: Callable[[], bool], takeoff: Callable[[], No
         assert time.monotonic() < deadline, ("not armed", tr.texts[-8:], tr.acks[-5:])
         if arm_ready():
             tr.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        time.sleep(1.0)
+        time.sleep(1.0)  # a few autopilot frames with the gateway listening
     takeoff()
     return time.monotonic() - t0
 

@@ -204,7 +204,7 @@ def test_sigint_is_never_lost_while_threads_flood_the_loop() -> None:
     for mode in ("ours", "asyncio"):
         p = start([sys.executable, "-c", _SIGNAL_FLOOD, mode], "READY", 30)
         try:
-            time.sleep(1.0)
+            time.sleep(1.0)  # the loop busy meanwhile (the test's point)
             p.popen.send_signal(signal.SIGINT)
             line = p.wait_line(r"^(GOT|LOST)", 20)
             outs[mode] = (line, p.stderr_text())

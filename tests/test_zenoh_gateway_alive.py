@@ -115,7 +115,7 @@ def test_ugv_holds_at_once_when_the_gateway_closes_and_resumes_on_the_next_waypo
         t_hold = min(t for t, s in watch.of("ugv1", t_gone) if s.status == "holding")
         held = [s for t, s in watch.of("ugv1", t_hold)]
         x_hold = _xy(held[0])[0]
-        time.sleep(1.5)
+        time.sleep(1.5)  # watch that the UGV stays held
         later = [s for _, s in watch.of("ugv1", t_hold)]
         # stopped at once, mid-edge: no node, not moving, x no longer changes
         assert all(s.status == "holding" and s.node is None and s.speed_mps == 0
@@ -127,7 +127,7 @@ def test_ugv_holds_at_once_when_the_gateway_closes_and_resumes_on_the_next_waypo
               f"stopped at x = {x_hold:.2f} m (mid-edge)")
         # the gateway comes back: its token alone does not move the UGV ...
         link2 = open_link()
-        time.sleep(1.5)
+        time.sleep(1.5)  # its token alone must not move the UGV: watch
         assert watch.last("ugv1").status == "holding"          # type: ignore[union-attr]
         assert abs(_xy(watch.last("ugv1"))[0] - x_hold) < 1e-6  # type: ignore[arg-type]
         # ... the next waypoint does
@@ -217,7 +217,7 @@ def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
         time.sleep(0.3)
         t_stop = time.monotonic()
         gw.signal(signal.SIGSTOP)
-        time.sleep(5.0)
+        time.sleep(5.0)  # the gateway frozen this long (the fault)
         holds = {}
         for u in ("ugv1", "ugv2"):
             h = [t for t, s in watch.of(u, t_stop) if s.status == "holding"]
@@ -306,7 +306,7 @@ def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str, autopil
         assert wait_for(lambda: any(s.status == "holding" for _, s in watch.of(
             "ugv1", t_gone)), 5), (watch.last("ugv1"), procs[1].stderr_text()[-2000:])
         t_hold = min(t for t, s in watch.of("ugv1", t_gone) if s.status == "holding")
-        time.sleep(1.5)
+        time.sleep(1.5)  # watch that the rover stays held
         last = watch.last("ugv1")
         assert last is not None and last.status == "holding" and last.speed_mps < 0.05, last
         y_hold = float(frame.to_enu(last.lat, last.lon)[1])
@@ -315,7 +315,7 @@ def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str, autopil
               "gateway closed, "
               f"at {y_hold:.1f} m of 30")
         link2 = open_link()
-        time.sleep(1.0)
+        time.sleep(1.0)  # watch that it stays held
         assert watch.last("ugv1").status == "holding"            # type: ignore[union-attr]
         link2.publish_waypoint("ugv1", wp(2, 5, 0.0, 30.0))
         assert wait_for(lambda: watch.last("ugv1").node == 5, 30), watch.last("ugv1")
