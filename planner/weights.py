@@ -3,7 +3,8 @@
 c = c0 + mud (Eq. 3) + look-ahead (Eq. 2) + obstacle (Eq. 1); see docs/planner.md.
 
 - Mud: ``beta * exp(T)`` on every edge that intersects a patch (the largest T if several).
-- Obstacle: the edge an obstacle is on (the nearest edge within ``obstacle_snap_m``; of
+- Obstacle: the edge an obstacle is on (of the edges within ``obstacle_snap_m``, for a
+  moving obstacle those within 45 degrees of its motion if any, then the nearest; of
   equally near edges the one best aligned with its motion, then the lowest index) gets
   ``P = alpha * exp(v^2 / v0^2)`` in both directions.
 - Look-ahead: from the head of that edge (in the direction of motion), the N edges that best
@@ -125,6 +126,12 @@ def snap_edge(f: Field, o: Obstacle, p: Params) -> int:
 def _snap(f: Field, o: Obstacle, p: Params) -> int:
     """Directed edge index the obstacle is on, or -1.
 
+    Of the edges within ``obstacle_snap_m``, a moving obstacle (``min_obstacle_speed_mps``
+    or faster) takes those within 45 degrees of its motion if there are any (near a
+    junction a cross edge can be nearer by a few centimetres on a surveyed field, and the
+    lane ahead would not be marked), then the nearest; of equally near edges the one best
+    aligned with the motion, then the lowest index. A standing obstacle takes the nearest.
+
     Only the undirected edges whose midpoint lies within ``obstacle_snap_m`` plus half the
     longest edge are measured (a k-d tree over the midpoints, built once per field): any
     edge within ``obstacle_snap_m`` of the obstacle is among them.
@@ -141,20 +148,27 @@ def _snap(f: Field, o: Obstacle, p: Params) -> int:
     t = np.clip(np.einsum("ij,ij->i", q - a, ab) / L2, 0.0, 1.0)
     proj = a + ab * t[:, None]
     d = np.hypot(proj[:, 0] - q[0], proj[:, 1] - q[1])
-    dmin = float(d.min())
-    if dmin > p.obstacle_snap_m:
+    pool = d <= p.obstacle_snap_m
+    if not pool.any():
         return -1
-    sel = np.nonzero(d <= dmin + 1e-6)[0]
-    cand = cand0[sel]
     speed = o.speed_mps
-    if speed >= p.min_obstacle_speed_mps and len(cand) > 1:
+    moving = speed >= p.min_obstacle_speed_mps
+    cos = np.zeros(len(cand0))
+    if moving:
         vel = np.array([o.vx_mps, o.vy_mps]) / speed
-        cos = np.abs(ab[sel] @ vel) / np.sqrt(L2[sel])
-        best = cand[np.lexsort((cand, -np.round(cos, 9)))]
+        cos = np.abs(ab[:, 0] * vel[0] + ab[:, 1] * vel[1]) / np.sqrt(L2)
+        aligned = pool & (cos >= COS_CONTINUE)
+        if aligned.any():
+            pool = aligned
+    dmin = float(d[pool].min())
+    sel = np.nonzero(pool & (d <= dmin + 1e-6))[0]
+    cand = cand0[sel]
+    if moving and len(cand) > 1:
+        best = cand[np.lexsort((cand, -np.round(cos[sel], 9)))]
         e = int(best[0])
     else:
         e = int(cand[0])
-    if speed >= p.min_obstacle_speed_mps:
+    if moving:
         vec = f.xy_m[f.dst[e]] - f.xy_m[f.src[e]]
         if float(vec @ np.array([o.vx_mps, o.vy_mps])) < 0:
             e = int(f.reverse_edge[e])
@@ -627,12 +641,25 @@ def _snap_batch(f: Field, obstacles: Sequence[Obstacle], q: np.ndarray, vel: np.
     d = np.hypot(proj[:, 0] - qq[:, 0], proj[:, 1] - qq[:, 1])
     has = np.nonzero(cnt)[0]
     start = np.concatenate([[0], np.cumsum(cnt)])[:-1]
+    moving = speed >= p.min_obstacle_speed_mps
+    # a moving obstacle: the edges within 45 degrees of its motion first, if any is near
+    # enough (_snap's rule); the cosines as _snap computes them, element by element
+    mv_row = moving[owner]
+    u = np.zeros((len(owner), 2))
+    u[mv_row] = vel[owner[mv_row]] / speed[owner[mv_row]][:, None]
+    cos = np.abs(ab[:, 0] * u[:, 0] + ab[:, 1] * u[:, 1]) / np.sqrt(L2)
+    within = d <= p.obstacle_snap_m
+    aligned = mv_row & within & (cos >= COS_CONTINUE)
+    pool = np.where((np.bincount(owner[aligned], minlength=n) > 0)[owner], aligned, True)
+    # speeds (np.hypot here, math.hypot in Obstacle.speed_mps) may differ in the last bit:
+    # a cosine next to the 45-degree line is left to _snap itself
+    redo = np.zeros(n, dtype=bool)
+    redo[owner[mv_row & within & (np.abs(cos - COS_CONTINUE) < 1e-9)]] = True
     dmin = np.full(n, np.inf)
-    dmin[has] = np.minimum.reduceat(d, start[has])
-    sel = d <= dmin[owner] + 1e-6
+    dmin[has] = np.minimum.reduceat(np.where(pool, d, np.inf), start[has])
+    sel = pool & (d <= dmin[owner] + 1e-6)
     nsel = np.bincount(owner[sel], minlength=n)
     ok = dmin <= p.obstacle_snap_m
-    moving = speed >= p.min_obstacle_speed_mps
     # the first (lowest index) of the nearest edges; ties of moving obstacles: the scalar rule
     first = np.full(n, -1, dtype=np.int64)
     idx = np.nonzero(sel)[0]                     # sorted by owner, then edge
@@ -642,22 +669,19 @@ def _snap_batch(f: Field, obstacles: Sequence[Obstacle], q: np.ndarray, vel: np.
     tie = ok & moving & (nsel > 1)
     if tie.any():
         # equally near edges: the one best aligned with the motion (cosine to 9 decimals),
-        # then the lowest index. _snap takes the dot products with BLAS (gemv, fused
-        # multiply-adds), so these may differ from it in the last bit; that changes the
-        # rounded cosine only next to a rounding boundary, where _snap itself decides.
+        # then the lowest index. A cosine next to a rounding boundary is left to _snap.
         k = np.nonzero(sel & tie[owner])[0]
         ok_ = owner[k]
-        u = vel[ok_] / speed[ok_][:, None]
-        cos = np.abs(ab[k, 0] * u[:, 0] + ab[k, 1] * u[:, 1]) / np.sqrt(L2[k])
-        scaled = cos * 1e9
+        scaled = cos[k] * 1e9
         edge = np.abs(scaled - np.floor(scaled) - 0.5) < 1e-4
-        rc = np.round(cos, 9)
+        rc = np.round(cos[k], 9)
         o = np.lexsort((cand0[k], -rc, ok_))
         firsts = o[np.concatenate([[True], ok_[o][1:] != ok_[o][:-1]])]
         out[ok_[firsts]] = cand0[k[firsts]]
-        for i in np.unique(ok_[edge]):
-            out[i] = _snap(f, obstacles[int(i)], p)
-            moving[i] = False           # _snap has turned it already
+        redo[ok_[edge]] = True
+    for i in np.nonzero(redo & ok)[0]:
+        out[i] = _snap(f, obstacles[int(i)], p)
+        moving[i] = False           # _snap has turned it already
     turn = np.nonzero(ok & moving)[0]
     if turn.size:
         e = out[turn]

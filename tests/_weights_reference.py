@@ -1,6 +1,8 @@
 """REFERENCE COPY, do not edit: planner/weights.py as it was at commit ec981fc, before the
 obstacle functions were batched across obstacles. tests/test_weights_batch.py and
 bench/obstacle_weights.py hold the batched implementation against it (results bit for bit).
+One change since: _snap takes the rule of issue #18 item 1 (a moving obstacle prefers the
+edges within 45 degrees of its motion), the same in planner/weights.py.
 
 The original module docstring follows.
 
@@ -127,6 +129,12 @@ def snap_edge(f: Field, o: Obstacle, p: Params) -> int:
 def _snap(f: Field, o: Obstacle, p: Params) -> int:
     """Directed edge index the obstacle is on, or -1.
 
+    Of the edges within ``obstacle_snap_m``, a moving obstacle (``min_obstacle_speed_mps``
+    or faster) takes those within 45 degrees of its motion if there are any (near a
+    junction a cross edge can be nearer by a few centimetres on a surveyed field, and the
+    lane ahead would not be marked), then the nearest; of equally near edges the one best
+    aligned with the motion, then the lowest index. A standing obstacle takes the nearest.
+
     Only the undirected edges whose midpoint lies within ``obstacle_snap_m`` plus half the
     longest edge are measured (a k-d tree over the midpoints, built once per field): any
     edge within ``obstacle_snap_m`` of the obstacle is among them.
@@ -143,20 +151,27 @@ def _snap(f: Field, o: Obstacle, p: Params) -> int:
     t = np.clip(np.einsum("ij,ij->i", q - a, ab) / L2, 0.0, 1.0)
     proj = a + ab * t[:, None]
     d = np.hypot(proj[:, 0] - q[0], proj[:, 1] - q[1])
-    dmin = float(d.min())
-    if dmin > p.obstacle_snap_m:
+    pool = d <= p.obstacle_snap_m
+    if not pool.any():
         return -1
-    sel = np.nonzero(d <= dmin + 1e-6)[0]
-    cand = cand0[sel]
     speed = o.speed_mps
-    if speed >= p.min_obstacle_speed_mps and len(cand) > 1:
+    moving = speed >= p.min_obstacle_speed_mps
+    cos = np.zeros(len(cand0))
+    if moving:
         vel = np.array([o.vx_mps, o.vy_mps]) / speed
-        cos = np.abs(ab[sel] @ vel) / np.sqrt(L2[sel])
-        best = cand[np.lexsort((cand, -np.round(cos, 9)))]
+        cos = np.abs(ab[:, 0] * vel[0] + ab[:, 1] * vel[1]) / np.sqrt(L2)
+        aligned = pool & (cos >= COS_CONTINUE)
+        if aligned.any():
+            pool = aligned
+    dmin = float(d[pool].min())
+    sel = np.nonzero(pool & (d <= dmin + 1e-6))[0]
+    cand = cand0[sel]
+    if moving and len(cand) > 1:
+        best = cand[np.lexsort((cand, -np.round(cos[sel], 9)))]
         e = int(best[0])
     else:
         e = int(cand[0])
-    if speed >= p.min_obstacle_speed_mps:
+    if moving:
         vec = f.xy_m[f.dst[e]] - f.xy_m[f.src[e]]
         if float(vec @ np.array([o.vx_mps, o.vy_mps])) < 0:
             e = int(f.reverse_edge[e])

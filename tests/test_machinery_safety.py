@@ -19,7 +19,7 @@ from adapters.zenoh_payloads import UgvState
 from gateway.core.mission import Mission
 from gateway.core.planning import PlanJob, Solver
 from planner.fast import FastPlanner
-from planner.field import grid_field, grid_geojson, parse_field
+from planner.field import Field, grid_field, grid_geojson, parse_field
 from planner.fleet import FleetState, Reason
 from planner.model import Obstacle, Params
 from planner.oracle import oracle_step
@@ -335,3 +335,69 @@ def test_no_ugv_takes_the_last_way_out_of_another():
     # ugv1 in danger itself is not held back by the rule
     assert refuge_forbidden(F, edge_weights(F, [Obstacle(102, 2.0, 5.5, -24.0, 0.0)], [], PT),
                             (4, 49, 13), (True, True, True), 0) == set()
+
+
+def _surveyed_like(seed: int = 5) -> Field:
+    """The 3x3 grid of 10x2 m boxes with its corners jittered by a few centimetres, as a
+    survey's merged detections place them; node 14 (across the row gap from junction 8)
+    lies 4 cm east of it."""
+    import dataclasses
+
+    f = grid_field(3, 3, 10, 2, 1)
+    xy = f.xy_m + np.random.default_rng(seed).normal(0, 0.03, f.xy_m.shape)
+    xy[14] = xy[8] + (0.04, -1.0)
+    vec = xy[f.dst] - xy[f.src]
+    return dataclasses.replace(f, xy_m=xy, length_m=np.hypot(vec[:, 0], vec[:, 1]))
+
+
+def test_a_tractor_near_a_junction_of_a_surveyed_field_marks_its_lane_ahead():
+    """Issue #18 item 1. A tractor drives east along the lane 7 -> 8 -> 9 (the south side of
+    the top row of boxes) and is 2 cm short of junction 8, 6 cm off the lane toward the row
+    gap. The gap's cross edge 8 - 14 is nearer to it (2 cm) than its own lane (6 cm), and
+    its far end lies a little east: taken as the tractor's edge, the look-ahead ran along
+    the lane across the gap (14 -> 15 -> ...) and lane 8 -> 9 ahead of it stayed open to the
+    UGV on junction 9. The edges within 45 degrees of its motion come first now."""
+    f = _surveyed_like()
+    from planner.weights import snap_edges
+
+    u = (f.xy_m[9] - f.xy_m[7]) / np.hypot(*(f.xy_m[9] - f.xy_m[7]))
+    normal = np.array([u[1], -u[0]])                     # toward the gap (south)
+    x, y = f.xy_m[8] - 0.02 * u + 0.06 * normal
+    tractor = Obstacle(1, float(x), float(y), float(3 * u[0]), float(3 * u[1]))
+
+    def dist(a: int, b: int) -> float:
+        pa, pb, q = f.xy_m[a], f.xy_m[b], np.array([x, y])
+        t = np.clip((q - pa) @ (pb - pa) / ((pb - pa) @ (pb - pa)), 0, 1)
+        return float(np.hypot(*(pa + t * (pb - pa) - q)))
+
+    # the situation: the cross edge is the nearest, and it points along the motion
+    assert dist(8, 14) < dist(7, 8) < dist(8, 2)
+    assert (f.xy_m[14] - f.xy_m[8]) @ u > 0
+    lane_in, lane_ahead = f.edge_index(7, 8), f.edge_index(8, 9)
+    assert snap_edge(f, tractor, P) == lane_in
+    parked = Obstacle(2, float(f.xy_m[30, 0]), float(f.xy_m[30, 1]))   # the batched path
+    assert list(snap_edges(f, [tractor, parked], P))[0] == lane_in
+    for obs in ([tractor], [tractor, parked]):
+        w = edge_weights(f, obs, [], PT)
+        assert w.blocked[lane_ahead] and w.blocked[f.edge_index(9, 8)]
+        assert w.danger[9]
+        assert not w.blocked[f.edge_index(14, 15)]       # the lane across the gap is not it
+    # the UGV on junction 9 is not sent down the lane toward the tractor
+    w = edge_weights(f, [tractor], [], PT)
+    visited = np.zeros(f.n_nodes, dtype=bool)
+    visited[[9, 35]] = True
+    state = FleetState((9, 35), visited, (True, True), (None, None), (None, None))
+    phi = np.ones(f.n_nodes)
+    for res in (oracle_step(f, w, phi, state, PT, plan=[0]),
+                FastPlanner(f, PT).step(w, phi, state, plan=[0])):
+        assert res.decisions[0].move != 8
+
+
+def test_a_standing_machine_and_one_crossing_the_rows_take_the_nearest_edge():
+    """Only an edge within 45 degrees of the motion is preferred: a machine crossing the
+    rows (northward) next to junction 8 keeps the cross edge; a standing one the nearest."""
+    f = _surveyed_like()
+    x, y = f.xy_m[8] + (-0.02, -0.06)
+    assert snap_edge(f, Obstacle(1, float(x), float(y)), P) in (
+        f.edge_index(8, 14), f.edge_index(14, 8))
+    assert snap_edge(f, Obstacle(1, float(x), float(y), 0.0, 3.0), P) == f.edge_index(14, 8)
