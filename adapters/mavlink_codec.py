@@ -328,6 +328,12 @@ class MavlinkDecoder:
         self._uav_range_m = float(uav_range_m)
         self._max_speed = float(max_obstacle_speed_mps)
         self.link = LinkMonitor(uav_timeout_s)
+        # the detector: a component other than the autopilot that sends detections (a
+        # companion computer); its silence counts as the link's (see tick)
+        self._heard_by_comp: dict[int, int] = {}
+        self._detectors: set[int] = set()
+        self._detector_down: int | None = None
+        self._up_emitted = False          # the link state the events last said
         self._emit_raw = emit_raw
         self._max_patches, self._max_hotspots = int(max_patches), int(max_hotspots)
         self._patch_ids: set[int] = set()
@@ -426,9 +432,43 @@ class MavlinkDecoder:
         return out
 
     def tick(self, now_ns: int) -> list[LinkHealth]:
-        """Call periodically (e.g. every 0.5 s): the link-lost event once the UAV falls silent."""
+        """Call periodically (e.g. every 0.5 s): the link-lost event once the UAV falls
+        silent, or once its detector does.
+
+        The detector is a component other than the autopilot that has sent detections
+        (machinery, mud, hotspots, rows: a companion computer on the UAV's system id). If it
+        falls silent for ``uav_timeout_s`` while the autopilot still talks, nothing reports
+        the machinery any more: the link counts as lost (``the detector (component 191)
+        silent``) until the detector is heard again, so that the gateway keeps the machines
+        as ghosts instead of letting their tracks expire (docs/mavlink.md)."""
         ev = self.link.check(now_ns)
-        return [ev] if ev is not None else []
+        out = [e for e in [self._combined(now_ns, ev.reason if ev else "")] if e is not None]
+        if self._detector_down is None and self.link.up:
+            for c in sorted(self._detectors):
+                if now_ns - self._heard_by_comp.get(c, now_ns) > self.link.timeout_ns:
+                    self._detector_down = c
+                    e = self._combined(now_ns, f"the detector (component {c}) silent for "
+                                               f"{self.link.timeout_ns / 1e9:g} s")
+                    if e is not None:
+                        out.append(e)
+                    break
+        return out
+
+    def detections_heard_ns(self) -> int | None:
+        """When the detector was last heard (the newest of the components that sent
+        detections), or None while every detection came from the autopilot itself."""
+        if not self._detectors:
+            return None
+        return max(self._heard_by_comp.get(c, 0) for c in self._detectors)
+
+    def _combined(self, t_ns: int, reason: str) -> LinkHealth | None:
+        """The link event for the state now (autopilot up and detector not silent), if it
+        differs from the last one given."""
+        up = self.link.up and self._detector_down is None
+        if up == self._up_emitted:
+            return None
+        self._up_emitted = up
+        return LinkHealth(t_ns, up, reason or ("heartbeat" if up else "silent"))
 
     def counters(self) -> dict[str, int]:
         """A snapshot: ``accepted`` frames and every rejection reason (zeros included)."""
@@ -539,6 +579,12 @@ class MavlinkDecoder:
         self.accepted[msgid] += 1
         if msgid != MSG_HEARTBEAT or not self._from_autopilot(compid):
             self.link.heard(self._t_ns)
+        self._heard_by_comp[compid] = self._t_ns
+        if self._detector_down == compid:               # the detector is back
+            self._detector_down = None
+            back = self._combined(self._t_ns, f"the detector (component {compid}) heard again")
+            if back is not None:
+                self._out.append(back)
         if self._emit_raw:
             self._out.append(RawFrame(self._t_ns, msgid, sysid, compid, frame))
         if handler is not None:
@@ -553,6 +599,13 @@ class MavlinkDecoder:
                 self._reject(r.reason, r.detail)
                 return True
             if ev is not None:
+                if isinstance(ev, LinkHealth):
+                    ev = self._combined(ev.t_ns, ev.reason)
+                    if ev is None:
+                        return True
+                elif (not isinstance(ev, UavState) and not self._from_autopilot(compid)
+                      and len(self._detectors) < 8):
+                    self._detectors.add(compid)
                 self._out.append(ev)
         return True
 

@@ -91,6 +91,7 @@ from .events import (
     WorkerDied,
 )
 from .planning import PlanJob, PlanOutcome, RouteJob, StepInputs, phi_for, run_step
+from .rows import BoxBlocking
 from .state import NODE_SNAP_M, MissionState, Settings, UgvSlot
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "Settings", "run_step", "phi_for",
@@ -174,6 +175,8 @@ class Mission(MissionState):
         self._go = False                          # the first moves may go out
         self.result: dict[str, Any] = {}
         self._out: list[Action] = []
+        # coverage "rows": blocked boxes and the ones given up (gateway/core/rows.py)
+        self.box_blocking = BoxBlocking(f) if self.rows_mode else None
 
     # =====================================================================================
     # The entry point
@@ -200,15 +203,8 @@ class Mission(MissionState):
             self._left(ev.ugv)
         elif isinstance(ev, RoutesDone):
             self._routes_done(ev, now_ns)
-        elif isinstance(ev, Resumed) and self.rows_mode:
-            # the rows driven are not carried over by a resume: refused, not started wrong
-            why = ('run --resume is not supported with mission.coverage = "rows" (the rows '
-                   'driven are not carried over)')
-            self._log(ERROR, why)
-            self.finish("error", now_ns, 2, why)
         elif isinstance(ev, Resumed):
-            self.restore(ev.visited, ev.positions)
-            self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited")
+            self._resumed(ev)
         elif isinstance(ev, WorkerDied):
             self._worker_died(ev, now_ns)
         elif isinstance(ev, FieldRebuilt):
@@ -289,13 +285,16 @@ class Mission(MissionState):
         accepted = sum(dec.accepted.values())
         if accepted != self._accepted:       # any valid frame from the UAV, HEARTBEAT too
             self._accepted = accepted
-            self.uav_heard_ns = max(self.uav_heard_ns, now_ns)
+            # ... or, when a companion sends the detections, a frame of the companion: the
+            # autopilot alone talking must not let the machinery's tracks expire
+            heard = dec.detections_heard_ns()
+            self.uav_heard_ns = max(self.uav_heard_ns, now_ns if heard is None else heard)
         for ev in events:
             self._uav_event(ev, now_ns)
         self._lost(self.tracks.take_lost(), now_ns, "replaced")
 
     def _uav_event(self, ev: Any, t_ns: int) -> None:
-        if not isinstance(ev, LinkHealth):
+        if not isinstance(ev, LinkHealth | UavState) or self.decoder.detections_heard_ns() is None:
             self.uav_heard_ns = max(self.uav_heard_ns, t_ns)
         if isinstance(ev, ObstacleTrack):
             self._track(ev, t_ns)
@@ -511,6 +510,18 @@ class Mission(MissionState):
             return True
         return False
 
+    def _resumed(self, ev: Resumed) -> None:
+        """``run --resume``: the nodes visited, the UGVs' last nodes and (coverage "rows")
+        the boxes whose long side was driven, as the earlier run left them."""
+        self.restore(ev.visited, ev.positions)
+        rows = ""
+        if self.rows_mode:
+            done = {int(b) for b in ev.rows_done if 0 <= b < self.rows_total}
+            self.rows_done |= done
+            rows = f", {len(done)} of {self.rows_total} rows already driven"
+        self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited"
+                        f"{rows}")
+
     # =====================================================================================
     # Timers
 
@@ -584,6 +595,8 @@ class Mission(MissionState):
         if self.done():
             self.finish("covered", now_ns, 0)
             return True
+        if self.box_blocking is not None:
+            return self._rows_given_up(now_ns)
         if not (self.blocked_since_ns or self.blocked_total_ns):
             return False
         left = self.left_to_visit()
@@ -600,6 +613,22 @@ class Mission(MissionState):
                                  f"{self.cfg.blocked_timeout_s:.0f} s ({self.given_up[v]})")
         if left and all(v in self.given_up for v in left):
             self.finish("covered except blocked nodes", now_ns, 1)
+            return True
+        return False
+
+    def _rows_given_up(self, now_ns: int) -> bool:
+        """Coverage "rows": the rule of :meth:`_finished_by_coverage` for boxes
+        (:mod:`gateway.core.rows`): a box not done that has been blocked for
+        ``blocked_timeout_s`` in all is given up; when every box left is, the mission ends
+        "covered except blocked rows" (exit 1)."""
+        bb = self.box_blocking
+        assert bb is not None
+        left = [b for b in range(self.rows_total) if b not in self.rows_done]
+        for b in bb.give_up(left, now_ns, int(self.cfg.blocked_timeout_s * 1e9)):
+            self._log(ERROR, f"box {b} given up: blocked for "
+                             f"{self.cfg.blocked_timeout_s:.0f} s ({bb.given_up[b]})")
+        if left and all(b in bb.given_up for b in left):
+            self.finish("covered except blocked rows", now_ns, 1)
             return True
         return False
 
@@ -684,6 +713,9 @@ class Mission(MissionState):
                 now_ns - self.blocked_since_ns.pop(v))
             self._log(INFO, f"node {v} reachable again")
         self.blocked = dict(blocked)
+        if self.box_blocking is not None:
+            for line in self.box_blocking.note(blocked, self.rows_done, now_ns):
+                self._log(WARNING if "blocked" in line else INFO, line)
 
     # -- routes (mode "complete") ----------------------------------------------------------
 
@@ -801,7 +833,10 @@ class Mission(MissionState):
         if self.recording_error and exit_code == 0:
             exit_code = 1
         given_up = dict(sorted(self.given_up.items()))
-        if given_up and exit_code == 0:
+        rows_given_up = dict(sorted(
+            (b, c) for b, c in (self.box_blocking.given_up.items() if self.box_blocking
+                                else ()) if b not in self.rows_done))
+        if (given_up or rows_given_up) and exit_code == 0:
             exit_code = 1
         self.result = {
             "reason": reason, "covered_fraction": self.covered_fraction(),
@@ -811,11 +846,16 @@ class Mission(MissionState):
             "blocked_nodes": {str(v): c for v, c in given_up.items()},
             **self.rows_summary(),
         }
+        if self.rows_mode:
+            self.result["blocked_rows"] = {str(b): c for b, c in rows_given_up.items()}
         if error:
             self.result["error"] = error
         if given_up:
             self._log(ERROR, "nodes left blocked: " + ", ".join(
                 f"{v} ({c})" for v, c in given_up.items()))
+        if rows_given_up:
+            self._log(ERROR, "rows left blocked (not covered): " + ", ".join(
+                f"box {b} ({c})" for b, c in rows_given_up.items()))
         rows = (f" ({len(self.rows_done)} of {self.rows_total} rows)" if self.rows_mode
                 else "")
         self._log(INFO, f"mission {reason}: {100 * self.covered_fraction():.0f}% covered{rows}, "
@@ -852,6 +892,8 @@ class Mission(MissionState):
             out["recording_error"] = self.recording_error
         if self.given_up:
             out["blocked_given_up"] = sorted(self.given_up)
+        if self.box_blocking is not None and self.box_blocking.given_up:
+            out["rows_given_up"] = sorted(self.box_blocking.given_up)
         return out
 
     # -- compatibility for tests that drive the world model directly -----------------------

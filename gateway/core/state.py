@@ -272,7 +272,7 @@ class MissionState:
         """
         if up:
             self.ghosts.clear()
-        else:
+        elif self.link_up:                  # (already down: the ghosts of that loss stay)
             window = self.uav_timeout_ns + self.tracks.ttl_ns
             self.ghosts = {}
             for tid, tr in self.last_seen.items():
