@@ -15,14 +15,20 @@ def test_simulate_refuses_a_step_limit_below_one(steps, capsys):
     assert len(err) == 1 and "--max-steps" in err[0], err
 
 
-def test_resume_in_rows_mode_is_refused_before_anything_is_opened(tmp_path, capsys):
-    (tmp_path / "field.geojson").write_text("{}")
+def test_resume_in_rows_mode_reads_the_recording(tmp_path, capsys):
+    """Rows mode resumes (issue #18 item 2; it was refused): a missing recording is the
+    one line, before anything is opened."""
+    import json
+
+    from planner.field import grid_field
+
+    (tmp_path / "field.geojson").write_text(json.dumps(grid_field(2, 2).to_geojson()))
     cfg = tmp_path / "m.toml"
     cfg.write_text('[mission]\nfield = "field.geojson"\ncoverage = "rows"\n'
                    '[record]\ndir = "runs"\n')
     assert main(["run", "--config", str(cfg), "--resume", str(tmp_path / "old.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "coverage" in err[0] and "--resume" in err[0], err
+    assert len(err) == 1 and "old.mcap" in err[0] and "coverage" not in err[0], err
     assert not (tmp_path / "runs").exists()
 
 

@@ -153,12 +153,77 @@ def test_node_mode_is_unchanged_by_rows_support() -> None:
     assert "rows_total" not in rig.m.status()
 
 
-def test_resume_is_refused_in_rows_mode_with_one_clear_line() -> None:
-    rig = CoreRig(settings=_settings("rows"))
-    acts = rig.feed(Resumed("old.mcap", (0, 1), {"ugv1": 0}))
-    fin = rig.finish(acts)
-    assert fin is not None and fin.exit_code == 2
-    assert 'coverage = "rows"' in fin.error and "--resume" in fin.error
+def _box_mid_sides(f: Field, b: int) -> list[tuple[float, float]]:
+    """The middles of the two long sides of box ``b``."""
+    return [tuple(float(c) for c in (f.xy_m[int(a)] + f.xy_m[int(z)]) / 2)
+            for a, z in long_sides(f)[b]]
+
+
+def test_a_blocked_box_is_given_up_and_the_mission_ends_naming_it() -> None:
+    """Issue #18 item 2. Two machines parked on both long sides of box 5: no UGV can drive
+    it. Blocked for blocked_timeout_s in all, it is given up like a node in node coverage;
+    every other box is driven, and the mission ends "covered except blocked rows" (exit 1)
+    naming the box and the cause, instead of running to max_duration_s."""
+    s = Settings(obstacle_ttl_s=0.6, uav_timeout_s=2.0, replan_period_s=0.2, turn_back_s=0.25,
+                 coverage="rows", route_budget_s=0.2, blocked_timeout_s=3.0)
+    rig = RoutedRig(settings=s)
+    (x1, y1), (x2, y2) = _box_mid_sides(rig.f, 5)
+    rig.join_all()
+    rig.heartbeat()
+    fin = rig.run_to_end(each_tick=lambda: [rig.adsb(301, x1, y1), rig.adsb(302, x2, y2)])
+    assert fin.reason == "covered except blocked rows" and fin.exit_code == 1, fin
+    assert fin.result["blocked_rows"] == {"5": "machinery"}, fin.result
+    assert fin.result["blocked_nodes"] == {}
+    assert rig.m.rows_done == set(range(len(rig.f.boxes))) - {5}
+    assert fin.result["rows_covered"] == len(rig.f.boxes) - 1
+    logs = rig.logs(rig.log)
+    assert any(t.startswith("box 5 blocked: machinery") for t in logs)
+    assert any(t.startswith("box 5 given up: blocked for 3 s (machinery)") for t in logs)
+    assert any("rows left blocked (not covered): box 5 (machinery)" in t for t in logs)
+    assert rig.m.status()["rows_given_up"] == [5]
+
+
+def test_a_box_blocked_on_and_off_is_given_up_on_its_total_blocked_time() -> None:
+    from gateway.core.rows import BoxBlocking
+
+    f = RoutedRig(settings=_settings("rows")).f
+    bb = BoxBlocking(f)
+    a, c = (int(v) for v in long_sides(f)[2][0])
+    assert bb.note({a: "no safe path"}, set(), 0) == ["box 2 blocked: no safe path"]
+    assert bb.note({}, set(), 2 * 10**9) == ["box 2 reachable again"]
+    assert bb.give_up([2], 10 * 10**9, 3 * 10**9) == []           # 2 s so far
+    bb.note({c: "machinery", a: "no safe path"}, set(), 20 * 10**9)
+    assert bb.give_up([2], 21 * 10**9, 3 * 10**9) == [2]          # 2 s + 1 s
+    assert bb.given_up == {2: "machinery"}
+    # a box done is not blocked, whatever its corners
+    assert bb.note({a: "machinery"}, {2}, 22 * 10**9) == []
+
+
+def test_resume_in_rows_mode_carries_the_rows_driven_over() -> None:
+    """Issue #18 item 2: --resume in rows mode (it was refused). The boxes the earlier run
+    drove count as done: the progress says so, no route takes them again, and the mission
+    ends covered once the others are driven."""
+    rig = RoutedRig(settings=_settings("rows"))
+    n = len(rig.f.boxes)
+    before = tuple(range(0, n, 2))
+    acts = rig.feed(Resumed("old.mcap", (0, 24, 56), {"ugv1": 0, "ugv2": 24, "ugv3": 56},
+                            before + (n + 3,)))
+    assert rig.finish(acts) is None
+    assert rig.m.rows_done == set(before)                  # a box the field lacks: dropped
+    assert any(f"{len(before)} of {n} rows already driven" in t for t in rig.logs(acts))
+    assert rig.m.status()["rows_covered"] == len(before)
+    rig.join_all()
+    fin, _seen = _drive(rig)
+    assert fin.reason == "covered" and fin.exit_code == 0, fin
+    sbox = {}
+    for b, two in enumerate(long_sides(rig.f)):
+        for a, c in two:
+            sbox[(int(a), int(c))] = sbox[(int(c), int(a))] = b
+    for r in [a.payload for a in rig.log if getattr(a, "topic", "") == "/planner/routes"]:
+        if r["routes"]:
+            for route in json.loads(r["routes"])["routes"]:
+                swaths = {sbox.get((route[i], route[i + 1])) for i in range(0, len(route), 2)}
+                assert not swaths & set(before), swaths & set(before)
 
 
 @pytest.mark.timeout(300)

@@ -34,9 +34,6 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(render_config(cfg))
         return 0
-    if args.resume and cfg.coverage == "rows":   # refused before anything is opened
-        raise InputError(cfg.source, "key mission.coverage", 'run --resume is not supported '
-                         'with coverage = "rows" yet (the rows driven are not carried over)')
     if cfg.rows_from_uav:            # the field from the UAV's survey (docs/field-file.md)
         code = _surveyed(cfg, args)
         if code is not None:
@@ -83,7 +80,7 @@ def _surveyed(cfg: Any, args: argparse.Namespace) -> int | None:
             # rebuilt during the mission: node ids changed then; the steps after the last
             # rebuild carry every visited node (by position) in the final graph's ids
             resume = resume_state(Path(args.resume), list(cfg.ugvs), None,
-                                  since_ns=fields[-1].log_time_ns)
+                                  since_ns=fields[-1].log_time_ns, rows_field=field)
         else:
             resume = resume_state(Path(args.resume), list(cfg.ugvs), field)
         import json

@@ -74,11 +74,13 @@ class RoutesDone(msgspec.Struct, frozen=True, tag=True):
 
 
 class Resumed(msgspec.Struct, frozen=True, tag=True):
-    """``run --resume``: the nodes the earlier run visited and where its UGVs were last."""
+    """``run --resume``: the nodes the earlier run visited, where its UGVs were last and
+    (coverage "rows") the boxes whose long side it drove (absent in older recordings)."""
 
     source: str
     visited: tuple[int, ...]
     positions: dict[str, int]
+    rows_done: tuple[int, ...] = ()
 
 
 class WorkerDied(msgspec.Struct, frozen=True, tag=True):

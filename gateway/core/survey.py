@@ -321,6 +321,10 @@ def apply_field(mission: Any, new: Field, now_ns: int) -> list[Any]:
     m.goals = [None] * len(m.slots)
     m.blocked, m.blocked_since_ns, m.given_up = {}, {}, {}
     m.blocked_total_ns, m.blocked_cause = {}, {}
+    if getattr(m, "box_blocking", None) is not None:
+        from gateway.core.rows import BoxBlocking
+
+        m.box_blocking = BoxBlocking(new)          # box numbers change with the graph
     m._track_sig = {}
     m.cells = {}
     m.weights_key = None

@@ -103,6 +103,10 @@ class StepInputsRecord(msgspec.Struct):
                          msgspec.Meta(max_length=MAX_ITEMS)] = []
     mud: Annotated[list[MudRecord], msgspec.Meta(max_length=MAX_ITEMS)] = []
     hotspots: Annotated[list[HotspotRecord], msgspec.Meta(max_length=MAX_ITEMS)] = []
+    #: coverage "rows": boxes whose long side was driven (or is being driven: see
+    #: gateway.recordings.resume), by index in the field's boxes
+    rows_done: Annotated[list[Annotated[int, msgspec.Meta(ge=0, le=MAX_NODE)]],
+                         msgspec.Meta(max_length=MAX_ITEMS)] = []
 
 
 class StepRecord(msgspec.Struct):

@@ -1,4 +1,5 @@
-"""Restart a mission from its recording: visited nodes and last known positions.
+"""Restart a mission from its recording: visited nodes, last known positions and (coverage
+"rows") the boxes whose long side was driven.
 
 Everything read goes through the validated readers of :mod:`gateway.recordings.contents`; a
 recording of another field (its ``graph_hash`` metadata differs from the mission's field, or,
@@ -8,7 +9,7 @@ with one line. See docs/mcap.md.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -116,13 +117,20 @@ def _check_same_field(rec: Recording, field: Field, steps: list[RecordedStep]) -
 
 
 def resume_state(path: Path, ugvs: list[str], field: Field | None = None,
-                 since_ns: int | None = None) -> dict[str, Any]:
-    """Visited nodes and last known positions.
+                 since_ns: int | None = None, rows_field: Field | None = None
+                 ) -> dict[str, Any]:
+    """Visited nodes, last known positions and the rows driven.
 
     Visited: every node a UGV reported reaching, and every node a step saw visited except
     the nodes UGVs were then driving to (a step counts a UGV's target as visited so that no
     one else heads there; a UGV killed or sent back on its way never reached it). The steps
     carry what an earlier run of a resumed mission covered.
+
+    Rows driven (coverage "rows", ``rows_done``): every box a step saw done
+    (``StepInputs.rows_done``) except the boxes whose long side a UGV was then driving (a
+    step counts those as done, as it does targets), and every box whose long side a UGV
+    reported driving: two nodes reported one after the other at the ends of a long side.
+    Empty in node coverage.
 
     Parameters
     ----------
@@ -138,6 +146,9 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None,
         Only the steps from this log time on (a surveyed mission whose graph was rebuilt:
         node numbers changed then; the steps after it carry every node visited before, by
         position). The UGVs' own node reports are not used then.
+    rows_field : Field, optional
+        The field whose boxes the steps name (default ``field``): which edges are long
+        sides. Without either, the steps' rows are taken as they are.
 
     Raises
     ------
@@ -152,14 +163,20 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None,
             _check_same_field(rec, field, steps)
         n_nodes = field.n_nodes if field is not None else MAX_NODE + 1
         visited: set[int] = set()
+        rows: set[int] = set()
         positions: dict[str, int] = {}
         last_t = None
+        graph = rows_field if rows_field is not None else field
+        box_of = _box_of(graph)
         for s in steps:
             if since_ns is not None and s.t_ns < since_ns:
                 continue
             inp = s.record.inputs
             heading_for = {c[1] for c in inp.crossing if c}
             visited.update(v for v in inp.visited if v not in heading_for)
+            if inp.rows_done:
+                driving = {box_of(c[0], c[1]) for c in inp.crossing if c}
+                rows.update(b for b in inp.rows_done if b not in driving)
             for k, (pos, act) in enumerate(zip(inp.positions, inp.active, strict=True)):
                 if act and k < len(ugvs):
                     positions[ugvs[k]] = pos
@@ -168,6 +185,7 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None,
                   and c.topic.endswith("/state")}
         if since_ns is not None:
             topics = {}
+        last_node: dict[str, int] = {}
         for topic, _t, data in rec.messages(list(topics)) if topics else []:
             try:
                 node = _STATE.decode(data).node    # as received: a bad one was ignored live
@@ -181,6 +199,31 @@ def resume_state(path: Path, ugvs: list[str], field: Field | None = None,
             ugv = parsed[1] if parsed else str(topic).split("/")[-2]
             if ugv in ugvs:
                 positions[ugv] = node
+            before = last_node.get(ugv)
+            if before is not None and before != node:
+                b = box_of(before, node)
+                if b >= 0:
+                    rows.add(b)
+            last_node[ugv] = node
         end = rec.end_state.describe()
+    n_boxes = len(graph.boxes) if graph is not None else None
     return {"path": str(path), "visited": sorted(visited), "positions": positions,
+            "rows_done": sorted(b for b in rows if n_boxes is None or 0 <= b < n_boxes),
             "last_t_ns": last_t, "end": end}
+
+
+def _box_of(f: Field | None) -> Callable[[int, int], int]:
+    """``box_of(u, v)``: the box whose long side edge u -> v is (-1: none, or no field)."""
+    if f is None:
+        return lambda u, v: -1
+    from planner.swaths import swath_box
+
+    sbox = swath_box(f)
+
+    def box_of(u: int, v: int) -> int:
+        if not (0 <= u < f.n_nodes and 0 <= v < f.n_nodes):
+            return -1
+        e = f.edge_index(int(u), int(v))
+        return int(sbox[e]) if e >= 0 else -1
+
+    return box_of

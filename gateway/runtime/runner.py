@@ -431,7 +431,8 @@ class Gateway:
             self.rec.link_previous(self.resume["path"], self.resume.get("last_t_ns"))
             self.feed(Resumed(str(self.resume["path"]),
                               tuple(int(v) for v in self.resume["visited"]),
-                              {str(k): int(v) for k, v in self.resume["positions"].items()}))
+                              {str(k): int(v) for k, v in self.resume["positions"].items()},
+                              tuple(int(b) for b in self.resume.get("rows_done", ()))))
         self.rec.write_viz_field(self.f.to_geojson(), time.time_ns())
         log.info("recording to %s", self.rec.path)
         if self.link is None:           # (or the survey stage's)
