@@ -41,6 +41,9 @@ __all__ = ["FaultRig", "Rec", "CMD", "rss_kb", "toml_value"]
 CMD = [sys.executable, "-m", "gateway"]
 ROOT = Path(__file__).resolve().parent.parent
 STARTS = (0, 24, 56)
+#: OR-tools budget of each route plan in the fault missions: the 4x4 field's plans are as
+#: good at 0.5 s as at the default 2 s, and a mission's route plans were a third of its CPU.
+ROUTE_BUDGET_S = 0.5
 
 
 def toml_value(v: Any) -> str:
@@ -80,13 +83,16 @@ class FaultRig:
         Extra ``[gateway]`` / ``[mavlink]`` keys of the mission config.
     max_duration_s : float
         The gateway gives up (RESULT reason ``timeout``, exit 1) after this long.
+    planner : mapping, optional
+        Extra ``[planner]`` keys; ``route_budget_s`` is :data:`ROUTE_BUDGET_S` unless given.
     """
 
     def __init__(self, root: Path, scenario: str = "none", speedup: float = 8.0,
                  ugvs: Sequence[str] = ("ugv1", "ugv2", "ugv3"),
                  gateway: Mapping[str, Any] | None = None,
                  mavlink: Mapping[str, Any] | None = None,
-                 max_duration_s: float = 100.0) -> None:
+                 max_duration_s: float = 100.0,
+                 planner: Mapping[str, Any] | None = None) -> None:
         from planner.field import DEFAULT_ORIGIN, grid_field
 
         self.root = root
@@ -109,7 +115,10 @@ class FaultRig:
         lines = ["[mission]", 'field_id = "demo"', 'field = "field.geojson"',
                  f"ugvs = {toml_value(list(self.ugvs))}",
                  f"starts = {toml_value(list(STARTS[:len(self.ugvs)]))}", 'mode = "complete"',
-                 "", "[planner]", f"v0_mps = {speedup!r}", "", "[gateway]"]
+                 "", "[planner]", f"v0_mps = {speedup!r}"]
+        pl = {"route_budget_s": ROUTE_BUDGET_S, **(planner or {})}
+        lines += [f"{k} = {toml_value(v)}" for k, v in pl.items()]
+        lines += ["", "[gateway]"]
         lines += [f"{k} = {toml_value(v)}" for k, v in g.items()]
         lines += ["", "[mavlink]"] + [f"{k} = {toml_value(v)}" for k, v in mv.items()]
         lines += ["", "[zenoh]", 'mode = "peer"', f"listen = {toml_value([self.z_ep])}", "",

@@ -51,6 +51,9 @@ def add_parser(sub: Any) -> None:
                    help="clock acceleration: UGVs drive and machinery moves this much faster "
                         "(default 6)")
     p.add_argument("--timeout", type=float, default=110.0, help="give up after this many s")
+    p.add_argument("--route-budget-s", type=float, default=None, metavar="S",
+                   help="OR-tools time for each route plan (planner.route_budget_s; "
+                        "default: the config default, 2 s)")
     p.add_argument("--secure", action="store_true",
                    help="through a Zenoh router with TLS + user/password + access control "
                         "(examples/secure; certificates generated into OUT/secure/certs)")
@@ -298,6 +301,7 @@ coverage = "{args.coverage}"
 
 [planner]
 v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock
+{"" if args.route_budget_s is None else f"route_budget_s = {args.route_budget_s!r}"}
 
 [gateway]
 ugv_speed_mps = {speed}
