@@ -77,7 +77,7 @@ def mode_name(px4: bool, custom_mode: int) -> str:
 
 
 def takeover_reason(px4: bool, custom_mode: int, armed: bool, bridge_holds: bool,
-                    was_armed: bool = True) -> str | None:
+                    was_armed: bool = True, px4_expected: int | None = None) -> str | None:
     """Why the rover is no longer the bridge's to drive, or None if it still is.
 
     Parameters
@@ -93,11 +93,17 @@ def takeover_reason(px4: bool, custom_mode: int, armed: bool, bridge_holds: bool
     was_armed : bool
         The HEARTBEAT showed the rover armed since the bridge armed it (an autopilot that never
         reports arming cannot be seen disarmed).
+    px4_expected : int, optional
+        PX4: the ``custom_mode`` the bridge itself set last (OFFBOARD while it drives,
+        AUTO.LOITER when it holds). Any other main or sub mode is someone else's, an
+        AUTO.LOITER or AUTO.RTL of a failsafe too. Without it, only a manual main mode is.
     """
     if was_armed and not armed:
         return "disarmed (not by the bridge)"
     if px4:
         main = custom_mode >> 16 & 0xFF
+        if px4_expected is not None and (custom_mode ^ px4_expected) & 0xFFFF0000:
+            return f"mode changed to {mode_name(True, custom_mode)} (not by the bridge)"
         if main in _PX4_PERSON:
             return f"mode changed to {mode_name(True, custom_mode)} (not by the bridge)"
         return None
@@ -116,13 +122,20 @@ class Health:
         ``GPS_RAW_INT.fix_type`` (3: 3D fix), None until one came.
     satellites : int
     ekf_flags : int or None
-        ``EKF_STATUS_REPORT.flags``, None until one came.
+        ``EKF_STATUS_REPORT.flags``, None until one came. (PX4 sends no EKF_STATUS_REPORT;
+        its ``ESTIMATOR_STATUS.flags`` stayed 0x3ff, constant-position mode included, also
+        once armed and driving on the SIH rover: not used. PX4's own pre-arm checks, which
+        cover its estimator, are.)
     sys_status : tuple of int or None
         ``SYS_STATUS`` (present, enabled, health) sensor bits, None until one came.
     texts : deque of (float, int, str)
         The last ``STATUSTEXT`` lines: (receive time s, severity, text).
     rebooted : bool
         Set when ``time_boot_ms`` went back by more than a second (cleared by the caller).
+    px4 : bool
+        Set by the caller for a PX4 autopilot: its ``SYS_STATUS`` never lists the pre-arm
+        bit as present but sets it in ``health`` once its checks pass (measured on PX4 main,
+        SIH rover: present 0x200402f, health 0x320883f, then 0x1320c83f 4.8 s after boot).
     """
 
     gps_fix: int | None = None
@@ -132,6 +145,7 @@ class Health:
     texts: deque[tuple[float, int, str]] = field(
         default_factory=lambda: deque(maxlen=_STATUSTEXT_KEPT))
     rebooted: bool = False
+    px4: bool = False
     _boot_ms: int = -1
 
     def reset(self) -> None:
@@ -185,9 +199,9 @@ class Health:
     def sensors_ready(self, has_position: bool = False) -> tuple[bool, str]:
         """(ready, why not): positive evidence of a 3D GPS fix (``GPS_RAW_INT`` fix_type >= 3,
         or without it ``SYS_STATUS``'s GPS health bit) and of an EKF that uses it
-        (``EKF_STATUS_REPORT`` flags, or without it ``SYS_STATUS``'s AHRS health bit, or
-        without either a valid ``GLOBAL_POSITION_INT``: ``has_position``); and the pre-arm
-        bit of ``SYS_STATUS`` when the autopilot reports one."""
+        (``EKF_STATUS_REPORT`` flags, or without it ``SYS_STATUS``'s AHRS health bit, or without either a valid ``GLOBAL_POSITION_INT``:
+        ``has_position``); and the pre-arm bit of ``SYS_STATUS`` when the autopilot reports
+        one (PX4: always, in ``health`` only)."""
         if not self.heard:
             return False, "no GPS, EKF or SYS_STATUS report from the autopilot yet"
         present = enabled = health = 0
@@ -219,7 +233,8 @@ class Health:
                 return False, "waiting for the EKF (SYS_STATUS: AHRS not healthy)"
         elif not has_position:
             return False, "waiting for a position (GLOBAL_POSITION_INT) from the autopilot"
-        if present & _SENSOR_PREARM and not health & _SENSOR_PREARM:
+        if (present & _SENSOR_PREARM or self.px4 and self.sys_status is not None) and \
+                not health & _SENSOR_PREARM:
             why = self.last_text(0.0, ("PreArm",))
             return False, "pre-arm checks failing" + (f": {why}" if why else "")
         return True, ""

@@ -16,7 +16,8 @@ The whole behaviour, for users, is in docs/rover-bridge.md; in short, per phase 
    ``backoff_max_s``. Only when the HEARTBEAT shows the rover armed (and in GUIDED) is the
    UGV's liveliness token declared: the gateway sees it join.
 3. **ready** (``idle`` / ``driving`` / ``holding``): waypoints drive it (ArduPilot: guided
-   ``MISSION_ITEM_INT`` or ``DO_REPOSITION``; PX4: ``DO_REPOSITION``); the node is reported
+   ``MISSION_ITEM_INT`` or ``DO_REPOSITION``; PX4: OFFBOARD with position setpoints streamed
+   at 10 Hz, ``DO_REPOSITION`` where OFFBOARD is denied); the node is reported
    when the rover's own ``GLOBAL_POSITION_INT`` is within ``arrive_m`` of it. ``hold=true``,
    and the gateway's liveliness token dropping, put it in HOLD (PX4: AUTO.LOITER) at once.
 4. **manual** (``manual``): someone else changed the mode (MANUAL, ACRO, HOLD the bridge did
@@ -66,6 +67,12 @@ __all__ = ["BridgeOptions", "RoverBridge", "GUIDED", "HOLD", "PX4_HOLD", "CONNEC
 
 log = logging.getLogger(__name__)
 PX4_HOLD = (4, 3)                       # PX4 main mode AUTO, sub mode LOITER
+PX4_OFFBOARD = (6, 0)
+#: SET_POSITION_TARGET_GLOBAL_INT to PX4 in OFFBOARD, per second (PX4 leaves OFFBOARD after
+#: COM_OF_LOSS_T, 1 s, without one)
+_SETPOINT_HZ = 10.0
+#: type_mask: position only (velocity, acceleration, yaw and yaw rate ignored)
+_POSITION_ONLY = 0x0DF8
 CONNECTING, STARTING, READY, MANUAL = "connecting", "starting", "ready", "manual"
 _ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 #: Streams asked for at bring-up (message id -> Hz of the autopilot's clock).
@@ -145,6 +152,10 @@ class RoverBridge:
         self._arm_acked = False          # an ARM was accepted (autopilots that never say)
         self._arm_t = 0.0
         self.px4 = False
+        self.px4_offboard: bool | None = None   # PX4 took OFFBOARD (None: not tried yet)
+        self._px4_mode: int | None = None       # PX4: the custom_mode the bridge last set
+        self._sp: tuple[int, int] | None = None  # PX4 OFFBOARD: the setpoint streamed
+        self._next_sp = 0.0
         self.autopilot = -1
         self.health = Health()
         self.phase = CONNECTING
@@ -156,6 +167,7 @@ class RoverBridge:
         self._refusals = 0
         self._hb_count = 0
         self._commanding = False         # our own command in flight: HEARTBEATs not judged
+        self._given = False              # a person gave it back (SIGUSR1): take it as it is
         self._takeover: str | None = None
         self.target: Waypoint | None = None
         self.node: int | None = None
@@ -240,6 +252,21 @@ class RoverBridge:
             self.counters["tx_heartbeat_failed"] += 1
             log.debug("heartbeat not sent: %s", e)
 
+    def _send_setpoint(self) -> None:
+        """PX4 in OFFBOARD: the current target as SET_POSITION_TARGET_GLOBAL_INT at
+        :data:`_SETPOINT_HZ`, also while a command waits for its answer and after arrival
+        (PX4 would leave OFFBOARD after ``COM_OF_LOSS_T`` without one: its offboard-loss
+        failsafe, which the bridge then reports as a takeover)."""
+        now = time.monotonic()
+        if self._sp is None or now < self._next_sp or self.mav is None or self._link_dead:
+            return
+        self._next_sp = max(self._next_sp + 1.0 / _SETPOINT_HZ, now)
+        mv = mavutil.mavlink
+        lat_i, lon_i = self._sp
+        self._send("setpoint", lambda: self.mav.mav.set_position_target_global_int_send(
+            0, self._sysid, self.mav.target_component, mv.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            _POSITION_ONLY, lat_i, lon_i, 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
+
     def _recv(self, timeout_s: float) -> Any:
         if self.mav is None or self._link_dead:
             time.sleep(min(timeout_s, 0.05))
@@ -247,6 +274,7 @@ class RoverBridge:
         self._check_stall()
         self._last_recv = time.monotonic()
         self._send_heartbeat()
+        self._send_setpoint()
         try:
             msg = self.mav.recv_match(blocking=True, timeout=min(timeout_s, 0.2))
         except OSError as e:
@@ -317,6 +345,8 @@ class RoverBridge:
             self._position(msg)
         elif t == "PARAM_VALUE":
             name = str(msg.param_id).strip("\x00")
+            if name == "RO_SPEED_LIM":
+                log.info("rover RO_SPEED_LIM %.2f m/s", msg.param_value)
             if name == "WP_RADIUS":
                 self.wp_radius_m = float(msg.param_value)
                 log.info("rover WP_RADIUS %.2f m; the bridge reports a node reached within "
@@ -344,7 +374,7 @@ class RoverBridge:
             self._was_armed = True
         px4 = msg.autopilot == mv.MAV_AUTOPILOT_PX4
         if px4 != self.px4:
-            self.px4 = px4
+            self.px4 = self.health.px4 = px4
             log.info("rover sysid %d is PX4: waypoints as DO_REPOSITION, hold as AUTO.LOITER",
                      msg.get_srcSystem())
         self.counters["rx_heartbeat"] += 1
@@ -357,7 +387,7 @@ class RoverBridge:
         elif self.phase == READY and not self._commanding and self._takeover is None \
                 and self._known():
             self._takeover = takeover_reason(self.px4, self.mode, self.armed, self.holding,
-                                             self._was_armed)
+                                             self._was_armed, self._px4_mode)
 
     def _known(self) -> bool:
         """ArduPilot or PX4: an autopilot whose HEARTBEAT reports its mode and arming."""
@@ -384,7 +414,10 @@ class RoverBridge:
                 log.warning("%s", e)
             self._next_state = 0.0
 
-    def _start_bringup(self) -> None:
+    def _start_bringup(self, given: bool = False) -> None:
+        """Bring-up from the start; ``given``: a person gave the rover back (SIGUSR1), so
+        it is taken from whatever mode it is in."""
+        self._given = given
         self.health.reset()
         self._bringup_t = time.monotonic()
         self._next_try = 0.0
@@ -393,6 +426,7 @@ class RoverBridge:
         self._arm_acked = self._was_armed = False
         self.unavailable = False
         self.target, self.node, self.holding = None, None, False
+        self._sp = self._px4_mode = None
         self._takeover = None
         with self._wps.mutex:
             self._wps.queue.clear()
@@ -408,11 +442,19 @@ class RoverBridge:
             if not self.px4:
                 self._send("param_read", lambda: self.mav.mav.param_request_read_send(
                     self._sysid, self.mav.target_component, b"WP_RADIUS", -1))
+            elif self.opts.speed_mps > 0:
+                # PX4's OFFBOARD position setpoints carry no speed: the rover drives at its
+                # speed limit, RO_SPEED_LIM (3 m/s in the SIH rover), which is set instead
+                log.info("PX4 rover: RO_SPEED_LIM set to %.2f m/s (--speed-mps)",
+                         self.opts.speed_mps)
+                self._send("param_set", lambda: self.mav.mav.param_set_send(
+                    self._sysid, self.mav.target_component, b"RO_SPEED_LIM",
+                    self.opts.speed_mps, mv.MAV_PARAM_TYPE_REAL32))
 
     def _leave(self, why: str) -> None:
         """The rover is gone (heartbeat lost, link closed) or rebooted."""
         log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
-        self.target, self.holding = None, False
+        self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
         self._bringup_t = time.monotonic()      # the ready timeout counts again
         self.unavailable = False
         self._set_phase(CONNECTING, why)
@@ -461,7 +503,7 @@ class RoverBridge:
                                   was_armed=False)
         # found armed in a mode the bridge did not set (ArduPilot: anything but GUIDED, the
         # HOLD of a failsafe or a person too; PX4: a manual mode): not the bridge's to take
-        if self.armed and not self._arm_acked and self._known() and \
+        if self.armed and not self._arm_acked and self._known() and not self._given and \
                 (persons is not None if self.px4 else mode != GUIDED):
             self._enter_manual(f"found armed in {mode_name(self.px4, mode)}: a person or a "
                                "failsafe put it there")
@@ -497,6 +539,8 @@ class RoverBridge:
     def _ready(self, now: float) -> None:
         self.ready_s = now - self._bringup_t
         self.holding, self.target, self.node = False, None, None
+        self._sp = None
+        self._px4_mode = self.mode if self.px4 and self._known() else None
         self._takeover = None
         with self._wps.mutex:               # waypoints sent before it was ready are void
             self._wps.queue.clear()
@@ -517,7 +561,7 @@ class RoverBridge:
                     "mission; it rejoins when the rover is back in GUIDED and armed (or on "
                     "SIGUSR1)", self.opts.ugv, why)
         self.counters["taken_over"] += 1
-        self.target, self.holding = None, False
+        self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
         with self._wps.mutex:
             self._wps.queue.clear()
         self._set_phase(MANUAL, why)
@@ -526,7 +570,7 @@ class RoverBridge:
         if self._rejoin.is_set():
             self._rejoin.clear()
             log.info("UGV %s: rejoin asked: bring-up again", self.opts.ugv)
-            self._start_bringup()
+            self._start_bringup(given=True)
             return
         if not self.px4 and self.mode == GUIDED and self.armed:
             log.info("UGV %s: the operator returned the rover to GUIDED, armed: rejoining",
@@ -652,6 +696,8 @@ class RoverBridge:
                                      mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, sub_mode)
         if ok:
             self.mode = (mode << 16 | sub_mode << 24) if self.px4 else mode
+            if self.px4 and self.phase == READY:
+                self._px4_mode = self.mode
         return ok, res
 
     def _arm(self) -> tuple[bool, int | None]:
@@ -660,7 +706,7 @@ class RoverBridge:
     def _change_speed(self) -> None:
         """``DO_CHANGE_SPEED`` (ground speed) after each new target: ArduPilot Rover starts a
         guided leg at its default speed (WP_SPEED, else CRUISE_SPEED)."""
-        if self.opts.speed_mps <= 0 or self.px4:     # PX4: the speed goes in DO_REPOSITION
+        if self.opts.speed_mps <= 0 or self.px4:     # PX4: RO_SPEED_LIM, or DO_REPOSITION's
             return
         ok, res = self._command_long("change_speed", mavutil.mavlink.MAV_CMD_DO_CHANGE_SPEED,
                                      1, self.opts.speed_mps, -1)
@@ -669,9 +715,43 @@ class RoverBridge:
                         "own speed", self.opts.speed_mps,
                         "no answer" if res is None else _RESULTS.get(res, res))
 
+    def _offboard(self, lat_i: int, lon_i: int) -> bool | None:
+        """PX4: drive to the target in OFFBOARD (the setpoint streamed first, then
+        ``DO_SET_MODE`` OFFBOARD when not in it yet). True: driving; False: this autopilot
+        has no OFFBOARD for the bridge (denied or unsupported: DO_REPOSITION from now on);
+        None: refused for now (the waypoint is not driven)."""
+        self._sp = (lat_i, lon_i)
+        if self._px4_mode == self.mode and self.mode == (PX4_OFFBOARD[0] << 16):
+            return True
+        self._next_sp = 0.0
+        deadline = time.monotonic() + 3.0 / _SETPOINT_HZ    # PX4 wants a setpoint first
+        while time.monotonic() < deadline:
+            self._recv(deadline - time.monotonic())
+        ok, res = self._set_mode(*PX4_OFFBOARD)
+        if ok:
+            if self.px4_offboard is None:
+                log.info("PX4 rover in OFFBOARD: position setpoints at %.0f Hz; hold is "
+                         "AUTO.LOITER", _SETPOINT_HZ)
+            self.px4_offboard = True
+            return True
+        self._sp = None
+        if res in (mavutil.mavlink.MAV_RESULT_DENIED, mavutil.mavlink.MAV_RESULT_UNSUPPORTED) \
+                and not self.px4_offboard:
+            log.warning("PX4 rover refused OFFBOARD (%s): waypoints as DO_REPOSITION in "
+                        "AUTO.LOITER from now on (a hold then may not stop a reposition "
+                        "under way on real PX4: docs/rover-bridge.md)", _RESULTS.get(int(res or 0)))
+            self.px4_offboard = False
+            return False
+        return None
+
     def _goto(self, wp: Waypoint) -> bool:
         mv = mavutil.mavlink
         lat_i, lon_i = int(round(wp.lat * 1e7)), int(round(wp.lon * 1e7))
+        if self.px4 and self.px4_offboard is not False and not self.opts.use_reposition:
+            took = self._offboard(lat_i, lon_i)
+            if took is not None:
+                return took or self._goto(wp)
+            return False
         if self.opts.use_reposition or self.px4:
             def send() -> None:
                 self.mav.mav.command_int_send(self._sysid, self.mav.target_component,
@@ -702,7 +782,7 @@ class RoverBridge:
     def _hold(self) -> None:
         ok, _ = self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD)
         if ok:
-            self.holding, self.target = True, None
+            self.holding, self.target, self._sp = True, None, None
 
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
@@ -785,6 +865,7 @@ class RoverBridge:
                     if self._rejoin.is_set():
                         self._rejoin.clear()
                         self._next_try = 0.0
+                        self._given = True
                     self._bringup_step(now)
                 elif self.phase == READY:
                     self._ready_step()
