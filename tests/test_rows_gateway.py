@@ -258,3 +258,51 @@ def test_demo_rows_covers_every_row_and_replays_byte_identical(tmp_path: Path) -
                           "--check"], cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert chk.returncode == 0, chk.stdout[-2000:] + chk.stderr[-2000:]
 
+
+
+@pytest.mark.timeout(240)
+def test_gateway_sigkill_then_resume_in_rows_mode_carries_the_rows_over(tmp_path: Path) -> None:
+    """Issue #18 item 2 end to end: fieldgw run in rows mode killed with SIGKILL part way,
+    then --resume: the second run starts with the rows the first drove as done, never sets
+    out to drive them again, and ends covered."""
+    import signal
+
+    from tests.fault_rig import FaultRig, Rec
+
+    with FaultRig(tmp_path, speedup=8.0, max_duration_s=90.0) as rig:
+        text = rig.config_path.read_text(encoding="utf-8")
+        rig.config_path.write_text(text.replace('mode = "complete"',
+                                                'mode = "complete"\ncoverage = "rows"', 1),
+                                   encoding="utf-8")
+        gw1 = rig.start_gateway()
+        rig.start_ugvs()
+        rig.start_uav()
+        rig.wait_progress(0.3, 60)
+        gw1.signal(signal.SIGKILL)
+        gw1.popen.wait(timeout=10)
+        old = rig.recordings()[-1]
+        rec1 = Rec(old)
+        gw2 = rig.start_gateway(resume=old)
+        result = rig.result(110, gw2)
+    assert result["reason"] == "covered" and result["exit_code"] == 0, result
+    assert result["rows_covered"] == result["rows_total"] == len(rig.field.boxes), result
+    trail1 = {u: [n for _t, n in rec1.arrivals(u)] for u in rig.ugvs}
+    run1 = _driven(rig.field, trail1)
+    assert run1, trail1
+    new = [p for p in rig.recordings() if p != old]
+    assert len(new) == 1
+    steps2 = Rec(new[0]).steps()
+    assert steps2
+    first = set(steps2[0][1]["inputs"].get("rows_done", []))
+    assert run1 <= first, run1 - first
+    # no route of run 2 takes a swath of a box run 1 drove
+    pairs = {}
+    for b, two in enumerate(long_sides(rig.field)):
+        for a, c in two:
+            pairs[(int(a), int(c))] = pairs[(int(c), int(a))] = b
+    for m in Rec(new[0]).topic("/planner/routes"):
+        r = m.json()
+        if r["routes"]:
+            for route in json.loads(r["routes"])["routes"]:
+                took = {pairs.get((route[i], route[i + 1])) for i in range(0, len(route), 2)}
+                assert not took & run1, took & run1
