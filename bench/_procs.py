@@ -112,9 +112,12 @@ class Fleet:
         self.gateway: Proc | None = None
         self.others: list[Proc] = []
 
-    def start_gateway(self, timeout: float = 60.0) -> Proc:
+    def start_gateway(self, timeout: float = 60.0, env: dict[str, str] | None = None) -> Proc:
+        """Start the gateway; ``env``: variables added to the bench's environment."""
+        import os
+
         self.gateway = start(PY + ["run", "--config", str(self.config)], r"^READY gateway",
-                             timeout=timeout)
+                             timeout=timeout, env={**os.environ, **env} if env else None)
         return self.gateway
 
     def start_ugvs(self, field: Path, field_id: str, ugvs: list[str], starts: list[int],

@@ -39,6 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _conditions import CpuMeter, conditions, format_conditions, format_cpu  # noqa: E402
 from _procs import (  # noqa: E402
     ROOT,
     Fleet,
@@ -59,6 +60,7 @@ from planner.weights import edge_weights  # noqa: E402
 
 TARGET_P99_1K_S = 0.030          # issue #11: 1k nodes <= 30 ms (was 43 ms)
 TARGET_P99_5K_S = 0.060          # 5k nodes <= 60 ms (was 144 ms)
+TARGET_P99_S = {"16x16": TARGET_P99_1K_S, "25x50": TARGET_P99_5K_S}
 TARGET_STATUS_S = 0.050          # the status queryable answers within 50 ms throughout
 BASELINE_P99_S = {"16x16": 0.043, "25x50": 0.144}
 TARGET_REPLAY_X = 100.0
@@ -154,9 +156,12 @@ def pct(xs: list[float], q: float) -> float:
 
 
 def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
-              interval_s: float, speed_mps: float, work: Path, mode: str = "complete"
-              ) -> dict[str, Any]:
-    """One field size: start everything, probe for ``probe_s`` s, stop, read the recording."""
+              interval_s: float, speed_mps: float, work: Path, mode: str = "complete",
+              warmup_s: float = 5.0) -> dict[str, Any]:
+    """One field size: start everything, probe for ``warmup_s`` + ``probe_s`` s (the samples
+    of the first ``warmup_s`` s are kept apart, out of the percentiles), stop, read the
+    recording. The CPU of the bench's processes and of the machine is measured over the
+    probing."""
     fpath = grid_field_file(work, rows, cols)
     f = load_field(fpath)
     nbrs: list[list[int]] = [[] for _ in range(f.n_nodes)]
@@ -171,15 +176,21 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
     cfg = mission_toml(work / f"mission-{rows}x{cols}.toml", fpath, FIELD_ID, names, starts,
                        mav_port, z_port, work / "runs", speed_mps, mode=mode)
     fleet = Fleet(cfg)
+    timings = work / f"timings-{rows}x{cols}.jsonl"
+    timings.unlink(missing_ok=True)
     uav = Uav(f, mav_port)
     session = None
     ugvs = {n: Ugv(n, s) for n, s in zip(names[:n_trapped], starts, strict=False)}
     probe: StatusProbe | None = None
+    meter: CpuMeter | None = None
+    cpu: dict[str, Any] = {}
+    cond = conditions()
+    warm_end_ns = 0
     node_of = dict(zip(names, starts, strict=True))      # every UGV's last waypoint node
     next_tid = [100_000]
     inbox: queue.Queue[tuple[int, str, dict[str, Any]]] = queue.Queue()
     changed: list[dict[str, Any]] = []
-    any_lat: list[float] = []
+    any_lat: list[tuple[int, float]] = []
     pending_any: list[int] = []
     timeouts = 0
     other_target = 0
@@ -205,7 +216,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
             inbox.put((t, key.split("/")[3], json.loads(sample.payload.to_bytes())))
 
     try:
-        fleet.start_gateway()
+        fleet.start_gateway(env={"FIELDGW_TIMINGS": str(timings)})
         uav.start()
         for u in ugvs.values():                # trapped before they join
             trap(u, u.node, None)
@@ -215,7 +226,9 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
         fleet.start_ugvs(fpath, FIELD_ID, names, starts, z_port, speed_mps)
         probe = StatusProbe(session, FIELD_ID).start()
         t_up = time.monotonic() - t_start
-        probe_end = time.monotonic() + probe_s
+        meter = CpuMeter().start()
+        warm_end_ns = time.time_ns() + int(warmup_s * 1e9)
+        probe_end = time.monotonic() + warmup_s + probe_s
         next_probe = time.monotonic() + 1.0
         rr = 0
         while time.monotonic() < probe_end:
@@ -229,7 +242,7 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
                 node_of[name] = int(wp["node"])
                 for ts in pending_any:
                     if t > ts:
-                        any_lat.append((t - ts) / 1e9)
+                        any_lat.append((ts, (t - ts) / 1e9))
                 pending_any = [ts for ts in pending_any if t <= ts]
                 if got is not None:
                     u = got
@@ -284,48 +297,83 @@ def run_field(rows: int, cols: int, n_ugvs: int, n_trapped: int, probe_s: float,
                 rr = (rr + k + 1) % len(ugvs)
                 break
         del sub
+        cpu = meter.stop()
         probe.stop()
         code, result = fleet.stop_gateway()
     finally:
+        if meter is not None and not cpu:
+            cpu = meter.stop()
         if session is not None:
             session.close()
         uav.close()
         fleet.stop()
     rec = result.get("recording")
+    warm = [c for c in changed if c["t_send"] < warm_end_ns]
+    changed = [c for c in changed if c["t_send"] >= warm_end_ns]
+    cond["load1_before"], cond["load1_after"] = cpu.get("load_before"), cpu.get("load_after")
     out: dict[str, Any] = {"field": f"{rows}x{cols}", "nodes": f.n_nodes, "ugvs": n_ugvs,
-                           "trapped": n_trapped,
-                           "changed": [c["lat_s"] for c in changed], "any": any_lat,
+                           "trapped": n_trapped, "conditions": cond, "cpu": cpu,
+                           "warmup": [c["lat_s"] for c in warm], "warmup_s": warmup_s,
+                           "changed": [c["lat_s"] for c in changed],
+                           "any": [v for ts, v in any_lat if ts >= warm_end_ns],
                            "timeouts": timeouts, "other_target": other_target,
                            "stray_moves": stray_moves, "gateway_exit": code,
                            "recording": rec, "startup_s": t_up, "datagrams_sent": uav.sent,
                            "status": probe.times_s if probe else [],
                            "status_missed": probe.missed if probe else 0}
     if rec:
-        out.update(recording_figures(Path(rec), changed))
+        out.update(recording_figures(Path(rec), changed, timings))
     return out
 
 
-def recording_figures(path: Path, changed: list[dict[str, Any]]) -> dict[str, Any]:
-    """Gateway-internal latency and decision times from the recording."""
+STAGES = ("to_gw", "queued", "core", "send", "to_worker", "solve", "solve_cpu", "weights",
+          "back", "hop", "publish")
+STAGE_HELP = ("to_gw: sendto -> /mavlink/in (UDP, the loop waking up); queued: -> the core asked "
+              "for the job (behind a job in flight); core: -> job handed to the worker "
+              "(decode, tracks, snapshot); send: pickling + pipe write; to_worker: -> the "
+              "worker has it (pipe, an interrupted job's unwinding, a core to run on); "
+              "solve: weights + step, wall (solve_cpu: its CPU time, weights: its weights "
+              "part); back: answer -> reader thread; hop: reader thread -> the loop handles "
+              "it; publish: -> waypoint published")
+
+
+def _timings(path: Path | None) -> dict[int, dict[str, Any]]:
+    out: dict[int, dict[str, Any]] = {}
+    if path is None or not path.exists():
+        return out
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(ValueError, KeyError):
+            d = json.loads(line)
+            out[int(d["job"])] = d
+    return out
+
+
+def recording_figures(path: Path, changed: list[dict[str, Any]],
+                      timings_path: Path | None = None) -> dict[str, Any]:
+    """Gateway-internal latency, decision times and where the time goes, from the recording
+    and the planner worker's timings (``FIELDGW_TIMINGS``, planner_worker.py)."""
     from adapters.mcap_read import open_recording
 
     want = {(c["ugv"], c["seq"]): c for c in changed}
+    tim = _timings(timings_path)
     inside: list[float] = []
     to_gw: list[float] = []
     decision: list[float] = []
-    # where the time inside the gateway goes, per changed waypoint (from the step that sent it):
-    # wait = datagram in -> plan job sent (behind the job in flight, plus the core's handling),
-    # worker = job sent -> answer handled minus the step's own weights + step time (IPC,
-    # pickling, the reader thread's hop onto the loop), compute = weights + step in the worker,
-    # after = answer handled -> waypoint published (the loop's handling of the answer)
-    parts: dict[str, list[float]] = {"wait": [], "worker": [], "compute": [], "after": []}
+    decision_cpu: list[float] = [d["cpu_s"] for d in tim.values() if "cpu_s" in d]
+    parts: dict[str, list[float]] = {k: [] for k in STAGES}
     last_step: dict[str, Any] | None = None
+    last_done: tuple[int, int] | None = None       # (job, now_ns) of the last PlanDone
     with open_recording(path) as r:
         span = r.time_span()
         mav_in = [t for topic, t, _ in r.messages(["/mavlink/in"])]
         mav_in_arr = np.asarray(mav_in, dtype=np.int64)
         for topic, t, data in r.messages():
-            if topic == "/planner/step":
+            if topic == "/gateway/events":
+                with contextlib.suppress(ValueError, KeyError, TypeError):
+                    ev = json.loads(data)
+                    if ev["event"].get("type") == "PlanDone":
+                        last_done = (int(ev["event"]["job"]), int(ev["now_ns"]))
+            elif topic == "/planner/step":
                 last_step = json.loads(data)
                 last_step["_log_ns"] = t
                 decision.append(float(last_step["decision_time_s"]))
@@ -337,19 +385,31 @@ def recording_figures(path: Path, changed: list[dict[str, Any]]) -> dict[str, An
                     continue
                 # the release datagram: the first /mavlink/in at or after its send time
                 i = int(np.searchsorted(mav_in_arr, c["t_send"]))
-                if i < len(mav_in_arr):
-                    to_gw.append((mav_in_arr[i] - c["t_send"]) / 1e9)
-                    inside.append((t - mav_in_arr[i]) / 1e9)
-                    st = last_step
-                    if st is not None and "t_request_ns" in st:
-                        tr, td = int(st["t_request_ns"]), int(st["_log_ns"])
-                        dec = float(st["decision_time_s"])
-                        parts["wait"].append(max(0, tr - mav_in_arr[i]) / 1e9)
-                        parts["worker"].append(max(0.0, (td - tr) / 1e9 - dec))
-                        parts["compute"].append(dec)
-                        parts["after"].append((t - td) / 1e9)
+                if i >= len(mav_in_arr):
+                    continue
+                t_in = int(mav_in_arr[i])
+                to_gw.append((t_in - c["t_send"]) / 1e9)
+                inside.append((t - t_in) / 1e9)
+                parts["to_gw"].append((t_in - c["t_send"]) / 1e9)
+                st = last_step
+                tm = tim.get(last_done[0]) if last_done is not None else None
+                if st is None or tm is None or last_done is None:
+                    continue
+                t_req = max(int(st.get("t_request_ns", t_in)), t_in)
+                parts["queued"].append((t_req - t_in) / 1e9)
+                parts["core"].append(max(0, tm["t_submit_ns"] - t_req) / 1e9)
+                parts["send"].append((tm["t_sent_ns"] - tm["t_submit_ns"]) / 1e9)
+                parts["to_worker"].append((tm["t_worker_ns"] - tm["t_sent_ns"]) / 1e9)
+                parts["solve"].append((tm["t_done_ns"] - tm["t_worker_ns"]) / 1e9)
+                parts["solve_cpu"].append(float(tm["cpu_s"]))
+                parts["weights"].append(float(tm["weights_s"]))
+                parts["back"].append((tm["t_read_ns"] - tm["t_done_ns"]) / 1e9)
+                parts["hop"].append((last_done[1] - tm["t_read_ns"]) / 1e9)
+                parts["publish"].append((t - last_done[1]) / 1e9)
     return {"span_s": (span[1] - span[0]) / 1e9 if span else float("nan"),
-            "inside": inside, "to_gateway": to_gw, "decision": decision, "parts": parts}
+            "inside": inside, "to_gateway": to_gw, "decision": decision,
+            "decision_cpu": decision_cpu, "parts": parts,
+            "job_bytes": [d["bytes"] for d in tim.values() if "bytes" in d]}
 
 
 def replay_speed(path: Path, span_s: float) -> tuple[float, int, float]:
@@ -367,6 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trapped", type=int, default=3,
                     help="UGVs kept caged by obstacles and probed; the others drive freely")
     ap.add_argument("--probe-s", type=float, default=40.0, help="probing time per field")
+    ap.add_argument("--warmup-s", type=float, default=5.0,
+                    help="probing time per field before the measured --probe-s; its samples "
+                         "are printed apart and left out of the percentiles")
     ap.add_argument("--interval-s", type=float, default=0.25, help="time between probes")
     ap.add_argument("--speed-mps", type=float, default=4.0, help="mock UGV speed")
     ap.add_argument("--mode", default="complete", choices=["complete", "greedy", "paper"],
@@ -380,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
             r, c = (int(v) for v in spec.lower().split("x"))
             print(f"field {r}x{c} boxes: starting gateway + {a.ugvs} mock UGVs ...", flush=True)
             res = run_field(r, c, a.ugvs, min(a.trapped, a.ugvs), a.probe_s, a.interval_s,
-                            a.speed_mps, work, a.mode)
+                            a.speed_mps, work, a.mode, a.warmup_s)
             if res.get("recording"):
                 dt, code, ratio = replay_speed(Path(res["recording"]), res["span_s"])
                 res.update(replay_s=dt, replay_exit=code, replay_x=ratio)
@@ -389,36 +452,62 @@ def main(argv: list[str] | None = None) -> int:
                   f"releases with no change in 3 s, gateway exit {res['gateway_exit']}",
                   flush=True)
         print()
+        print("conditions (every figure below was measured in these; the percentiles leave "
+              "out the warm-up, the first --warmup-s of probing):")
+        for res in results:
+            cd, cpu = res["conditions"], res["cpu"]
+            print(f"{res['field']:>7}: {format_conditions(cd)}; warm-up {res['warmup_s']:.0f} s "
+                  f"({len(res['warmup'])} samples left out, max "
+                  f"{max(res['warmup'], default=float('nan')) * 1e3:.1f} ms)")
+            if cpu:
+                for line in format_cpu(cpu, int(cd["cores"] or 0)):
+                    print(f"         {line}")
+        print()
         print(f"{'field':>7} {'nodes':>6} {'n':>4} {'changed p50':>12} {'p99':>9} "
               f"{'max':>9} {'any p50':>9} {'p99':>9} {'in-gw p50':>10} {'p99':>9} "
-              f"{'decide p50':>10} {'p99':>9}")
+              f"{'decide p50':>10} {'p99':>9} {'cpu p50':>8} {'p99':>8}  load 1-min")
         for res in results:
             ms = [v * 1e3 for v in res["changed"]]
             an = [v * 1e3 for v in res["any"]]
             ins = [v * 1e3 for v in res.get("inside", [])]
             de = [v * 1e3 for v in res.get("decision", [])]
+            dc = [v * 1e3 for v in res.get("decision_cpu", [])]
+            cd = res["conditions"]
             print(f"{res['field']:>7} {res['nodes']:>6} {len(ms):>4} {pct(ms, 50):>9.1f} ms "
                   f"{pct(ms, 99):>6.1f} ms {max(ms, default=float('nan')):>6.1f} ms "
                   f"{pct(an, 50):>6.1f} ms {pct(an, 99):>6.1f} ms {pct(ins, 50):>7.1f} ms "
-                  f"{pct(ins, 99):>6.1f} ms {pct(de, 50):>7.1f} ms {pct(de, 99):>6.1f} ms")
+                  f"{pct(ins, 99):>6.1f} ms {pct(de, 50):>7.1f} ms {pct(de, 99):>6.1f} ms "
+                  f"{pct(dc, 50):>5.1f} ms {pct(dc, 99):>5.1f} ms  "
+                  f"{cd['load1_before']:.2f} -> {cd['load1_after']:.2f}")
+        print("(decide: the worker's weights + step, wall; cpu: the same, CPU time)")
         print()
-        print("where the changed-waypoint time goes (ms, p50 / p99 / max): to the gateway "
-              "(sendto -> /mavlink/in), wait (-> plan job sent), worker IPC (round trip minus "
-              "compute), compute (weights + step), after (answer -> waypoint)")
+        print("where the changed-waypoint time goes (ms, p50 / p99 / max); " + STAGE_HELP)
         for res in results:
-            cols = {"to_gw": res.get("to_gateway", []), **res.get("parts", {})}
+            cols = res.get("parts", {})
             print(f"{res['field']:>7} " + "  ".join(
                 f"{k} {pct(v, 50) * 1e3:.1f}/{pct(v, 99) * 1e3:.1f}/"
                 f"{max(v, default=float('nan')) * 1e3:.1f}" for k, v in cols.items()))
+            jb = res.get("job_bytes", [])
+            if jb:
+                print(f"{'':>7} a step job as sent to the worker: {pct(jb, 50) / 1e3:.1f} kB "
+                      f"median, {max(jb) / 1e3:.1f} kB max")
         print()
-        for res, target in zip(results, (TARGET_P99_1K_S, TARGET_P99_5K_S), strict=False):
+        for res in results:
+            target = TARGET_P99_S.get(res["field"])
             p99 = pct(res["changed"], 99)
             base = BASELINE_P99_S.get(res["field"])
+            cd, cpu = res["conditions"], res["cpu"]
+            wall = cpu.get("wall_s") or float("nan")
+            others = cpu.get("others_s", float("nan")) / wall
             was = (f", before the planner process {base * 1e3:.0f} ms: now {p99 / base:.2f}x"
                    if base else "")
-            print(f"target: changed p99 <= {target * 1e3:.0f} ms on the {res['field']} field "
-                  f"({res['nodes']} nodes): measured {p99 * 1e3:.1f} ms -> "
-                  f"{'MET' if p99 <= target else 'NOT MET'}{was}")
+            met = "" if target is None else (
+                f"target <= {target * 1e3:.0f} ms: {'MET' if p99 <= target else 'NOT MET'}; ")
+            print(f"changed p99 on the {res['field']} field ({res['nodes']} nodes): "
+                  f"{p99 * 1e3:.1f} ms -> {met}[{cd['cores']} cores (affinity "
+                  f"{cd['affinity']}), load {cd['load1_before']:.2f} -> {cd['load1_after']:.2f}, "
+                  f"other processes {others:.2f} cores, commit {cd['commit']}, python "
+                  f"{cd['python']}, numpy {cd['numpy']}]{was}")
         for res in results:
             st = [v * 1e3 for v in res["status"]]
             print(f"status queryable on {res['field']}: {len(st)} answers, p50 "

@@ -123,6 +123,9 @@ class PlanOutcome:
     blocked: tuple[tuple[int, str], ...] = ()
     needs_routes: bool = False
     decision_time_s: float = 0.0
+    weights_time_s: float = 0.0     # of decision_time_s: the weights (the rest: the step)
+    cpu_time_s: float = 0.0         # the CPU time of the solve (thread time); less than
+    #                                 decision_time_s when the process waited for a core
 
 
 @dataclass(frozen=True)
@@ -210,8 +213,10 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
     """
     f, p = s.f, s.p
     t0 = time.perf_counter()
+    c0 = time.thread_time()
     inp = job.inputs
     w = s.weights(inp)
+    tw = time.perf_counter() - t0
     plan = set(inp.plan)
     plan.update(k for k in job.held if w.danger[inp.positions[k]])
     if plan != set(inp.plan):
@@ -223,9 +228,11 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
     dt = time.perf_counter() - t0
     back = tuple(k for k, u, v, done in job.transit
                  if turn_back(f, w, u, v, done, p, job.turn_back_s))
+    cpu = time.thread_time() - c0
     if res is None:
         return PlanOutcome(job.job, inp.plan, False, (None,) * n, (), inp.goals, float("nan"),
-                           float("nan"), (), w.key, back, decision_time_s=dt)
+                           float("nan"), (), w.key, back, decision_time_s=dt,
+                           weights_time_s=tw, cpu_time_s=cpu)
     cells = tuple(int(c) for c in np.bincount(res.owner[res.owner >= 0], minlength=n)[:n]) \
         if res.owner.size else (0,) * n
     return PlanOutcome(
@@ -233,4 +240,4 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
         tuple((d.ugv, d.move, str(d.reason)) for d in res.decisions), tuple(res.goals),
         float(res.H), float(res.H_after), cells, w.key, back,
         tuple(sorted((int(k), str(v)) for k, v in res.blocked.items())),
-        res.needs_routes, dt)
+        res.needs_routes, dt, tw, cpu)

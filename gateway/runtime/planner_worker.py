@@ -19,6 +19,14 @@ to the new job at once; the old job's answer never comes. Route plans go to the 
 once per route job: the jobs after carry only its number (``routes_job``) and the process
 puts its copy back (so the planner also keeps its route mask between steps).
 
+Hidden diagnostic hook for the benches: ``FIELDGW_TIMINGS=<file>`` appends one JSON line per
+answered step job to that file (the gateway's clock, ns): ``t_submit_ns`` (the core's job
+handed to :meth:`PlannerWorker.submit`), ``t_sent_ns`` (pickled and written to the pipe),
+``t_worker_ns`` (the process has it), ``t_done_ns`` (solved), ``t_read_ns`` (the answer read
+by the reader thread), and the solve's ``compute_s``, ``weights_s`` and ``cpu_s`` (its thread
+time: below ``compute_s`` when the process waited for a core), ``submit_cpu_s`` (the
+pickling and write, on the loop), ``bytes`` (the job as sent).
+
 Hidden fault hook for the supervision tests: ``FIELDGW_FAULT=planner-exit`` makes every
 step worker exit (code 3) on its 12th job (so the restarted ones die too, and the mission
 stops); ``planner-exit-once`` only the first one (the restart is seen to work).
@@ -28,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import multiprocessing as mp
 import os
@@ -37,6 +46,7 @@ import time
 import traceback
 from collections.abc import Callable
 from multiprocessing.connection import Connection
+from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
 from planner.field import Field
@@ -48,6 +58,11 @@ log = logging.getLogger("fieldgw.planner_worker")
 
 _READY = "ready"
 _CANCELLED = "cancelled"
+
+
+def _pickle(obj: Any) -> bytes:
+    """What ``Connection.send`` writes (so ``recv`` on the other side reads it alike)."""
+    return bytes(ForkingPickler.dumps(obj))
 
 
 class _Cancelled(BaseException):
@@ -107,6 +122,7 @@ def _main(conn: Connection, f: Field, p: Params, kind: str, cancel: Any = None,
             return
         if msg is None:
             return
+        t_got = time.time_ns()
         job_no, job = msg
         n += 1
         if kind == "steps" and fault in ("planner-exit", "planner-exit-once") and n >= 12:
@@ -135,7 +151,7 @@ def _main(conn: Connection, f: Field, p: Params, kind: str, cancel: Any = None,
             running[0] = 0
             conn.send((job_no, False, traceback.format_exc()))
             continue
-        conn.send((job_no, True, out))
+        conn.send((job_no, True, out, (t_got, time.time_ns())))
 
 
 class PlannerWorker:
@@ -172,6 +188,8 @@ class PlannerWorker:
         self._closing = False
         self._sent: dict[int, float] = {}
         self._lock = threading.Lock()
+        self._timings_path = os.environ.get("FIELDGW_TIMINGS", "") if kind == "steps" else ""
+        self._timing: dict[int, dict[str, Any]] = {}
         self.proc.start()
         child.close()
         self._ready = threading.Event()
@@ -190,6 +208,8 @@ class PlannerWorker:
     def submit(self, job_no: int, job: Any) -> None:
         """Send one job (the answer comes through ``on_done``). A step job sent while an
         older one is in flight replaces it: the old one is interrupted (module docstring)."""
+        t_submit = time.time_ns()
+        c_submit = time.thread_time()
         with self._lock:
             older = [n for n in self._sent if n < job_no]
             self._sent[job_no] = time.perf_counter()
@@ -207,7 +227,15 @@ class PlannerWorker:
             else:
                 self._routes_sent = routes_job
         try:
-            self._conn.send((job_no, job))
+            if self._timings_path:
+                data = _pickle((job_no, job))
+                self._conn.send_bytes(data)
+                with self._lock:
+                    self._timing[job_no] = {
+                        "job": job_no, "t_submit_ns": t_submit, "t_sent_ns": time.time_ns(),
+                        "submit_cpu_s": time.thread_time() - c_submit, "bytes": len(data)}
+            else:
+                self._conn.send((job_no, job))
         except (OSError, ValueError) as e:
             if not self._closing:
                 self._on_died(f"cannot send a job: {e}")
@@ -218,12 +246,16 @@ class PlannerWorker:
             if msg == _READY:
                 self._ready.set()
             while True:
-                job_no, ok, out = self._conn.recv()
+                job_no, ok, out, *worker_t = self._conn.recv()
+                t_read = time.time_ns()
                 with self._lock:
                     t0 = self._sent.pop(job_no, time.perf_counter())
+                    timing = self._timing.pop(job_no, None)
                 if ok is None:                  # interrupted: a newer job replaced it
                     self.cancelled += 1
                     continue
+                if timing is not None and ok and worker_t:
+                    self._write_timing(timing, worker_t[0], t_read, out)
                 self._on_done(job_no, out if ok else str(out), time.perf_counter() - t0)
         except (EOFError, OSError):
             pass
@@ -233,6 +265,15 @@ class PlannerWorker:
         self.proc.join(timeout=2.0)
         code = self.proc.exitcode
         self._on_died(f"exit code {code}" if code is not None else "pipe closed")
+
+    def _write_timing(self, timing: dict[str, Any], worker_t: tuple[int, int], t_read: int,
+                      out: Any) -> None:
+        timing.update(t_worker_ns=worker_t[0], t_done_ns=worker_t[1], t_read_ns=t_read,
+                      compute_s=float(getattr(out, "decision_time_s", 0.0)),
+                      weights_s=float(getattr(out, "weights_time_s", 0.0)),
+                      cpu_s=float(getattr(out, "cpu_time_s", 0.0)))
+        with contextlib.suppress(OSError), open(self._timings_path, "a") as fh:
+            fh.write(json.dumps(timing) + "\n")
 
     def close(self, timeout_s: float = 3.0) -> None:
         """Stop the process (asks it, then terminates it) and join the reader."""
