@@ -61,7 +61,8 @@ from adapters.tracks import FLOOD_FRAMES_PER_S, TrackTable
 from adapters.zenoh_payloads import Plan, PlanUgv, UgvState, is_away
 from planner.field import Field
 from planner.fleet import Reason
-from planner.model import Interest, MudPatch, Params
+from planner.model import Interest, MudPatch, Obstacle, Params
+from planner.weights import near_field
 
 from .actions import (
     Action,
@@ -367,7 +368,18 @@ class Mission(MissionState):
                                 f"{self.tracks.ttl_ns / 1e9:.0f} s: track dropped")
             self._out.append(Record(TOPIC_OBSTACLES, e, e.t_ns))
             self.plan_needed = True
-            self._weights_dirty = True
+            # a job in flight is replaced only if the track weighed on the weights: not for
+            # a standing machine that had left the field (on no edge, near no node)
+            self._weights_dirty = self._weights_dirty or self._weighed(e.track_id)
+
+    def _weighed(self, track_id: int) -> bool:
+        """Whether a lost track can have weighed on the weights: moving, or standing near
+        enough to the field to be on an edge or near a node (``near_field``); True when
+        its last report is unknown."""
+        tr = self.last_seen.get(track_id)
+        if tr is None or tr.vx_mps or tr.vy_mps or not math.isfinite(tr.x_m + tr.y_m):
+            return True
+        return bool(near_field(self.f, [Obstacle(tr.track_id, tr.x_m, tr.y_m)], self.p))
 
     def _expire(self, now_ns: int) -> None:
         """Expired tracks, the UAV link timeout, and last-seen reports too old to become
@@ -599,9 +611,14 @@ class Mission(MissionState):
             return self._rows_given_up(now_ns)
         if not (self.blocked_since_ns or self.blocked_total_ns):
             return False
-        left = self.left_to_visit()
         tmo = int(self.cfg.blocked_timeout_s * 1e9)
-        for v in left:
+        # only nodes ever blocked can reach the timeout (> 0), in the order of the nodes
+        # left: not a pass over every node left (milliseconds on a 5k-node field, at every
+        # plan request)
+        left_mask = self.todo & ~self.visited
+        n = len(left_mask)
+        ever = self.blocked_since_ns.keys() | self.blocked_total_ns.keys()
+        for v in sorted(int(u) for u in ever if 0 <= u < n and left_mask[u]):
             if v in self.given_up:
                 continue
             t = self.blocked_total_ns.get(v, 0)
@@ -611,7 +628,8 @@ class Mission(MissionState):
                 self.given_up[v] = self.blocked_cause.get(v, "blocked")
                 self._log(ERROR, f"node {v} given up: blocked for "
                                  f"{self.cfg.blocked_timeout_s:.0f} s ({self.given_up[v]})")
-        if left and all(v in self.given_up for v in left):
+        n_left = int(np.count_nonzero(left_mask))
+        if n_left and sum(1 for v in self.given_up if 0 <= v < n and left_mask[v]) == n_left:
             self.finish("covered except blocked nodes", now_ns, 1)
             return True
         return False

@@ -384,7 +384,7 @@ class MissionState:
                 pos[k] = next(spare)
         return StepInputs(tuple(self.obstacles(now_ns)), tuple(self.mud.values()),
                           tuple(self.hotspots.values()), tuple(pos), tuple(active),
-                          tuple(int(v) for v in np.nonzero(visited)[0]), tuple(self.goals),
+                          tuple(np.flatnonzero(visited).tolist()), tuple(self.goals),
                           tuple(crossing), tuple(plan), tuple(sorted(rows)))
 
     def ready(self) -> tuple[list[int], list[int]]:
