@@ -138,3 +138,51 @@ def test_second_pass_extends_the_running_graph():
     rep = replay(fresh, Solver(first.field, P), w.inputs, rec_wp, rec_steps, {}, "t")
     assert rep.divergence is None, rep.divergence.describe()
     assert rep.steps == len(w.steps) and not rep.unmatched
+
+
+def test_mission_starts_are_honoured_on_a_surveyed_field():
+    """Issue #18 item 5: ``mission.starts`` with a survey (they were dropped). A start is a
+    node of the field the mission starts on, numbered as its field file would be; a UGV
+    within 2.5 m of its start stands on it, even next to a nearer node; one elsewhere starts
+    at its nearest node with a warning; starts beyond the surveyed field are dropped, with
+    the reason."""
+    import numpy as np
+
+    from adapters.zenoh_payloads import UgvState
+    from gateway.core.mission import Mission
+    from gateway.core.survey import starts_on
+
+    truth, first, _second = _fields()
+    m = RowMerger()
+    rng = np.random.default_rng(4)
+    for b in truth.boxes:                        # jittered detections, as a UAV sends them
+        m.add_box(b.row_id, [(x + rng.normal(0, 0.05), y + rng.normal(0, 0.05))
+                             for x, y in b.corners_m], 0.9)
+    f = build_field(m, truth.frame, None, 1, "done").field
+    assert f.n_nodes == truth.n_nodes
+    assert np.abs(f.xy_m - truth.xy_m).max() < 0.2     # the field file's numbering
+    starts, why = starts_on((7, 30), f)
+    assert starts == (7, 30) and why == ""
+    dropped, why = starts_on((7, 99), f)
+    assert dropped == () and "node 99" in why and "36 nodes" in why
+    mission = Mission(f, ["ugv1", "ugv2"], P, starts, SET)
+    # ugv1 stands between node 7 and node 8 (1 m apart), nearer 8, within 2.5 m of 7
+    x, y = f.xy_m[7] * 0.4 + f.xy_m[8] * 0.6
+    lat, lon = f.frame.to_geodetic(x, y)
+    # ugv2 stands 0.3 m from node 0, far from its start 30
+    x2, y2 = f.xy_m[0] + (0.3, 0.0)
+    lat2, lon2 = f.frame.to_geodetic(x2, y2)
+    from gateway.core.events import Joined, StateIn
+
+    t = 1_000_000_000
+    logs = []
+    for name, la, lo, xx, yy in (("ugv1", lat, lon, x, y), ("ugv2", lat2, lon2, x2, y2)):
+        mission.handle(Joined(name), t)
+        acts = mission.handle(StateIn(UgvState(t, float(la), float(lo), 0.0, 0.0, None,
+                                               "idle", float(xx), float(yy), name)), t)
+        logs += [a.text for a in acts if hasattr(a, "text")]
+    assert mission.by_name["ugv1"].node == 7
+    assert mission.by_name["ugv2"].node == 0
+    assert any("ugv2's first position is" in t and "start node 30" in t
+               and "at node 0, the nearest" in t for t in logs), logs
+    assert not any("ugv1's first position" in t for t in logs)

@@ -127,7 +127,9 @@ class Mission(MissionState):
     p : Params
         Planner parameters (with the gateway's safety horizon and UGV speed).
     starts : sequence of int, optional
-        Start nodes; else each UGV's first reported position snaps to the nearest node.
+        Start nodes, one per UGV (``mission.starts``): a UGV whose first fix (without a node
+        id) is within :data:`NODE_SNAP_M` of its start stands on it; else, and without
+        starts, its first fix snaps to the nearest node within that distance.
     settings : Settings
         Timeouts, periods, the MAVLink decoder's settings.
     phase : str
@@ -176,6 +178,7 @@ class Mission(MissionState):
         self._go = False                          # the first moves may go out
         self.result: dict[str, Any] = {}
         self._out: list[Action] = []
+        self._start_warned: set[str] = set()      # UGVs not found at their start
         # coverage "rows": blocked boxes and the ones given up (gateway/core/rows.py)
         self.box_blocking = BoxBlocking(f) if self.rows_mode else None
 
@@ -491,11 +494,9 @@ class Mission(MissionState):
             else:
                 stale.discard(s.name)
         if s.node is None:
-            # first fix: the configured start, else the nearest node
+            # first fix: the configured start if it stands on it, else the nearest node
             if node is None:
-                near = self.f.nearest_node(s.x_m, s.y_m)
-                if math.hypot(*(self.f.xy_m[near] - (s.x_m, s.y_m))) <= NODE_SNAP_M:
-                    node = near
+                node = self._first_node(s)
             if node is None:
                 if s.left_before:
                     # back from a freeze or a restart between nodes: to the nearest node first
@@ -533,6 +534,30 @@ class Mission(MissionState):
             rows = f", {len(done)} of {self.rows_total} rows already driven"
         self._log(INFO, f"resumed from {ev.source}: {len(ev.visited)} nodes already visited"
                         f"{rows}")
+
+    def _first_node(self, s: UgvSlot) -> int | None:
+        """The node a UGV that reported no node id stands on at its first fix: its start
+        (``mission.starts``) if it is within :data:`NODE_SNAP_M` of it, even if another node
+        is nearer; else the nearest node within that distance (None: on no node). A start
+        it is not at is warned about once, and the UGV starts where it is: the gateway does
+        not drive it across the field to a start the planner does not need."""
+        xy = (s.x_m, s.y_m)
+        start = self.starts[s.index] if s.index < len(self.starts) else -1
+        if 0 <= start < self.f.n_nodes:
+            d_m = math.hypot(*(self.f.xy_m[start] - xy))
+            if d_m <= NODE_SNAP_M:
+                return int(start)
+        near = self.f.nearest_node(s.x_m, s.y_m)
+        on = math.hypot(*(self.f.xy_m[near] - xy)) <= NODE_SNAP_M
+        if start >= 0 and s.name not in self._start_warned:
+            self._start_warned.add(s.name)
+            where = (f"first position is {d_m:.1f} m from its start node {start}"
+                     if 0 <= start < self.f.n_nodes else
+                     f"start node {start} is not on the field ({self.f.n_nodes} nodes)")
+            self._log(WARNING, f"{s.name}'s {where}: it starts "
+                               + (f"at node {near}, the nearest" if on else
+                                  f"once it stands within {NODE_SNAP_M} m of a node"))
+        return int(near) if on else None
 
     # =====================================================================================
     # Timers

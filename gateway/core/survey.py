@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,7 +41,7 @@ from planner.survey import MergeParams, RowMerger
 #: first row's) are no part of this field: counted as ``too_far`` and ignored.
 MAX_RANGE_M = 5000.0
 
-__all__ = ["SurveyPhase", "SurveyField", "build_field", "carry_state", "CarriedState", "MAX_RANGE_M",
+__all__ = ["SurveyPhase", "SurveyField", "build_field", "starts_on", "carry_state", "CarriedState", "MAX_RANGE_M",
            "apply_field"]
 
 
@@ -279,6 +280,26 @@ def carry_state(old: Field, new: Field, visited: np.ndarray,
         else:
             out_nodes[name] = m[v]
     return CarriedState(vis_new, out_nodes, lost, relocated)
+
+
+def starts_on(starts: Sequence[int], f: Field) -> tuple[tuple[int, ...], str]:
+    """``mission.starts`` on the field a survey built: the starts to use, and a warning
+    (empty if none).
+
+    A start is a node of the field the mission starts on, numbered as a field file of the
+    same rows numbers it (docs/field-file.md: from the top-left corner, row by row; a
+    survey of every row gives exactly the field file's graph). The core honours it as it
+    does on a field file (:meth:`gateway.core.mission.Mission._first_node`): a UGV within
+    2.5 m of its start stands on it. A start beyond the surveyed field's nodes (rows
+    missed, so the numbers are not the ones meant) drops them all, with the warning: each
+    UGV then starts at the node nearest its first position.
+    """
+    bad = [int(v) for v in starts if not 0 <= int(v) < f.n_nodes]
+    if bad:
+        return (), (f"mission.starts ignored: node {bad[0]} is not on the surveyed field "
+                    f"({f.n_nodes} nodes); each UGV starts at the node nearest its first "
+                    "position")
+    return tuple(int(v) for v in starts), ""
 
 
 def apply_field(mission: Any, new: Field, now_ns: int) -> list[Any]:

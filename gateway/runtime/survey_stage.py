@@ -190,10 +190,13 @@ class SurveyedGateway(Gateway):
 
     def __init__(self, cfg: MissionConfig, sf: SurveyField, stage: SurveyStage,
                  resume: dict[str, Any] | None = None) -> None:
-        if cfg.starts:           # node numbers of a graph nobody knew when the config was written
-            log.warning("mission.starts ignored with a survey: each UGV starts at the node "
-                        "nearest its first position")
-            cfg = dataclasses.replace(cfg, starts=())
+        from gateway.core.survey import starts_on
+
+        starts, why = starts_on(cfg.starts, sf.field)
+        if why:
+            log.warning("%s", why)
+        if starts != tuple(cfg.starts):
+            cfg = dataclasses.replace(cfg, starts=starts)
         super().__init__(cfg, sf.field, sf.geojson, resume)
         self.survey = sf
         self.stage = stage
