@@ -331,7 +331,7 @@ def test_secure_demo_completes_and_refuses_foreign_clients(tmp_path: Path) -> No
         pytest.fail("openssl is not installed")
     out = tmp_path / "demo"
     demo = start(CMD + ["demo", "--secure", "--scenario", "none", "--out", str(out),
-                        "--speedup", str(SPEEDUP), "--timeout", str(MISSION_S)],
+                        "--speedup", str(SPEEDUP), "--timeout", str(MISSION_S), "--route-budget", "0.5"],
                  r"mission running", timeout=90)
     sessions: list[zenoh.Session] = []
     try:

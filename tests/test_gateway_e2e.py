@@ -17,7 +17,7 @@ CHANNELS = {"/mavlink/in", "/uav/state", "/obstacles", "/planner/step", "/viz/fi
 @pytest.mark.parametrize("scenario", ["regular", "sudden", "mud", "headon"])
 def test_demo_mission_completes_and_replays(tmp_path, scenario):
     out = tmp_path / "demo"
-    r = subprocess.run(CMD + ["demo", "--scenario", scenario, "--out", str(out), "--speedup", "8",
+    r = subprocess.run(CMD + ["demo", "--scenario", scenario, "--out", str(out), "--speedup", "8", "--route-budget", "0.5",
                               "--timeout", "150"], capture_output=True, text=True, timeout=220)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "100% covered" in r.stdout

@@ -244,7 +244,7 @@ def test_demo_stopped_with_sigterm_stops_its_children(tmp_path: Path) -> None:
 
     out = tmp_path / "demo-sigterm"
     p = subprocess.Popen([sys.executable, "-m", "gateway", "demo", "--out", str(out),
-                          "--speedup", "8", "--timeout", "100"], stdout=subprocess.PIPE,
+                          "--speedup", "8", "--timeout", "100", "--route-budget", "0.5"], stdout=subprocess.PIPE,
                          stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     try:
         assert p.stdout is not None

@@ -26,7 +26,7 @@ def test_mission_from_the_survey_alone(tmp_path):
     # 2 of 10 runs of the regular scenario; reported to the planner/core owners), which is not
     # what this test is about
     r = subprocess.run(CMD + ["demo", "--survey", "--scenario", "none", "--out", str(out),
-                              "--speedup", "8", "--timeout", "150"], capture_output=True,
+                              "--speedup", "8", "--timeout", "150", "--route-budget", "0.5"], capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "100% covered" in r.stdout
@@ -103,7 +103,7 @@ def test_second_pass_extends_the_graph_mid_mission(tmp_path):
     out = tmp_path / "demo"
     # no machinery here (the first test has it): this one is about the rebuild
     r = subprocess.run(CMD + ["demo", "--survey", "--survey-miss", "0.25", "--scenario", "none",
-                              "--out", str(out), "--speedup", "8", "--timeout", "150"],
+                              "--out", str(out), "--speedup", "8", "--timeout", "150", "--route-budget", "0.5"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "100% covered" in r.stdout

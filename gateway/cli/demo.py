@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import importlib.resources
 import json
+import math
 import os
 import queue
 import shutil
@@ -30,6 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from planner.errors import InputError
 from planner.field import DEFAULT_ORIGIN, grid_field
 from planner.scenario import builtin_scenarios, load_scenario
 
@@ -51,7 +53,7 @@ def add_parser(sub: Any) -> None:
                    help="clock acceleration: UGVs drive and machinery moves this much faster "
                         "(default 6)")
     p.add_argument("--timeout", type=float, default=110.0, help="give up after this many s")
-    p.add_argument("--route-budget-s", type=float, default=None, metavar="S",
+    p.add_argument("--route-budget", type=float, default=None, metavar="S",
                    help="OR-tools time for each route plan (planner.route_budget_s; "
                         "default: the config default, 2 s)")
     p.add_argument("--secure", action="store_true",
@@ -277,6 +279,9 @@ def _exit_on_signal(signum: int, _frame: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)     # fails early (exit 2) on a bad scenario
+    rb = args.route_budget
+    if rb is not None and not (math.isfinite(rb) and 0 <= rb <= 3600):
+        raise InputError("--route-budget", "", f"must be 0..3600 s, not {rb}")
     for sig in (signal.SIGTERM, signal.SIGHUP):
         with contextlib.suppress(ValueError, OSError):    # not the main thread
             signal.signal(sig, _exit_on_signal)
@@ -301,7 +306,7 @@ coverage = "{args.coverage}"
 
 [planner]
 v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock
-{"" if args.route_budget_s is None else f"route_budget_s = {args.route_budget_s!r}"}
+{"" if args.route_budget is None else f"route_budget_s = {args.route_budget!r}"}
 
 [gateway]
 ugv_speed_mps = {speed}
