@@ -313,8 +313,11 @@ def test_bring_up_by_the_bridge_alone_waits_for_the_pre_arm_checks(rig: Rig) -> 
     assert joined and joined[0] > obs.t_prearm, (joined, obs.t_prearm)
     # (at a speed factor the checks may pass before the bridge has started: then the ARM is
     # the proof, after them and accepted at once)
-    before = [s for ts, s in gw.states if ts < joined[0]]
-    assert before and all(s.status == "starting" for s in before), {s.status for s in before}
+    # (the state and the token come on two channels: either may be seen first)
+    t_up = next(ts for ts, s in list(gw.states) if s.status != "starting")
+    assert t_up > obs.t_prearm, (t_up, obs.t_prearm)
+    before = [s for ts, s in gw.states if ts < t_up]
+    assert before, gw.states[:3]
     assert wait_for(lambda: obs.mode() == (HOLD, True), 3), obs.mode()
     t_armed = min(t for t, _m, armed in obs.hb if armed)
     assert obs.t_prearm < t_armed < t_ready + 0.5, (obs.t_prearm, t_armed, t_ready)
@@ -437,3 +440,39 @@ def test_an_operator_taking_the_rover_is_not_fought(rig: Rig) -> None:
           f"{'MANUAL' if taken == MANUAL else 'Hold (AUTO.LOITER)'} -> bridge 'manual' "
           f"({st.reason!r}), rover left there for {t_back - t_take:.1f} s under waypoints; "
           "rejoined on SIGUSR1 and driven")
+
+
+@pytest.mark.timeout(40)
+def test_a_turn_the_car_cannot_make_in_the_lane_is_refused_with_the_reason(rig: Rig) -> None:
+    """The bridge told the Ackermann rover's minimum turning radius (``--turn-radius-m`` 1.5):
+    a waypoint 90° off its heading is refused (the reason in the UGV's state, the rover does
+    not move); one straight ahead is driven."""
+    rig.wait_ready()
+    from tests.procs import start, stop, wait_for
+
+    obs, gw = rig.obs, rig.gw
+    assert obs is not None and gw is not None
+    x0, y0 = obs.xy(rig.frame)
+    gw.send(rig.frame, 5, x0, y0, hold=True)                  # Hold before the handover
+    assert wait_for(lambda: obs.mode() == (HOLD, True), 3), obs.mode()
+    cmd = rig.bridge.popen.args
+    stop(rig.procs.pop("bridge"))
+    rig.procs["bridge"] = start([*cmd, "--turn-radius-m", "1.5"], r"^READY ugv1$", 20)
+    rig.wait_status("idle", 5, time.monotonic() - 1)
+    hdg = next(s.heading_deg for s in reversed(gw.since(0)) if s.status == "idle")
+    frame, rad = rig.frame, math.radians(hdg)
+    x0, y0 = obs.xy(frame)
+    t0 = time.monotonic()
+    gw.send(frame, 6, x0 + 6.0 * math.cos(rad), y0 - 6.0 * math.sin(rad))   # 90° right
+    assert wait_for(lambda: any("refused" in s.reason for s in gw.since(t0)), 5), gw.last()
+    st = next(s for s in gw.since(t0) if "refused" in s.reason)
+    assert st.status == "idle" and "90° turn" in st.reason, st
+    time.sleep(1.5)
+    x1, y1 = obs.xy(frame)
+    # (it may still settle from the Hold it was given: 0.4 m measured; not toward the target)
+    assert math.hypot(x1 - x0, y1 - y0) < 0.6, (x1 - x0, y1 - y0)
+    d = rig.drive_to(7, x0 + 6.0 * math.sin(rad), y0 + 6.0 * math.cos(rad))   # straight on
+    assert d <= 1.0, d
+    print(f"FIGURE PX4 SIH rover, --turn-radius-m 1.5: a waypoint 90° off its heading "
+          f"refused ({st.reason!r}), the rover moved {math.hypot(x1 - x0, y1 - y0):.2f} m; "
+          f"straight ahead driven, node reported {d:.2f} m from the target")

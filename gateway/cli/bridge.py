@@ -66,6 +66,12 @@ def add_parser(subparsers: Any) -> None:
                    help="the longest wait between bring-up attempts (8)")
     p.add_argument("--state-hz", type=float, default=10.0,
                    help="UGV states published per second at most (10)")
+    p.add_argument("--turn-radius-m", type=float, default=0.0,
+                   help="the vehicle's minimum turning radius (m; 0: it turns on the spot, "
+                        "skid steering). A waypoint whose turn, from the rover's heading, "
+                        "would leave the lane is refused with the reason in the UGV's state")
+    p.add_argument("--lane-half-width-m", type=float, default=0.5,
+                   help="room each side of a lattice line before the plants (m; 0.5)")
     add_zenoh_flags(p)
     p.set_defaults(func=run)
 
@@ -92,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
                     ("--state-hz", args.state_hz)):
         if not (v > 0 and math.isfinite(v)):
             raise UsageError(f"{flag} must be > 0, not {v}")
+    for flag, v in (("--turn-radius-m", args.turn_radius_m),
+                    ("--lane-half-width-m", args.lane_half_width_m)):
+        if not (0 <= v < 100):
+            raise UsageError(f"{flag} must be 0..100, not {v}")
     if not (0 <= args.speed_mps <= 50):
         raise UsageError(f"--speed-mps must be 0..50, not {args.speed_mps}")
     opts = BridgeOptions(args.ugv, args.field_id, args.mavlink, args.sysid, args.use_reposition,
@@ -100,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
                          source_component=args.source_compid, heartbeat_hz=args.heartbeat_hz,
                          ready_timeout_s=args.ready_timeout_s, speed_mps=args.speed_mps,
                          backoff_s=args.backoff_s, backoff_max_s=args.backoff_max_s,
-                         state_hz=args.state_hz)
+                         state_hz=args.state_hz, turn_radius_m=args.turn_radius_m,
+                         lane_half_width_m=args.lane_half_width_m)
     settings = zenoh_settings_from_args(args)
     warning = exposure_warning(settings)
     if warning:

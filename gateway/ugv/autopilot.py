@@ -28,11 +28,12 @@ True
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Health", "mode_name", "takeover_reason", "ARDUROVER_MODES", "GUIDED", "HOLD",
+__all__ = ["Health", "mode_name", "takeover_reason", "turn_refusal", "ARDUROVER_MODES", "GUIDED", "HOLD",
            "MANUAL", "EKF_NEEDED", "EKF_BAD"]
 
 GUIDED, HOLD, MANUAL = 15, 4, 0
@@ -238,3 +239,35 @@ class Health:
             why = self.last_text(0.0, ("PreArm",))
             return False, "pre-arm checks failing" + (f": {why}" if why else "")
         return True, ""
+
+
+def turn_refusal(turn_radius_m: float, lane_half_width_m: float, heading_in_deg: float,
+                 heading_out_deg: float) -> str | None:
+    """Why a vehicle that cannot turn on the spot must not make this turn, or None.
+
+    The bridge drives one node at a time: the rover stands at the node, facing along the leg
+    it came by (``heading_in_deg``), and must set off along ``heading_out_deg``. A vehicle
+    with a minimum turning radius R (``turn_radius_m``; 0: it turns on the spot) turns by θ
+    on an arc that leaves the old line by R(1 - cos θ) and overshoots the new one by R sin θ
+    (R for θ over 90°). Either must stay within the lane, ``lane_half_width_m`` each side of
+    the lattice line (the plants are beyond): a 90° turn needs R <= the half-width, a
+    U-turn 2R (its sideways excursion).
+
+    >>> turn_refusal(0.0, 0.5, 0.0, 90.0) is None
+    True
+    >>> turn_refusal(0.4, 0.5, 0.0, 90.0) is None
+    True
+    >>> turn_refusal(1.5, 0.5, 0.0, 90.0)
+    'a 90° turn needs 1.50 m beside the lattice line (minimum turning radius 1.50 m), the lane leaves 0.50 m'
+    >>> turn_refusal(1.5, 0.5, 0.0, 10.0) is None      # 0.39 m: fits
+    True
+    """
+    if turn_radius_m <= 0:
+        return None
+    theta = abs((heading_out_deg - heading_in_deg + 180.0) % 360.0 - 180.0)
+    t = math.radians(theta)
+    need = turn_radius_m * max(1.0 - math.cos(t), math.sin(t) if theta <= 90.0 else 1.0)
+    if need <= lane_half_width_m + 1e-9:
+        return None
+    return (f"a {theta:.0f}° turn needs {need:.2f} m beside the lattice line (minimum turning "
+            f"radius {turn_radius_m:.2f} m), the lane leaves {lane_half_width_m:.2f} m")

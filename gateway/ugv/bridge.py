@@ -60,7 +60,14 @@ from adapters.ugv_link import UgvEndpoint  # noqa: E402
 from adapters.zenoh_payloads import UgvState, Waypoint  # noqa: E402
 from planner.geo import LocalFrame  # noqa: E402
 
-from .autopilot import GUIDED, HOLD, Health, mode_name, takeover_reason  # noqa: E402
+from .autopilot import (  # noqa: E402
+    GUIDED,
+    HOLD,
+    Health,
+    mode_name,
+    takeover_reason,
+    turn_refusal,
+)
 
 __all__ = ["BridgeOptions", "RoverBridge", "GUIDED", "HOLD", "PX4_HOLD", "CONNECTING",
            "STARTING", "READY", "MANUAL"]
@@ -108,6 +115,8 @@ class BridgeOptions:
     backoff_max_s: float = 8.0
     state_hz: float = 10.0           # UGV states published per second (at most)
     request_streams: bool = True     # SET_MESSAGE_INTERVAL for the streams bring-up needs
+    turn_radius_m: float = 0.0       # the vehicle's minimum turning radius (0: on the spot)
+    lane_half_width_m: float = 0.5   # room each side of a lattice line (plants beyond)
 
 
 class RoverBridge:
@@ -168,6 +177,7 @@ class RoverBridge:
         self._hb_count = 0
         self._commanding = False         # our own command in flight: HEARTBEATs not judged
         self._given = False              # a person gave it back (SIGUSR1): take it as it is
+        self._retry: tuple[Waypoint, float] | None = None   # a waypoint refused for now
         self._takeover: str | None = None
         self.target: Waypoint | None = None
         self.node: int | None = None
@@ -455,6 +465,7 @@ class RoverBridge:
         """The rover is gone (heartbeat lost, link closed) or rebooted."""
         log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
+        self._retry = None
         self._bringup_t = time.monotonic()      # the ready timeout counts again
         self.unavailable = False
         self._set_phase(CONNECTING, why)
@@ -539,7 +550,7 @@ class RoverBridge:
     def _ready(self, now: float) -> None:
         self.ready_s = now - self._bringup_t
         self.holding, self.target, self.node = False, None, None
-        self._sp = None
+        self._sp, self._retry = None, None
         self._px4_mode = self.mode if self.px4 and self._known() else None
         self._takeover = None
         with self._wps.mutex:               # waypoints sent before it was ready are void
@@ -562,6 +573,7 @@ class RoverBridge:
                     "SIGUSR1)", self.opts.ugv, why)
         self.counters["taken_over"] += 1
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
+        self._retry = None
         with self._wps.mutex:
             self._wps.queue.clear()
         self._set_phase(MANUAL, why)
@@ -784,10 +796,37 @@ class RoverBridge:
         if ok:
             self.holding, self.target, self._sp = True, None, None
 
+    def _turn_refused(self, wp: Waypoint) -> str | None:
+        """The move to ``wp`` needs a turn this vehicle cannot make inside the lane
+        (:func:`~gateway.ugv.autopilot.turn_refusal`, from the rover's own heading and
+        position), or None."""
+        msg = self._pos
+        if self.opts.turn_radius_m <= 0 or msg is None or self._frame is None or \
+                msg.hdg == 65535:
+            return None
+        x, y = (float(v) for v in self._frame.to_enu(msg.lat / 1e7, msg.lon / 1e7))
+        tx, ty = (float(v) for v in self._frame.to_enu(wp.lat, wp.lon))
+        if math.hypot(tx - x, ty - y) <= self.opts.arrive_m:
+            return None
+        bearing = math.degrees(math.atan2(tx - x, ty - y)) % 360.0
+        return turn_refusal(self.opts.turn_radius_m, self.opts.lane_half_width_m,
+                            msg.hdg / 100.0, bearing)
+
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
             self._hold()
             return
+        refused = self._turn_refused(wp)
+        if refused is not None:
+            why = f"waypoint to node {wp.node} refused: {refused}"
+            if why != self.reason:
+                log.warning("UGV %s: %s; not driven (the rover stays where it is)",
+                            self.opts.ugv, why)
+            self.counters["refused_turn"] += 1
+            self._set_phase(READY, why)
+            return
+        if self.reason.startswith("waypoint to node"):
+            self._set_phase(READY, "")
         if not self.px4 and self.mode != GUIDED and not self.opts.use_reposition:
             # only out of the bridge's own HOLD: any other mode is a person's (manual)
             if not self.holding or self.mode != HOLD:
@@ -795,12 +834,18 @@ class RoverBridge:
             ok, _ = self._set_mode(GUIDED)
             if not ok:
                 return
-        if self._goto(wp):
-            self.counters["waypoints_driven"] += 1
-            self.holding, self.target, self.node = False, wp, None
-            if self.opts.use_reposition and not self.px4:
-                self.mode = GUIDED           # DO_REPOSITION switched it to GUIDED itself
-            self._change_speed()
+        if not self._goto(wp):
+            # refused for now or unanswered (PX4 at times refuses the OFFBOARD switch just
+            # after a hold): tried again in 0.5 s unless a newer waypoint comes
+            self._retry = (wp, time.monotonic() + 0.5)
+            self.counters["waypoint_retry"] += 1
+            return
+        self._retry = None
+        self.counters["waypoints_driven"] += 1
+        self.holding, self.target, self.node = False, wp, None
+        if self.opts.use_reposition and not self.px4:
+            self.mode = GUIDED           # DO_REPOSITION switched it to GUIDED itself
+        self._change_speed()
 
     def _ready_step(self) -> None:
         if self._rejoin.is_set():
@@ -815,6 +860,7 @@ class RoverBridge:
             self._gateway_lost.clear()
             with self._wps.mutex:     # waypoints sent before it went are void
                 self._wps.queue.clear()
+            self._retry = None
             log.warning("gateway gone: holding the rover until the next waypoint")
             self.counters["gateway_lost_hold"] += 1
             self._hold()
@@ -822,7 +868,10 @@ class RoverBridge:
         try:
             wp = self._wps.get_nowait()
         except queue.Empty:
-            return
+            if self._retry is None or time.monotonic() < self._retry[1]:
+                return
+            wp = self._retry[0]
+        self._retry = None
         while not self._wps.empty():   # only the newest waypoint matters
             wp = self._wps.get_nowait()
         self._apply(wp)
