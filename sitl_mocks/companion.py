@@ -15,13 +15,10 @@ links (measured: docs/mavlink.md, "MAVLink routing and real UAVs"); they do forw
 ADSB_VEHICLE, CAMERA_TRACKING_GEO_STATUS and HEARTBEAT.
 
 Run it as ``fieldgw mock uav --companion --sysid N --mavlink udpout:HOST:PORT ...`` (the
-``mock uav`` flags) or ``python -m sitl_mocks.companion`` with the same flags.
+``mock uav`` flags).
 """
 
 from __future__ import annotations
-
-import sys
-from collections.abc import Sequence
 
 from adapters.mavlink_codec import (
     MAV_AUTOPILOT_INVALID,
@@ -33,7 +30,7 @@ from planner.field import Field
 from planner.scenario import ResolvedScenario
 from sitl_mocks.uav import MockUav, MockUavConfig
 
-__all__ = ["Companion", "COMPANION_COMPID", "main"]
+__all__ = ["Companion", "COMPANION_COMPID"]
 
 #: MAV_COMP_ID_ONBOARD_COMPUTER
 COMPANION_COMPID = 191
@@ -69,17 +66,3 @@ class Companion(MockUav):
                                              0, 0, _MAV_STATE_ACTIVE))
             self._next_hb += _HEARTBEAT_S
         return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m sitl_mocks.companion``: ``fieldgw mock uav --companion`` with these flags."""
-    from gateway.cli import main as cli_main
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    if "--companion" not in args:
-        args.append("--companion")
-    return int(cli_main(["mock", "uav", *args]) or 0)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

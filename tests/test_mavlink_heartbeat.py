@@ -74,7 +74,7 @@ def test_heartbeat_encoder_advances_the_sequence_and_signs() -> None:
     hb = HeartbeatEncoder(250, 191, signing_key=key)
     frames = [hb() for _ in range(3)]
     assert [f[4] for f in frames] == [0, 1, 2] and hb.sent == 3
-    dec = MavlinkDecoder(FRAME, uav_sysid=250, signing_key=key)
+    dec = MavlinkDecoder(FRAME, uav_sysid=250, signing_key=key, autopilot_compid=191)
     evs = [e for f in frames for e in dec.receive_datagram(f, 1)]
     assert sum(isinstance(e, RawFrame) for e in evs) == 3
     assert dec.counters()["unsigned"] == 0 and dec.counters()["bad_signature"] == 0
