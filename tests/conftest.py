@@ -5,11 +5,13 @@ Run modes (docs/testing.md):
 
 - ``python -m pytest -q`` — the default suite: every test except those marked ``soak``, in
   parallel (pytest-xdist), hypothesis derandomised (the same examples on every machine, no
-  example database): green here means green everywhere.
+  example database) and at a third of each property test's examples: green here means
+  green everywhere.
 - ``python -m pytest -q -m soak`` — the long soaks: the same behaviours at full size (fifty
   random fields, the whole hostile flood, the long random rewrites), run by ``.ci/run``.
 - ``python -m pytest -q --hypothesis-profile=random`` — hypothesis with fresh random seeds
-  and more examples (``.ci/run`` runs it on the property tests; a failure prints the seed).
+  and every example each test asks for (``.ci/run`` runs it on the property tests; a
+  failure prints the seed).
 """
 
 from __future__ import annotations
@@ -32,6 +34,25 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 settings.register_profile("fieldgw", derandomize=True, database=None, print_blob=True)
 settings.register_profile("random", derandomize=False, database=None, print_blob=True)
 settings.load_profile("fieldgw")
+
+#: The share of each property test's ``max_examples`` the default suite runs (the first ones
+#: of its fixed sequence, at least 10); the random profile and the soaks run them all.
+DEFAULT_EXAMPLES_SHARE = 0.34
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The default suite runs a third of each property test's examples (derandomised: the
+    same ones everywhere); ``--hypothesis-profile=random`` and ``-m soak`` run all of them."""
+    if config.getoption("hypothesis_profile", None) == "random":
+        return
+    for item in items:
+        fn = getattr(item, "obj", None)
+        st = getattr(fn, "_hypothesis_internal_use_settings", None)
+        if st is None or item.get_closest_marker("soak") is not None:
+            continue
+        n = max(10, int(st.max_examples * DEFAULT_EXAMPLES_SHARE))
+        if n < st.max_examples:
+            fn._hypothesis_internal_use_settings = settings(st, max_examples=n)  # type: ignore[union-attr]
 
 
 @pytest.fixture
