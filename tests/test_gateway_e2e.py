@@ -67,11 +67,12 @@ def test_demo_mission_completes_and_replays(tmp_path, scenario):
     assert n_wp == waypoints, chk.stdout
     n_steps = int(re.search(r"(\d+) planner steps", chk.stdout).group(1))
     assert n_steps == counts["/planner/step"], chk.stdout
-    chk = subprocess.run(CMD + ["replay", str(recs[0]), "--check", "--planner-only"],
-                         capture_output=True, text=True, timeout=120)
-    assert chk.returncode == 0 and "all decisions identical" in chk.stdout, chk.stdout
     assert (out / "plots").is_dir() and any((out / "plots").glob("*.png"))
     if scenario == "regular":
+        # the planner-only check (a mode of its own, the same on every scenario: once)
+        chk = subprocess.run(CMD + ["replay", str(recs[0]), "--check", "--planner-only"],
+                             capture_output=True, text=True, timeout=120)
+        assert chk.returncode == 0 and "all decisions identical" in chk.stdout, chk.stdout
         # a recording cut in the middle (a power cut): inspect and replay read what is
         # intact, say where it ends, and leave the file as it is
         cut = tmp_path / "cut.mcap"
