@@ -31,6 +31,8 @@ from typing import Any
 
 import pytest
 
+from tests.sitl import SITL_HINT, sitl_dir
+
 os.environ.setdefault("MAVLINK20", "1")
 
 #: one worker runs them all, in file order, on the one SITL instance (--dist loadgroup)
@@ -49,11 +51,7 @@ GUIDED, HOLD, MANUAL = 15, 4, 0
 
 
 def _sitl_dir() -> Path:
-    env = os.environ.get("FIELDGW_SITL_DIR")
-    if env:
-        p = Path(env)
-        return p / "ardupilot-sitl" if (p / "ardupilot-sitl").is_dir() else p
-    return ROOT.parent / "shared" / "ardupilot-sitl"
+    return sitl_dir("ardupilot-sitl")
 
 
 def _free(port: int, kind: int) -> bool:
@@ -329,8 +327,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
     sitl = _sitl_dir()
     binary = sitl / "ardurover"
     if not (binary.is_file() and os.access(binary, os.X_OK)):
-        pytest.skip(f"ArduRover SITL not found: no executable {binary} (set FIELDGW_SITL_DIR "
-                    "to the folder holding ardurover and rover.parm)")
+        pytest.skip(f"ArduRover SITL not found: no executable {binary} ({SITL_HINT})")
     n = free_instance()
     wd = tmp_path_factory.mktemp(f"ardurover{n}")
     defaults = str(sitl / "rover.parm") + (

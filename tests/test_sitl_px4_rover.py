@@ -33,6 +33,7 @@ from typing import Any
 
 import pytest
 
+from tests.sitl import sitl_dir
 from tests.test_sitl_ardurover import FIELD_ID, UGV, GatewaySide
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -51,9 +52,7 @@ _PREARM = 0x10000000     # MAV_SYS_STATUS_PREARM_CHECK, in SYS_STATUS health onl
 
 
 def _px4_dir() -> Path:
-    env = os.environ.get("FIELDGW_SITL_DIR")
-    base = Path(env) if env else ROOT.parent / "shared"
-    return base / "px4-sitl-rover" if (base / "px4-sitl-rover").is_dir() else base
+    return sitl_dir("px4-sitl-rover")
 
 
 def _free(port: int) -> bool:

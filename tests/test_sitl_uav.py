@@ -41,6 +41,7 @@ from adapters.mavlink_codec import MavlinkDecoder, MavlinkEncoder, RawFrame
 from planner.field import DEFAULT_ORIGIN, grid_field
 from planner.geo import LocalFrame
 from tests.procs import Proc, start, stop, wait_for
+from tests.sitl import sitl_dir
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -181,17 +182,8 @@ def test_companion_sends_detections_not_the_uav_state() -> None:
 # -- the firmware ------------------------------------------------------------------------------
 
 
-def _shared() -> Path:
-    env = os.environ.get("FIELDGW_SITL_DIR")
-    return Path(env) if env else ROOT.parent / "shared"
-
-
 def _sitl_path(sub: str, rel: str) -> Path:
-    base = _shared()
-    for cand in (base / sub / rel, base / rel):
-        if cand.exists():
-            return cand
-    return base / sub / rel
+    return sitl_dir(sub) / rel
 
 
 def _free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
