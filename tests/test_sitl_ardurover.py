@@ -31,7 +31,7 @@ from typing import Any
 
 import pytest
 
-from tests.sitl import SITL_HINT, sitl_dir
+from tests.sitl import SITL_HINT, port_free, sitl_dir
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -54,15 +54,6 @@ def _sitl_dir() -> Path:
     return sitl_dir("ardupilot-sitl")
 
 
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def free_instance() -> int:
     """An instance number N whose ports (TCP 5760/5762/5763 + 10N, UDP 5501 + 10N and
     9005 + 10N) are free now; tried from a random start so parallel runs rarely meet."""
@@ -70,8 +61,8 @@ def free_instance() -> int:
     for n in [*range(first, 60), *range(1, first)]:
         tcp = [5760 + 10 * n, 5762 + 10 * n, 5763 + 10 * n]
         udp = [5501 + 10 * n, 9005 + 10 * n]
-        if all(_free(p, socket.SOCK_STREAM) for p in tcp) and \
-                all(_free(p, socket.SOCK_DGRAM) for p in udp):
+        if all(port_free(p, socket.SOCK_STREAM) for p in tcp) and \
+                all(port_free(p, socket.SOCK_DGRAM) for p in udp):
             return n
     raise RuntimeError("no free ArduPilot SITL instance number (ports 5760+10N)")
 

@@ -22,7 +22,6 @@ import os
 import random
 import shutil
 import signal
-import socket
 import sys
 import threading
 import time
@@ -33,7 +32,7 @@ from typing import Any
 
 import pytest
 
-from tests.sitl import sitl_dir
+from tests.sitl import port_free, px4_ports, sitl_dir
 from tests.test_sitl_ardurover import FIELD_ID, UGV, GatewaySide
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -53,21 +52,6 @@ _PREARM = 0x10000000     # MAV_SYS_STATUS_PREARM_CHECK, in SYS_STATUS health onl
 
 def _px4_dir() -> Path:
     return sitl_dir("px4-sitl-rover")
-
-
-def _free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def px4_ports(n: int) -> list[int]:
-    """The UDP ports PX4 instance N binds (GCS, onboard, payload, gimbal, custom links)."""
-    return [18570 + n, 14580 + n, 14540 + n, 14280 + n, 14030 + n, 13030 + n, 13280 + n,
-            19450 + n, 19410 + n]
 
 
 def px4_bindir(binary: Path, root: Path) -> Path:
@@ -249,7 +233,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
     last = ""
     try:
         for n in random.sample(range(10), 10):
-            if not all(_free(p) for p in px4_ports(n)):
+            if not all(port_free(p) for p in px4_ports(n)):
                 continue
             wd = root / f"i{n}"
             wd.mkdir()

@@ -41,7 +41,7 @@ from adapters.mavlink_codec import MavlinkDecoder, MavlinkEncoder, RawFrame
 from planner.field import DEFAULT_ORIGIN, grid_field
 from planner.geo import LocalFrame
 from tests.procs import Proc, start, stop, wait_for
-from tests.sitl import sitl_dir
+from tests.sitl import port_free, px4_ports, sitl_dir
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -186,25 +186,11 @@ def _sitl_path(sub: str, rel: str) -> Path:
     return sitl_dir(sub) / rel
 
 
-def _free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _px4_ports(n: int) -> list[int]:
-    return [18570 + n, 14580 + n, 14540 + n, 14280 + n, 14030 + n, 13030 + n, 13280 + n,
-            19450 + n, 19410 + n]
-
-
 def _ap_instance() -> int:
     first = random.randrange(10, 60)
     for n in [*range(first, 60), *range(1, first)]:
-        if all(_free(5760 + 10 * n + k, socket.SOCK_STREAM) for k in (0, 2, 3)) and \
-                all(_free(p) for p in (5501 + 10 * n, 9005 + 10 * n, 9002 + 10 * n)):
+        if all(port_free(5760 + 10 * n + k, socket.SOCK_STREAM) for k in (0, 2, 3)) and \
+                all(port_free(p) for p in (5501 + 10 * n, 9005 + 10 * n, 9002 + 10 * n)):
             return n
     raise RuntimeError("no free ArduPilot SITL instance number (ports 5760+10N)")
 
@@ -423,7 +409,7 @@ def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4]:
         env["PX4_SIM_SPEED_FACTOR"] = str(PX4_SPEED)
     last = ""
     for n in random.sample(range(10), 10):
-        if not all(_free(p) for p in _px4_ports(n)):
+        if not all(port_free(p) for p in px4_ports(n)):
             continue
         wd = root / f"i{n}"
         wd.mkdir()
