@@ -55,6 +55,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             fn._hypothesis_internal_use_settings = settings(st, max_examples=n)  # type: ignore[union-attr]
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: two workers per core (at most 8). Most of the suite's time is end-to-end
+    missions, whose processes wait on the network and the clock about half of the time: on a
+    2-core machine four of them at once keep both cores busy where two left them half idle
+    (docs/testing.md, "Duration")."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(8, 2 * (n or 1)))
+
+
 @pytest.fixture
 def fieldgw_cmd() -> list[str]:
     """The command that runs the CLI in a subprocess (the installed entry point's module)."""

@@ -78,7 +78,9 @@ def _run(f, starts, obs, mud, p, steps, slack=None, moving=True, check=False, we
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("seed", range(6))
+# three random worlds in the default suite, six in the soak (the oracle is plain networkx)
+@pytest.mark.parametrize("seed", [0, 1, 2] + [pytest.param(s, marks=pytest.mark.soak)
+                                              for s in (3, 4, 5)])
 @pytest.mark.parametrize("mode", ["complete", "paper"])
 def test_bounded_searches_equal_the_oracle_on_larger_fields(seed, mode):
     f, starts, obs, mud = _world(seed)
