@@ -10,6 +10,12 @@ prints where the recording and the plots are.
 copied into ``OUT/secure``, a test PKI is written into ``OUT/secure/certs`` with its
 ``make-certs.sh`` (needs openssl), and the gateway and the UGVs connect to the router as
 clients with their own certificates and credentials.
+
+``--sitl [DIR]`` runs the same mission on real firmware: three ArduRover SITL instances
+(``DIR`` or ``$FIELDGW_SITL_DIR``: the folder holding ``ardurover`` and ``rover.parm``, or the
+one holding ``ardupilot-sitl/``), each in its own working directory under ``OUT/sitl``, on free
+instance numbers, homed on its UGV's start node, each driven by a ``fieldgw ugv-bridge``; the
+demo's clock is SITL's ``--sitl-speedup`` (docs/rover-bridge.md, "The demo on SITL").
 """
 
 from __future__ import annotations
@@ -49,10 +55,20 @@ def add_parser(sub: Any) -> None:
                    help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file")
     p.add_argument("--out", default="demo-out", metavar="DIR",
                    help="folder for the field, config, recordings and plots (default demo-out)")
-    p.add_argument("--speedup", type=float, default=6.0,
+    p.add_argument("--speedup", type=float, default=None,
                    help="clock acceleration: UGVs drive and machinery moves this much faster "
-                        "(default 6)")
-    p.add_argument("--timeout", type=float, default=110.0, help="give up after this many s")
+                        "(default 6; with --sitl: --sitl-speedup)")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="give up after this many s (default 110; with --sitl 60 + 600 / K)")
+    p.add_argument("--sitl", nargs="?", const="", default=None, metavar="DIR",
+                   help="the UGVs are ArduRover SITL rovers (real firmware), each driven by "
+                        "fieldgw ugv-bridge: DIR holds ardurover and rover.parm (default "
+                        "$FIELDGW_SITL_DIR)")
+    p.add_argument("--sitl-speedup", type=float, default=1.0, metavar="K",
+                   help="with --sitl: SITL's --speedup, and the demo's clock (1)")
+    p.add_argument("--sitl-model", choices=("rover-skid", "rover"), default="rover-skid",
+                   help="with --sitl: ArduRover's SITL model (rover-skid: skid steering, turns "
+                        "on the spot at the corners; rover: car-like)")
     p.add_argument("--route-budget", type=float, default=None, metavar="S",
                    help="OR-tools time for each route plan (planner.route_budget_s; "
                         "default: the config default, 2 s)")
@@ -79,11 +95,12 @@ def _free_port(kind: int) -> int:
 
 
 class _Child:
-    def __init__(self, name: str, cmd: list[str], log_path: Path) -> None:
+    def __init__(self, name: str, cmd: list[str], log_path: Path,
+                 cwd: Path | None = None) -> None:
         self.name = name
         self.log = log_path.open("w", encoding="utf-8")
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
-                                  start_new_session=True, bufsize=1)
+                                  start_new_session=True, bufsize=1, cwd=cwd)
         self.lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=self._pump, daemon=True).start()
 
@@ -271,6 +288,127 @@ def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+# -- --sitl: ArduRover SITL rovers, each with its bridge ------------------------------------
+
+#: ArduRover SITL parameters the demo sets (a file after ArduPilot's own defaults); the bridge
+#: judges arrival itself (--arrive-m), WP_RADIUS only matters for where ArduRover slows down
+_SITL_PARAMS = {"WP_RADIUS": 0.1}
+#: the bridges' arrival radius: below half the shortest link (1 m across the gaps between
+#: boxes), else a rover standing on a node is "at" its neighbour across the gap too, and the
+#: gateway plans it from where it is not (measured with 1 m: a rover sent into the tractor's
+#: lane, 0.13 m from it)
+_SITL_ARRIVE_M = 0.25
+#: the rovers' ground speed on their own clock (the paper's v0, 1 m/s; K m/s of wall time)
+_SITL_SPEED_MPS = 1.0
+
+
+def sitl_dir(arg: str) -> Path:
+    """The folder holding ``ardurover`` and ``rover.parm``: ``--sitl DIR``, else
+    ``$FIELDGW_SITL_DIR`` (either may be the folder above, holding ``ardupilot-sitl/``).
+    InputError (exit 2) when there is none or it has no executable ``ardurover``."""
+    raw = arg or os.environ.get("FIELDGW_SITL_DIR", "")
+    if not raw:
+        raise InputError("--sitl", "", "give the SITL folder (--sitl DIR) or set "
+                                       "FIELDGW_SITL_DIR")
+    d = Path(raw).expanduser()
+    if (d / "ardupilot-sitl").is_dir():
+        d = d / "ardupilot-sitl"
+    b = d / "ardurover"
+    if not (b.is_file() and os.access(b, os.X_OK)) or not (d / "rover.parm").is_file():
+        raise InputError("--sitl", str(d), "no executable ardurover and rover.parm there")
+    return d.resolve()
+
+
+def _port_free(port: int, kind: int) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def sitl_instances(count: int, first: int | None = None) -> list[int]:
+    """``count`` ArduPilot SITL instance numbers N whose ports (TCP 5760/5762/5763 + 10N, UDP
+    5501 + 10N and 9005 + 10N) are free now, from a random start (parallel runs rarely meet)."""
+    import random
+
+    start = random.randrange(10, 60) if first is None else first
+    found: list[int] = []
+    for n in [*range(start, 60), *range(1, start)]:
+        tcp = [5760 + 10 * n, 5762 + 10 * n, 5763 + 10 * n]
+        udp = [5501 + 10 * n, 9005 + 10 * n]
+        if all(_port_free(p, socket.SOCK_STREAM) for p in tcp) and \
+                all(_port_free(p, socket.SOCK_DGRAM) for p in udp):
+            found.append(n)
+            if len(found) == count:
+                return found
+    raise InputError("--sitl", "", "no free ArduPilot SITL instance numbers "
+                                   "(ports 5760 + 10N)")
+
+
+def _start_heading(f: Any, node: int) -> float:
+    """Compass heading (deg) from a start node toward its nearest neighbour along the
+    lattice (the rover stands facing along a lane, not across the rows)."""
+    x0, y0 = (float(v) for v in f.xy_m[node])
+    best, hdg = math.inf, 0.0
+    for x, y in f.xy_m:
+        dx, dy = float(x) - x0, float(y) - y0
+        d = math.hypot(dx, dy)
+        if 1e-6 < d < best and min(abs(dx), abs(dy)) < 1e-6:
+            best, hdg = d, math.degrees(math.atan2(dx, dy)) % 360.0
+    return hdg
+
+
+def _start_sitl_rovers(args: argparse.Namespace, f: Any, out: Path, logs: Path, z_ep: str,
+                       k: float, children: list[_Child], say: Any) -> list[_Child]:
+    """One ArduRover SITL per UGV, homed on its start node, and its bridge; returns the
+    bridges (the caller waits for their READY)."""
+    d = sitl_dir(args.sitl)
+    model = args.sitl_model
+    defaults = [str(d / "rover.parm")]
+    if model == "rover-skid":
+        if not (d / "rover-skid.parm").is_file():
+            raise InputError("--sitl", str(d), "no rover-skid.parm for --sitl-model rover-skid")
+        defaults.append(str(d / "rover-skid.parm"))
+    bridges = []
+    for u, s, n in zip(_UGVS, _STARTS, sitl_instances(len(_UGVS)), strict=True):
+        wd = out / "sitl" / u
+        wd.mkdir(parents=True, exist_ok=True)
+        parm = wd / "fieldgw.parm"
+        parm.write_text("".join(f"{name} {v}\n" for name, v in _SITL_PARAMS.items()),
+                        encoding="utf-8")
+        lat, lon = (float(v) for v in f.frame.to_geodetic(*f.xy_m[s]))
+        hdg = _start_heading(f, s)
+        # eeprom.bin and logs/ go to its working directory; --serial0 tcp:0: boot without
+        # waiting for a client (the bridge connects when it is up and reconnects until then)
+        c = _Child(f"{u} SITL", [str(d / "ardurover"), "-S", "--model", model, "--speedup",
+                                 f"{k:g}", "--defaults", ",".join([*defaults, str(parm)]),
+                                 f"-I{n}", "--sysid", "1",
+                                 "--home", f"{lat:.9f},{lon:.9f},0,{hdg:.0f}",
+                                 "--wipe", "--serial0", "tcp:0"],
+                   logs / f"{u}-sitl.log", cwd=wd)
+        children.append(c)
+        say(f"{u}: ArduRover SITL ({model}) instance {n} in {wd}, home on node {s} "
+            f"({lat:.7f}, {lon:.7f}, heading {hdg:.0f}); MAVLink SERIAL0 tcp:127.0.0.1:"
+            f"{5760 + 10 * n} (bridge), SERIAL1 tcp:127.0.0.1:{5762 + 10 * n} (free for a "
+            "ground station)")
+        b = _Child(f"{u} bridge", [sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", u,
+                                   "--field-id", "demo", "--mavlink",
+                                   f"tcp:127.0.0.1:{5760 + 10 * n}", "--zenoh-connect", z_ep,
+                                   "--speed-mps", f"{_SITL_SPEED_MPS:g}",
+                                   "--arrive-m", f"{_SITL_ARRIVE_M:g}",
+                                   # the rover's clock runs K times faster: its GCS failsafe
+                                   # sees K times fewer heartbeats; states as often per metre
+                                   "--heartbeat-hz", f"{min(50.0, max(1.0, 2 * k)):g}",
+                                   "--state-hz", f"{min(50.0, 10 * k):g}",
+                                   "--ready-timeout-s", f"{30 + 120 / k:g}"],
+                   logs / f"{u}-bridge.log")
+        children.append(b)
+        bridges.append(b)
+    return bridges
+
+
 def _exit_on_signal(signum: int, _frame: Any) -> None:
     """SIGTERM / SIGHUP: leave through the ``finally`` that stops every child (each runs in
     its own session, so nothing else would)."""
@@ -285,6 +423,26 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGHUP):
         with contextlib.suppress(ValueError, OSError):    # not the main thread
             signal.signal(sig, _exit_on_signal)
+    if args.sitl is not None:
+        k = args.sitl_speedup
+        if not (math.isfinite(k) and 0 < k <= 50):
+            raise InputError("--sitl-speedup", "", f"must be > 0 and <= 50, not {k}")
+        if args.speedup is not None and args.speedup != k:
+            raise InputError("--speedup", "", f"with --sitl the demo's clock is SITL's: give "
+                                              f"--sitl-speedup {args.speedup:g} instead")
+        if args.survey:
+            raise InputError("--sitl", "", "not with --survey (the rovers start on the "
+                                           "field file's start nodes)")
+        if args.secure:
+            raise InputError("--sitl", "", "not with --secure yet")
+        sitl_dir(args.sitl)               # fails early (exit 2) without the firmware
+        args.speedup = k
+        if args.timeout is None:
+            args.timeout = 60.0 + 600.0 / k
+    if args.speedup is None:
+        args.speedup = 6.0
+    if args.timeout is None:
+        args.timeout = 110.0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     f = grid_field(4, 4, 10, 2, 1, DEFAULT_ORIGIN)
@@ -313,6 +471,7 @@ ugv_speed_mps = {speed}
 max_ugv_speed_mps = {5.0 * args.speedup}
 ugv_turn_rate_dps = {90.0 * args.speedup}
 max_duration_s = {args.timeout}
+{"" if args.sitl is None else f"ugv_join_timeout_s = {min(600.0, 20 + 120 / args.speedup):g}"}
 obstacle_ttl_s = {max(3.0 / args.speedup, 0.6)}
 max_obstacle_speed_mps = {15.0 * args.speedup}
 replan_period_s = 0.2
@@ -358,7 +517,12 @@ dir = "runs"
         children.append(gw)
         gw.wait_line("READY", 30)
         ugv_children = []
+        if args.sitl is not None:
+            ugv_children = _start_sitl_rovers(args, f, out, logs, z_ep, args.speedup,
+                                              children, say)
         for u, s in zip(_UGVS, _STARTS, strict=True):
+            if args.sitl is not None:
+                break
             zflags = ["--zenoh-connect", z_ep]
             if sec is not None:
                 zflags += ["--zenoh-mode", "client", "--zenoh-config", str(sec / f"{u}.json5")]
@@ -374,8 +538,11 @@ dir = "runs"
             children.append(c)
             ugv_children.append(c)
         for c in ugv_children:
-            c.wait_line("READY", 30)
-        say("3 mock UGVs up; starting the mock UAV")
+            # SITL: GPS fix and EKF first (about 45 s of the rover's clock), then GUIDED, ARM
+            c.wait_line("READY", 30 if args.sitl is None else 60 + 120 / args.speedup)
+        say("3 mock UGVs up; starting the mock UAV" if args.sitl is None else
+            f"3 ArduRover SITL rovers ready (GUIDED, armed; speedup {args.speedup:g}); "
+            "starting the mock UAV")
         uav = _Child("uav", py + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav_port}",
                                   "--field", str(out / "field.geojson"), "--scenario", scen_arg,
                                   "--time-scale", str(args.speedup),

@@ -117,6 +117,12 @@ class BridgeOptions:
     request_streams: bool = True     # SET_MESSAGE_INTERVAL for the streams bring-up needs
     turn_radius_m: float = 0.0       # the vehicle's minimum turning radius (0: on the spot)
     lane_half_width_m: float = 0.5   # room each side of a lattice line (plants beyond)
+    #: a waypoint that turns by more than ``corner_deg`` from the leg being driven goes to the
+    #: autopilot only once the rover is within ``corner_m`` of the leg's end (or has stopped
+    #: within ``arrive_m`` of it): the node is reported at ``arrive_m``, but the turn is made
+    #: at the node, not 1 m before it across the plants (0: at once, as before)
+    corner_m: float = 0.25
+    corner_deg: float = 20.0
 
 
 class RoverBridge:
@@ -178,6 +184,8 @@ class RoverBridge:
         self._commanding = False         # our own command in flight: HEARTBEATs not judged
         self._given = False              # a person gave it back (SIGUSR1): take it as it is
         self._retry: tuple[Waypoint, float] | None = None   # a waypoint refused for now
+        self._corner: tuple[Waypoint, float] | None = None  # waiting for the leg's end
+        self._leg: Waypoint | None = None    # the last waypoint driven (reported or not)
         self._takeover: str | None = None
         self.target: Waypoint | None = None
         self.node: int | None = None
@@ -465,7 +473,7 @@ class RoverBridge:
         """The rover is gone (heartbeat lost, link closed) or rebooted."""
         log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
-        self._retry = None
+        self._retry = self._corner = self._leg = None
         self._bringup_t = time.monotonic()      # the ready timeout counts again
         self.unavailable = False
         self._set_phase(CONNECTING, why)
@@ -550,7 +558,7 @@ class RoverBridge:
     def _ready(self, now: float) -> None:
         self.ready_s = now - self._bringup_t
         self.holding, self.target, self.node = False, None, None
-        self._sp, self._retry = None, None
+        self._sp, self._retry, self._corner, self._leg = None, None, None, None
         self._px4_mode = self.mode if self.px4 and self._known() else None
         self._takeover = None
         with self._wps.mutex:               # waypoints sent before it was ready are void
@@ -573,7 +581,7 @@ class RoverBridge:
                     "SIGUSR1)", self.opts.ugv, why)
         self.counters["taken_over"] += 1
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
-        self._retry = None
+        self._retry = self._corner = self._leg = None
         with self._wps.mutex:
             self._wps.queue.clear()
         self._set_phase(MANUAL, why)
@@ -795,6 +803,7 @@ class RoverBridge:
         ok, _ = self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD)
         if ok:
             self.holding, self.target, self._sp = True, None, None
+            self._corner = self._leg = None
 
     def _turn_refused(self, wp: Waypoint) -> str | None:
         """The move to ``wp`` needs a turn this vehicle cannot make inside the lane
@@ -812,10 +821,49 @@ class RoverBridge:
         return turn_refusal(self.opts.turn_radius_m, self.opts.lane_half_width_m,
                             msg.hdg / 100.0, bearing)
 
+    def _xy(self, lat: float, lon: float) -> tuple[float, float]:
+        assert self._frame is not None
+        x, y = self._frame.to_enu(lat, lon)
+        return float(x), float(y)
+
+    def _at_corner(self, wp: Waypoint) -> bool:
+        """May ``wp`` go to the autopilot now? Not while the rover, still on its way to the
+        end of the leg it drives (``_leg``, maybe already reported at ``arrive_m``), would
+        turn toward ``wp`` by more than ``corner_deg`` before that end: it would cut the corner
+        (ArduRover drives a GUIDED target straight from where it is). Yes once it is within
+        ``corner_m`` of the leg's end, or stopped within ``arrive_m`` of it. A reversal (back
+        along the leg, as when the gateway sends it away from machinery) goes at once."""
+        leg, msg = self._leg, self._pos
+        if self.opts.corner_m <= 0 or leg is None or msg is None or self._frame is None:
+            return True
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        ex, ey = self._xy(leg.lat, leg.lon)
+        tx, ty = self._xy(wp.lat, wp.lon)
+        left = math.hypot(ex - x, ey - y)
+        if left <= self.opts.corner_m or math.hypot(tx - ex, ty - ey) < 1e-3:
+            return True
+        if left <= self.opts.arrive_m and math.hypot(msg.vx, msg.vy) < 10:   # cm/s: stopped
+            return True
+        turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - math.atan2(ex - x, ey - y))
+                    + 180.0) % 360.0 - 180.0)
+        # straight on, or back along the same line (the gateway sending it away from
+        # machinery: never delayed), stays on the lattice line
+        return turn <= self.opts.corner_deg or turn >= 180.0 - self.opts.corner_deg
+
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
+            self._corner = None
             self._hold()
             return
+        if not self._at_corner(wp):
+            if self._corner is None or self._corner[0] is not wp:
+                self._corner = (wp, time.monotonic())
+                self.counters["corner_waits"] += 1
+            if time.monotonic() - self._corner[1] < 10.0:
+                return                     # sent from _ready_step once at the corner
+            log.warning("UGV %s: not at the corner 10 s after the next waypoint came: "
+                        "driving it", self.opts.ugv)
+        self._corner = None
         refused = self._turn_refused(wp)
         if refused is not None:
             why = f"waypoint to node {wp.node} refused: {refused}"
@@ -842,7 +890,7 @@ class RoverBridge:
             return
         self._retry = None
         self.counters["waypoints_driven"] += 1
-        self.holding, self.target, self.node = False, wp, None
+        self.holding, self.target, self.node, self._leg = False, wp, None, wp
         if self.opts.use_reposition and not self.px4:
             self.mode = GUIDED           # DO_REPOSITION switched it to GUIDED itself
         self._change_speed()
@@ -860,7 +908,7 @@ class RoverBridge:
             self._gateway_lost.clear()
             with self._wps.mutex:     # waypoints sent before it went are void
                 self._wps.queue.clear()
-            self._retry = None
+            self._retry = self._corner = None
             log.warning("gateway gone: holding the rover until the next waypoint")
             self.counters["gateway_lost_hold"] += 1
             self._hold()
@@ -868,10 +916,13 @@ class RoverBridge:
         try:
             wp = self._wps.get_nowait()
         except queue.Empty:
+            if self._corner is not None:
+                self._apply(self._corner[0])   # at the corner yet?
+                return
             if self._retry is None or time.monotonic() < self._retry[1]:
                 return
             wp = self._retry[0]
-        self._retry = None
+        self._retry = self._corner = None
         while not self._wps.empty():   # only the newest waypoint matters
             wp = self._wps.get_nowait()
         self._apply(wp)
