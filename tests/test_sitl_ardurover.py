@@ -623,9 +623,11 @@ def test_the_gateway_shares_the_cells_of_a_rover_taken_in_manual(rig: Rig, tmp_p
         def log_has(text: str) -> bool:
             return text in gw.stderr_text()
 
-        assert wait_for(lambda: log_has("ugv1 joined"), 15), gw.stderr_text()[-2000:]
-        assert wait_for(lambda: re.search(r"step \d+: .*ugv1->", gw.stderr_text()), 15), \
-            gw.stderr_text()[-2000:]
+        # (generous: with the suite's other missions on the cores the rover's first states
+        # come late; alone it is planned within 2 s)
+        assert wait_for(lambda: log_has("ugv1 joined"), 30), gw.stderr_text()[-2000:]
+        assert wait_for(lambda: re.search(r"step \d+: .*ugv1->", gw.stderr_text()), 45), \
+            gw.stderr_text()[-4000:]
         t_take = time.monotonic()
         obs.set_mode(MANUAL)
         # the state with the reason and the token's drop come on two channels: either first
