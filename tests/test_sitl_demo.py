@@ -18,11 +18,10 @@ distance while real rovers miss it); the others reported beside issue #15's targ
 over plants, cross-track p95 <= 0.5 m). About 60 s (bring-up 9 s; a mission that stalls
 near the tractor ends at the demo's timeout, 180 s at speedup 5).
 
-Marked ``sitl_demo`` and left out of the default suite and of ``.ci/run``
-(``pytest -m sitl_demo`` runs it): the mission on real rovers still stalls at 89-97 % in
+Marked ``sitl_unstable`` and left out of the default suite and of ``.ci/run``
+(``pytest -m sitl_unstable`` runs it): the mission on real rovers still stalls at 89-97 % in
 some runs, and the rovers come closer than 1 m to the tractor (both open in issue #15). The
-real-firmware tests that CI runs are tests/test_sitl_ardurover.py, test_sitl_px4_rover.py and
-test_sitl_uav.py.
+real-firmware tests that CI runs are tests/test_sitl_ardurover.py and test_sitl_uav.py.
 """
 
 from __future__ import annotations
@@ -128,7 +127,7 @@ def figures(rec_path: Path, field_path: Path) -> dict[str, Any]:
             "states": {u: len(v) for u, v in paths.items()}}
 
 
-@pytest.mark.sitl_demo
+@pytest.mark.sitl_unstable
 @pytest.mark.timeout(240)
 def test_demo_on_three_ardurover_sitl_rovers_covers_the_field_safely(tmp_path: Path) -> None:
     sitl = _sitl_dir()
