@@ -631,6 +631,8 @@ _plain = st.recursive(
 
 @settings(max_examples=300, deadline=None)
 @given(st.dictionaries(st.text(max_size=10), _plain, max_size=4))
+@example({"0\n": {}})            # found by the random profile: a key ending in a newline
+@example({"0\n": []})
 def test_toml_writer_round_trips_any_plain_table(table):
     """The hand-written writer against tomllib: any keys, any strings, any finite float."""
     from gateway.config.toml_out import toml_table

@@ -24,11 +24,12 @@ def toml_table(name: str, vals: Mapping[str, Any]) -> list[str]:
     return out
 
 
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 
 
 def _key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else _string(k)
+    # fullmatch: "$" would also match before a trailing newline ("0\n" left bare)
+    return k if _BARE_KEY.fullmatch(k) else _string(k)
 
 
 def _string(s: str) -> str:
