@@ -17,6 +17,9 @@ Channels (docs/mcap.md):
   channel metadata ``zenoh_key`` and ``direction``.
 - ``/viz/field``, ``/viz/obstacles``: ``json``, schema ``foxglove.GeoJSON`` (jsonschema).
 - ``/viz/ugv/<ugv>``: ``json``, schema ``foxglove.LocationFix`` (jsonschema).
+- ROS 2 topics of the robots the gateway hosts (``/ugv1/goal_pose``, ``/ugv1/odom``...,
+  :meth:`Recorder.write_ros2`): ``cdr``, schema ``pkg/msg/Type`` (``ros2msg``), as
+  rosbag2 writes them (:func:`adapters.ros2_record.ros2_channel`).
 
 Metadata ``mission`` holds the caller's mission dict plus versions; ``resumed_from`` (see
 :meth:`Recorder.link_previous`) names the recording a resumed run continues.
@@ -57,6 +60,7 @@ from adapters.topics import (
     TOPIC_VIZ_FIELD,
     TOPIC_VIZ_OBSTACLES,
     VIZ_UGV_PREFIX,
+    is_gateway_topic,
     viz_ugv_topic,
     zenoh_topic,
 )
@@ -304,6 +308,8 @@ class Recorder:
         self._declared: dict[str, Any] = dict(EVENT_TOPICS)
         self._zenoh: dict[tuple[str, str], int] = {}
         self._viz_ugv: dict[str, int] = {}
+        self._ros2: dict[tuple[str, str, str], int] = {}
+        self._ros2_schemas: dict[str, int] = {}
         self._timer: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._mavlink = self._channel(TOPIC_MAVLINK, "mavlink", 0,
@@ -436,7 +442,7 @@ class Recorder:
         return cid
 
     # ------------------------------------------------------------------ writing
-    def _add(self, cid: int, t_ns: int, data: bytes) -> None:
+    def _add(self, cid: int, t_ns: int, data: bytes, publish_ns: int | None = None) -> None:
         if not self._open or self._failed:
             if self._unreported and self._error is not None:
                 self._unreported = False        # found by the timer: tell the next caller
@@ -449,7 +455,8 @@ class Recorder:
             return
         seq = self._counts[cid]
         try:
-            self._writer.add_message(cid, t_ns, data, t_ns, seq)
+            self._writer.add_message(cid, t_ns, data, t_ns if publish_ns is None else publish_ns,
+                                     seq)
         except OSError as e:
             raise self._fail(e) from e
         self._counts[cid] = seq + 1
@@ -525,6 +532,41 @@ class Recorder:
                                 {"zenoh_key": key, "direction": direction})
             self._zenoh[(direction, key)] = cid
         self._add(cid, t_ns, payload if isinstance(payload, bytes) else bytes(payload))
+
+    def write_ros2(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
+                   log_time_ns: int, publish_time_ns: int) -> None:
+        """Record one ROS 2 sample sent (``"out"``) or received (``"in"``) on ``topic`` (the
+        ROS name, ``/ugv1/odom``), CDR payload byte for byte, as rosbag2 does: schema
+        ``typename`` in ``ros2msg``, message encoding ``cdr``, ``publish_time`` the
+        publisher's source timestamp. Channel metadata ``zenoh_key``, ``direction``,
+        ``type_hash``.
+
+        Raises
+        ------
+        EncodeError
+            ``topic`` lies among the gateway's own channels (``/planner/...``, ``/zenoh/...``),
+            or ``direction`` is not ``in``/``out``.
+        """
+        ck = (topic, direction, typename)
+        cid = self._ros2.get(ck)
+        if cid is None:
+            if is_gateway_topic(topic):
+                raise EncodeError(f"ROS 2 topic {topic}: the gateway's own channels start "
+                                  f"with /{topic.strip('/').split('/')[0]}")
+            # rosbags is imported only by a gateway that hosts ROS 2 robots
+            from adapters.ros2_record import ros2_channel
+
+            ch = ros2_channel(topic, typename, direction, key)
+            sid = self._ros2_schemas.get(typename)
+            if sid is None:
+                sid = self._writer.register_schema(name=ch.schema_name,
+                                                   encoding=ch.schema_encoding,
+                                                   data=ch.schema_data)
+                self._ros2_schemas[typename] = sid
+            cid = self._channel(topic, ch.message_encoding, sid, ch.metadata)
+            self._ros2[ck] = cid
+        self._add(cid, log_time_ns, payload if isinstance(payload, bytes) else bytes(payload),
+                  publish_time_ns)
 
     def write_viz_field(self, geojson: Mapping[str, Any] | str, t_ns: int) -> None:
         """Record the field (rows, mud, paths...) as a ``foxglove.GeoJSON`` on ``/viz/field``."""

@@ -1,7 +1,12 @@
 """Record the ROS 2 traffic of the ROS 2 bridge to MCAP, as ``ros2 bag`` would (docs/ros2.md).
 
-One file ``ros2-bridge-YYYYmmdd-HHMMSS.mcap`` (UTC; ``-1``, ``-2``... when taken), profile
-``ros2``, one channel per ROS topic and direction: the topic name as ROS names it
+:func:`ros2_channel` describes one ROS 2 channel (schema and channel fields); the mission's
+own recorder (:meth:`adapters.mcap_record.Recorder.write_ros2`, the ROS 2 robots the gateway
+hosts itself) and :class:`Ros2Recorder` (the standalone ``fieldgw ros2-bridge``) both use it,
+so the two files carry the same channels.
+
+:class:`Ros2Recorder` writes one file ``ros2-bridge-YYYYmmdd-HHMMSS.mcap`` (UTC; ``-1``,
+``-2``... when taken), profile ``ros2``, one channel per ROS topic and direction: the topic name as ROS names it
 (``/ugv1/odom``), message encoding ``cdr``, schema encoding ``ros2msg`` named
 ``pkg/msg/Type`` with the full definition (rosbags' ``generate_msgdef``), so Foxglove,
 ``ros2 bag`` (rosbag2_storage_mcap) and rosbags read it. Each message is the sample's payload
@@ -20,15 +25,59 @@ from __future__ import annotations
 import os
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 from mcap.writer import CompressionType, Writer
 
-from adapters.errors import RecordingError
+from adapters.errors import EncodeError, RecordingError
 from adapters.ros2_wire import message_definition, ros_type
 
-__all__ = ["Ros2Recorder"]
+__all__ = ["Ros2Recorder", "Ros2Channel", "ros2_channel", "ROS2_SCHEMA_ENCODING",
+           "CDR_ENCODING"]
+
+ROS2_SCHEMA_ENCODING = "ros2msg"
+CDR_ENCODING = "cdr"
+
+
+@dataclass(frozen=True)
+class Ros2Channel:
+    """What an MCAP channel of one ROS 2 topic holds, as rosbag2_storage_mcap writes it.
+
+    Attributes
+    ----------
+    topic : str
+        The ROS topic, fully qualified (``/ugv1/odom``).
+    schema_name : str
+        ``pkg/msg/Type``.
+    schema_data : bytes
+        The ``ros2msg`` text with its dependencies (``===...`` / ``MSG: pkg/Type`` blocks).
+    metadata : dict of str to str
+        ``zenoh_key``, ``direction`` (``in``/``out``), ``type_hash`` (RIHS01).
+    """
+
+    topic: str
+    schema_name: str
+    schema_data: bytes
+    metadata: dict[str, str]
+    schema_encoding: str = ROS2_SCHEMA_ENCODING
+    message_encoding: str = CDR_ENCODING
+
+
+def ros2_channel(topic: str, typename: str, direction: str, key: str) -> Ros2Channel:
+    """The channel of ROS topic ``topic`` carrying ``typename`` in ``direction``, seen on
+    Zenoh key ``key``.
+
+    >>> c = ros2_channel("/ugv1/odom", "nav_msgs/msg/Odometry", "in", "0/ugv1/odom/x/y")
+    >>> c.schema_name, c.schema_encoding, c.message_encoding, c.metadata["direction"]
+    ('nav_msgs/msg/Odometry', 'ros2msg', 'cdr', 'in')
+    """
+    if direction not in ("in", "out"):
+        raise EncodeError(f"ROS 2 direction must be 'in' or 'out', not {direction!r}")
+    return Ros2Channel(topic, typename, message_definition(typename).encode(),
+                       {"zenoh_key": key, "direction": direction,
+                        "type_hash": ros_type(typename).hash})
 
 
 def _create(folder: Path, t_ns: int) -> tuple[Path, IO[bytes]]:
@@ -93,16 +142,15 @@ class Ros2Recorder:
         ck = (topic, direction)
         cid = self._channels.get(ck)
         if cid is None:
+            ch = ros2_channel(topic, typename, direction, key)
             sid = self._schemas.get(typename)
             if sid is None:
                 sid = self._writer.register_schema(
-                    name=typename, encoding="ros2msg",
-                    data=message_definition(typename).encode())
+                    name=ch.schema_name, encoding=ch.schema_encoding, data=ch.schema_data)
                 self._schemas[typename] = sid
             cid = self._writer.register_channel(
-                topic=topic, message_encoding="cdr", schema_id=sid,
-                metadata={"zenoh_key": key, "direction": direction,
-                          "type_hash": ros_type(typename).hash})
+                topic=topic, message_encoding=ch.message_encoding, schema_id=sid,
+                metadata=ch.metadata)
             self._channels[ck] = cid
         return cid
 

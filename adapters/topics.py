@@ -52,6 +52,8 @@ __all__ = [
     "ugv_state_topic",
     "ugv_alive_topic",
     "ugv_waypoint_topic",
+    "GATEWAY_TOPIC_ROOTS",
+    "is_gateway_topic",
     # Zenoh keys
     "KEY_ROOT",
     "UgvKeyKind",
@@ -100,6 +102,23 @@ ATTACHMENT_FIELD = "field.geojson"
 """Name of the attachment holding the mission's field file."""
 METADATA_MISSION = "mission"
 METADATA_RESUMED_FROM = "resumed_from"
+
+
+GATEWAY_TOPIC_ROOTS = frozenset(t.split("/")[1] for t in (
+    TOPIC_MAVLINK, TOPIC_UAV_STATE, TOPIC_OBSTACLES, TOPIC_TERRAIN, TOPIC_ROWS, TOPIC_HOTSPOTS,
+    TOPIC_PLANNER_STEP, TOPIC_PLANNER_ROUTES, TOPIC_GATEWAY_EVENTS, TOPIC_SURVEY_STATUS,
+    TOPIC_VIZ_FIELD, VIZ_UGV_PREFIX, ZENOH_PREFIX))
+"""First names of the gateway's own channels (``mavlink``, ``planner``, ``zenoh``...): a ROS 2
+topic recorded in the same file (``/ugv1/odom``) may not start with one."""
+
+
+def is_gateway_topic(topic: str) -> bool:
+    """Whether ``topic`` lies among the gateway's own channels (a ROS topic must not).
+
+    >>> is_gateway_topic("/planner/step"), is_gateway_topic("/zenoh/x"), is_gateway_topic("/ugv1/odom")
+    (True, True, False)
+    """
+    return topic.strip("/").split("/")[0] in GATEWAY_TOPIC_ROOTS
 
 
 def zenoh_topic(direction: str, key: str) -> str:

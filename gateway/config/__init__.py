@@ -31,6 +31,7 @@ from gateway.config.schema import (
     MissionSection,
     PlannerSection,
     RecordSection,
+    Ros2Section,
     ZenohSection,
     ZenohTls,
     ZenohUsrpwd,
@@ -39,5 +40,5 @@ from gateway.config.schema import (
 
 __all__ = ["MissionConfig", "load_config", "parse_config", "render_config", "DEFAULTS",
            "ConfigFile", "MissionSection", "PlannerSection", "GatewaySection", "MavlinkSection",
-           "ZenohSection", "ZenohTls", "ZenohUsrpwd", "RecordSection", "SECTIONS", "SUBSECTIONS",
-           "params_from_recording", "MAX_CONFIG_BYTES", "key_reference"]
+           "ZenohSection", "ZenohTls", "ZenohUsrpwd", "RecordSection", "Ros2Section", "SECTIONS",
+           "SUBSECTIONS", "params_from_recording", "MAX_CONFIG_BYTES", "key_reference"]

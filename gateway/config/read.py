@@ -34,6 +34,7 @@ from gateway.config.schema import (
     MissionSection,
     PlannerSection,
     RecordSection,
+    Ros2Section,
     ZenohSection,
     describe_type,
     fields_at,
@@ -74,6 +75,7 @@ class MissionConfig:
     mission: MissionSection
     planner: PlannerSection
     record: RecordSection
+    ros2: Ros2Section
 
     @property
     def coverage(self) -> str:
@@ -308,6 +310,7 @@ def _build(cf: ConfigFile, source: str, base_dir: Path, check_files: bool) -> Mi
             probe = probe.parent
         if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
             raise bad("record.dir", f"{probe} is not a folder this user can write to")
+    ros2 = _check_ros2(cf, bad)
     params = _params(cf, source)
     for k in DERIVED_KEYS:
         given = getattr(cf.planner, k)
@@ -322,7 +325,87 @@ def _build(cf: ConfigFile, source: str, base_dir: Path, check_files: bool) -> Mi
         starts=tuple(m.starts), mode=m.mode,
         origin=(m.origin[0], m.origin[1]) if m.origin else None, params=params,
         gateway=g, mavlink=mv, zenoh=cf.zenoh, record_dir=rdir, mission=m,
-        planner=cf.planner, record=rec)
+        planner=cf.planner, record=rec, ros2=ros2)
+
+
+_ROS_NODE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_FRAME_ID = re.compile(r"[A-Za-z0-9_./\-]+")
+
+
+def _check_ros2(cf: ConfigFile, bad: Any) -> Ros2Section:
+    """``[ros2]`` (docs/ros2.md): names, robots, origin, endpoints; an unset ``domain_id`` of
+    a section with robots becomes ``$ROS_DOMAIN_ID`` (else 0), so the recording says it."""
+    r = cf.ros2
+    if r == Ros2Section():
+        return r
+    from adapters.errors import AdapterError
+    from adapters.ros2_wire import check_namespace, qualify
+    from adapters.topics import is_gateway_topic
+    from adapters.zenoh_payloads import check_id
+    from gateway.config.checks import check_endpoint
+
+    def ros_name(key: str, v: str) -> str:
+        try:
+            return check_namespace(v)
+        except AdapterError as e:
+            raise bad(f"ros2.{key}", str(e)) from None
+
+    ros_name("node_namespace", r.node_namespace)
+    if not _ROS_NODE_NAME.fullmatch(r.node_name):
+        raise bad("ros2.node_name", f"{r.node_name!r} is not a ROS node name (letters, digits "
+                  "and _, not starting with a digit)")
+    for k in ("goal_topic", "odom_topic", "fix_topic"):
+        ros_name(k, getattr(r, k))
+    if not _FRAME_ID.fullmatch(r.map_frame):
+        raise bad("ros2.map_frame", f"{r.map_frame!r} is not a frame id (letters, digits, "
+                  "_ . / -)")
+    o = r.map_origin
+    if o and not (len(o) in (2, 3) and all(math.isfinite(v) for v in o)
+                  and -90 <= o[0] <= 90 and -180 <= o[1] <= 180):
+        raise bad("ros2.map_origin", f"must be [lat, lon] or [lat, lon, alt] (degrees, "
+                  f"metres), not {show_value(o)}")
+    for i, ep in enumerate(r.connect):
+        problem = check_endpoint(ep, listening=False)
+        if problem:
+            raise bad(f"ros2.connect[{i}]", problem)
+    for i, ep in enumerate(r.listen):
+        problem = check_endpoint(ep, listening=True)
+        if problem:
+            raise bad(f"ros2.listen[{i}]", problem)
+    ugvs, namespaces, topics = set(), set(), set()
+    for i, spec in enumerate(r.robots):
+        ugv, _, ns = spec.partition("=")
+        try:
+            check_id(ugv, "UGV id")
+        except AdapterError as e:
+            raise bad(f"ros2.robots[{i}]", f"{spec!r}: {e}") from None
+        if ugv not in cf.mission.ugvs:
+            raise bad(f"ros2.robots[{i}]", f"UGV {ugv!r} is not one of mission.ugvs")
+        ns = ros_name(f"robots[{i}]", ns or f"/{ugv}")
+        if ugv in ugvs or ns in namespaces:
+            raise bad(f"ros2.robots[{i}]", f"{spec!r}: each UGV and namespace once")
+        ugvs.add(ugv)
+        namespaces.add(ns)
+        for t in (r.goal_topic, r.odom_topic, r.fix_topic):
+            topic = qualify(ns, t)
+            if is_gateway_topic(topic):
+                raise bad(f"ros2.robots[{i}]", f"{spec!r}: its topic {topic} would be among "
+                          f"the recording's own channels (/{topic.strip('/').split('/')[0]}/...)")
+            if topic in topics:
+                raise bad(f"ros2.robots[{i}]", f"{spec!r}: two robots on one topic {topic}")
+            topics.add(topic)
+    if not r.robots:
+        return r
+    if not o:
+        raise bad("ros2.map_origin", "required with ros2.robots: [lat, lon] or "
+                  "[lat, lon, alt] of the robots' map frame")
+    if r.domain_id is UNSET:
+        env = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        if env and not (env.isdigit() and int(env) <= 232):
+            raise bad("ros2.domain_id", f"unset, and $ROS_DOMAIN_ID is {show_value(env)}: "
+                      "must be a whole number 0..232")
+        r = msgspec.structs.replace(r, domain_id=int(env) if env else 0)
+    return r
 
 
 def _rel(p: str, base_dir: Path) -> Path:
@@ -367,7 +450,8 @@ def _effective_doc(cfg: MissionConfig) -> dict[str, dict[str, Any]]:
             "gateway": msgspec.to_builtins(cfg.gateway),
             "mavlink": msgspec.to_builtins(cfg.mavlink),
             "zenoh": msgspec.to_builtins(cfg.zenoh),
-            "record": msgspec.to_builtins(cfg.record)}
+            "record": msgspec.to_builtins(cfg.record),
+            "ros2": msgspec.to_builtins(cfg.ros2)}
 
 
 def render_config(cfg: MissionConfig) -> str:

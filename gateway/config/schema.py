@@ -23,8 +23,8 @@ from gateway.config.toml_out import toml_value
 from planner.model import Params
 
 __all__ = ["Section", "MissionSection", "PlannerSection", "GatewaySection", "MavlinkSection",
-           "ZenohSection", "ZenohTls", "ZenohUsrpwd", "RecordSection", "ConfigFile", "SECTIONS",
-           "SUBSECTIONS", "DEFAULTS", "PLANNER_ALIASES", "DERIVED_KEYS", "PARAM_KEYS",
+           "ZenohSection", "ZenohTls", "ZenohUsrpwd", "RecordSection", "Ros2Section",
+           "ConfigFile", "SECTIONS", "SUBSECTIONS", "DEFAULTS", "PLANNER_ALIASES", "DERIVED_KEYS", "PARAM_KEYS",
            "MAX_CONFIG_BYTES", "strip_type", "type_meta", "type_at", "fields_at",
            "describe_type", "key_reference", "show_value"]
 
@@ -301,6 +301,56 @@ class RecordSection(Section, frozen=True, kw_only=True, forbid_unknown_fields=Tr
             "`continue` the mission unrecorded"))] = "hold"
 
 
+_RosName = Annotated[str, Meta(max_length=256)]
+
+
+class Ros2Section(Section, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """``[ros2]``: ROS 2 robots (Nav2 over rmw_zenoh) the gateway drives itself (docs/ros2.md)."""
+
+    robots: Annotated[list[Annotated[str, Meta(max_length=512)]], Meta(
+        max_length=100, extra=_unit(
+            "", "the ROS 2 robots, each `UGV` or `UGV=/namespace` (namespace default `/UGV`); "
+                "each UGV is one of `mission.ugvs`; empty: none"))] = []
+    map_origin: Annotated[list[float], Meta(max_length=3, extra=_unit(
+        "deg, m", "`[lat, lon]` or `[lat, lon, alt]` of the robots' `map` frame (WGS84, "
+                  "ellipsoidal metres); required with `robots`"))] = []
+    domain_id: Annotated[int, Meta(ge=0, le=232, extra=_unit(
+        "", "the ROS domain; unset: `$ROS_DOMAIN_ID`, else 0 (the recording holds the value "
+            "used)"))] | UnsetType = UNSET
+    node_name: Annotated[_RosName, Meta(min_length=1, extra=_unit(
+        "", "the gateway's node in the robots' ROS graph"))] = "fieldgw_gateway"
+    node_namespace: Annotated[_RosName, Meta(extra=_unit(
+        "", "its namespace"))] = "/"
+    goal_topic: Annotated[_RosName, Meta(min_length=1, extra=_unit(
+        "", "Nav2 goals (geometry_msgs/msg/PoseStamped), relative to each robot's namespace "
+            "(a name starting with `/` as it is)"))] = "goal_pose"
+    odom_topic: Annotated[_RosName, Meta(min_length=1, extra=_unit(
+        "", "odometry (nav_msgs/msg/Odometry), relative as `goal_topic`"))] = "odom"
+    fix_topic: Annotated[_RosName, Meta(min_length=1, extra=_unit(
+        "", "GNSS fix (sensor_msgs/msg/NavSatFix), relative as `goal_topic`"))] = "fix"
+    map_frame: Annotated[_RosName, Meta(min_length=1, extra=_unit(
+        "", "the goals' frame (Nav2's global frame)"))] = "map"
+    odom_yaw_deg: Annotated[float, Meta(ge=-360, le=360, extra=_unit(
+        "deg", "yaw of the robots' `odom` frame in `map`, for odometry not given in "
+               "`map`"))] = 0.0
+    arrive_m: Annotated[float, Meta(gt=0, le=100, extra=_unit(
+        "m", "a waypoint is reached when the odometry is this close"))] = 0.5
+    odom_timeout_s: Annotated[float, Meta(gt=0, le=3600, extra=_unit(
+        "s", "odometry older than this: the robot is lost"))] = 1.0
+    rate_hz: Annotated[float, Meta(gt=0, le=100, extra=_unit(
+        "Hz", "UGV states per second per robot"))] = 10.0
+    mode: Annotated[Literal["peer", "client"], Meta(extra=_unit(
+        "", "the ROS side's Zenoh session: `peer` as rmw_zenoh's, or `client` (all through "
+            "the router)"))] = "peer"
+    connect: Annotated[_Endpoints, Meta(min_length=1, extra=_unit(
+        "endpoints", "the robots' Zenoh router (`rmw_zenohd`)"))] = msgspec.field(
+        default_factory=lambda: ["tcp/localhost:7447"])
+    listen: Annotated[_Endpoints, Meta(extra=_unit(
+        "endpoints", "peer mode: where the ROS side listens, as rmw_zenoh's "
+                     "`tcp/localhost:0`"))] = msgspec.field(
+        default_factory=lambda: ["tcp/127.0.0.1:0"])
+
+
 class ConfigFile(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The whole file: one table per section, each optional."""
 
@@ -310,11 +360,13 @@ class ConfigFile(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     mavlink: MavlinkSection = msgspec.field(default_factory=MavlinkSection)
     zenoh: ZenohSection = msgspec.field(default_factory=ZenohSection)
     record: RecordSection = msgspec.field(default_factory=RecordSection)
+    ros2: Ros2Section = msgspec.field(default_factory=Ros2Section)
 
 
 SECTIONS: dict[str, type[Section]] = {
     "mission": MissionSection, "planner": PlannerSection, "gateway": GatewaySection,
-    "mavlink": MavlinkSection, "zenoh": ZenohSection, "record": RecordSection}
+    "mavlink": MavlinkSection, "zenoh": ZenohSection, "record": RecordSection,
+    "ros2": Ros2Section}
 SUBSECTIONS: dict[str, type[Section]] = {"zenoh.tls": ZenohTls, "zenoh.usrpwd": ZenohUsrpwd}
 
 #: The defaults of every section, as plain values (what ``--print-config`` prints untouched).

@@ -24,9 +24,11 @@ are ``no_attachment``, ``bad_attachment``, ``bad_cdr``, ``nan``, ``out_of_range`
 ``too_large``; nothing else changes. Tokens of the robots' namespaces in another domain, and
 publishers of their topics with another type hash, are logged once each.
 
-The ROS 2 traffic (goals out, accepted odometry and fixes in) is recorded to the bridge's own
-MCAP file (:class:`adapters.ros2_record.Ros2Recorder`) when a recording folder is given; the
-gateway records the fieldgw side as always.
+The ROS 2 traffic (goals out, accepted odometry and fixes in) goes to a :class:`RecordSink`:
+in the gateway that hosts the robots itself (:mod:`gateway.ros2.hosted`), the mission's own
+recording; in the standalone ``fieldgw ros2-bridge``, the bridge's own MCAP file
+(:class:`adapters.ros2_record.Ros2Recorder`) when a recording folder is given. The gateway
+records the fieldgw side (waypoints, states, tokens) as for every UGV.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -74,13 +76,21 @@ from adapters.ugv_link import RateLimitedLog, UgvEndpoint
 from adapters.zenoh_payloads import Waypoint, check_id
 from planner.geo import LocalFrame
 
-__all__ = ["RosNode", "RosPublisher", "Ros2BridgeOptions", "Ros2Bridge"]
+__all__ = ["RosNode", "RosPublisher", "Ros2BridgeOptions", "Ros2Bridge", "RecordSink"]
 
 log = logging.getLogger(__name__)
 
 Decoder = Callable[[bytes], Any]
 OnMessage = Callable[[Any, Attachment, bytes, str, int], None]
 """``on_message(msg, attachment, payload, key, rx_ns)``."""
+
+
+class RecordSink(Protocol):
+    """Where the bridge's ROS 2 traffic is recorded (called on zenoh's threads)."""
+
+    def write(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
+              log_time_ns: int, publish_time_ns: int) -> None:
+        """Record one sample; may raise :class:`~adapters.errors.RecordingError`."""
 
 
 class RosPublisher:
@@ -267,10 +277,14 @@ class Ros2Bridge:
     opts : Ros2BridgeOptions
     on_ready : callable, optional
         Called once every ROS entity is declared.
+    record : RecordSink, optional
+        Where the ROS 2 traffic goes (the hosting gateway's recording); without it, the
+        bridge's own file in ``opts.record_dir``, or nowhere.
     """
 
     def __init__(self, fieldgw: zenoh.Session, ros: zenoh.Session, opts: Ros2BridgeOptions,
-                 on_ready: Callable[[], None] | None = None) -> None:
+                 on_ready: Callable[[], None] | None = None,
+                 record: RecordSink | None = None) -> None:
         self.fg = fieldgw
         self.opts = opts
         self.on_ready = on_ready
@@ -280,9 +294,10 @@ class Ros2Bridge:
         self._stop = threading.Event()
         self._frame = LocalFrame(*opts.origin)
         self._warned: set[str] = set()
-        self.recorder: Ros2Recorder | None = None
-        if opts.record_dir is not None:
-            self.recorder = Ros2Recorder.open(opts.record_dir, {
+        self.recorder: Ros2Recorder | None = None        # the bridge's own file
+        self.sink: RecordSink | None = record
+        if record is None and opts.record_dir is not None:
+            self.recorder = self.sink = Ros2Recorder.open(opts.record_dir, {
                 "field_id": opts.field_id, "domain_id": str(opts.domain_id),
                 "origin": ",".join(repr(v) for v in opts.origin),
                 "robots": ",".join(f"{u}={n}" for u, n in opts.robots),
@@ -329,13 +344,14 @@ class Ros2Bridge:
 
     def _record(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
                 log_ns: int, pub_ns: int) -> None:
-        if self.recorder is None:
+        sink = self.sink
+        if sink is None:
             return
         try:
-            self.recorder.write(direction, topic, typename, key, payload, log_ns, pub_ns)
+            sink.write(direction, topic, typename, key, payload, log_ns, pub_ns)
         except RecordingError as e:
             log.error("ROS 2 recording stopped: %s", e)
-            self.recorder = None
+            self.sink = None
 
     def _warn_once(self, what: str, text: str, *args: object) -> None:
         if what not in self._warned:

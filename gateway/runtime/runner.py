@@ -10,6 +10,10 @@ Every input is recorded before the core sees it: datagrams on ``/mavlink/in``, e
 else on ``/gateway/events`` (with its place in the input order and its time), so that
 ``fieldgw replay --check`` can feed the same inputs through the same core.
 
+ROS 2 robots of ``[ros2]`` (:mod:`gateway.ros2.hosted`) are UGVs on the gateway's own Zenoh
+session like any other; their ROS 2 traffic is written to the same recording as ROS 2
+channels (``/ugv1/goal_pose``... in ``cdr``), off the core's inputs.
+
 Supervision: the loops run in one :class:`asyncio.TaskGroup`. A planner process that dies
 is restarted (the core decides: :meth:`gateway.core.mission.Mission._worker_died`; its third
 death within a minute stops the mission as a crash does). A crash anywhere else (a loop
@@ -101,6 +105,7 @@ class Gateway:
         self.rec: Recorder | None = None
         self.link: Any = None
         self.session: Any = None
+        self.ros2: Any = None           # gateway.ros2.hosted.HostedRos2 with [ros2] robots
         self.mav: MavlinkTransport | None = None
         self.worker: Any = None
         self.route_worker: Any = None
@@ -173,6 +178,22 @@ class Gateway:
     def _tap(self, direction: str, key: str, payload: bytes, t_ns: int) -> None:
         self.counters["zenoh_in" if direction == "in" else "zenoh_out"] += 1
         self._write(lambda r: r.write_zenoh(direction, key, payload, t_ns))
+
+    def _tap_ros2(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
+                  log_time_ns: int, publish_time_ns: int) -> None:
+        """The hosted ROS 2 bridge's samples (zenoh's threads, the bridge's): into the
+        recording, on the loop."""
+        args = (direction, topic, typename, key, bytes(payload), log_time_ns, publish_time_ns)
+        if self._loop is not None and threading.get_ident() != self._loop_thread:
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._write_ros2, *args)
+        else:
+            self._write_ros2(*args)
+
+    def _write_ros2(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
+                    log_time_ns: int, publish_time_ns: int) -> None:
+        self._write(lambda r: r.write_ros2(direction, topic, typename, key, payload,
+                                           log_time_ns, publish_time_ns))
 
     def _from_thread(self, fn: Any, *args: Any) -> None:
         if self._loop is not None:
@@ -331,6 +352,10 @@ class Gateway:
                         out[f"tracks_{k}"] = int(v)
         for k, v in (getattr(self.link, "counters", {}) or {}).items():
             out[f"zenoh_{k}"] = v
+        if self.ros2 is not None:
+            with contextlib.suppress(RuntimeError):       # counted on zenoh's threads
+                for k, v in self.ros2.counters.items():
+                    out[f"ros2_{k}"] = v
         return out
 
     # =====================================================================================
@@ -413,6 +438,12 @@ class Gateway:
             self.mav = await MavlinkTransport(cfg.mavlink.url, self._on_datagram).open()
         if self.session is None:
             self.session = open_session(_zenoh_table(cfg), cfg.base_dir)
+        if cfg.ros2.robots and self.ros2 is None:
+            from gateway.ros2.hosted import HostedRos2
+
+            # its session and ROS entities now (a socket that fails leaves no recording);
+            # samples before the recording opens are dropped, as datagrams are
+            self.ros2 = HostedRos2(cfg, self.session, _RosTap(self))
         self._warn_exposure()
         rendered = render_config(cfg)
         meta = {"field_id": cfg.field_id, "ugvs": ",".join(cfg.ugvs), "mode": self.params.mode,
@@ -440,6 +471,8 @@ class Gateway:
                                 self._on_ugv_event, tap=self._tap_any_thread,
                                 max_ugv_speed_mps=cfg.gateway.max_ugv_speed_mps)
         self.link.serve_status(self.status)
+        if self.ros2 is not None:
+            self.ros2.start()           # the robots join as UGVs on the gateway's session
         ok = await asyncio.to_thread(self.worker.wait_ready, _WORKER_START_S)
         if not ok or not self.worker.alive:
             raise RuntimeError("the planner worker did not start")
@@ -510,6 +543,9 @@ class Gateway:
         if self.live is not None:
             with contextlib.suppress(Exception):
                 self.live.stop()
+        if self.ros2 is not None:       # first: its UGV tokens drop, its last goals recorded
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(self.ros2.close)
         if self.link is not None:
             with contextlib.suppress(Exception):
                 self.link.close()
@@ -554,6 +590,19 @@ class Gateway:
 
 class _Stopped(Exception):
     """The mission ended normally: leaves the task group."""
+
+
+class _RosTap:
+    """The hosted ROS 2 bridge's :class:`~gateway.ros2.bridge.RecordSink`: the mission's
+    recording, through :meth:`Gateway._tap_ros2`."""
+
+    def __init__(self, gw: Gateway) -> None:
+        self._gw = gw
+
+    def write(self, direction: str, topic: str, typename: str, key: str, payload: bytes,
+              log_time_ns: int, publish_time_ns: int) -> None:
+        self._gw._tap_ros2(direction, topic, typename, key, payload, log_time_ns,
+                           publish_time_ns)
 
 
 def install_stop_signals(loop: asyncio.AbstractEventLoop, on_signal: Any) -> None:
