@@ -85,6 +85,11 @@ def test_the_gateway_drives_nav2_robots_and_records_their_traffic_as_ros2(tmp_pa
     assert rig.recordings() == [path]      # one file: the mission's
     _check_mission_recording(path, list(rig.ugvs), goals_seen)
     _check_readers(path, tmp_path, goals_seen)
+    # run --resume reads it as any mission's recording
+    from gateway.recordings.resume import resume_state
+
+    state = resume_state(path, list(rig.ugvs), rig.field)
+    assert len(state["visited"]) == rig.field.n_nodes and set(state["positions"]) == set(rig.ugvs)
 
 
 def _check_mission_recording(path: Path, ugvs: list[str],
