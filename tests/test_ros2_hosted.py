@@ -92,6 +92,43 @@ def test_the_gateway_drives_nav2_robots_and_records_their_traffic_as_ros2(tmp_pa
     assert len(state["visited"]) == rig.field.n_nodes and set(state["positions"]) == set(rig.ugvs)
 
 
+@pytest.mark.timeout(150)
+def test_a_hosted_robot_beside_a_mock_ugv_is_lost_like_any_ugv(tmp_path) -> None:
+    """ugv1 a Nav2 robot the gateway drives, ugv2 a mock Zenoh UGV: the robot is killed at
+    30 % (its node token drops), the gateway sees ugv1 leave and ugv2 covers the rest."""
+    import signal
+    import time
+
+    from tests.fault_rig import Rec
+
+    with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S,
+                  ugvs=("ugv1", "ugv2")) as rig:
+        r2 = Ros2Rig(rig, ["ugv1"], tmp_path)
+        try:
+            with rig.config_path.open("a", encoding="utf-8") as fh:
+                fh.write(_ros2_section(r2, ["ugv1"]).replace("[ros2]", "[ros2]\ndomain_id = 0"))
+            r2.start_robot("ugv1")
+            gw = rig.start_gateway()
+            rig.start_ugv("ugv2")
+            rig.start_uav()
+            rig.wait_progress(0.3, 40)
+            t_kill = time.time_ns()
+            r2.robot_procs["ugv1"].signal(signal.SIGKILL)
+            result = rig.result(MISSION_S + 20)
+            glog = gw.stderr_text()
+        finally:
+            r2.close()
+    assert result["reason"] == "covered" and result["exit_code"] == 0, (result, glog[-3000:])
+    assert "robot /ugv1 (UGV ugv1) lost: no ROS node of its namespace" in glog, glog[-2000:]
+    assert result["counters"]["ros2_lost"] == 1
+    rec = Rec(Path(result["recording"]))
+    left = [t for t, alive in rec.alive("ugv1") if not alive and t > t_kill]
+    assert left and (left[0] - t_kill) / 1e9 < 2.0
+    assert len(rec.arrivals("ugv2")) >= 5
+    odom = rec.topic("/ugv1/odom")
+    assert odom and max(m.t_ns for m in odom) < left[0]       # nothing after it went
+
+
 def _check_mission_recording(path: Path, ugvs: list[str],
                              goals_seen: dict[str, list[list[str]]]) -> None:
     from adapters.mcap_read import open_recording
