@@ -509,7 +509,8 @@ class UgvLink:
         with self._lock:
             last = self._last_wp.get(st.ugv)
             if (last is None or last[0].hold or st.node == last[0].node
-                    or t_ns - last[1] < self._resend_ns):
+                    or st.refused_node == last[0].node     # refused, not lost: the
+                    or t_ns - last[1] < self._resend_ns):  # gateway plans anew
                 return
             wp = msgspec.structs.replace(last[0], t_ns=self._clock())
             self._last_wp[st.ugv] = (wp, t_ns)

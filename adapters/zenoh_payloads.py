@@ -31,6 +31,7 @@ Examples
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, Literal
 
 import msgspec
@@ -58,7 +59,8 @@ __all__ = [
     "decode_waypoint", "decode_state", "decode_plan", "decode_status",
     "payload_schema", "ENCODING", "MAX_PAYLOAD_BYTES", "MAX_FUTURE_NS", "STATUSES",
     "MAX_STATUS_CHARS", "gateway_alive_key", "STATUS_WILDCARD", "parse_status_key",
-    "is_known_status", "AWAY_STATUSES", "MAX_REASON_CHARS", "is_away",
+    "is_known_status", "AWAY_STATUSES", "MAX_REASON_CHARS", "is_away", "REFUSAL_PREFIX",
+    "refused_node_of",
 ]
 
 ENCODING = "application/json"
@@ -77,6 +79,11 @@ AWAY_STATUSES = frozenset({"starting", "unavailable", "manual"})
 MAX_STATUS_CHARS = 64
 #: A longer ``reason`` string is cut to this many characters.
 MAX_REASON_CHARS = 256
+#: The documented start of a refusal's ``reason`` (``fieldgw ugv-bridge``): ``waypoint to
+#: node N refused: <why>``. A state with status ``idle`` or ``holding`` whose reason starts so
+#: (and that carries no ``refused_node`` of its own) refused node N (docs/zenoh.md).
+REFUSAL_PREFIX = "waypoint to node "
+_REFUSAL_RE = re.compile(r"waypoint to node (\d{1,9}) refused: ")
 _MAX_SPEED_MPS = 100.0
 _MAX_PATH = 1000
 
@@ -147,6 +154,12 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
         Why the UGV is in its status, in words (``starting``: what it waits for, the
         autopilot's last refusal; ``manual``: who took it; ``unavailable``: the last reason).
         Optional (``""``, not sent); cut to :data:`MAX_REASON_CHARS`.
+    refused_node : int or None
+        The node of a waypoint the UGV refused to drive (a move it cannot make, e.g. a turn
+        too tight for its turning radius inside the lane); the UGV stays where it is, in
+        ``idle`` or ``holding``, and ``reason`` says why. Optional (not sent when None).
+        :func:`decode_state` also fills it from a ``reason`` of the documented form
+        ``waypoint to node N refused: ...`` (:data:`REFUSAL_PREFIX`) when it is absent.
     """
 
     t_ns: int
@@ -160,6 +173,7 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
     y_m: float | None = None
     ugv: str = ""
     reason: str = ""
+    refused_node: int | None = None
 
 
 class PlanUgv(msgspec.Struct, frozen=True, forbid_unknown_fields=False):
@@ -372,8 +386,28 @@ def decode_state(key: str, payload: bytes, now_ns: int | None = None) -> UgvStat
     status = st.status if len(st.status) <= MAX_STATUS_CHARS else st.status[:MAX_STATUS_CHARS]
     heading = st.heading_deg % 360.0
     reason = st.reason if len(st.reason) <= MAX_REASON_CHARS else st.reason[:MAX_REASON_CHARS]
+    refused = st.refused_node
+    if refused is not None and refused < 0:
+        raise DecodeError("out_of_range", f"refused_node = {refused} must be >= 0 or null")
+    if refused is not None and status not in ("idle", "holding"):
+        refused = None              # only a UGV standing still can have refused a move
+    if refused is None and status in ("idle", "holding"):
+        refused = refused_node_of(reason)
     return msgspec.structs.replace(st, ugv=ugv, heading_deg=heading, status=status,
-                                   reason=reason)
+                                   reason=reason, refused_node=refused)
+
+
+def refused_node_of(reason: str) -> int | None:
+    """The node a state's ``reason`` says was refused (``waypoint to node N refused: ...``,
+    :data:`REFUSAL_PREFIX`), else None.
+
+    >>> refused_node_of("waypoint to node 17 refused: a 90° turn needs 1.50 m")
+    17
+    >>> refused_node_of("mode changed to MANUAL (not by the bridge)") is None
+    True
+    """
+    m = _REFUSAL_RE.match(reason)
+    return int(m.group(1)) if m else None
 
 
 def decode_waypoint(key: str, payload: bytes, now_ns: int | None = None) -> Waypoint:

@@ -200,3 +200,33 @@ def test_fuzz_decode_state_only_decode_errors(raw: bytes) -> None:
 def test_fuzz_decode_waypoint_only_decode_errors(raw: bytes) -> None:
     with contextlib.suppress(DecodeError):
         decode_waypoint(waypoint_key("demo", "u"), raw, NOW)
+
+
+# -- refused moves (docs/zenoh.md, "Refused moves") ------------------------------------------
+
+
+def test_a_refusal_comes_from_the_field_or_from_the_documented_reason() -> None:
+    why = "waypoint to node 17 refused: a 90° turn needs 1.50 m beside the lattice line"
+    st = decode_state(KEY, enc({**GOOD, "status": "idle", "node": 3, "reason": why}), NOW)
+    assert st.refused_node == 17 and st.reason == why
+    st = decode_state(KEY, enc({**GOOD, "status": "holding", "refused_node": 4,
+                                "reason": "turn too tight"}), NOW)
+    assert st.refused_node == 4
+    # older senders: no field, no such reason -> none; a driving UGV refused nothing
+    assert decode_state(KEY, enc({**GOOD, "status": "idle"}), NOW).refused_node is None
+    assert decode_state(KEY, enc({**GOOD, "status": "driving", "reason": why}),
+                        NOW).refused_node is None
+    assert decode_state(KEY, enc({**GOOD, "status": "idle", "reason": "x " + why}),
+                        NOW).refused_node is None
+    # and it round-trips (the gateway records the decoded state)
+    assert b"refused_node" not in encode_state(decode_state(KEY, enc(GOOD), NOW))
+    back = decode_state(KEY, encode_state(st), NOW)
+    assert back.refused_node == 4
+
+
+@pytest.mark.parametrize(("value", "reason"), [(-1, "out_of_range"), ("4", "wrong_type"),
+                                                (1.5, "wrong_type"), (True, "wrong_type")])
+def test_a_bad_refused_node_is_rejected(value: object, reason: str) -> None:
+    with pytest.raises(DecodeError) as ei:
+        decode_state(KEY, enc({**GOOD, "status": "idle", "refused_node": value}), NOW)
+    assert ei.value.reason == reason
