@@ -35,6 +35,7 @@ CHANGED: dict[str, dict[str, Any]] = {
     "planner": {"route_budget_s": 3.5},
     "gateway": {"obstacle_ttl_s": 4.5, "max_obstacle_speed_mps": 11.0, "outside_margin_m": 33.0,
                 "hold_radius_m": 22.0, "ugv_speed_mps": 1.5, "ugv_turn_rate_dps": 60.0,
+                "ugv_accel_mps2": 0.5,
                 "replan_period_s": 0.3, "status_period_s": 2.5, "max_duration_s": 900.0,
                 "max_tracks": 40, "blocked_timeout_s": 120.0, "ugv_join_timeout_s": 7.0,
                 "max_ugv_speed_mps": 6.0},
@@ -50,7 +51,8 @@ def _settings_expected(c: dict[str, dict[str, Any]]) -> dict[str, Any]:
     g, m = c["gateway"], c["mavlink"]
     return {
         "obstacle_ttl_s": g["obstacle_ttl_s"], "hold_radius_m": g["hold_radius_m"],
-        "uav_timeout_s": m["uav_timeout_s"], "turn_back_s": 180.0 / g["ugv_turn_rate_dps"],
+        "uav_timeout_s": m["uav_timeout_s"], "turn_back_s": 180.0 / g["ugv_turn_rate_dps"]
+        + (g["ugv_speed_mps"] / g["ugv_accel_mps2"] if g.get("ugv_accel_mps2") else 0.0),
         "replan_period_s": g["replan_period_s"], "status_period_s": g["status_period_s"],
         "max_duration_s": g["max_duration_s"], "blocked_timeout_s": g["blocked_timeout_s"],
         "uav_sysid": m["uav_sysid"], "field_margin_m": g["outside_margin_m"],
@@ -116,7 +118,8 @@ def test_planner_params_follow_the_changed_gateway(changed_cfg: Any) -> None:
     p = changed_cfg.params
     assert p.ugv_speed_mps == g["ugv_speed_mps"]
     assert p.safety_horizon_s == pytest.approx(2 * 180 / g["ugv_turn_rate_dps"]
-                                               + 2 * g["replan_period_s"])
+                                               + 2 * g["replan_period_s"]
+                                               + 2 * g["ugv_speed_mps"] / g["ugv_accel_mps2"])
     assert p.mode == CHANGED["mission"]["mode"]
 
 

@@ -138,6 +138,46 @@ def _mock_and_bridge(gw_ep: str, rover_flags: list[str], bridge_flags: list[str]
 
 
 @pytest.mark.timeout(60)
+def test_hold_on_the_node_just_reached_stops_the_rover_on_it_not_short_of_it() -> None:
+    """The node is reported at ``--arrive-m`` (1 m) before the rover is on it. A hold on that
+    node leaves the rover its GUIDED target (no HOLD mode: it would stop up to 1 m short,
+    where the gateway does not plan it); a hold far from the node it drives to is HOLD, at
+    once, where it is."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--speed-mps", "1"], [])
+        rover = procs[0]
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 3.0, hold=True))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
+
+        def off_node() -> float:
+            st = gw.last_state("ugv1")
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return math.hypot(float(x), float(y) - 3.0)
+        assert wait_for(lambda: off_node() < 0.05, 5), off_node()    # on the node
+        assert not any(ln.startswith("MODE 4 ") for ln in rover.history), rover.history
+        # far from the node it drives to: HOLD where it is
+        gw.link.publish_waypoint("ugv1", _wp(3, 6, 0.0, 13.0))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "driving", 5)
+        time.sleep(1.5)                   # 1.5 m into the 10 m leg at 1 m/s
+        gw.link.publish_waypoint("ugv1", _wp(4, 6, 0.0, 13.0, hold=True))
+        assert rover.wait_line(r"^MODE 4 armed=1$", 5), rover.history
+        assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
+        st = gw.last_state("ugv1")
+        assert float(FRAME.to_enu(st.lat, st.lon)[1]) < 10.0        # stopped, not driven on
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_refused_arm_is_shown_with_the_autopilots_reason_and_retried_with_backoff() -> None:
     """The mock refuses two ARMs (``PreArm: Hardware safety switch``): each refusal reaches
     the gateway as the UGV's reason while it is ``starting``, and the third try arms it."""

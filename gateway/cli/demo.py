@@ -291,8 +291,17 @@ def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
 # -- --sitl: ArduRover SITL rovers, each with its bridge ------------------------------------
 
 #: ArduRover SITL parameters the demo sets (a file after ArduPilot's own defaults); the bridge
-#: judges arrival itself (--arrive-m), WP_RADIUS only matters for where ArduRover slows down
-_SITL_PARAMS = {"WP_RADIUS": 0.1}
+#: judges arrival itself (--arrive-m), WP_RADIUS only matters for where ArduRover stops.
+#: Measured on the demo (tests/test_sitl_demo.py, docs/rover-bridge.md "The demo on SITL"):
+#: with the defaults (PSC_POS_P 0.2, WP_ACCEL 0 = ATC_ACCEL_MAX 1, WP_JERK 0, pivots at 60
+#: deg/s) a leg started 0.13 m off its node drove 0.1 m inside the plant row for metres
+#: (5-22 m over the plants a mission), and a 1 m link across a gap took 5.5 s (0.37 m/s at
+#: best): the gateway, timing it at 1 m/s, sent a rover into the tractor's lane that was
+#: still there when the tractor came (0.28 m). PSC_POS_P 1 holds the lattice line; WP_ACCEL
+#: 2 m/s^2, WP_JERK 8 m/s^3, ATC_ACCEL_MAX 2 and WP_PIVOT_RATE 90 deg/s make short links as
+#: quick as the gateway's timing (ugv_accel_mps2, _SITL_TURN_RATE_DPS) assumes
+_SITL_PARAMS = {"WP_RADIUS": 0.1, "PSC_POS_P": 1.0, "WP_ACCEL": 2.0, "WP_JERK": 8.0,
+                "ATC_ACCEL_MAX": 2.0, "WP_PIVOT_RATE": 90.0}
 #: the bridges' arrival radius: below half the shortest link (1 m across the gaps between
 #: boxes), else a rover standing on a node is "at" its neighbour across the gap too, and the
 #: gateway plans it from where it is not (measured with 1 m: a rover sent into the tractor's
@@ -300,6 +309,13 @@ _SITL_PARAMS = {"WP_RADIUS": 0.1}
 _SITL_ARRIVE_M = 0.25
 #: the rovers' ground speed on their own clock (the paper's v0, 1 m/s; K m/s of wall time)
 _SITL_SPEED_MPS = 1.0
+#: the rovers' turn rate on the spot on their own clock, for the gateway's safety horizon
+#: (below the WP_PIVOT_RATE of 90 set above: a pivot starts and stops; the mock UGVs' 90
+#: gave the planner too short a horizon to clear the tractor's lane)
+_SITL_TURN_RATE_DPS = 60.0
+#: the rovers' acceleration on their own clock, for the gateway's safety horizon (half the
+#: WP_ACCEL set above: a start and a stop on a short link take longer than a = 2 implies)
+_SITL_ACCEL_MPS2 = 1.0
 
 
 def sitl_dir(arg: str) -> Path:
@@ -469,12 +485,13 @@ v0_mps = {args.speedup}       # the paper's v0 = 1 m/s, on the accelerated clock
 [gateway]
 ugv_speed_mps = {speed}
 max_ugv_speed_mps = {5.0 * args.speedup}
-ugv_turn_rate_dps = {90.0 * args.speedup}
+ugv_turn_rate_dps = {(90.0 if args.sitl is None else _SITL_TURN_RATE_DPS) * args.speedup}
 max_duration_s = {args.timeout}
 {"" if args.sitl is None else f"ugv_join_timeout_s = {min(600.0, 20 + 120 / args.speedup):g}"}
 obstacle_ttl_s = {max(3.0 / args.speedup, 0.6)}
 max_obstacle_speed_mps = {15.0 * args.speedup}
 replan_period_s = 0.2
+{"" if args.sitl is None else f"ugv_accel_mps2 = {_SITL_ACCEL_MPS2 * args.speedup ** 2:g}"}
 
 [mavlink]
 url = "udpin:127.0.0.1:{mav_port}"

@@ -413,16 +413,27 @@ def _rel(p: str, base_dir: Path) -> Path:
     return q if q.is_absolute() else base_dir / q
 
 
+#: the planner's bound on safety_horizon_s (planner.safety_horizon_s in the schema)
+_MAX_HORIZON_S = 3600.0
+
+
 def _derived(g: GatewaySection) -> tuple[float, float]:
     """(safety horizon, UGV speed) the planner runs with, from ``[gateway]``.
 
     A UGV sent onto a node must be able to reach it, wait for its next plan and leave it
     again before the machinery gets there: the fixed part of the horizon is two half turns at
-    the UGV's turn rate and two planning periods, unless ``safety_horizon_s`` > 0 sets it.
+    the UGV's turn rate and two planning periods, and, for UGVs that accelerate at
+    ``ugv_accel_mps2`` a > 0, the time two moves from standstill to standstill lose against
+    driving at speed v throughout (v / a each: v / 2a speeding up, v / 2a braking), unless
+    ``safety_horizon_s`` > 0 sets it.
     """
     h = g.safety_horizon_s
     if h <= 0:
         h = 2 * (180.0 / g.ugv_turn_rate_dps) + 2 * g.replan_period_s
+        if g.ugv_accel_mps2 > 0:
+            # an acceleration so small that the horizon passes the planner's bound (an hour)
+            # blocks all the machinery will ever reach: held at the bound
+            h = min(h + 2 * g.ugv_speed_mps / g.ugv_accel_mps2, _MAX_HORIZON_S)
     return h, g.ugv_speed_mps
 
 

@@ -169,6 +169,9 @@ class GatewaySection(Section, frozen=True, kw_only=True, forbid_unknown_fields=T
         "m/s", "the UGVs' driving speed (times each edge for the safety horizon)"))] = 1.0
     ugv_turn_rate_dps: Annotated[float, Meta(ge=1, le=36_000, extra=_unit(
         "deg/s", "the UGVs' turn rate on the spot"))] = 90.0
+    ugv_accel_mps2: Annotated[float, Meta(ge=0, le=100, extra=_unit(
+        "m/s^2", "0: the UGVs reach their speed at once; > 0: their acceleration (and "
+                 "braking), for the safety horizon"))] = 0.0
     safety_horizon_s: Annotated[float, Meta(ge=0, le=3600, extra=_unit(
         "s", "0: two half turns plus two re-plan periods; > 0: this horizon instead"))] = 0.0
     replan_period_s: Annotated[float, Meta(ge=0.01, le=60, extra=_unit(

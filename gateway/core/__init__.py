@@ -31,7 +31,9 @@ def settings_from(cfg: MissionConfig, signing_key: bytes | None = None) -> Setti
         obstacle_ttl_s=g.obstacle_ttl_s,
         hold_radius_m=g.hold_radius_m,
         uav_timeout_s=m.uav_timeout_s,
-        turn_back_s=180.0 / g.ugv_turn_rate_dps,
+        # a half turn, and for a UGV that brakes and speeds up again, v / a more
+        turn_back_s=180.0 / g.ugv_turn_rate_dps + (
+            g.ugv_speed_mps / g.ugv_accel_mps2 if g.ugv_accel_mps2 > 0 else 0.0),
         replan_period_s=g.replan_period_s,
         status_period_s=g.status_period_s,
         max_duration_s=g.max_duration_s,

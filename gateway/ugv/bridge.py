@@ -850,10 +850,39 @@ class RoverBridge:
         # machinery: never delayed), stays on the lattice line
         return turn <= self.opts.corner_deg or turn >= 180.0 - self.opts.corner_deg
 
+    def _settle(self, wp: Waypoint) -> bool:
+        """Hold ``wp`` by letting the rover finish its approach to the node it was sent to
+        (already reported there, within ``arrive_m``): True if so.
+
+        A rover reported at a node from up to ``arrive_m`` away and put in HOLD there stops
+        where it is, short of the node the gateway plans it on; measured on ArduRover SITL
+        (the demo, ``--arrive-m 0.25``): held 0.12-0.16 m short, toward the tractor's lane
+        beside the node, and the next leg started that far off the lattice line drove 0.1 m
+        inside the plant row for metres. Its GUIDED target (PX4: the OFFBOARD setpoint) is
+        already the node, so it stops on it: it drives at most the last ``arrive_m`` of the
+        leg the gateway already counts as driven. Not when the rover is farther than that
+        from the node, or the node is not the one it was driving to: then HOLD, where it is.
+        """
+        leg, msg = self._leg, self._pos
+        if leg is None or msg is None or self._frame is None or leg.node != wp.node:
+            return False
+        if self.px4 and self._sp is None:
+            return False
+        if not self.px4 and self.mode != GUIDED:
+            return False
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        ex, ey = self._xy(leg.lat, leg.lon)
+        if math.hypot(ex - x, ey - y) > self.opts.arrive_m:
+            return False
+        self.holding, self.target = True, None
+        self.counters["hold_on_node"] += 1
+        return True
+
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
             self._corner = None
-            self._hold()
+            if not self._settle(wp):
+                self._hold()
             return
         if not self._at_corner(wp):
             if self._corner is None or self._corner[0] is not wp:
