@@ -41,10 +41,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 SPEEDUP = 5
 #: a position this deep inside a row box is over the plants (the lattice lines along the
-#: rows are the boxes' own long sides: a rover driving them exactly is on the edge)
-INSET_M = 0.1
+#: rows are the boxes' own long sides: a rover driving them exactly is on the edge), and
 #: moving: the autopilot's own ground speed above this (m/s of its clock; it drives at 1)
-MOVING_MPS = 0.3
+INSET_M, MOVING_MPS = 0.1, 0.3
 MODEL = os.environ.get("FIELDGW_SITL_ROVER_MODEL", "rover-skid")
 
 
@@ -56,75 +55,17 @@ def _sitl_dir() -> Path:
     return ROOT.parent / "shared" / "ardupilot-sitl"
 
 
-def _interp(ts: list[int], xs: list[tuple[float, float]], t: int) -> tuple[float, float] | None:
-    """The tractor's position at ``t`` (linear between its tracks; None outside them)."""
-    import bisect
-
-    i = bisect.bisect_left(ts, t)
-    if i == 0 or i >= len(ts):
-        return None
-    t0, t1 = ts[i - 1], ts[i]
-    if t1 - t0 > 2_000_000_000:            # a gap of over 2 s in the tracks: unknown
-        return None
-    a = (t - t0) / max(1, t1 - t0)
-    (x0, y0), (x1, y1) = xs[i - 1], xs[i]
-    return x0 + a * (x1 - x0), y0 + a * (y1 - y0)
-
-
 def figures(rec_path: Path, field_path: Path) -> dict[str, Any]:
-    """The mission's figures from the recording and the field file (see the module doc)."""
-    import numpy as np
-    import shapely
-    from shapely.geometry import LineString, Polygon
-
-    from adapters.mcap_read import open_recording
+    """The mission's figures from the recording and the field file
+    (:func:`gateway.recordings.tracking.tracking`)."""
+    from gateway.recordings.tracking import tracking
     from planner.field import parse_field
 
     f = parse_field(json.loads(field_path.read_text()), str(field_path))
-    rec = open_recording(rec_path)
-    tracks: dict[int, tuple[list[int], list[tuple[float, float]]]] = {}
-    paths: dict[str, list[tuple[int, float, float, float, str]]] = {}
-    for topic, t_ns, data in rec.messages():
-        if topic == "/obstacles":
-            d = json.loads(data)
-            if d.get("type") == "ObstacleTrack":
-                ts, xs = tracks.setdefault(int(d["track_id"]), ([], []))
-                ts.append(t_ns)
-                xs.append((float(d["x_m"]), float(d["y_m"])))
-        elif topic.startswith("/zenoh/in/") and topic.endswith("/state"):
-            d = json.loads(data)
-            if d.get("lat") or d.get("lon"):
-                x, y = (float(v) for v in f.frame.to_enu(float(d["lat"]), float(d["lon"])))
-                paths.setdefault(topic.split("/")[-2], []).append(
-                    (t_ns, x, y, float(d.get("speed_mps") or 0.0), str(d.get("status"))))
-    rec.close()
-    xs_lat = np.unique(np.round(f.xy_m[:, 0], 6))
-    ys_lat = np.unique(np.round(f.xy_m[:, 1], 6))
-    boxes = [Polygon(b.corners_m).buffer(-INSET_M) for b in f.boxes]
-    plants = shapely.union_all(boxes)
-    nearest = np.full(f.n_nodes, np.inf)
-    over_m, driven_m, xte, min_tractor = 0.0, 0.0, [], math.inf
-    over_by: dict[str, float] = {}
-    for ugv, pts in paths.items():
-        p = np.array([(x, y) for _t, x, y, _v, _s in pts])
-        d = np.hypot(f.xy_m[:, None, 0] - p[None, :, 0], f.xy_m[:, None, 1] - p[None, :, 1])
-        nearest = np.minimum(nearest, d.min(axis=1))
-        if len(p) >= 2:
-            line = LineString(p)
-            driven_m += line.length
-            o = line.intersection(plants).length
-            over_m += o
-            over_by[ugv] = o
-        for t, x, y, v, _s in pts:
-            if v > MOVING_MPS:
-                xte.append(min(float(np.abs(xs_lat - x).min()), float(np.abs(ys_lat - y).min())))
-            for ts, xy in tracks.values():
-                q = _interp(ts, xy, t)
-                if q is not None:
-                    min_tractor = min(min_tractor, math.hypot(q[0] - x, q[1] - y))
-    return {"n_nodes": f.n_nodes, "nearest": nearest, "over_m": over_m, "over_by": over_by,
-            "driven_m": driven_m, "xte": np.array(xte), "min_tractor_m": min_tractor,
-            "states": {u: len(v) for u, v in paths.items()}}
+    t = tracking(rec_path, f, INSET_M, MOVING_MPS)
+    return {"n_nodes": t.n_nodes, "nearest": t.nearest_m, "over_m": t.over_m,
+            "over_by": t.over_by, "driven_m": t.driven_m, "xte": t.xte_m,
+            "min_tractor_m": t.min_machine_m, "states": t.states}
 
 
 @pytest.mark.sitl_unstable

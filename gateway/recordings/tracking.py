@@ -1,0 +1,162 @@
+"""How the UGVs really drove: their own reported positions in a recording against the field.
+
+A bridge's UGV state carries the autopilot's own position (``GLOBAL_POSITION_INT``), and the
+gateway records every state it receives (``/zenoh/in/<prefix>/ugv/<ugv>/state``) and every
+machinery track (``/obstacles``). From those and the field file this module measures, as the
+issue #15 figures ask (docs/rover-bridge.md, "The demo on SITL"):
+
+- each node's nearest approach by any UGV's own position (a node "reached within 1 m");
+- metres driven over the plants: the UGVs' paths inside the row boxes, deeper than
+  ``inset_m`` (the lattice lines along the rows are the boxes' own long sides, so a UGV that
+  drives them exactly is on the edge, not over the plants);
+- cross-track error while moving: the distance to the nearest lattice line (a line of nodes
+  of equal x or equal y in the field's frame: meaningful on fields whose rows run east, as
+  the demo's and the grid fields do);
+- the nearest a UGV came to the machinery: its position against the track's position at the
+  same time (linear between two reports less than 2 s apart, unknown otherwise).
+
+It reads the recording through :func:`adapters.mcap_read.open_recording`; records that do not
+decode (another version, garbage) are skipped and counted, never fatal. Used by
+``bench/sitl_mission.py`` and ``tests/test_sitl_demo.py``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from adapters.mcap_read import open_recording
+from planner.field import Field
+
+__all__ = ["Tracking", "tracking", "INSET_M", "MOVING_MPS"]
+
+#: a position this deep inside a row box is over the plants
+INSET_M = 0.1
+#: moving: the UGV's own reported ground speed above this (m/s)
+MOVING_MPS = 0.3
+#: a gap of more than this between two track reports: the machine's position is unknown
+_TRACK_GAP_NS = 2_000_000_000
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """The figures of one recording (see the module doc)."""
+
+    n_nodes: int
+    nearest_m: np.ndarray                 # (V,) nearest approach to each node, inf if none
+    over_m: float                         # metres driven over the plants, all UGVs
+    over_by: dict[str, float]             # the same per UGV
+    driven_m: float                       # metres driven, all UGVs
+    xte_m: np.ndarray                     # cross-track errors of the states while moving
+    min_machine_m: float                  # nearest UGV-to-machinery distance (inf: none)
+    states: dict[str, int]                # states with a position, per UGV
+    skipped: int = 0                      # records that did not decode
+    modes: dict[str, list[tuple[int, str]]] = field(default_factory=dict)  # (t_ns, status)
+
+    def reached(self, within_m: float = 1.0) -> int:
+        """Nodes some UGV's own position came within ``within_m`` of."""
+        return int((self.nearest_m <= within_m).sum())
+
+    def xte_p95_m(self) -> float:
+        return float(np.percentile(self.xte_m, 95)) if len(self.xte_m) else math.nan
+
+
+def _interp(ts: list[int], xs: list[tuple[float, float]], t: int) -> tuple[float, float] | None:
+    """The machine's position at ``t`` (linear between its reports; None outside them)."""
+    i = bisect.bisect_left(ts, t)
+    if i == 0 or i >= len(ts):
+        return None
+    t0, t1 = ts[i - 1], ts[i]
+    if t1 - t0 > _TRACK_GAP_NS:
+        return None
+    a = (t - t0) / max(1, t1 - t0)
+    (x0, y0), (x1, y1) = xs[i - 1], xs[i]
+    return x0 + a * (x1 - x0), y0 + a * (y1 - y0)
+
+
+def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
+             moving_mps: float = MOVING_MPS) -> Tracking:
+    """Measure how the UGVs drove in the recording ``rec_path`` of a mission on field ``f``.
+
+    Parameters
+    ----------
+    rec_path : Path
+        The mission's MCAP file.
+    f : Field
+        The field the mission ran on (its frame converts the UGVs' latitude/longitude).
+    inset_m : float
+        Depth inside a row box from which a position is over the plants.
+    moving_mps : float
+        States faster than this count for the cross-track error.
+
+    Returns
+    -------
+    Tracking
+    """
+    import shapely
+    from shapely.geometry import LineString, Polygon
+
+    rec = open_recording(rec_path)
+    tracks: dict[int, tuple[list[int], list[tuple[float, float]]]] = {}
+    paths: dict[str, list[tuple[int, float, float, float]]] = {}
+    modes: dict[str, list[tuple[int, str]]] = {}
+    skipped = 0
+    try:
+        for topic, t_ns, data in rec.messages():
+            if topic != "/obstacles" and not (topic.startswith("/zenoh/in/")
+                                              and topic.endswith("/state")):
+                continue
+            try:
+                d = json.loads(data)
+                if topic == "/obstacles":
+                    if d.get("type") == "ObstacleTrack":
+                        ts, xs = tracks.setdefault(int(d["track_id"]), ([], []))
+                        ts.append(t_ns)
+                        xs.append((float(d["x_m"]), float(d["y_m"])))
+                    continue
+                ugv = topic.split("/")[-2]
+                status = str(d.get("status"))
+                m = modes.setdefault(ugv, [])
+                if not m or m[-1][1] != status:
+                    m.append((t_ns, status))
+                lat, lon = float(d.get("lat") or 0.0), float(d.get("lon") or 0.0)
+                if lat == 0.0 and lon == 0.0:
+                    continue                      # no fix yet
+                x, y = (float(v) for v in f.frame.to_enu(lat, lon))
+                paths.setdefault(ugv, []).append((t_ns, x, y,
+                                                  float(d.get("speed_mps") or 0.0)))
+            except (ValueError, TypeError, KeyError, AttributeError):
+                skipped += 1
+    finally:
+        rec.close()
+    xs_lat = np.unique(np.round(f.xy_m[:, 0], 6))
+    ys_lat = np.unique(np.round(f.xy_m[:, 1], 6))
+    plants = shapely.union_all([Polygon(b.corners_m).buffer(-inset_m) for b in f.boxes])
+    nearest = np.full(f.n_nodes, np.inf)
+    over_m, driven_m, xte, min_machine = 0.0, 0.0, [], math.inf
+    over_by: dict[str, float] = {}
+    for ugv, pts in paths.items():
+        p = np.array([(x, y) for _t, x, y, _v in pts])
+        d2 = np.hypot(f.xy_m[:, None, 0] - p[None, :, 0], f.xy_m[:, None, 1] - p[None, :, 1])
+        nearest = np.minimum(nearest, d2.min(axis=1))
+        over_by[ugv] = 0.0
+        if len(p) >= 2:
+            line = LineString(p)
+            driven_m += line.length
+            over_by[ugv] = float(line.intersection(plants).length)
+            over_m += over_by[ugv]
+        for t, x, y, v in pts:
+            if v > moving_mps:
+                xte.append(min(float(np.abs(xs_lat - x).min()), float(np.abs(ys_lat - y).min())))
+            for ts, xy in tracks.values():
+                q = _interp(ts, xy, t)
+                if q is not None:
+                    min_machine = min(min_machine, math.hypot(q[0] - x, q[1] - y))
+    return Tracking(n_nodes=f.n_nodes, nearest_m=nearest, over_m=over_m, over_by=over_by,
+                    driven_m=driven_m, xte_m=np.array(xte), min_machine_m=min_machine,
+                    states={u: len(v) for u, v in paths.items()}, skipped=skipped, modes=modes)

@@ -1,0 +1,63 @@
+"""gateway.recordings.tracking: the figures of how the UGVs really drove, from a recording
+written by the gateway's own recorder (states on their Zenoh channel, tracks on /obstacles)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapters.events import ObstacleTrack
+from adapters.mcap_record import Recorder
+from adapters.topics import state_key
+from gateway.recordings.tracking import tracking
+from planner.field import grid_field
+
+T0 = 1_760_000_000_000_000_000
+S = 1_000_000_000
+
+
+def test_figures_of_a_known_drive(tmp_path: Path) -> None:
+    """One 10 x 2 m box (corners (+-5, +-1)). The UGV drives the bottom edge, steps 0.5 m into
+    the box and drives 5 m inside it, then back out at the far corner; a tractor stands 2 m
+    below the edge. Every figure is known by hand."""
+    f = grid_field(1, 1, 10, 2, 1)
+    rec = Recorder.open(tmp_path, {"field_id": "t", "ugvs": "ugv1"}, start_t_ns=T0)
+    path = [(-5, -1, 0.0), (0, -1, 1.0), (0, -0.5, 1.0), (5, -0.5, 1.0), (5, -1, 0.0)]
+    for i in range(6):                      # the tractor, reported every second
+        lat, lon = f.frame.to_geodetic(0.0, -3.0)
+        rec.write_event("/obstacles", ObstacleTrack(T0 + i * S, 101, "adsb", float(lat),
+                                                     float(lon), 0.0, -3.0, 0.0, 0.0), T0 + i * S)
+    for i, (x, y, v) in enumerate(path):
+        lat, lon = f.frame.to_geodetic(float(x), float(y))
+        st = {"t_ns": T0 + i * S, "lat": float(lat), "lon": float(lon), "heading_deg": 90.0,
+              "speed_mps": v, "node": None, "status": "driving" if v else "idle"}
+        rec.write_zenoh("in", state_key("t", "ugv1"), json.dumps(st).encode(), T0 + i * S)
+    rec.write_zenoh("in", state_key("t", "ugv1"), b"not json", T0 + 9 * S)
+    rec.close()
+
+    t = tracking(Path(rec.path), f)
+    assert t.driven_m == pytest.approx(11.0, abs=1e-3)
+    # 0.4 m of the step in (deeper than 0.1 m) and 4.9 m of the drive inside
+    assert t.over_m == pytest.approx(5.3, abs=1e-3) and t.over_by == pytest.approx(
+        {"ugv1": t.over_m})
+    by_xy = {(round(float(x)), round(float(y))): float(d)
+             for (x, y), d in zip(f.xy_m, t.nearest_m, strict=True)}
+    assert by_xy == pytest.approx({(-5, -1): 0.0, (5, -1): 0.0, (-5, 1): 2.0, (5, 1): 1.5},
+                                  abs=1e-3)
+    assert t.reached(1.0) == 2
+    assert sorted(t.xte_m.round(3)) == [0.0, 0.0, 0.5]   # the three moving states
+    assert t.min_machine_m == pytest.approx(2.0, abs=1e-3)
+    assert t.states == {"ugv1": 5} and t.skipped == 1
+    assert [s for _t, s in t.modes["ugv1"]] == ["idle", "driving", "idle"]
+
+
+def test_no_states_no_figures(tmp_path: Path) -> None:
+    f = grid_field(1, 1)
+    rec = Recorder.open(tmp_path, {"field_id": "t"}, start_t_ns=T0)
+    rec.close()
+    t = tracking(Path(rec.path), f)
+    assert t.reached() == 0 and np.isinf(t.nearest_m).all() and t.min_machine_m == np.inf
+    assert np.isnan(t.xte_p95_m()) and t.driven_m == 0.0
