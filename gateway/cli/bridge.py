@@ -66,14 +66,21 @@ def add_parser(subparsers: Any) -> None:
                    help="the longest wait between bring-up attempts (8)")
     p.add_argument("--state-hz", type=float, default=10.0,
                    help="UGV states published per second at most (10)")
-    p.add_argument("--turn-radius-m", type=float, default=0.0,
+    p.add_argument("--turn-radius-m", type=_radius, default=0.0, metavar="R|auto",
                    help="the vehicle's minimum turning radius (m; 0: it turns on the spot, "
-                        "skid steering). A waypoint whose turn, from the rover's heading, "
-                        "would leave the lane is refused with the reason in the UGV's state")
+                        "skid steering; auto: read from a PX4 Ackermann rover at bring-up, "
+                        "RA_WHEEL_BASE / tan(RA_MAX_STR_ANG)). A waypoint whose turn, from "
+                        "the rover's heading, would leave the lane is refused with the reason "
+                        "in the UGV's state")
     p.add_argument("--lane-half-width-m", type=float, default=0.5,
                    help="room each side of a lattice line before the plants (m; 0.5)")
     add_zenoh_flags(p)
     p.set_defaults(func=run)
+
+
+def _radius(text: str) -> float | str:
+    """``--turn-radius-m``: metres, or ``auto``."""
+    return "auto" if text.strip().lower() == "auto" else float(text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +105,9 @@ def run(args: argparse.Namespace) -> int:
                     ("--state-hz", args.state_hz)):
         if not (v > 0 and math.isfinite(v)):
             raise UsageError(f"{flag} must be > 0, not {v}")
-    for flag, v in (("--turn-radius-m", args.turn_radius_m),
+    auto = args.turn_radius_m == "auto"
+    radius = 0.0 if auto else float(args.turn_radius_m)
+    for flag, v in (("--turn-radius-m", radius),
                     ("--lane-half-width-m", args.lane_half_width_m)):
         if not (0 <= v < 100):
             raise UsageError(f"{flag} must be 0..100, not {v}")
@@ -110,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
                          source_component=args.source_compid, heartbeat_hz=args.heartbeat_hz,
                          ready_timeout_s=args.ready_timeout_s, speed_mps=args.speed_mps,
                          backoff_s=args.backoff_s, backoff_max_s=args.backoff_max_s,
-                         state_hz=args.state_hz, turn_radius_m=args.turn_radius_m,
+                         state_hz=args.state_hz, turn_radius_m=radius, turn_radius_auto=auto,
                          lane_half_width_m=args.lane_half_width_m)
     settings = zenoh_settings_from_args(args)
     warning = exposure_warning(settings)

@@ -16,6 +16,9 @@ clients with their own certificates and credentials.
 one holding ``ardupilot-sitl/``), each in its own working directory under ``OUT/sitl``, on free
 instance numbers, homed on its UGV's start node, each driven by a ``fieldgw ugv-bridge``; the
 demo's clock is SITL's ``--sitl-speedup`` (docs/rover-bridge.md, "The demo on SITL").
+``--sitl-autopilot px4`` (or a list, one per UGV: ``ardupilot,ardupilot,px4``) puts PX4 SIH
+Ackermann rovers (airframe 10045; ``px4-sitl-rover/`` in ``DIR``) in their place, each on a
+free PX4 instance number 0..9, its bridge reading its turning radius from the autopilot.
 """
 
 from __future__ import annotations
@@ -66,6 +69,10 @@ def add_parser(sub: Any) -> None:
                         "$FIELDGW_SITL_DIR)")
     p.add_argument("--sitl-speedup", type=float, default=1.0, metavar="K",
                    help="with --sitl: SITL's --speedup, and the demo's clock (1)")
+    p.add_argument("--sitl-autopilot", default="ardupilot", metavar="AP[,AP,AP]",
+                   help="with --sitl: ardupilot (ArduRover SITL) or px4 (the PX4 SIH "
+                        "Ackermann rover, airframe 10045; DIR then holds px4-sitl-rover/), or "
+                        f"one per UGV, comma-separated ({len(_STARTS)}): a mixed fleet")
     p.add_argument("--sitl-model", choices=("rover-skid", "rover"), default="rover-skid",
                    help="with --sitl: ArduRover's SITL model (rover-skid: skid steering, turns "
                         "on the spot at the corners; rover: car-like)")
@@ -96,20 +103,25 @@ def _free_port(kind: int) -> int:
 
 class _Child:
     def __init__(self, name: str, cmd: list[str], log_path: Path,
-                 cwd: Path | None = None) -> None:
+                 cwd: Path | None = None, env: dict[str, str] | None = None,
+                 tee: bool = False) -> None:
         self.name = name
         self.log = log_path.open("w", encoding="utf-8")
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
-                                  start_new_session=True, bufsize=1, cwd=cwd)
+                                  start_new_session=True, bufsize=1, cwd=cwd, env=env)
         self.lines: queue.Queue[str] = queue.Queue()
+        self.tee = tee
         threading.Thread(target=self._pump, daemon=True).start()
 
     def _pump(self) -> None:
         assert self.p.stdout is not None
         for line in self.p.stdout:
             self.lines.put(line)
+            if self.tee:           # a child that logs on stdout (px4): into its log too
+                with contextlib.suppress(ValueError):
+                    self.log.write(line)
 
-    def wait_line(self, prefix: str, timeout: float) -> str:
+    def wait_line(self, prefix: str, timeout: float, anywhere: bool = False) -> str:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             try:
@@ -119,7 +131,7 @@ class _Child:
                     raise RuntimeError(f"{self.name} exited with code {self.p.returncode} "
                                        f"(log: {self.log.name})") from None
                 continue
-            if line.startswith(prefix):
+            if line.startswith(prefix) or (anywhere and prefix in line):
                 return line.strip()
         raise RuntimeError(f"{self.name} did not say {prefix!r} within {timeout:.0f} s "
                            f"(log: {self.log.name})")
@@ -363,6 +375,107 @@ def sitl_instances(count: int, first: int | None = None) -> list[int]:
                                    "(ports 5760 + 10N)")
 
 
+#: PX4 SIH Ackermann rover (../shared/px4-sitl-rover/README.md)
+_PX4_AIRFRAME = "10045"
+_AUTOPILOTS = ("ardupilot", "px4")
+
+
+def sitl_autopilots(arg: str) -> list[str]:
+    """``--sitl-autopilot``: one autopilot per UGV (one name: all of them). InputError
+    (exit 2) on an unknown name or a list of the wrong length."""
+    names = [a.strip().lower() for a in arg.split(",")]
+    bad = [a for a in names if a not in _AUTOPILOTS]
+    if bad:
+        raise InputError("--sitl-autopilot", arg, f"unknown autopilot {bad[0]!r} (ardupilot, "
+                                                  "px4)")
+    if len(names) == 1:
+        names *= len(_UGVS)
+    if len(names) != len(_UGVS):
+        raise InputError("--sitl-autopilot", arg, f"one autopilot, or one per UGV "
+                                                  f"({len(_UGVS)}), not {len(names)}")
+    return names
+
+
+def px4_sitl_dir(arg: str) -> Path:
+    """The folder holding ``bin/px4`` and ``etc/`` of the PX4 SIH rover build: ``--sitl DIR``,
+    else ``$FIELDGW_SITL_DIR`` (either may be the folder above, holding ``px4-sitl-rover/``).
+    InputError (exit 2) when there is none."""
+    raw = arg or os.environ.get("FIELDGW_SITL_DIR", "")
+    if not raw:
+        raise InputError("--sitl", "", "give the SITL folder (--sitl DIR) or set "
+                                       "FIELDGW_SITL_DIR")
+    d = Path(raw).expanduser()
+    if (d / "px4-sitl-rover").is_dir():
+        d = d / "px4-sitl-rover"
+    b = d / "bin" / "px4"
+    if not (b.is_file() and os.access(b, os.X_OK)) or not (d / "etc").is_dir():
+        raise InputError("--sitl", str(d), "no executable bin/px4 and etc/ there (the PX4 "
+                                           "SIH rover build, px4-sitl-rover/)")
+    return d.resolve()
+
+
+def px4_ports(n: int) -> list[int]:
+    """The UDP ports PX4 instance N binds (GCS, onboard, payload, gimbal, custom links)."""
+    return [18570 + n, 14580 + n, 14540 + n, 14280 + n, 14030 + n, 13030 + n, 13280 + n,
+            19450 + n, 19410 + n]
+
+
+def _px4_free(taken: set[int]) -> list[int]:
+    """PX4 instance numbers 0..9 (machine-wide; above 9 the onboard links collide) whose
+    ports are free now, in random order (parallel runs rarely meet)."""
+    import random
+
+    return [n for n in random.sample(range(10), 10) if n not in taken
+            and all(_port_free(q, socket.SOCK_DGRAM) for q in px4_ports(n))]
+
+
+def _px4_bindir(binary: Path, root: Path) -> Path:
+    """A bin folder of ``px4`` and its ``px4-<module>`` links to it: PX4 runs its modules
+    through them, and the shared folder may hold them as plain files."""
+    bindir = root / "bin"
+    bindir.mkdir(parents=True, exist_ok=True)
+    (bindir / "px4").symlink_to(binary)
+    for q in binary.parent.iterdir():
+        if q.name.startswith("px4-"):
+            if q.name.endswith(".sh"):
+                shutil.copy(q, bindir / q.name)
+            else:
+                (bindir / q.name).symlink_to("px4")
+    return bindir
+
+
+def _start_px4(u: str, d: Path, wd: Path, lat: float, lon: float, k: float, taken: set[int],
+               logs: Path, children: list[_Child]) -> int:
+    """One PX4 SIH Ackermann rover in ``wd`` (made afresh), on a free instance number;
+    returns it. A number another px4 holds ("already running") is skipped for the next."""
+    shutil.rmtree(wd, ignore_errors=True)
+    bindir = _px4_bindir(d / "bin" / "px4", wd)
+    env = {**os.environ, "PX4_SYS_AUTOSTART": _PX4_AIRFRAME, "PX4_PARAM_SDLOG_MODE": "-1",
+           "PX4_HOME_LAT": f"{lat:.9f}", "PX4_HOME_LON": f"{lon:.9f}", "PX4_HOME_ALT": "0",
+           # the offboard-loss failsafe (1 s of the rover's clock) would be 1/K s of wall time
+           # at speed factor K; the bridge streams its setpoints at 10 Hz of wall time
+           "PX4_PARAM_COM_OF_LOSS_T": f"{max(1.0, k):g}"}
+    if k != 1:
+        env["PX4_SIM_SPEED_FACTOR"] = f"{k:g}"
+    last = ""
+    for n in _px4_free(taken):
+        run = wd / f"i{n}"
+        run.mkdir()
+        c = _Child(f"{u} PX4", [str(bindir / "px4"), "-d", "-i", str(n), "-w", str(run),
+                                str(d / "etc")], logs / f"{u}-sitl.log", env=env, tee=True)
+        children.append(c)
+        try:
+            c.wait_line("Startup script returned successfully", 30, anywhere=True)
+        except RuntimeError as e:            # "PX4 server already running for instance N"
+            last = str(e)
+            c.stop()
+            children.remove(c)
+            continue
+        taken.add(n)
+        return n
+    raise RuntimeError(f"no free PX4 instance number 0..9 ({last or 'their UDP ports taken'})")
+
+
 def _start_heading(f: Any, node: int) -> float:
     """Compass heading (deg) from a start node toward its nearest neighbour along the
     lattice (the rover stands facing along a lane, not across the rows)."""
@@ -378,40 +491,58 @@ def _start_heading(f: Any, node: int) -> float:
 
 def _start_sitl_rovers(args: argparse.Namespace, f: Any, out: Path, logs: Path, z_ep: str,
                        k: float, children: list[_Child], say: Any) -> list[_Child]:
-    """One ArduRover SITL per UGV, homed on its start node, and its bridge; returns the
-    bridges (the caller waits for their READY)."""
-    d = sitl_dir(args.sitl)
+    """One SITL rover per UGV (ArduRover or the PX4 SIH Ackermann rover, by
+    ``--sitl-autopilot``), homed on its start node, and its bridge; returns the bridges (the
+    caller waits for their READY)."""
+    aps = sitl_autopilots(args.sitl_autopilot)
     model = args.sitl_model
-    defaults = [str(d / "rover.parm")]
-    if model == "rover-skid":
+    d = sitl_dir(args.sitl) if "ardupilot" in aps else None
+    defaults = [] if d is None else [str(d / "rover.parm")]
+    if d is not None and model == "rover-skid":
         if not (d / "rover-skid.parm").is_file():
             raise InputError("--sitl", str(d), "no rover-skid.parm for --sitl-model rover-skid")
         defaults.append(str(d / "rover-skid.parm"))
+    px4_d = px4_sitl_dir(args.sitl) if "px4" in aps else None
+    ardu = iter(sitl_instances(aps.count("ardupilot")) if d is not None else [])
+    px4_taken: set[int] = set()
     bridges = []
-    for u, s, n in zip(_UGVS, _STARTS, sitl_instances(len(_UGVS)), strict=True):
+    for u, s, ap in zip(_UGVS, _STARTS, aps, strict=True):
         wd = out / "sitl" / u
         wd.mkdir(parents=True, exist_ok=True)
-        parm = wd / "fieldgw.parm"
-        parm.write_text("".join(f"{name} {v}\n" for name, v in _SITL_PARAMS.items()),
-                        encoding="utf-8")
         lat, lon = (float(v) for v in f.frame.to_geodetic(*f.xy_m[s]))
         hdg = _start_heading(f, s)
-        # eeprom.bin and logs/ go to its working directory; --serial0 tcp:0: boot without
-        # waiting for a client (the bridge connects when it is up and reconnects until then)
-        c = _Child(f"{u} SITL", [str(d / "ardurover"), "-S", "--model", model, "--speedup",
-                                 f"{k:g}", "--defaults", ",".join([*defaults, str(parm)]),
-                                 f"-I{n}", "--sysid", "1",
-                                 "--home", f"{lat:.9f},{lon:.9f},0,{hdg:.0f}",
-                                 "--wipe", "--serial0", "tcp:0"],
-                   logs / f"{u}-sitl.log", cwd=wd)
-        children.append(c)
-        say(f"{u}: ArduRover SITL ({model}) instance {n} in {wd}, home on node {s} "
-            f"({lat:.7f}, {lon:.7f}, heading {hdg:.0f}); MAVLink SERIAL0 tcp:127.0.0.1:"
-            f"{5760 + 10 * n} (bridge), SERIAL1 tcp:127.0.0.1:{5762 + 10 * n} (free for a "
-            "ground station)")
+        if px4_d is not None and ap == "px4":
+            n = _start_px4(u, px4_d, wd, lat, lon, k, px4_taken, logs, children)
+            # SIH has no initial-heading parameter (SIH_LOC_LAT0/LON0/H0 only): the rover
+            # starts facing north, along the lattice line through the start nodes
+            say(f"{u}: PX4 SIH Ackermann rover (airframe {_PX4_AIRFRAME}) instance {n} in {wd}, "
+                f"home on node {s} ({lat:.7f}, {lon:.7f}, facing north); MAVLink onboard "
+                f"udp 127.0.0.1:{14540 + n} (bridge), GCS udp 127.0.0.1:{18570 + n} (free for "
+                "a ground station)")
+            link = [f"udpin:127.0.0.1:{14540 + n}", "--turn-radius-m", "auto"]
+        else:
+            assert d is not None
+            n = next(ardu)
+            parm = wd / "fieldgw.parm"
+            parm.write_text("".join(f"{name} {v}\n" for name, v in _SITL_PARAMS.items()),
+                            encoding="utf-8")
+            # eeprom.bin and logs/ go to its working directory; --serial0 tcp:0: boot without
+            # waiting for a client (the bridge connects when it is up and reconnects until then)
+            c = _Child(f"{u} SITL", [str(d / "ardurover"), "-S", "--model", model, "--speedup",
+                                     f"{k:g}", "--defaults", ",".join([*defaults, str(parm)]),
+                                     f"-I{n}", "--sysid", "1",
+                                     "--home", f"{lat:.9f},{lon:.9f},0,{hdg:.0f}",
+                                     "--wipe", "--serial0", "tcp:0"],
+                       logs / f"{u}-sitl.log", cwd=wd)
+            children.append(c)
+            say(f"{u}: ArduRover SITL ({model}) instance {n} in {wd}, home on node {s} "
+                f"({lat:.7f}, {lon:.7f}, heading {hdg:.0f}); MAVLink SERIAL0 tcp:127.0.0.1:"
+                f"{5760 + 10 * n} (bridge), SERIAL1 tcp:127.0.0.1:{5762 + 10 * n} (free for a "
+                "ground station)")
+            link = [f"tcp:127.0.0.1:{5760 + 10 * n}"]
         b = _Child(f"{u} bridge", [sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", u,
-                                   "--field-id", "demo", "--mavlink",
-                                   f"tcp:127.0.0.1:{5760 + 10 * n}", "--zenoh-connect", z_ep,
+                                   "--field-id", "demo", "--mavlink", *link,
+                                   "--zenoh-connect", z_ep,
                                    "--speed-mps", f"{_SITL_SPEED_MPS:g}",
                                    "--arrive-m", f"{_SITL_ARRIVE_M:g}",
                                    # the rover's clock runs K times faster: its GCS failsafe
@@ -451,7 +582,14 @@ def run(args: argparse.Namespace) -> int:
                                            "field file's start nodes)")
         if args.secure:
             raise InputError("--sitl", "", "not with --secure yet")
-        sitl_dir(args.sitl)               # fails early (exit 2) without the firmware
+        aps = sitl_autopilots(args.sitl_autopilot)  # fails early (exit 2): a bad list,
+        if "ardupilot" in aps:                      # no firmware
+            sitl_dir(args.sitl)
+        if "px4" in aps:
+            px4_sitl_dir(args.sitl)
+            if k != 1 and shutil.which("bc") is None:
+                raise InputError("--sitl-speedup", "", "PX4_SIM_SPEED_FACTOR needs bc "
+                                                       "(apt install bc), or give 1")
         args.speedup = k
         if args.timeout is None:
             args.timeout = 60.0 + 600.0 / k
@@ -558,8 +696,8 @@ dir = "runs"
             # SITL: GPS fix and EKF first (about 45 s of the rover's clock), then GUIDED, ARM
             c.wait_line("READY", 30 if args.sitl is None else 60 + 120 / args.speedup)
         say("3 mock UGVs up; starting the mock UAV" if args.sitl is None else
-            f"3 ArduRover SITL rovers ready (GUIDED, armed; speedup {args.speedup:g}); "
-            "starting the mock UAV")
+            f"3 SITL rovers ready ({args.sitl_autopilot}: armed, GUIDED / PX4 Hold; speedup "
+            f"{args.speedup:g}); starting the mock UAV")
         uav = _Child("uav", py + ["mock", "uav", "--mavlink", f"udpout:127.0.0.1:{mav_port}",
                                   "--field", str(out / "field.geojson"), "--scenario", scen_arg,
                                   "--time-scale", str(args.speedup),

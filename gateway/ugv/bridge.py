@@ -89,6 +89,10 @@ _STREAMS = {33: 10.0, 24: 2.0, 193: 2.0, 1: 2.0}   # GLOBAL_POSITION_INT, GPS_RA
 _NO_HEALTH_HEARTBEATS = 3
 #: The loop reads the link at least every 0.2 s: a longer gap means the bridge stood still.
 _STALL_S = 1.0
+#: PX4 Ackermann rover parameters whose ratio is the turning radius (``turn_radius_auto``)
+_ACKERMANN = ("RA_WHEEL_BASE", "RA_MAX_STR_ANG")
+#: ``turn_radius_auto``: a PX4 rover that has answered neither in this long is no Ackermann one
+_RA_WAIT_S = 5.0
 _RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
             4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
@@ -116,6 +120,9 @@ class BridgeOptions:
     state_hz: float = 10.0           # UGV states published per second (at most)
     request_streams: bool = True     # SET_MESSAGE_INTERVAL for the streams bring-up needs
     turn_radius_m: float = 0.0       # the vehicle's minimum turning radius (0: on the spot)
+    #: PX4: read the turning radius from the autopilot at bring-up (Ackermann: RA_WHEEL_BASE
+    #: / tan(RA_MAX_STR_ANG)) instead of ``turn_radius_m``; ready only once it is known
+    turn_radius_auto: bool = False
     lane_half_width_m: float = 0.5   # room each side of a lattice line (plants beyond)
     #: a waypoint that turns by more than ``corner_deg`` from the leg being driven goes to the
     #: autopilot only once the rover is within ``corner_m`` of the leg's end (or has stopped
@@ -196,6 +203,10 @@ class RoverBridge:
         self._published: tuple[str, str] | None = None
         self._gateway_lost = threading.Event()
         self.wp_radius_m: float | None = None
+        #: the minimum turning radius the bridge judges turns with (``turn_radius_m``, or read
+        #: from a PX4 Ackermann rover with ``turn_radius_auto``; None: not read yet)
+        self.turn_radius_m: float | None = None if opts.turn_radius_auto else opts.turn_radius_m
+        self._ra: dict[str, float] = {}
         self.ready_s: float | None = None    # bring-up time of the last bring-up
 
     # -- control from other threads -----------------------------------------------------------
@@ -365,6 +376,13 @@ class RoverBridge:
             name = str(msg.param_id).strip("\x00")
             if name == "RO_SPEED_LIM":
                 log.info("rover RO_SPEED_LIM %.2f m/s", msg.param_value)
+            if name in _ACKERMANN and self.opts.turn_radius_auto:
+                self._ra[name] = float(msg.param_value)
+                if len(self._ra) == len(_ACKERMANN):
+                    wb, ang = self._ra["RA_WHEEL_BASE"], self._ra["RA_MAX_STR_ANG"]
+                    self.turn_radius_m = wb / math.tan(ang) if 0 < ang < math.pi / 2 else 0.0
+                    log.info("PX4 Ackermann rover: RA_WHEEL_BASE %.3f m, RA_MAX_STR_ANG %.4f "
+                             "rad: minimum turning radius %.3f m", wb, ang, self.turn_radius_m)
             if name == "WP_RADIUS":
                 self.wp_radius_m = float(msg.param_value)
                 log.info("rover WP_RADIUS %.2f m; the bridge reports a node reached within "
@@ -460,7 +478,9 @@ class RoverBridge:
             if not self.px4:
                 self._send("param_read", lambda: self.mav.mav.param_request_read_send(
                     self._sysid, self.mav.target_component, b"WP_RADIUS", -1))
-            elif self.opts.speed_mps > 0:
+            if self.px4 and self.opts.turn_radius_auto:
+                self._ask_turn_radius()
+            if self.px4 and self.opts.speed_mps > 0:
                 # PX4's OFFBOARD position setpoints carry no speed: the rover drives at its
                 # speed limit, RO_SPEED_LIM (3 m/s in the SIH rover), which is set instead
                 log.info("PX4 rover: RO_SPEED_LIM set to %.2f m/s (--speed-mps)",
@@ -468,6 +488,39 @@ class RoverBridge:
                 self._send("param_set", lambda: self.mav.mav.param_set_send(
                     self._sysid, self.mav.target_component, b"RO_SPEED_LIM",
                     self.opts.speed_mps, mv.MAV_PARAM_TYPE_REAL32))
+
+    def _ask_turn_radius(self) -> None:
+        for name in _ACKERMANN:
+            if name not in self._ra:
+                def ask(n: str = name) -> None:
+                    self.mav.mav.param_request_read_send(
+                        self._sysid, self.mav.target_component, n.encode(), -1)
+                self._send("param_read", ask)
+
+    def _turn_radius_step(self, now: float) -> bool:
+        """``turn_radius_auto``: is the turning radius known (ready may follow)? A PX4 rover
+        asked for ``RA_WHEEL_BASE`` / ``RA_MAX_STR_ANG`` again every second; one that has
+        neither after :data:`_RA_WAIT_S` is no Ackermann rover (PX4's differential and mecanum
+        rovers turn on the spot): 0. Not PX4 (ArduPilot's kinematics are not read): the
+        ``turn_radius_m`` given."""
+        if self.turn_radius_m is not None:
+            return True
+        if not self.px4:
+            self.turn_radius_m = self.opts.turn_radius_m
+            log.warning("UGV %s: --turn-radius-m auto reads PX4's RA_* only: %.2f m",
+                        self.opts.ugv, self.turn_radius_m)
+            return True
+        if now - self._bringup_t > _RA_WAIT_S and not self._ra:
+            self.turn_radius_m = 0.0
+            log.warning("UGV %s: no RA_WHEEL_BASE / RA_MAX_STR_ANG from the PX4 rover in %.0f "
+                        "s: not Ackermann, turning radius 0", self.opts.ugv, _RA_WAIT_S)
+            return True
+        why = "waiting for RA_WHEEL_BASE and RA_MAX_STR_ANG (the turning radius)"
+        if why != self.reason:
+            self._set_phase(STARTING, why)
+        self._ask_turn_radius()
+        self._next_try = now + 1.0
+        return False
 
     def _leave(self, why: str) -> None:
         """The rover is gone (heartbeat lost, link closed) or rebooted."""
@@ -515,6 +568,8 @@ class RoverBridge:
             if why != self.reason:
                 log.info("UGV %s starting: %s", self.opts.ugv, why)
                 self._set_phase(STARTING, why)
+            return
+        if not self._turn_radius_step(now):
             return
         t0 = time.monotonic()
         mode = self.mode or 0
@@ -809,8 +864,8 @@ class RoverBridge:
         """The move to ``wp`` needs a turn this vehicle cannot make inside the lane
         (:func:`~gateway.ugv.autopilot.turn_refusal`, from the rover's own heading and
         position), or None."""
-        msg = self._pos
-        if self.opts.turn_radius_m <= 0 or msg is None or self._frame is None or \
+        msg, radius = self._pos, self.turn_radius_m or 0.0
+        if radius <= 0 or msg is None or self._frame is None or \
                 msg.hdg == 65535:
             return None
         x, y = (float(v) for v in self._frame.to_enu(msg.lat / 1e7, msg.lon / 1e7))
@@ -818,7 +873,7 @@ class RoverBridge:
         if math.hypot(tx - x, ty - y) <= self.opts.arrive_m:
             return None
         bearing = math.degrees(math.atan2(tx - x, ty - y)) % 360.0
-        return turn_refusal(self.opts.turn_radius_m, self.opts.lane_half_width_m,
+        return turn_refusal(radius, self.opts.lane_half_width_m,
                             msg.hdg / 100.0, bearing)
 
     def _xy(self, lat: float, lon: float) -> tuple[float, float]:
