@@ -120,3 +120,109 @@ def test_demo_on_three_ardurover_sitl_rovers_covers_the_field_safely(tmp_path: P
         # Reported as a known failure, not hidden: coverage and arrival above still fail it
         pytest.xfail(f"issue #15: a rover came {fig['min_tractor_m']:.2f} m from the tractor "
                      "(< 1 m): the gateway's clearance leaves real rovers no margin")
+
+
+# -- PX4 SIH Ackermann rovers (issue #15, the PX4 figure) --------------------------------------
+
+#: PX4_SIM_SPEED_FACTOR and the demo's clock for the PX4 runs (one px4 at 5 takes about a third
+#: of a core here; three fit on two)
+PX4_SPEEDUP = 5
+#: the bridge's refusal, as docs/rover-bridge.md "Vehicle kinematics" documents it
+_REFUSED = re.compile(r"waypoint to node (\d+) refused: (a \d+° turn needs [\d.]+ m beside the "
+                      r"lattice line \(minimum turning radius ([\d.]+) m\), the lane leaves "
+                      r"[\d.]+ m)")
+
+
+def _px4_dir() -> Path:
+    env = os.environ.get("FIELDGW_SITL_DIR")
+    base = Path(env) if env else ROOT.parent / "shared"
+    return base / "px4-sitl-rover" if (base / "px4-sitl-rover").is_dir() or not env else base
+
+
+@pytest.mark.sitl_unstable
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize(("fleet", "timeout_s"), [("px4", 45), ("ardupilot,ardupilot,px4", 100)],
+                         ids=["3-px4", "2-ardurover-1-px4"])
+def test_demo_on_px4_ackermann_rovers_refuses_the_turns_they_cannot_make(
+        tmp_path: Path, fleet: str, timeout_s: int) -> None:
+    """The demo with PX4 SIH Ackermann rovers (all three, or one beside two skid-steer
+    ArduRovers), each brought up by its bridge alone, its turning radius read from the
+    autopilot (``--turn-radius-m auto``: RA_WHEEL_BASE / tan(RA_MAX_STR_ANG), 0.556 m): the 90°
+    turns at the lattice corners need 0.56 m beside the line, the lane leaves 0.5 m, so they
+    are refused with the reason and never driven through the crop. Asserted: the PX4 rovers'
+    radius was read, every refusal says why, a PX4 rover drives <= 0.5 m over the plants, a
+    mission counted covered has every node reached within 1 m. The refused nodes should go to
+    a UGV that can reach them, or be reported not covered with the reason (the gateway's side,
+    issue #15): while the mission stalls on them instead, an xfail that says so."""
+    px4 = _px4_dir()
+    binary = px4 / "bin" / "px4"
+    if not (binary.is_file() and os.access(binary, os.X_OK)):
+        pytest.skip(f"PX4 SITL rover not found: no executable {binary} (set FIELDGW_SITL_DIR "
+                    "to the folder holding px4-sitl-rover/)")
+    aps = fleet.split(",") * (3 if "," not in fleet else 1)
+    if "ardupilot" in aps:
+        ardu = _sitl_dir() / "ardurover"
+        if not (ardu.is_file() and os.access(ardu, os.X_OK)):
+            pytest.skip(f"ArduRover SITL not found: no executable {ardu}")
+    import shutil
+
+    import numpy as np
+
+    if shutil.which("bc") is None:
+        pytest.skip("PX4_SIM_SPEED_FACTOR needs bc")
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "gateway", "demo", "--sitl", str(px4.parent),
+                        "--sitl-autopilot", fleet, "--sitl-speedup", str(PX4_SPEEDUP),
+                        "--out", str(out), "--route-budget", "0.5", "--timeout", str(timeout_s)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=230)
+    wall = time.monotonic() - t0
+    tail = r.stdout[-3000:] + r.stderr[-3000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines and lines[-1].startswith("demo "), tail
+    last = lines[-1]
+    m = re.search(r"recording: (\S+)", r.stdout)
+    assert m, tail
+    run_s = [float(x) for x in re.findall(r"\[\s*([\d.]+) s\] mock UAV flying", r.stdout)]
+    fig = figures(Path(m.group(1)), out / "field.geojson")
+    nearest = fig["nearest"]
+    px4_ugvs = [f"ugv{i + 1}" for i, a in enumerate(aps) if a == "px4"]
+    refused: dict[int, tuple[str, str]] = {}
+    radii = []
+    for u in px4_ugvs:
+        log = (out / "logs" / f"{u}-bridge.log").read_text(encoding="utf-8", errors="replace")
+        rm = re.search(r"minimum turning radius ([\d.]+) m$", log, re.M)
+        assert rm, log[-2000:]
+        radii.append(float(rm.group(1)))
+        for line in log.splitlines():
+            if "refused:" in line:
+                rf = _REFUSED.search(line)
+                assert rf, line
+                refused.setdefault(int(rf.group(1)), (u, rf.group(2)))
+    assert all(abs(x - 0.321 / math.tan(0.5236)) < 0.01 for x in radii), radii
+    left = {n: round(float(nearest[n]), 2) for n in refused}
+    print(f"FIGURE demo --sitl PX4 ({fleet}, speed factor {PX4_SPEEDUP}): {last}; whole run "
+          f"{wall:.0f} s wall (mission from {run_s[0] if run_s else '?'} s, its timeout "
+          f"{timeout_s} s)")
+    print(f"FIGURE demo --sitl PX4: turning radius read from the autopilot {radii} m; "
+          f"{len(refused)} moves refused: "
+          + "; ".join(f"node {n} ({u}: {why})" for n, (u, why) in sorted(refused.items())))
+    print(f"FIGURE demo --sitl PX4: refused nodes' nearest approach by any rover afterwards "
+          f"(<= 1 m: left to another UGV that reached it): {left}")
+    print(f"FIGURE demo --sitl PX4: nodes reached by a rover's own position: "
+          f"{int((nearest <= 1.0).sum())} of {fig['n_nodes']} within 1 m")
+    print(f"FIGURE demo --sitl PX4: nearest rover-to-tractor {fig['min_tractor_m']:.2f} m")
+    xte = fig["xte"]
+    print(f"FIGURE demo --sitl PX4: driven {fig['driven_m']:.0f} m, over plant rows (>{INSET_M} "
+          f"m inside a box) {fig['over_m']:.2f} m "
+          f"({', '.join(f'{u} {v:.2f}' for u, v in sorted(fig['over_by'].items()))}); "
+          f"cross-track p95 "
+          f"{float(np.percentile(xte, 95)) if len(xte) else math.nan:.2f} m, max "
+          f"{float(xte.max()) if len(xte) else math.nan:.2f} m ({len(xte)} states)")
+    for u in px4_ugvs:
+        assert fig["over_by"].get(u, 0.0) <= 0.5, (u, fig["over_by"])
+    if "100% covered" in last:
+        assert int((nearest <= 1.0).sum()) == fig["n_nodes"], nearest
+    elif ": timeout," in last:
+        pytest.xfail(f"issue #15: the gateway does not yet give the {len(refused)} refused "
+                     f"nodes to another UGV or report them ({last})")
