@@ -61,7 +61,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from planner.field import Field
-from planner.fleet import Decision, FleetState, Reason, StepResult
+from planner.fleet import Decision, FleetState, Reason, StepResult, refused_by_all
 from planner.model import Params
 from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
 from planner.safety import make_way, plan_order, refuge_forbidden
@@ -107,6 +107,7 @@ def _safe_edges(f: Field, w: EdgeWeights, state: FleetState, pos: Sequence[int],
     reserved = {pos[j] for j in range(len(pos)) if j != k and active[j]}
     if not w.danger[here]:  # a UGV in danger may take a node another is leaving
         reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+    reserved |= state.refused[k]        # nodes it refused: never sent there, nor through
     head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
     lo, hi = int(f.out_ptr[here]), int(f.out_ptr[here + 1])
     no_way_out = refuge_forbidden(f, w, pos, active, k)
@@ -161,7 +162,7 @@ class FastPlanner:
         # certificate slack of candidate searches (tuning only; any value >= 0 is exact)
         self._cand_slack = self._slack
         self._hop_cost = math.inf
-        self._route_key: int | None = None
+        self._route_key: tuple[int, tuple[frozenset[int], ...]] | None = None
         self._route_ref: RoutePlan | None = None
         self._route_mask = np.zeros(0, dtype=bool)
         self.stats = {"full_searches": 0, "bounded_searches": 0, "goal_searches": 0,
@@ -819,8 +820,12 @@ class FastPlanner:
                           hop: Callable[[int], int | None] = hop) -> tuple[bool, int | None]:
                     return staging(f, w.arrival_s, w.danger, here, v, hop)
 
+                seen = visited
+                if state.refused[k]:            # its refused nodes are not its work
+                    seen = visited.copy()
+                    seen[list(state.refused[k])] = True
                 mv, target, bl, left = follow(routes.routes[k], routes.coverage, here,
-                                              visited, rows_done, box_of, w.danger,
+                                              seen, rows_done, box_of, w.danger,
                                               direct_ok, hop, stage)
                 blocked.update(bl)
                 if bl:
@@ -928,7 +933,7 @@ class FastPlanner:
         n = len(state.positions)
         if len(routes.routes) != n or (routes.active and tuple(routes.active) != state.active):
             return True
-        key = id(routes)
+        key = (id(routes), state.refused)
         if self._route_key != key:
             self._route_key = key
             self._route_ref = routes
@@ -939,7 +944,8 @@ class FastPlanner:
                 if not state.active[k] or not r:
                     continue
                 if routes.coverage == "nodes":
-                    mask[np.asarray(r, dtype=np.int64)] = True
+                    mask[np.asarray([v for v in r if v not in state.refused[k]],
+                                    dtype=np.int64)] = True
                 else:
                     for a, b in routes.swaths(k):
                         bx = int(sbox[self.f.edge_index(a, b)])
@@ -951,6 +957,9 @@ class FastPlanner:
             open_ = (~visited) & (phi0 > 0) & (owner >= 0) & ~mask
             if blocked:
                 open_[list(blocked)] = False
+            nobody = refused_by_all(state)      # no UGV will go there: not a route's job
+            if nobody:
+                open_[list(nobody)] = False
             return bool(open_.any())
         left = np.ones(len(self.f.boxes), dtype=bool)
         if rows_done:

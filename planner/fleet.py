@@ -8,7 +8,7 @@ import numpy as np
 
 from planner.errors import PlanningError
 
-__all__ = ["FleetState", "Decision", "StepResult", "Reason"]
+__all__ = ["FleetState", "Decision", "StepResult", "Reason", "refused_by_all"]
 
 
 class Reason:
@@ -43,6 +43,10 @@ class FleetState:
         Edges UGVs are driving on now (from, to); no one is sent head-on along them.
     rows_done : frozenset of int
         Row coverage: the boxes one of whose long sides has been driven end to end.
+    refused : tuple of frozenset of int
+        Per UGV, the nodes it refused to drive to (a move it cannot make: docs/planner.md,
+        "Refused nodes"): it is never sent onto one of them, no path of its goes through
+        one, and no route of the plan gives it one. Empty (the default): none.
     """
 
     positions: tuple[int, ...]
@@ -51,9 +55,14 @@ class FleetState:
     goals: tuple[int | None, ...] = ()
     crossing: tuple[tuple[int, int] | None, ...] = ()
     rows_done: frozenset[int] = frozenset()
+    refused: tuple[frozenset[int], ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.positions)
+        if not self.refused:
+            object.__setattr__(self, "refused", (frozenset(),) * n)
+        elif len(self.refused) != n:
+            raise PlanningError("positions and refused differ in length")
         if not self.active:
             object.__setattr__(self, "active", (True,) * n)
         if not self.goals:
@@ -85,6 +94,14 @@ class FleetState:
         return replace(self, positions=pos, visited=visited, goals=goals,
                        crossing=(None,) * len(pos),
                        rows_done=self.rows_done | frozenset(result.swaths))
+
+
+def refused_by_all(state: FleetState) -> frozenset[int]:
+    """The nodes every active UGV refused (no UGV will be sent there: not covered)."""
+    sets = [state.refused[k] for k in range(len(state.positions)) if state.active[k]]
+    if not sets or not all(sets):
+        return frozenset()
+    return frozenset.intersection(*sets)
 
 
 @dataclass(frozen=True)

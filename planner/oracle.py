@@ -15,7 +15,9 @@ moved (and their new nodes visited):
    getting out of the machinery's way comes first, and the other UGV drives away from u
    as fast as k drives to it); with timed weights, u is not a threatened node without a
    free refuge next to it, nor another threatened UGV's last free refuge
-   (:func:`planner.safety.refuge_forbidden`).
+   (:func:`planner.safety.refuge_forbidden`); and u is not a node k refused
+   (``FleetState.refused``: treated as a node another UGV holds, so no path of k's goes
+   through it either, and in route following it is not k's work).
 2. ``score(u)`` = H with k at u; in ``complete`` mode plus the penalty part (c - c0) of the
    edge k -> u.
 3. If k stands on a danger node and ``cands`` is not empty: move to the best candidate
@@ -57,7 +59,7 @@ import networkx as nx
 import numpy as np
 
 from planner.field import Field
-from planner.fleet import Decision, FleetState, Reason, StepResult
+from planner.fleet import Decision, FleetState, Reason, StepResult, refused_by_all
 from planner.model import Params
 from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
 from planner.safety import make_way, plan_order, refuge_forbidden
@@ -220,6 +222,7 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
         res = {pos[j] for j in range(n) if j != k and active[j]}
         if not w.danger[here]:
             res |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+        res |= state.refused[k]
         ho = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
         nwo = refuge_forbidden(f, w, pos, active, k)
         return {int(f.dst[e]) for e in range(f.n_edges) if int(f.src[e]) == here
@@ -240,6 +243,7 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
         reserved = {pos[j] for j in range(n) if j != k and active[j]}
         if not w.danger[here]:      # a UGV in danger may take a node another is leaving
             reserved |= {c[0] for j, c in enumerate(state.crossing) if j != k and c and active[j]}
+        reserved |= state.refused[k]    # rule 1: nodes it refused, never entered
         head_on = {(c[1], c[0]) for j, c in enumerate(state.crossing) if j != k and c}
 
         def safe(e: int, reserved: set[int] = reserved, head_on: set[tuple[int, int]] = head_on
@@ -295,7 +299,9 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             def stage(v: int, here: int = here) -> tuple[bool, int | None]:
                 return staging(f, w.arrival_s, w.danger, here, v, route_hop)
 
-            mv, target, bl, left = follow(routes.routes[k], routes.coverage, here, visited,
+            seen = visited.copy()
+            seen[list(state.refused[k])] = True     # its refused nodes are not its work
+            mv, target, bl, left = follow(routes.routes[k], routes.coverage, here, seen,
                                           rows_done, box_of, w.danger, direct_ok, route_hop,
                                           stage)
             blocked.update(bl)
@@ -400,9 +406,11 @@ def _uncovered(f: Field, routes: RoutePlan, state: FleetState, visited: np.ndarr
     if len(routes.routes) != n or (routes.active and tuple(routes.active) != state.active):
         return True
     if routes.coverage == "nodes":
-        on = {v for k, r in enumerate(routes.routes) if state.active[k] for v in r}
+        on = {v for k, r in enumerate(routes.routes) if state.active[k] for v in r
+              if v not in state.refused[k]}
+        nobody = refused_by_all(state)
         return any(not visited[v] and phi0[v] > 0 and owner[v] >= 0 and v not in on
-                   and v not in blocked for v in range(f.n_nodes))
+                   and v not in blocked and v not in nobody for v in range(f.n_nodes))
     on_b = {int(sbox[f.edge_index(a, b)]) for k in range(n) if state.active[k]
             for a, b in routes.swaths(k)}
     return any(b not in rows_done and b not in on_b for b in range(len(f.boxes)))

@@ -258,8 +258,19 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
     else:
         Jitem = np.stack([Jk[:, nodes].min(axis=1) for nodes in item_nodes], axis=1)
         ow = np.array([_item_owner(owner, nodes, n) for nodes in item_nodes])
+    # a node a UGV refused is not its work (docs/planner.md, "Refused nodes"): its J to
+    # the item is inf, so the item goes to the nearest UGV that did not refuse it, and an
+    # item every active UGV refused is on no route
+    refused = [state.refused[k] for k in act]
+    for i, r in enumerate(refused):
+        if r:
+            for j, nodes in enumerate(item_nodes):
+                if all(int(v) in r for v in nodes):
+                    Jitem[i, j] = np.inf
     slot = {k: i for i, k in enumerate(act)}
     assign = np.array([slot.get(int(o), -1) for o in ow])
+    if any(refused):
+        assign[[j for j, a in enumerate(assign) if a >= 0 and np.isinf(Jitem[a, j])]] = -1
     reach = np.isfinite(Jitem).any(axis=0)
     assign[(assign < 0) & reach] = np.argmin(Jitem[:, (assign < 0) & reach], axis=0)
     keep = assign >= 0                   # items no active UGV reaches are left out
@@ -278,7 +289,8 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
             cs.append(c)
         return rs, cs
 
-    joint = len(act) > 1 and int(keep.sum()) <= _JOINT_MAX
+    # (the joint problem would move refused items back: with refusals, the cells only)
+    joint = len(act) > 1 and int(keep.sum()) <= _JOINT_MAX and not any(refused)
     routes, costs = solve_all(assign, 0.6 if joint else 0.7)
     mean = float(np.mean(costs))
     if len(act) > 1 and mean > 0 and max(costs) > (1 + _BAL_TOL) * mean:
@@ -416,6 +428,9 @@ def _keep_previous(prev: RoutePlan, solver: _Solver, state: FleetState, act: lis
             left.append(tuple(x for a, b in prev.swaths(k)
                               if int(sbox[f.edge_index(a, b)]) not in state.rows_done
                               for x in (a, b)))
+    if coverage == "nodes" and any(v in state.refused[k] for k, r in zip(act, left, strict=True)
+                                   for v in r):
+        return None                     # it gives a UGV a node it refused
     want = {items[j] for j in range(len(items)) if keep[j]}
     if coverage == "nodes":
         have = {v for r in left for v in r}
