@@ -711,7 +711,10 @@ dir = "runs"
         say("mock UAV flying; mission running")
         view = _MissionView(z_ep if sec is None else None, logs / "gateway.log", t0)
         try:
-            line = view.wait_result(gw, args.timeout)
+            # (the gateway ends the mission itself after max_duration_s = --timeout, counted
+            # from its own start of the mission, which real rovers' first plan delays: measured
+            # up to 20 s after the UAV flew; the RESULT comes then)
+            line = view.wait_result(gw, args.timeout + (0 if args.sitl is None else 60))
         finally:
             view.close()
         result = json.loads(line.split(" ", 1)[1])
