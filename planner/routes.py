@@ -243,6 +243,13 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
     pos = np.array([state.positions[k] for k in act], dtype=np.int64)
     d = dijkstra(tg.matrix(data), directed=True, indices=np.asarray(tg.start_state(pos)))
     Jk = np.atleast_2d(tg.node_min(d))
+    for i, k in enumerate(act):         # a UGV's J avoids the nodes it refused
+        if state.refused[k]:
+            bad = np.zeros(f.n_nodes, dtype=bool)
+            bad[list(state.refused[k])] = True
+            dk = dijkstra(tg.matrix(np.where(bad[f.dst][tg.t_edge], np.inf, data)),
+                          directed=True, indices=int(tg.start_state(int(pos[i]))))
+            Jk[i] = tg.node_min(dk)[0]
     Jk[np.arange(len(act)), pos] = 0.0
     if owner is None:
         owner = _partition(Jk, act, f.n_nodes, p.tol_rel)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import networkx as nx
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -100,7 +101,14 @@ def test_routes_give_no_ugv_a_node_it_refused(world) -> None:
     # the rest of the open work is on some route (what a UGV reaches, as without refusals)
     plain = plan_routes(f, w, FleetState.start(starts, f.n_nodes), None, p, 0.0,
                         solution_limit=LIMIT)
-    want = {v for r in plain.routes for v in r} - nobody
+    g = nx.DiGraph((int(f.src[e]), int(f.dst[e])) for e in range(f.n_edges))
+
+    def reaches(k: int, v: int) -> bool:
+        sub = g.subgraph(set(g.nodes) - refused[k] | {starts[k]})
+        return v in sub and nx.has_path(sub, starts[k], v)
+
+    want = {v for r in plain.routes for v in r
+            if any(reaches(k, v) for k in range(len(starts)))}
     assert want <= {v for r in rp.routes for v in r}
 
 
@@ -126,3 +134,15 @@ def test_a_node_one_ugv_refused_goes_to_the_other_and_the_mission_completes() ->
         if state.visited[phi > 0].all():
             break
     assert state.visited[phi > 0].all() and who[1] == 1
+
+
+def test_a_ugv_boxed_in_by_its_refusals_gets_no_route() -> None:
+    """ugv0 at corner node 0 refused both its neighbours: every node goes to ugv1."""
+    f = grid_field(2, 2, 10, 2, 1)
+    p = Params()
+    nb = {int(f.dst[e]) for e in range(int(f.out_ptr[0]), int(f.out_ptr[1]))}
+    state = replace(FleetState.start([0, f.n_nodes - 1], f.n_nodes),
+                    refused=(frozenset(nb), frozenset()))
+    rp = plan_routes(f, edge_weights(f, [], [], p), state, None, p, 0.0, solution_limit=LIMIT)
+    assert rp.routes[0] == ()
+    assert set(rp.routes[1]) == set(np.flatnonzero(~state.visited & (f.phi() > 0)).tolist())
