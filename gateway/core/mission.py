@@ -93,7 +93,7 @@ from .events import (
 )
 from .planning import PlanJob, PlanOutcome, RouteJob, StepInputs, phi_for, run_step
 from .rows import BoxBlocking
-from .state import NODE_SNAP_M, MissionState, Settings, UgvSlot
+from .state import NODE_SNAP_M, MissionState, Refusal, Settings, UgvSlot
 
 __all__ = ["Mission", "UgvSlot", "StepInputs", "Settings", "run_step", "phi_for",
            "RUNNING", "SURVEYING", "FINISHED"]
@@ -423,6 +423,11 @@ class Mission(MissionState):
         back = s.left_before
         s.present = True
         self._log(INFO, f"{name} {'is back: told to hold, then rejoins' if back else 'joined'}")
+        if back and s.refused:          # turned, moved or set up anew meanwhile: try again
+            self._log(INFO, f"{name} is back: the {len(s.refused)} moves it refused "
+                            f"(to node {', '.join(str(v) for v in sorted(s.refused))}) "
+                            "may be sent to it again")
+            s.refused.clear()
         if back and not math.isnan(s.x_m):
             self._send(s, self.f.nearest_node(s.x_m, s.y_m), now_ns, True)
         self._routes_dirty = self.routes_wanted
@@ -459,10 +464,33 @@ class Mission(MissionState):
                 self._joined(s.name, now_ns)
         self.position_of(s, st)
         s.present = True
+        if st.refused_node is not None:
+            self._refusal(s, st, now_ns)
         if self._arrived(s, st, now_ns):
             self.plan_needed = True
         self.note_clearance(s, now_ns)
         self._out.append(RecordVizUgv(s.name, st.lat, st.lon, st.heading_deg, now_ns))
+
+    def _refusal(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
+        """The UGV refused the waypoint it was sent (``refused_node``: a move it cannot
+        make, say a turn too tight for it in the lane) and stands where it was: that node
+        is not sent to it again (until it rejoins); the planner gives it to another UGV,
+        and if every UGV refused it, it is not covered (docs/zenoh.md, "Refused moves")."""
+        v = st.refused_node
+        if v is None or s.target is None or v != s.target or v == s.node or v in s.refused:
+            return                          # not the move outstanding: an old reason
+        why = st.reason.split(" refused: ", 1)[-1] if st.reason else "refused"
+        s.refused[v] = Refusal(v, s.node, why, now_ns)
+        s.target = None                     # it stands on s.node: planned again from there
+        s.holding = False
+        self.goals[s.index] = None
+        others = [o.name for o in self.slots if o is not s and v not in o.refused]
+        then = (f"node {v} goes to another UGV ({', '.join(others)})" if others else
+                f"every UGV refused node {v}: it is not covered")
+        self._log(WARNING, f"{s.name} refused to drive from node {s.node} to node {v}: "
+                           f"{why}; {then}")
+        self._routes_dirty = self.routes_wanted
+        self.plan_needed = True
 
     def _ugv_away(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
         """A UGV that says it is not the gateway's to drive (``starting``: not joined yet;
@@ -634,7 +662,8 @@ class Mission(MissionState):
             return True
         if self.box_blocking is not None:
             return self._rows_given_up(now_ns)
-        if not (self.blocked_since_ns or self.blocked_total_ns):
+        refused = self.refused_by_all()
+        if not (self.blocked_since_ns or self.blocked_total_ns or refused):
             return False
         tmo = int(self.cfg.blocked_timeout_s * 1e9)
         # only nodes ever blocked can reach the timeout (> 0), in the order of the nodes
@@ -654,8 +683,12 @@ class Mission(MissionState):
                 self._log(ERROR, f"node {v} given up: blocked for "
                                  f"{self.cfg.blocked_timeout_s:.0f} s ({self.given_up[v]})")
         n_left = int(np.count_nonzero(left_mask))
-        if n_left and sum(1 for v in self.given_up if 0 <= v < n and left_mask[v]) == n_left:
-            self.finish("covered except blocked nodes", now_ns, 1)
+        out = {v for v in self.given_up if 0 <= v < n and left_mask[v]} | set(refused)
+        if n_left and len(out) == n_left:
+            blocked = any(v not in refused for v in out)
+            what = ("blocked and refused" if blocked and refused else
+                    "refused" if refused else "blocked")
+            self.finish(f"covered except {what} nodes", now_ns, 1)
             return True
         return False
 
@@ -875,11 +908,12 @@ class Mission(MissionState):
         self.hold_all(now_ns)
         if self.recording_error and exit_code == 0:
             exit_code = 1
-        given_up = dict(sorted(self.given_up.items()))
+        refused = self.refused_by_all()
+        given_up = {v: c for v, c in sorted(self.given_up.items()) if v not in refused}
         rows_given_up = dict(sorted(
             (b, c) for b, c in (self.box_blocking.given_up.items() if self.box_blocking
                                 else ()) if b not in self.rows_done))
-        if (given_up or rows_given_up) and exit_code == 0:
+        if (given_up or rows_given_up or refused) and exit_code == 0:
             exit_code = 1
         self.result = {
             "reason": reason, "covered_fraction": self.covered_fraction(),
@@ -887,6 +921,8 @@ class Mission(MissionState):
             "min_obstacle_distance_m": _metres(self.min_obstacle_distance_m),
             "min_obstacle_distance_first_sight_m": _metres(self.min_obstacle_distance_any_m),
             "blocked_nodes": {str(v): c for v, c in given_up.items()},
+            "refused_nodes": {str(v): c for v, c in refused.items()},
+            "refusals": self.refusals(),
             **self.rows_summary(),
         }
         if self.rows_mode:
@@ -896,6 +932,9 @@ class Mission(MissionState):
         if given_up:
             self._log(ERROR, "nodes left blocked: " + ", ".join(
                 f"{v} ({c})" for v, c in given_up.items()))
+        if refused:
+            self._log(ERROR, "nodes not covered, every UGV refused the move there: " + ", ".join(
+                f"{v} ({c})" for v, c in refused.items()))
         if rows_given_up:
             self._log(ERROR, "rows left blocked (not covered): " + ", ".join(
                 f"box {b} ({c})" for b, c in rows_given_up.items()))
@@ -935,6 +974,9 @@ class Mission(MissionState):
             out["recording_error"] = self.recording_error
         if self.given_up:
             out["blocked_given_up"] = sorted(self.given_up)
+        refused = self.refused_by_all()
+        if refused:
+            out["refused_not_covered"] = sorted(refused)
         if self.box_blocking is not None and self.box_blocking.given_up:
             out["rows_given_up"] = sorted(self.box_blocking.given_up)
         return out

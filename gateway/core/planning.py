@@ -42,6 +42,8 @@ class StepInputs:
     crossing: tuple[tuple[int, int] | None, ...]
     plan: tuple[int, ...]
     rows_done: tuple[int, ...] = ()     # coverage "rows": boxes whose long side was driven
+    #: per UGV, the nodes it refused to drive to (sorted; ``FleetState.refused``); () if none
+    refused: tuple[tuple[int, ...], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -56,6 +58,8 @@ class StepInputs:
         }
         if self.rows_done:                  # absent in node coverage (older records alike)
             d["rows_done"] = list(self.rows_done)
+        if any(self.refused):               # absent without refusals (older records alike)
+            d["refused"] = [list(r) for r in self.refused]
         return d
 
     @classmethod
@@ -68,7 +72,8 @@ class StepInputs:
                   for h in d.get("hotspots", [])),
             tuple(d["positions"]), tuple(bool(a) for a in d["active"]), tuple(d["visited"]),
             tuple(d["goals"]), tuple(tuple(c) if c else None for c in d["crossing"]),
-            tuple(d["plan"]), tuple(int(b) for b in d.get("rows_done", ())))
+            tuple(d["plan"]), tuple(int(b) for b in d.get("rows_done", ())),
+            tuple(tuple(int(v) for v in r) for r in d.get("refused", ())))
 
 
 @dataclass(frozen=True)
@@ -150,7 +155,7 @@ def _state(f: Field, inp: StepInputs) -> FleetState:
     visited = np.zeros(f.n_nodes, dtype=bool)
     visited[list(inp.visited)] = True
     return FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing,
-                      frozenset(inp.rows_done))
+                      frozenset(inp.rows_done), tuple(frozenset(r) for r in inp.refused))
 
 
 def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,

@@ -31,10 +31,20 @@ from planner.weights import (
 
 from .planning import StepInputs, phi_for
 
-__all__ = ["UgvSlot", "Settings", "MissionState", "DecisionTimes", "NODE_SNAP_M"]
+__all__ = ["UgvSlot", "Settings", "MissionState", "DecisionTimes", "NODE_SNAP_M", "Refusal"]
 
 NODE_SNAP_M = 2.5
 """A UGV's first fix within this distance of a node stands on it."""
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A waypoint a UGV refused to drive (docs/zenoh.md, "Refused moves")."""
+
+    node: int                        # the node it was sent to
+    at: int | None                   # the node it stood on
+    reason: str                      # why, in the UGV's words
+    t_ns: int                        # when the gateway learnt it
 
 
 @dataclass
@@ -56,6 +66,7 @@ class UgvSlot:
     away: str = ""                 # it reports starting / unavailable / manual: not planned
     away_reason: str = ""          # why, in the UGV's words
     state_t_ns: int = 0            # the UGV's own stamp of the last state taken
+    refused: dict[int, Refusal] = field(default_factory=dict)   # node -> its refusal
 
 
 @dataclass(frozen=True)
@@ -382,10 +393,26 @@ class MissionState:
         for k in range(n):
             if not active[k]:
                 pos[k] = next(spare)
+        refused = tuple(tuple(sorted(s.refused)) for s in self.slots)
         return StepInputs(tuple(self.obstacles(now_ns)), tuple(self.mud.values()),
                           tuple(self.hotspots.values()), tuple(pos), tuple(active),
                           tuple(np.flatnonzero(visited).tolist()), tuple(self.goals),
-                          tuple(crossing), tuple(plan), tuple(sorted(rows)))
+                          tuple(crossing), tuple(plan), tuple(sorted(rows)),
+                          refused if any(refused) else ())
+
+    def refused_by_all(self) -> dict[int, str]:
+        """Nodes left to visit that every UGV in the mission now (present) refused, with
+        who refused them and why: no UGV will be sent there, they are not covered."""
+        fleet = [s for s in self.slots if s.present]
+        if not fleet or not all(s.refused for s in fleet):
+            return {}
+        common = set.intersection(*(set(s.refused) for s in fleet))
+        return {v: "; ".join(f"{s.name} refused it: {s.refused[v].reason}" for s in fleet)
+                for v in sorted(common) if self.todo[v] and not self.visited[v]}
+
+    def refusals(self) -> int:
+        """Refusals standing (a UGV and a node it refused to drive to)."""
+        return sum(len(s.refused) for s in self.slots)
 
     def ready(self) -> tuple[list[int], list[int]]:
         """UGVs standing at a node with nothing pending: ``(free, held)``.
@@ -462,12 +489,18 @@ class MissionState:
                                          s.away_reason else s.away or s.reason),
                               "distance_m": round(self.distance_m[s.index], 2),
                               "cell_size": self.cells.get(s.name),
+                              **({"refused": {str(v): r.reason
+                                              for v, r in sorted(s.refused.items())}}
+                                 if s.refused else {}),
                               **({"away": s.away, "away_reason": s.away_reason}
                                  if s.away else {})}
                      for s in self.slots},
             "obstacles": len(self.tracks), "uav_link_up": self.link_up,
             "held_by_link": self.held_by_link(),
             "blocked": {str(v): c for v, c in sorted(self.blocked.items())},
+            **({"refusals": self.refusals(),
+                "refused_by_all": {str(v): c for v, c in self.refused_by_all().items()}}
+               if self.refusals() else {}),
             "worker_restarts": dict(sorted(self.worker_restarts.items())),
             **self.rows_summary(),
         }
