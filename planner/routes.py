@@ -48,7 +48,7 @@ from planner.errors import PlanningError
 from planner.field import Field
 from planner.fleet import FleetState
 from planner.model import Params
-from planner.swaths import long_sides, swath_box
+from planner.swaths import _along_across, long_sides, swath_box
 from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
@@ -64,6 +64,15 @@ _BAL_TOL = 0.15          # ... and once more when the solved longest route is ab
 _JOINT_MAX = 1100        # work items up to which the fleet's routes are also solved jointly
 _SPAN_COEF = 2.0         # joint solve: cost of the longest route, per metre and UGV, on top
                          # of the sum (balance: the longest route counts as much as 2 means)
+_CELLS_SHARE = 0.6       # joint solve: shares of the budget for the cells' routes, the
+_REBAL_SHARE = 0.1       # second round on solved lengths, and (the rest) the joint search
+_CAP_SLACK = 0.2         # joint solve: no route above this much over the most balanced
+                         # split of one tour over all the work (nodes coverage)
+_CAP_MODEL = True         # with the tour split: a route cap instead of the span cost
+#: the tour split in the planner's own joint solve: off. On (issue #18 item 3) the static
+#: fields drive 9-20 % less, but the golden dynamic figure of ``sudden`` on 4x4 went from
+#: 1.27x to 1.58x its (shorter) static plan; the offline reference uses it
+_TOUR_SPLIT = False
 _MAX_SKIP = 4            # route items tried per step before a UGV holds
 #: a leg dearer than this times the straight line (times sqrt 2) plus twice the step's
 #: search scale means the plan is far from the state (StepResult.needs_routes)
@@ -298,7 +307,7 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
 
     # (the joint problem would move refused items back: with refusals, the cells only)
     joint = len(act) > 1 and int(keep.sum()) <= _JOINT_MAX and not any(refused)
-    routes, costs = solve_all(assign, 0.6 if joint else 0.7)
+    routes, costs = solve_all(assign, _CELLS_SHARE if joint else 0.7)
     mean = float(np.mean(costs))
     if len(act) > 1 and mean > 0 and max(costs) > (1 + _BAL_TOL) * mean:
         # one more round on the solved lengths
@@ -309,7 +318,7 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
                 est2[cell] *= costs[i] / max(float(est[cell].sum()), 1e-9)
         assign2 = _balance(assign, Jitem, est2, keep, len(act))
         if not np.array_equal(assign2, assign):
-            r2, c2 = solve_all(assign2, 0.1 if joint else 0.3)
+            r2, c2 = solve_all(assign2, _REBAL_SHARE if joint else 0.3)
             if max(c2) < max(costs):
                 routes, costs = r2, c2
     if joint:
@@ -318,7 +327,8 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
         starts = [int(state.positions[k]) for k in act]
         routes, costs = solver.joint(starts, Jk, routes, costs, coverage,
                                      [items[j] for j in range(len(items)) if keep[j]],
-                                     budget_s * 0.3)
+                                     budget_s * (1.0 - _CELLS_SHARE - _REBAL_SHARE),
+                                     tour_split=_TOUR_SPLIT)
     if previous is not None:
         kept = _keep_previous(previous, solver, state, act, Jk, coverage, items, keep, costs)
         if kept is not None:
@@ -672,10 +682,21 @@ class _Solver:
 
     def joint(self, starts: list[int], Jk: np.ndarray, routes: list[tuple[int, ...]],
               costs: list[float], coverage: str, items: list[Any], budget_s: float,
-              span_coef: float | None = None) -> tuple[list[tuple[int, ...]], list[float]]:
+              span_coef: float | None = None, tour_split: bool = True,
+              cap_m: float | None = None, metaheuristic: str = "GUIDED_LOCAL_SEARCH"
+              ) -> tuple[list[tuple[int, ...]], list[float]]:
         """One OR-tools problem over every UGV (a vehicle each, from its node, free end),
-        started from ``routes``; keeps ``routes`` unless the result is better by the
-        same objective (sum + ``span_coef`` x longest)."""
+        started from the best of ``routes`` and the tour splits; keeps that start unless
+        the result is better by the same objective.
+
+        Nodes coverage (``tour_split``): the objective is the total cost with no route
+        above a cap (``cap_m``, default ``1 + _CAP_SLACK`` times the longest route of the
+        most balanced split of a boustrophedon tour, :func:`serpentines`,
+        :func:`split_tour`); the start is the cheapest split within the cap (pieces for
+        fewer UGVs too) or ``routes`` when they are within it and cheaper. Otherwise
+        (rows): sum + ``span_coef`` x longest, from ``routes``. ``metaheuristic``: an
+        OR-tools ``LocalSearchMetaheuristic`` name (the offline reference tries several).
+        """
         from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
         nv = len(starts)
@@ -714,6 +735,56 @@ class _Solver:
         for i in range(nv):
             M[m + i, :m] = Mstart[i]
         M[:, m + nv:] = 0.0
+
+        def objective(cs: Sequence[float]) -> float:
+            return float(sum(cs)) + coef * float(max(cs, default=0.0))
+
+        def as_routes(idx: list[list[int]]) -> tuple[list[tuple[int, ...]], list[float]]:
+            rs, cs = [], []
+            for v, r in enumerate(idx):
+                c = 0.0
+                if r:
+                    c = float(M[m + v, r[0]] + M[r[:-1], r[1:]].sum())
+                if coverage == "nodes":
+                    rs.append(tuple(int(nodes[b]) for b in r))
+                else:
+                    rs.append(tuple(x for b in r for x in (sw[b][0], sw[b][1])))
+                cs.append(c)
+            return rs, cs
+
+        cap = cap_m
+        if coverage == "nodes" and tour_split and nv > 1:
+            # one boustrophedon tour over all the work, cut into a piece per UGV: on a
+            # lattice a far better start than the cells' routes. The most balanced cut
+            # sets the cap; the fewest total metres within it is the objective (pieces for
+            # fewer UGVs too: a UGV far from all work may stay where it is)
+            along, across = _along_across(self.f)
+            tours = serpentines(along[nodes], across[nodes])
+            if not _CAP_MODEL:
+                # the span-cost objective: the most balanced split of each tour competes
+                for t_ in tours:
+                    idx = split_tour(t_, Mstart, Mmid)
+                    r_, c_ = as_routes(idx)
+                    if objective(c_) < objective(costs) - 1e-6:
+                        routes, costs, init = r_, c_, idx
+                tours = []
+            elif cap is None:
+                cap = (1.0 + _CAP_SLACK) * min(
+                    max(as_routes(split_tour(t_, Mstart, Mmid))[1]) for t_ in tours)
+            best: tuple[float, list[tuple[int, ...]], list[float], list[list[int]]] | None = None
+            for t_ in tours:
+                for j in range(nv, 0, -1):
+                    idx = split_tour(t_, Mstart, Mmid, j)
+                    r_, c_ = as_routes(idx)
+                    if cap is None or max(c_) > cap:
+                        break
+                    if best is None or sum(c_) < best[0]:
+                        best = (sum(c_), r_, c_, idx)
+            if best is not None and cap is not None and (max(costs) > cap
+                                                         or sum(costs) > best[0]):
+                _, routes, costs, init = best
+            if _CAP_MODEL:
+                coef = 0
         Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
         np.fill_diagonal(Mi, 0)
         man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
@@ -721,7 +792,9 @@ class _Solver:
         rm = pywrapcp.RoutingModel(man)
         cb = rm.RegisterTransitMatrix(Mi.tolist())
         rm.SetArcCostEvaluatorOfAllVehicles(cb)
-        rm.AddDimension(cb, 0, 10**15, True, "cost")
+        # a route cap (mm; each arc rounds by at most half a mm) instead of a span cost
+        rm.AddDimension(cb, 0, 10**15 if cap is None else int(math.ceil(cap * _SCALE)) + N,
+                        True, "cost")
         dim = rm.GetDimensionOrDie("cost")
         dim.SetGlobalSpanCostCoefficient(coef)
         if groups is not None:
@@ -730,11 +803,17 @@ class _Solver:
                 if g:
                     rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
         prm = pywrapcp.DefaultRoutingSearchParameters()
-        prm.local_search_metaheuristic = (
-            routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
+        prm.local_search_metaheuristic = getattr(
+            routing_enums_pb2.LocalSearchMetaheuristic, metaheuristic)
         if self.solution_limit is not None:
             prm.solution_limit = int(self.solution_limit)
             prm.time_limit.FromSeconds(3600)
+            if cap is not None:
+                # under a hard cap a small problem may have fewer solutions than the
+                # limit: guided local search would then run to the time limit; a plain
+                # descent ends at its local optimum (reproducible, quick)
+                prm.local_search_metaheuristic = (
+                    routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT)
         elif budget_s > 1e-3:
             prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
         else:
@@ -746,9 +825,6 @@ class _Solver:
         sol = rm.SolveFromAssignmentWithParameters(a0, prm)
         if sol is None:
             return routes, costs
-
-        def objective(cs: Sequence[float]) -> float:
-            return float(sum(cs)) + coef * float(max(cs, default=0.0))
 
         new_r: list[tuple[int, ...]] = []
         new_c: list[float] = []
@@ -831,6 +907,164 @@ class _Solver:
             i = j
         return order, cost
 
+
+# --------------------------------------------------------------------------------------
+# tour splitting: one tour over all the work, cut into a consecutive piece per UGV
+
+
+def _groups(key: np.ndarray, idx: np.ndarray, tol_m: float) -> list[np.ndarray]:
+    """``idx`` sorted by ``key`` and split where consecutive keys differ by more than tol."""
+    order = idx[np.argsort(key[idx], kind="stable")]
+    return np.split(order, np.flatnonzero(np.diff(key[order]) > tol_m) + 1)
+
+
+def serpentines(along: np.ndarray, across: np.ndarray, tol_m: float = 0.3) -> list[np.ndarray]:
+    """Boustrophedon tours over points (indices into ``along``/``across``).
+
+    For each axis: the points in lines (equal coordinate on that axis, within ``tol_m``),
+    each line swept along the other axis, alternating direction. Then the same with lines
+    closer than half the widest spacing between lines merged into one band (the two sides
+    of a gap between boxes), each band swept as a ladder: its points by levels across the
+    band, each level zig-zagging between the band's lines.
+
+    >>> [t.tolist() for t in serpentines(np.array([0., 0., 5., 5.]), np.array([0., 1., 0., 1.]))]
+    [[0, 1, 3, 2], [0, 2, 3, 1]]
+    """
+    out: list[np.ndarray] = []
+    every = np.arange(len(along))
+    for key, sweep in ((along, across), (across, along)):
+        lines = _groups(key, every, tol_m)
+        tour: list[int] = []
+        for g, grp in enumerate(lines):
+            grp = grp[np.argsort(sweep[grp], kind="stable")]
+            tour.extend(int(v) for v in (grp if g % 2 == 0 else grp[::-1]))
+        out.append(np.asarray(tour, dtype=np.int64))
+        if len(lines) < 3:
+            continue
+        pos = np.array([float(np.mean(key[grp])) for grp in lines])
+        gaps = np.diff(pos)
+        close = gaps < 0.5 * float(gaps.max())
+        if not close.any():
+            continue
+        bands: list[list[np.ndarray]] = [[lines[0]]]
+        for i, c in enumerate(close):
+            if c:
+                bands[-1].append(lines[i + 1])
+            else:
+                bands.append([lines[i + 1]])
+        tour = []
+        for g, band in enumerate(bands):
+            levels = _groups(sweep, np.concatenate(band), tol_m)
+            if g % 2:
+                levels = levels[::-1]
+            for h, lv in enumerate(levels):
+                lv = lv[np.argsort(key[lv], kind="stable")]
+                tour.extend(int(v) for v in (lv if h % 2 == 0 else lv[::-1]))
+        out.append(np.asarray(tour, dtype=np.int64))
+    return out
+
+
+def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray,
+               n_pieces: int | None = None, rounds: int = 4) -> list[list[int]]:
+    """Cut ``tour`` (item indices, in order) into consecutive pieces, one per vehicle used,
+    each vehicle driving from its start to the nearer end of its piece and along it (tour
+    splitting).
+
+    ``Mstart[k, i]``: cost from vehicle k's start to item i; ``Mmid[i, j]``: item to item.
+    ``n_pieces`` (default: every vehicle) pieces are cut, for the vehicles that reach them
+    cheapest. The cuts minimise the longest route for an order of the vehicles along the
+    tour (a bisection on the longest, each vehicle taking the farthest cut within it); the
+    order is the least-cost assignment (Hungarian) of vehicles to the pieces of the last
+    cut, starting from pieces of equal tour length, repeated while it changes. Returns per
+    vehicle its items in driving order (none for a vehicle not used): of the rounds, the
+    one with the least longest route (then the least total).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    t = np.asarray(tour, dtype=np.int64)
+    m, nv = len(t), Mstart.shape[0]
+    j = nv if n_pieces is None else max(1, min(int(n_pieces), nv))
+    if m == 0:
+        return [[] for _ in range(nv)]
+    fw = np.concatenate([[0.0], np.cumsum(Mmid[t[:-1], t[1:]])])
+    bw = np.concatenate([[0.0], np.cumsum(Mmid[t[1:], t[:-1]])])
+    E = Mstart[:, t]
+    pos = np.arange(m)
+
+    def piece(k: int, a: int, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        fwd = E[k, a] + fw[b] - fw[a]
+        rev = E[k, b] + bw[b] - bw[a]
+        return np.minimum(fwd, rev), rev < fwd
+
+    def cuts(order: Sequence[int], cap: float) -> list[tuple[int, int]] | None:
+        a, out = 0, []
+        for k in order:
+            if a >= m:
+                out.append((a, a - 1))
+                continue
+            c, _ = piece(k, a, pos[a:])
+            ok = np.flatnonzero(c <= cap)
+            e = a - 1 if ok.size == 0 else a + int(ok[-1])
+            out.append((a, e))
+            a = e + 1
+        return out if a >= m else None
+
+    def bisect(order: Sequence[int]) -> list[tuple[int, int]]:
+        lo, hi = 0.0, float(E.max() + fw[-1] + bw[-1]) + 1.0
+        best = cuts(order, hi)
+        assert best is not None
+        for _ in range(40):
+            if hi - lo <= 1e-3 * max(hi, 1.0):
+                break
+            mid = 0.5 * (lo + hi)
+            c = cuts(order, mid)
+            if c is None:
+                lo = mid
+            else:
+                hi, best = mid, c
+        return best
+
+    def routes_of(order: Sequence[int], cs: list[tuple[int, int]]
+                  ) -> tuple[list[list[int]], list[float]]:
+        r: list[list[int]] = [[] for _ in range(nv)]
+        cost = [0.0] * nv
+        for k, (a, e) in zip(order, cs, strict=True):
+            if e < a:
+                continue
+            c, rev = piece(k, a, np.array([e]))
+            seg = t[a:e + 1]
+            r[k] = [int(v) for v in (seg[::-1] if rev[0] else seg)]
+            cost[k] = float(c[0])
+        return r, cost
+
+    def assign(cs: list[tuple[int, int]]) -> list[int]:
+        C = np.zeros((nv, len(cs)))
+        for i, (a, e) in enumerate(cs):
+            if e >= a:
+                C[:, i] = np.minimum(E[:, a] + fw[e] - fw[a], E[:, e] + bw[e] - bw[a])
+        rows, cols = linear_sum_assignment(C)
+        order = [0] * len(cs)
+        for k, i in zip(rows, cols, strict=True):
+            order[int(i)] = int(k)
+        return order
+
+    bounds = np.searchsorted(fw, np.linspace(0.0, fw[-1], j + 1)[1:-1], side="right")
+    edges = [0, *[int(b) for b in bounds], m]
+    order = assign([(edges[i], max(edges[i + 1] - 1, edges[i] - 1)) for i in range(j)])
+    best: tuple[tuple[float, float], list[list[int]]] | None = None
+    seen: set[tuple[int, ...]] = set()
+    for _ in range(rounds):
+        if tuple(order) in seen:
+            break
+        seen.add(tuple(order))
+        cs = bisect(order)
+        r, cost = routes_of(order, cs)
+        key = (max(cost), sum(cost))
+        if best is None or key < best[0]:
+            best = (key, r)
+        order = assign(cs)
+    assert best is not None
+    return best[1]
 
 def pending_items(f: Field, routes: RoutePlan, k: int, visited: np.ndarray,
                   rows_done: frozenset[int] | set[int]) -> int:
