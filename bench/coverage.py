@@ -2,6 +2,7 @@
 route plan, static and dynamic, nodes and rows, and the planner's speed at 20k nodes.
 
     python bench/coverage.py [--quick] [--json OUT.json] [--budget S] [--ref-budget S]
+                             [--live-ref]
 
 Per field: metres driven, the longest UGV's metres, and steps (the mission's length: the
 longest UGV's), for
@@ -9,11 +10,15 @@ longest UGV's), for
 - ``adaptive``: ``fieldgw simulate`` in mode ``complete`` (route plans with the production
   budget, followed step by step under every safety rule);
 - ``lawnmower``: the boustrophedon baseline (:func:`planner.simulate.lawnmower`);
-- ``reference``: the same route planner run offline with a longer budget (``--ref-budget``),
-  its legs expanded into shortest paths on the field graph (metres, no obstacles).
+- ``reference`` (static nodes): the best known plan of the field, kept in
+  ``bench/coverage_reference.json`` with how it was found (a long offline search of the
+  planner's own multi-vehicle model: ``bench/coverage_reference.py`` makes and improves it);
+  for a field the file does not hold, or with ``--live-ref``, the route planner run now with
+  a longer budget (``--ref-budget``). Its legs are expanded into shortest paths on the field
+  graph (metres, no obstacles).
 
-Ratios are adaptive / reference and adaptive / lawnmower. Targets (issue #9): static nodes,
-total <= 1.10x and longest <= 1.15x the reference at every size; rows <= 1.05x the lawnmower
+Ratios are adaptive / reference and adaptive / lawnmower. Targets: static nodes, total
+<= 1.10x and longest <= 1.05x the best known plan at every size (issue #18); rows <= 1.05x the lawnmower
 on rectangular grids and below it on turned fields with gaps; dynamic (five scenarios):
 100 % covered, never within clearance of detected machinery, metres <= 1.3x the static plan
 of the same field; one step at 20k nodes / 10 UGVs <= 0.25 s; first plan <= 10 s.
@@ -36,6 +41,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from planner.fast import FastPlanner  # noqa: E402
 from planner.field import Field, grid_field  # noqa: E402
@@ -116,7 +122,7 @@ HEAD = ("| field | adaptive m / longest m / steps | lawnmower | reference routes
 
 
 def static_table(fields: list[tuple[str, Field, int]], coverage: str, budget: float,
-                 ref_budget: float | None) -> list[dict[str, Any]]:
+                 ref_budget: float | None, live_ref: bool = False) -> list[dict[str, Any]]:
     rows = []
     for name, f, n in fields:
         starts = default_starts(f, n)
@@ -124,7 +130,11 @@ def static_table(fields: list[tuple[str, Field, int]], coverage: str, budget: fl
         ad = simulate(f, sc, Params(), starts, max_steps=50 * f.n_nodes, coverage=coverage,
                       route_budget_s=budget)
         lm = lawnmower(f, sc, starts, coverage=coverage)
-        ref = None if ref_budget is None else reference(f, starts, coverage, ref_budget)
+        ref = None
+        if coverage == "nodes" and not live_ref:
+            ref = stored_reference(f"{name}, {n} UGVs", f, starts)
+        if ref is None and ref_budget is not None:
+            ref = reference(f, starts, coverage, ref_budget)
         r = _row(f"{name}, {n} UGVs", ad, lm, ref)
         rows.append(r)
         print(_fmt(r), flush=True)
@@ -182,28 +192,76 @@ def speed(rows: int, cols: int, n: int, budget: float, steps: int) -> dict[str, 
             "step_s_max": round(float(np.max(times)), 4)}
 
 
+def _grids(quick: bool) -> list[tuple[str, Field, int]]:
+    sizes = [4, 8] if quick else [4, 8, 16, 32]
+    return [(f"grid {s}x{s}", grid_field(s, s), n) for s in sizes for n in (3, 10)]
+
+
+def _turned(quick: bool) -> list[tuple[str, Field, int]]:
+    return [(f"grid {s}x{s} at 20 deg, 15% missing",
+             grid_field(s, s, angle_deg=20, missing=0.15, seed=1), n)
+            for s in ([8] if quick else [8, 16]) for n in (3, 10)]
+
+
+def static_fields(quick: bool) -> list[tuple[str, Field, int]]:
+    """The static node fields (name, field, UGVs): the reference file's fields."""
+    return _grids(quick) + _turned(quick)
+
+
+def stored_reference(name: str, f: Field, starts: list[int]) -> dict[str, Any] | None:
+    """The best known plan of ``name`` from bench/coverage_reference.json, re-measured on
+    this field (None if the file has none for it, or it no longer fits)."""
+    from coverage_reference import check_covers, load, metres
+
+    e = load().get(name)
+    if e is None or list(e["starts"]) != list(starts):
+        return None
+    try:
+        check_covers(f, starts, e["routes"])
+        m = metres(f, starts, e["routes"])
+    except (ValueError, IndexError):
+        return None
+    A = sp.csr_matrix((f.length_m, (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
+    steps = 0
+    for s, r in zip(starts, e["routes"], strict=True):
+        pts = [int(s)] + [int(v) for v in r]
+        if len(pts) > 1:
+            _, P = dijkstra(A, indices=np.unique(pts[:-1]), return_predecessors=True)
+            row = {int(v): i for i, v in enumerate(np.unique(pts[:-1]))}
+            n_e = 0
+            for a_, b_ in zip(pts, pts[1:], strict=False):
+                v = b_
+                while v != a_:
+                    v = int(P[row[a_], v])
+                    n_e += 1
+            steps = max(steps, n_e)
+    return {"total": float(sum(m)), "longest": float(max(m)), "steps": steps,
+            "found_by": e["found_by"], "stored": True}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small fields, short budgets")
     ap.add_argument("--budget", type=float, default=None,
                     help="production route budget, s (default 2; --quick 0.5)")
     ap.add_argument("--ref-budget", type=float, default=None,
-                    help="reference route budget, s (default 20; --quick 4)")
+                    help="live reference route budget, s (default 20; --quick 4): fields "
+                         "the reference file does not hold, or all with --live-ref")
+    ap.add_argument("--live-ref", action="store_true",
+                    help="static nodes: the reference is the route planner run now with "
+                         "--ref-budget, not the best known plans of "
+                         "bench/coverage_reference.json")
     ap.add_argument("--json", help="write every figure here")
     a = ap.parse_args()
     budget = a.budget if a.budget is not None else (0.5 if a.quick else 2.0)
     ref_b = a.ref_budget if a.ref_budget is not None else (4.0 if a.quick else 20.0)
-    sizes = [4, 8] if a.quick else [4, 8, 16, 32]
-    grids = [(f"grid {s}x{s}", grid_field(s, s), n) for s in sizes for n in (3, 10)]
-    turned = [(f"grid {s}x{s} at 20 deg, 15% missing",
-               grid_field(s, s, angle_deg=20, missing=0.15, seed=1), n)
-              for s in ([8] if a.quick else [8, 16]) for n in (3, 10)]
+    grids, turned = _grids(a.quick), _turned(a.quick)
     thin = [("grid 8x4 of 30x1.5 m boxes, gap 0.75, at 35 deg, 10% missing",
              grid_field(8, 4, 30, 1.5, 0.75, angle_deg=35, missing=0.1, seed=2), 3)]
     out: dict[str, Any] = {"budget_s": budget, "ref_budget_s": ref_b}
     print(f"route budget {budget:g} s, reference budget {ref_b:g} s (timings under load)\n")
     print("## Static, nodes\n" + HEAD)
-    out["static_nodes"] = static_table(grids + turned, "nodes", budget, ref_b)
+    out["static_nodes"] = static_table(grids + turned, "nodes", budget, ref_b, a.live_ref)
     print("\n## Static, rows\n" + HEAD)
     out["static_rows"] = static_table(grids[:4] + turned + thin, "rows", budget, None)
     print("\n## Dynamic, nodes")
