@@ -33,7 +33,7 @@ def _small_field(rig: FaultRig) -> None:
 
 @pytest.mark.timeout(120)
 def test_a_rover_that_refuses_turns_leaves_its_nodes_to_the_mock_ugv(tmp_path: Path) -> None:
-    with FaultRig(tmp_path, ugvs=("ugv1", "ugv2"), max_duration_s=60) as rig:
+    with FaultRig(tmp_path, speedup=16.0, ugvs=("ugv1", "ugv2"), max_duration_s=60) as rig:
         _small_field(rig)
         lat, lon = (float(c) for c in rig.field.frame.to_geodetic(*rig.field.xy_m[STARTS[0]]))
         udp = free_port()
