@@ -151,9 +151,9 @@ def test_demo_on_px4_ackermann_rovers_refuses_the_turns_they_cannot_make(
     turns at the lattice corners need 0.56 m beside the line, the lane leaves 0.5 m, so they
     are refused with the reason and never driven through the crop. Asserted: the PX4 rovers'
     radius was read, every refusal says why, a PX4 rover drives <= 0.5 m over the plants, a
-    mission counted covered has every node reached within 1 m. The refused nodes should go to
-    a UGV that can reach them, or be reported not covered with the reason (the gateway's side,
-    issue #15): while the mission stalls on them instead, an xfail that says so."""
+    mission counted covered has every node reached within 1 m. The refused nodes go to a UGV
+    that can reach them, or are reported not covered with the reason (the gateway's side); a
+    mission that times out instead is an xfail that says so."""
     px4 = _px4_dir()
     binary = px4 / "bin" / "px4"
     if not (binary.is_file() and os.access(binary, os.X_OK)):
@@ -224,5 +224,5 @@ def test_demo_on_px4_ackermann_rovers_refuses_the_turns_they_cannot_make(
     if "100% covered" in last:
         assert int((nearest <= 1.0).sum()) == fig["n_nodes"], nearest
     elif ": timeout," in last:
-        pytest.xfail(f"issue #15: the gateway does not yet give the {len(refused)} refused "
-                     f"nodes to another UGV or report them ({last})")
+        pytest.xfail(f"issue #15: the mission timed out with {len(refused)} moves refused "
+                     f"({last})")
