@@ -806,7 +806,8 @@ class Mission(MissionState):
         # at most one route plan per 2 budgets (and 3 s): a re-plan wanted at every step
         # (UGVs far from their plans) must not keep a core busy with OR-tools
         self._next_routes_ns = now_ns + int(max(2 * self.cfg.route_budget_s, 3.0) * 1e9)
-        job = RouteJob(self._route_job_no, inp, (), self.cfg.route_budget_s, self.cfg.coverage)
+        job = RouteJob(self._route_job_no, inp, (), self.cfg.route_budget_s, self.cfg.coverage,
+                       self.routes.to_json() if self.routes is not None else "")
         self.routes_pending = job
         self._out.append(RequestRoutes(job))
 

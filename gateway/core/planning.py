@@ -142,6 +142,9 @@ class RouteJob:
     owner: tuple[int, ...]
     budget_s: float
     coverage: str = "nodes"
+    #: the plan being followed (``RoutePlan.to_json()``), "" if none: the planner keeps
+    #: what is left of it when the new plan is no cheaper (``plan_routes(previous=...)``)
+    previous: str = ""
 
 
 def phi_for(f: Field, hotspots: Sequence[Interest]) -> np.ndarray:

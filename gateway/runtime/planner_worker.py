@@ -70,6 +70,23 @@ class _Cancelled(BaseException):
     no ``except Exception`` in the planner can swallow it)."""
 
 
+def previous_plan(f: Field, job: Any, n_ugvs: int) -> Any:
+    """The job's plan being followed (``RouteJob.previous``), or None when there is none
+    or it does not fit this field and fleet (a field grown by the survey, say)."""
+    from planner.errors import PlanningError
+    from planner.routes import RoutePlan, check_plan  # type: ignore[import-not-found]
+
+    text = getattr(job, "previous", "")
+    if not text:
+        return None
+    try:
+        plan = RoutePlan.from_json(text)
+        check_plan(plan, f, n_ugvs)
+    except PlanningError:
+        return None
+    return plan
+
+
 def solve_routes(f: Field, p: Params, job: Any) -> tuple[Any, str]:
     """One route job: ``(RoutePlan.to_json(), "")``, or ``(None, why)``."""
     try:
@@ -86,7 +103,8 @@ def solve_routes(f: Field, p: Params, job: Any) -> tuple[Any, str]:
         state = _state(f, inp)
         owner = job.owner if job.owner else None
         plan = plan_routes(f, w if phi is None else w, state, owner, p, job.budget_s,
-                           coverage=job.coverage)
+                           coverage=job.coverage,
+                           previous=previous_plan(f, job, len(state.positions)))
         return plan.to_json(), ""
     except Exception as e:  # noqa: BLE001 - a failed route plan: the greedy rule serves
         return None, f"{type(e).__name__}: {e}"
