@@ -129,9 +129,10 @@ def run_once(kind: str, sitl: Path, speedup: float, out: Path) -> dict[str, Any]
             print(f"  {kind}: {line.rstrip()}", flush=True)
             m = re.search(r"(ugv\d): ArduRover SITL .* SERIAL1 tcp:127\.0\.0\.1:(\d+)", line)
             if m:
-                g = Gcs(m.group(1), int(m.group(2)))
-                g.start()
-                gcs[g.ugv] = g
+                gcs[m.group(1)] = Gcs(m.group(1), int(m.group(2)))
+            if "SITL rovers ready" in line:   # connected once up (pymavlink retries loudly)
+                for g in gcs.values():
+                    g.start()
             if "mock UAV flying" in line and t_uav is None:
                 t_uav = time.monotonic()
             c = re.search(r"covered (\d+)%", line)
@@ -156,6 +157,8 @@ def run_once(kind: str, sitl: Path, speedup: float, out: Path) -> dict[str, Any]
             p.wait(timeout=30)
         for g in gcs.values():
             g.stop.set()
+            if g.is_alive():
+                g.join(timeout=2)
     t_end = time.monotonic()
     fig["exit_code"] = p.returncode
     fig["last_line"] = lines[-1] if lines else ""
