@@ -8,6 +8,7 @@ the mission completes (docs/zenoh.md "Refused moves")."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -71,3 +72,7 @@ def test_a_rover_that_refuses_turns_leaves_its_nodes_to_the_mock_ugv(tmp_path: P
     # the mock UGV covered the refused nodes
     reached = {n for _t, n in rec.arrivals("ugv2")}
     assert set(refused) <= reached | {n for _t, n in rec.arrivals("ugv1")}
+    # the recorded refusals drive the core as they did: the whole gateway replays identically
+    out = subprocess.run([sys.executable, "-m", "gateway", "replay", str(rec.path), "--check"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "identical" in out.stdout + out.stderr, out
