@@ -61,7 +61,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from planner.field import Field
-from planner.fleet import Decision, FleetState, Reason, StepResult, refused_by_all
+from planner.fleet import Decision, FleetState, Reason, StepResult, out_of_reach
 from planner.model import Params
 from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
 from planner.safety import make_way, plan_order, refuge_forbidden
@@ -957,7 +957,7 @@ class FastPlanner:
             open_ = (~visited) & (phi0 > 0) & (owner >= 0) & ~mask
             if blocked:
                 open_[list(blocked)] = False
-            nobody = refused_by_all(state)      # no UGV will go there: not a route's job
+            nobody = out_of_reach(self.f, state)      # no UGV will go there: not a route's job
             if nobody:
                 open_[list(nobody)] = False
             return bool(open_.any())

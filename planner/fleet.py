@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order
 
 from planner.errors import PlanningError
 
-__all__ = ["FleetState", "Decision", "StepResult", "Reason", "refused_by_all"]
+if TYPE_CHECKING:
+    from planner.field import Field
+
+__all__ = ["FleetState", "Decision", "StepResult", "Reason", "out_of_reach", "unreachable",
+           "reachable"]
 
 
 class Reason:
@@ -96,12 +104,36 @@ class FleetState:
                        rows_done=self.rows_done | frozenset(result.swaths))
 
 
-def refused_by_all(state: FleetState) -> frozenset[int]:
-    """The nodes every active UGV refused (no UGV will be sent there: not covered)."""
-    sets = [state.refused[k] for k in range(len(state.positions)) if state.active[k]]
-    if not sets or not all(sets):
+def reachable(f: Field, start: int, refused: frozenset[int]) -> np.ndarray:
+    """The nodes a UGV at ``start`` can drive to without entering a node it refused."""
+    keep = ~np.isin(f.dst, np.fromiter(refused, dtype=np.int64, count=len(refused)))
+    m = sp.csr_matrix((np.ones(int(keep.sum())), (f.src[keep], f.dst[keep])),
+                      shape=(f.n_nodes, f.n_nodes))
+    return np.asarray(breadth_first_order(m, int(start), directed=True,
+                                          return_predecessors=False))
+
+
+def unreachable(f: Field, starts: Sequence[int], refused: Sequence[frozenset[int]]
+                ) -> frozenset[int]:
+    """The nodes none of the UGVs at ``starts`` will be sent to: each refused it, or can
+    get there only through a node it refused (docs/planner.md, "Refused nodes"). Empty when
+    one of them refused nothing (it reaches every node, as far as refusals go)."""
+    if not starts or not all(refused):
         return frozenset()
-    return frozenset.intersection(*sets)
+    out = np.ones(f.n_nodes, dtype=bool)
+    for s, r in zip(starts, refused, strict=True):
+        gone = np.ones(f.n_nodes, dtype=bool)
+        gone[reachable(f, s, r)] = False
+        out &= gone
+        if not out.any():
+            return frozenset()
+    return frozenset(int(v) for v in np.flatnonzero(out))
+
+
+def out_of_reach(f: Field, state: FleetState) -> frozenset[int]:
+    """:func:`unreachable` for the active UGVs of ``state``: no route is for these nodes."""
+    act = [k for k in range(len(state.positions)) if state.active[k]]
+    return unreachable(f, [state.positions[k] for k in act], [state.refused[k] for k in act])
 
 
 @dataclass(frozen=True)

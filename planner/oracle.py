@@ -59,7 +59,7 @@ import networkx as nx
 import numpy as np
 
 from planner.field import Field
-from planner.fleet import Decision, FleetState, Reason, StepResult, refused_by_all
+from planner.fleet import Decision, FleetState, Reason, StepResult, out_of_reach
 from planner.model import Params
 from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
 from planner.safety import make_way, plan_order, refuge_forbidden
@@ -408,7 +408,7 @@ def _uncovered(f: Field, routes: RoutePlan, state: FleetState, visited: np.ndarr
     if routes.coverage == "nodes":
         on = {v for k, r in enumerate(routes.routes) if state.active[k] for v in r
               if v not in state.refused[k]}
-        nobody = refused_by_all(state)
+        nobody = out_of_reach(f, state)
         return any(not visited[v] and phi0[v] > 0 and owner[v] >= 0 and v not in on
                    and v not in blocked and v not in nobody for v in range(f.n_nodes))
     on_b = {int(sbox[f.edge_index(a, b)]) for k in range(n) if state.active[k]

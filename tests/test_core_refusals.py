@@ -138,3 +138,16 @@ def test_an_old_reason_does_not_count_and_a_ugv_that_rejoins_may_try_again() -> 
     acts = rig.feed(Joined("ugv1"), 1 * S)
     assert any("may be sent to it again" in t for t in rig.logs(acts))
     assert not rig.m.by_name["ugv1"].refused and "refusals" not in rig.m.status()
+
+
+def test_a_node_only_a_boxed_in_ugv_did_not_refuse_is_not_covered_either() -> None:
+    """ugv1 on corner node 0 refuses both its neighbours (1 and 8): it can go nowhere. ugv2
+    covers the rest but refuses node 27: nobody will cover 27, and the mission says so."""
+    rig = _rig()
+    fin, refused = _drive(rig, {"ugv1": {1, 8}, "ugv2": {27}})
+    assert sorted(refused) == [("ugv1", 1), ("ugv1", 8), ("ugv2", 27)]
+    assert fin.reason == "covered except refused nodes" and fin.exit_code == 1, fin
+    why = fin.result["refused_nodes"]["27"]
+    assert "ugv1 cannot get there without a node it refused (1, 8)" in why
+    assert f"ugv2 refused it: {WHY}" in why
+    assert rig.m.left_to_visit() == [27]

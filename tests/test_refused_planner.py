@@ -14,7 +14,7 @@ from test_planner_equivalence import worlds
 
 from planner.fast import FastPlanner
 from planner.field import grid_field
-from planner.fleet import FleetState, refused_by_all
+from planner.fleet import FleetState, out_of_reach
 from planner.model import Obstacle, Params
 from planner.oracle import oracle_step
 from planner.routes import plan_routes
@@ -94,7 +94,7 @@ def test_routes_give_no_ugv_a_node_it_refused(world) -> None:
     state = replace(FleetState.start(starts, f.n_nodes), refused=refused)
     w = edge_weights(f, obs, [], p)
     rp = plan_routes(f, w, state, None, p, 0.0, solution_limit=LIMIT)
-    nobody = refused_by_all(state)
+    nobody = out_of_reach(f, state)
     for k, r in enumerate(rp.routes):
         assert not set(r) & refused[k], (k, r, refused[k])
         assert not set(r) & nobody
@@ -146,3 +146,15 @@ def test_a_ugv_boxed_in_by_its_refusals_gets_no_route() -> None:
     rp = plan_routes(f, edge_weights(f, [], [], p), state, None, p, 0.0, solution_limit=LIMIT)
     assert rp.routes[0] == ()
     assert set(rp.routes[1]) == set(np.flatnonzero(~state.visited & (f.phi() > 0)).tolist())
+
+
+def test_out_of_reach_is_what_every_ugv_refused_or_cannot_get_to_past_its_refusals() -> None:
+    f = grid_field(2, 2, 10, 2, 1)
+    nb = frozenset(int(f.dst[e]) for e in range(int(f.out_ptr[0]), int(f.out_ptr[1])))
+    start = FleetState.start([0, f.n_nodes - 1], f.n_nodes)
+    assert out_of_reach(f, replace(start, refused=(nb, frozenset()))) == frozenset()
+    boxed = replace(start, refused=(nb, frozenset({5})))
+    assert out_of_reach(f, boxed) == {5}
+    # an inactive UGV's refusals do not count
+    assert out_of_reach(f, replace(boxed, active=(False, True))) == {5}
+    assert out_of_reach(f, replace(boxed, active=(True, False))) == set(range(1, f.n_nodes))

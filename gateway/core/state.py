@@ -19,6 +19,7 @@ from adapters.events import ObstacleLost, ObstacleTrack
 from adapters.tracks import TrackTable
 from adapters.zenoh_payloads import UgvState, Waypoint
 from planner.field import Field
+from planner.fleet import unreachable
 from planner.model import Interest, MudPatch, Obstacle, Params
 from planner.weights import (
     EdgeWeights,
@@ -401,14 +402,23 @@ class MissionState:
                           refused if any(refused) else ())
 
     def refused_by_all(self) -> dict[int, str]:
-        """Nodes left to visit that every UGV in the mission now (present) refused, with
-        who refused them and why: no UGV will be sent there, they are not covered."""
+        """Nodes left to visit that every UGV in the mission now (present) refused, or can
+        get to only through a node it refused, with who and why: no UGV will be sent
+        there, they are not covered (:func:`planner.fleet.unreachable`)."""
         fleet = [s for s in self.slots if s.present]
-        if not fleet or not all(s.refused for s in fleet):
+        if not fleet or not all(s.refused and s.node is not None for s in fleet):
             return {}
-        common = set.intersection(*(set(s.refused) for s in fleet))
-        return {v: "; ".join(f"{s.name} refused it: {s.refused[v].reason}" for s in fleet)
-                for v in sorted(common) if self.todo[v] and not self.visited[v]}
+        out = unreachable(self.f, [int(s.node) for s in fleet if s.node is not None],
+                          [frozenset(s.refused) for s in fleet])
+
+        def why(s: UgvSlot, v: int) -> str:
+            if v in s.refused:
+                return f"{s.name} refused it: {s.refused[v].reason}"
+            return (f"{s.name} cannot get there without a node it refused "
+                    f"({', '.join(str(u) for u in sorted(s.refused))})")
+
+        return {v: "; ".join(why(s, v) for s in fleet)
+                for v in sorted(out) if self.todo[v] and not self.visited[v]}
 
     def refusals(self) -> int:
         """Refusals standing (a UGV and a node it refused to drive to)."""
