@@ -199,3 +199,14 @@ def test_render_and_one_line_accept_any_status(s: dict[str, Any]) -> None:
     text_of(render(s), width=80)
     line = one_line(s)
     assert isinstance(line, str) and "\n" not in line.replace("\n", "")
+
+
+def test_render_shows_refused_moves_and_nodes_no_ugv_will_cover() -> None:
+    s = status()
+    s["progress"]["ugvs"]["ugv1"]["refused"] = {"1": "a 90° turn needs 1.50 m", "8": "..."}
+    s["progress"]["refusals"] = 2
+    s["progress"]["refused_by_all"] = {"27": "ugv1 cannot get there ...; ugv2 refused it"}
+    text = text_of(render(s))
+    assert "refused moves: ugv1 to node 1, 8" in text
+    assert "not covered (refused): 27" in text
+    assert "refused" not in text_of(render(status()))

@@ -124,6 +124,9 @@ def format_field(field_id: str, doc: dict[str, Any]) -> list[str]:
         extra = f", {d:.1f} m driven" if d is not None else ""
         if u.get("reason"):
             extra += f", {str(u.get('reason'))[:60]}"
+        refused = _dict(u.get("refused"))
+        if refused:
+            extra += f", refused node {', '.join(str(v) for v in list(refused)[:8])}"
         lines.append(f"  {str(name)[:64]}: {'present' if here else 'ABSENT'}, {where}{extra}")
     counters = _dict(doc.get("counters"))
     rej = sum(int(v) for k, v in counters.items()

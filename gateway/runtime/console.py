@@ -162,6 +162,18 @@ def render(status: Mapping[str, Any]) -> RenderableType:
         more = f" (+{len(blocked) - len(shown)} more)" if len(blocked) > len(shown) else ""
         lines.append(Text("blocked nodes: " + ", ".join(f"{k} ({v})" for k, v in shown)
                           + more, style="yellow"))
+    ugv_map = prog.get("ugvs")
+    refused = {str(u): sorted(d["refused"], key=str) for u, d in ugv_map.items()
+               if isinstance(d, Mapping) and isinstance(d.get("refused"), Mapping)
+               and d["refused"]} if isinstance(ugv_map, Mapping) else {}
+    if refused:
+        lines.append(Text("refused moves: " + "; ".join(
+            f"{u} to node {', '.join(map(str, ns[:8]))}" for u, ns in refused.items()),
+            style="yellow"))
+    nobody = prog.get("refused_by_all")
+    if isinstance(nobody, Mapping) and nobody:
+        lines.append(Text("not covered (refused): " + ", ".join(map(str, list(nobody)[:8])),
+                          style="bold yellow"))
     err = prog.get("recording_error")
     if isinstance(err, str) and err:
         lines.append(Text(f"RECORDING FAILED: {err}", style="bold red"))
