@@ -14,7 +14,8 @@ accepts from whoever talks back:
   ``MISSION_ACK`` (accepted in GUIDED, else ``MAV_MISSION_DENIED``);
 - ``COMMAND_INT`` ``MAV_CMD_DO_REPOSITION``, acknowledged with ``COMMAND_ACK``;
 - ``MAV_CMD_DO_CHANGE_SPEED`` (sets its speed), ``MAV_CMD_SET_MESSAGE_INTERVAL`` (accepted,
-  rates unchanged) and ``PARAM_REQUEST_READ`` of ``WP_RADIUS`` (3 m).
+  rates unchanged) and ``PARAM_REQUEST_READ`` of ``WP_RADIUS`` (3 m) and of the turning
+  parameters (``TURN_RADIUS``, ``WP_PIVOT_ANGLE``, ``SERVOn_FUNCTION``; ``--steering``).
 
 It boots like ArduPilot, only faster: ``GPS_RAW_INT`` (no fix, then a 3D fix at 40 % of
 ``--boot-s``), ``EKF_STATUS_REPORT`` (constant-position mode, then using GPS at ``--boot-s``)
@@ -75,8 +76,15 @@ class MockRover:
 
     def __init__(self, url: str, lat: float, lon: float, speed_mps: float,
                  ignore_first: int = 0, sysid: int = 1, autopilot: str = "ardupilot",
-                 boot_s: float = 1.0, refuse_arm: int = 0) -> None:
+                 boot_s: float = 1.0, refuse_arm: int = 0, steering: str = "skid") -> None:
         self.px4 = autopilot == "px4"
+        #: what PARAM_REQUEST_READ answers (ArduRover's names; ArduPilot's SITL defaults:
+        #: rover-skid.parm drives its sides on outputs 1 and 3, rover.parm steers on 1 and
+        #: throttles on 3, TURN_RADIUS 0.9 m in both)
+        skid = steering == "skid"
+        self.params = {"WP_RADIUS": 3.0, "TURN_RADIUS": 0.9, "WP_PIVOT_ANGLE": 60.0,
+                       "SERVO1_FUNCTION": 73.0 if skid else 26.0, "SERVO2_FUNCTION": 0.0,
+                       "SERVO3_FUNCTION": 74.0 if skid else 70.0, "SERVO4_FUNCTION": 0.0}
         self.mav = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.m = self.mav.mav
         self.frame = LocalFrame(lat, lon)
@@ -131,8 +139,9 @@ class MockRover:
             return
         if t == "PARAM_REQUEST_READ":
             name = str(msg.param_id).strip("\x00")  # type: ignore[attr-defined]
-            if name == "WP_RADIUS":
-                self.m.param_value_send(b"WP_RADIUS", 3.0, mv.MAV_PARAM_TYPE_REAL32, 1, 0)
+            value = self.params.get(name)
+            if value is not None:
+                self.m.param_value_send(name.encode(), value, mv.MAV_PARAM_TYPE_REAL32, 1, 0)
             return
         if (t in ("SET_MODE", "MISSION_ITEM_INT", "COMMAND_INT") or (
                 t == "COMMAND_LONG" and cmd in (mv.MAV_CMD_DO_SET_MODE,
@@ -329,10 +338,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--boot-s", type=float, default=1.0,
                    help="seconds until the EKF uses GPS (the GPS fix comes at 40 %% of it); "
                         "ArduPilot SITL needs about 42 s at speedup 1")
+    p.add_argument("--steering", choices=("skid", "car"), default="skid",
+                   help="the parameters it reports: a skid-steer rover that pivots (it turns "
+                        "on the spot, as the mock does), or a car-like one (TURN_RADIUS 0.9 m)")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
     rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
-                      a.boot_s, a.refuse_arm)
+                      a.boot_s, a.refuse_arm, a.steering)
     signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
     signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())

@@ -138,6 +138,39 @@ def _mock_and_bridge(gw_ep: str, rover_flags: list[str], bridge_flags: list[str]
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize(("steering", "radius"), [("skid", 0.0), ("car", 0.9)])
+def test_turn_radius_auto_reads_an_ardurovers_parameters(steering: str, radius: float) -> None:
+    """``--turn-radius-m auto`` on ArduPilot: a skid-steer rover that pivots turns on the spot
+    (0), a car-like one on its TURN_RADIUS (0.9 m: a 90° turn needs more than the lane's
+    0.5 m, refused with the reason)."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--steering", steering], ["--turn-radius-m", "auto"])
+        bridge = procs[1]
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        assert f"minimum turning radius {radius:.2f} m" in bridge.stderr_text(), \
+            bridge.stderr_text()[-1500:]
+        st0 = gw.last_state("ugv1")
+        heading = st0.heading_deg
+        # a node 8 m off at 90° to the rover's heading
+        x, y = 8 * math.sin(math.radians(heading + 90)), 8 * math.cos(math.radians(heading + 90))
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, x, y))
+        if radius == 0.0:
+            assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        else:
+            assert wait_for(lambda: gw.last_state("ugv1").reason.startswith(
+                "waypoint to node 5 refused: a 90° turn needs 0.90 m"), 5), gw.last_state("ugv1")
+            assert gw.last_state("ugv1").refused_node == 5
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_hold_on_the_node_just_reached_stops_the_rover_on_it_not_short_of_it() -> None:
     """The node is reported at ``--arrive-m`` (1 m) before the rover is on it. A hold on that
     node leaves the rover its GUIDED target (no HOLD mode: it would stop up to 1 m short,

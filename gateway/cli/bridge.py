@@ -68,8 +68,9 @@ def add_parser(subparsers: Any) -> None:
                    help="UGV states published per second at most (10)")
     p.add_argument("--turn-radius-m", type=_radius, default=0.0, metavar="R|auto",
                    help="the vehicle's minimum turning radius (m; 0: it turns on the spot, "
-                        "skid steering; auto: read from a PX4 Ackermann rover at bring-up, "
-                        "RA_WHEEL_BASE / tan(RA_MAX_STR_ANG)). A waypoint whose turn, from "
+                        "skid steering; auto: read from the autopilot at bring-up: PX4 "
+                        "RA_WHEEL_BASE / tan(RA_MAX_STR_ANG), ArduRover TURN_RADIUS, or 0 for a "
+                        "skid-steer ArduRover that pivots). A waypoint whose turn, from "
                         "the rover's heading, would leave the lane is refused with the reason "
                         "in the UGV's state")
     p.add_argument("--lane-half-width-m", type=float, default=0.5,

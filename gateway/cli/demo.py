@@ -539,7 +539,9 @@ def _start_sitl_rovers(args: argparse.Namespace, f: Any, out: Path, logs: Path, 
                 f"({lat:.7f}, {lon:.7f}, heading {hdg:.0f}); MAVLink SERIAL0 tcp:127.0.0.1:"
                 f"{5760 + 10 * n} (bridge), SERIAL1 tcp:127.0.0.1:{5762 + 10 * n} (free for a "
                 "ground station)")
-            link = [f"tcp:127.0.0.1:{5760 + 10 * n}"]
+            # the turning radius read from the autopilot: 0 for rover-skid (it pivots),
+            # TURN_RADIUS (0.9 m) for the car-like rover, whose 90-degree turns are refused
+            link = [f"tcp:127.0.0.1:{5760 + 10 * n}", "--turn-radius-m", "auto"]
         b = _Child(f"{u} bridge", [sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", u,
                                    "--field-id", "demo", "--mavlink", *link,
                                    "--zenoh-connect", z_ep,

@@ -33,7 +33,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Health", "mode_name", "takeover_reason", "turn_refusal", "ARDUROVER_MODES", "GUIDED", "HOLD",
+__all__ = ["Health", "mode_name", "takeover_reason", "turn_refusal", "ardurover_turn_radius",
+           "SKID_FUNCTIONS", "ARDUROVER_MODES", "GUIDED", "HOLD",
            "MANUAL", "EKF_NEEDED", "EKF_BAD"]
 
 GUIDED, HOLD, MANUAL = 15, 4, 0
@@ -271,3 +272,35 @@ def turn_refusal(turn_radius_m: float, lane_half_width_m: float, heading_in_deg:
         return None
     return (f"a {theta:.0f}° turn needs {need:.2f} m beside the lattice line (minimum turning "
             f"radius {turn_radius_m:.2f} m), the lane leaves {lane_half_width_m:.2f} m")
+
+
+#: ArduRover's output functions of a skid-steer rover's two sides (ThrottleLeft, ThrottleRight)
+SKID_FUNCTIONS = (73, 74)
+
+
+def ardurover_turn_radius(params: dict[str, float]) -> float:
+    """An ArduRover's minimum turning radius (m) from its parameters.
+
+    A skid-steer rover (an output ``SERVOn_FUNCTION`` on ThrottleLeft 73 or ThrottleRight 74)
+    that pivots (``WP_PIVOT_ANGLE`` > 0: turns of more than that angle are made on the spot)
+    turns on the spot: 0. Any other turns on ``TURN_RADIUS`` (ArduRover's own figure for
+    its path planning; a car-like rover's default is 0.9 m).
+
+    Parameters
+    ----------
+    params : dict of str to float
+        ``TURN_RADIUS``, ``WP_PIVOT_ANGLE`` and ``SERVO1_FUNCTION`` .. ``SERVO4_FUNCTION``.
+
+    Examples
+    --------
+    >>> ardurover_turn_radius({"TURN_RADIUS": 0.9, "WP_PIVOT_ANGLE": 60, "SERVO1_FUNCTION": 73,
+    ...                        "SERVO2_FUNCTION": 0, "SERVO3_FUNCTION": 74, "SERVO4_FUNCTION": 0})
+    0.0
+    >>> ardurover_turn_radius({"TURN_RADIUS": 0.9, "WP_PIVOT_ANGLE": 60, "SERVO1_FUNCTION": 26,
+    ...                        "SERVO2_FUNCTION": 0, "SERVO3_FUNCTION": 70, "SERVO4_FUNCTION": 0})
+    0.9
+    """
+    skid = any(int(v) in SKID_FUNCTIONS for k, v in params.items() if k.startswith("SERVO"))
+    if skid and params.get("WP_PIVOT_ANGLE", 0.0) > 0:
+        return 0.0
+    return max(0.0, float(params.get("TURN_RADIUS", 0.0)))

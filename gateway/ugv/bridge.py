@@ -64,6 +64,7 @@ from .autopilot import (  # noqa: E402
     GUIDED,
     HOLD,
     Health,
+    ardurover_turn_radius,
     mode_name,
     takeover_reason,
     turn_refusal,
@@ -91,6 +92,10 @@ _NO_HEALTH_HEARTBEATS = 3
 _STALL_S = 1.0
 #: PX4 Ackermann rover parameters whose ratio is the turning radius (``turn_radius_auto``)
 _ACKERMANN = ("RA_WHEEL_BASE", "RA_MAX_STR_ANG")
+#: ArduRover's (``turn_radius_auto``): a skid-steer rover (an output on ThrottleLeft 73 or
+#: ThrottleRight 74) that pivots (WP_PIVOT_ANGLE > 0) turns on the spot; any other turns on
+#: TURN_RADIUS
+_ARDUROVER = ("TURN_RADIUS", "WP_PIVOT_ANGLE", *(f"SERVO{i}_FUNCTION" for i in range(1, 5)))
 #: ``turn_radius_auto``: a PX4 rover that has answered neither in this long is no Ackermann one
 _RA_WAIT_S = 5.0
 _RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
@@ -376,13 +381,21 @@ class RoverBridge:
             name = str(msg.param_id).strip("\x00")
             if name == "RO_SPEED_LIM":
                 log.info("rover RO_SPEED_LIM %.2f m/s", msg.param_value)
-            if name in _ACKERMANN and self.opts.turn_radius_auto:
+            if name in self._kinematics() and self.opts.turn_radius_auto \
+                    and self.turn_radius_m is None:
                 self._ra[name] = float(msg.param_value)
-                if len(self._ra) == len(_ACKERMANN):
+                if len(self._ra) == len(_ACKERMANN) and self.px4:
                     wb, ang = self._ra["RA_WHEEL_BASE"], self._ra["RA_MAX_STR_ANG"]
                     self.turn_radius_m = wb / math.tan(ang) if 0 < ang < math.pi / 2 else 0.0
                     log.info("PX4 Ackermann rover: RA_WHEEL_BASE %.3f m, RA_MAX_STR_ANG %.4f "
                              "rad: minimum turning radius %.3f m", wb, ang, self.turn_radius_m)
+                elif len(self._ra) == len(_ARDUROVER) and not self.px4:
+                    self.turn_radius_m = ardurover_turn_radius(self._ra)
+                    log.info("ArduRover: TURN_RADIUS %.2f m, WP_PIVOT_ANGLE %g, outputs %s: "
+                             "minimum turning radius %.2f m", self._ra["TURN_RADIUS"],
+                             self._ra["WP_PIVOT_ANGLE"],
+                             [int(self._ra[f"SERVO{i}_FUNCTION"]) for i in range(1, 5)],
+                             self.turn_radius_m)
             if name == "WP_RADIUS":
                 self.wp_radius_m = float(msg.param_value)
                 log.info("rover WP_RADIUS %.2f m; the bridge reports a node reached within "
@@ -478,7 +491,7 @@ class RoverBridge:
             if not self.px4:
                 self._send("param_read", lambda: self.mav.mav.param_request_read_send(
                     self._sysid, self.mav.target_component, b"WP_RADIUS", -1))
-            if self.px4 and self.opts.turn_radius_auto:
+            if self.opts.turn_radius_auto:
                 self._ask_turn_radius()
             if self.px4 and self.opts.speed_mps > 0:
                 # PX4's OFFBOARD position setpoints carry no speed: the rover drives at its
@@ -489,8 +502,11 @@ class RoverBridge:
                     self._sysid, self.mav.target_component, b"RO_SPEED_LIM",
                     self.opts.speed_mps, mv.MAV_PARAM_TYPE_REAL32))
 
+    def _kinematics(self) -> tuple[str, ...]:
+        return _ACKERMANN if self.px4 else _ARDUROVER
+
     def _ask_turn_radius(self) -> None:
-        for name in _ACKERMANN:
+        for name in self._kinematics():
             if name not in self._ra:
                 def ask(n: str = name) -> None:
                     self.mav.mav.param_request_read_send(
@@ -501,15 +517,24 @@ class RoverBridge:
         """``turn_radius_auto``: is the turning radius known (ready may follow)? A PX4 rover
         asked for ``RA_WHEEL_BASE`` / ``RA_MAX_STR_ANG`` again every second; one that has
         neither after :data:`_RA_WAIT_S` is no Ackermann rover (PX4's differential and mecanum
-        rovers turn on the spot): 0. Not PX4 (ArduPilot's kinematics are not read): the
-        ``turn_radius_m`` given."""
+        rovers turn on the spot): 0. ArduPilot: asked for :data:`_ARDUROVER`
+        (:func:`ardurover_turn_radius`); one that answers none of them in that time: the
+        ``turn_radius_m`` given (0 with ``auto``), with a warning."""
         if self.turn_radius_m is not None:
             return True
-        if not self.px4:
-            self.turn_radius_m = self.opts.turn_radius_m
-            log.warning("UGV %s: --turn-radius-m auto reads PX4's RA_* only: %.2f m",
-                        self.opts.ugv, self.turn_radius_m)
+        if not self.px4 and now - self._bringup_t > _RA_WAIT_S and not self._ra:
+            self.turn_radius_m = 0.0
+            log.warning("UGV %s: no TURN_RADIUS / WP_PIVOT_ANGLE / SERVOn_FUNCTION from the "
+                        "autopilot in %.0f s: turning radius 0 (give --turn-radius-m)",
+                        self.opts.ugv, _RA_WAIT_S)
             return True
+        if not self.px4:
+            why = "waiting for TURN_RADIUS, WP_PIVOT_ANGLE and the outputs (the turning radius)"
+            if why != self.reason:
+                self._set_phase(STARTING, why)
+            self._ask_turn_radius()
+            self._next_try = now + 1.0
+            return False
         if now - self._bringup_t > _RA_WAIT_S and not self._ra:
             self.turn_radius_m = 0.0
             log.warning("UGV %s: no RA_WHEEL_BASE / RA_MAX_STR_ANG from the PX4 rover in %.0f "
