@@ -27,7 +27,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
@@ -185,3 +185,70 @@ class Ros2Recorder:
                 raise RecordingError(f"{self.path}: cannot finish: {e.strerror}") from e
             finally:
                 self._stream.close()
+
+
+def export_ros2(channels: list[Any], messages: Any, path: str | os.PathLike[str],
+                source: str) -> dict[str, int]:
+    """Write the ROS 2 channels of a recording to a new MCAP file of their own, profile
+    ``ros2``, as ``ros2 bag`` (rosbag2_storage_mcap) and rosbags read it
+    (``fieldgw inspect FILE --ros2-out OUT``, docs/ros2.md "Recording").
+
+    Parameters
+    ----------
+    channels : list of ChannelInfo
+        The recording's channels (:meth:`adapters.mcap_read.Recording.channels`); those in
+        ``cdr`` with a ``ros2msg`` schema are copied, schema, name and metadata as they are.
+    messages : callable
+        ``messages(topics)`` -> iterator of ``(topic, log_time_ns, data)`` in log-time order
+        (:meth:`adapters.mcap_read.Recording.messages`). Each message is copied byte for byte,
+        its ``log_time`` as both log and publish time.
+    path : path
+        The new file: it must not exist (nothing recorded is ever overwritten).
+    source : str
+        The recording's name, for the file's metadata.
+
+    Returns
+    -------
+    dict of str to int
+        Messages written per topic (empty: no ROS 2 channel; no file is then written).
+
+    Raises
+    ------
+    RecordingError
+        ``path`` exists or cannot be written.
+    """
+    ros = [c for c in channels if c.message_encoding == "cdr" and c.schema_encoding == "ros2msg"]
+    if not ros:
+        return {}
+    out = Path(path)
+    try:
+        fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        raise RecordingError(f"{out}: exists; give a new file (nothing is overwritten)") from None
+    except OSError as e:
+        raise RecordingError(f"{out}: cannot create: {e.strerror}") from e
+    counts: dict[str, int] = {}
+    with os.fdopen(fd, "wb") as stream:
+        try:
+            w = Writer(stream, compression=CompressionType.ZSTD, enable_crcs=True)
+            w.start(profile="ros2", library="fieldgw inspect --ros2-out")
+            w.add_metadata("fieldgw_export", {"source": source})
+            schemas: dict[tuple[str, bytes], int] = {}
+            by_topic: dict[str, int] = {}
+            for c in ros:
+                sk = (c.schema_name, c.schema_data)
+                if sk not in schemas:
+                    schemas[sk] = w.register_schema(name=c.schema_name, encoding="ros2msg",
+                                                    data=c.schema_data)
+                if c.topic not in by_topic:      # one channel per topic (both directions
+                    by_topic[c.topic] = w.register_channel(  # of a topic are one in ROS)
+                        topic=c.topic, message_encoding="cdr", schema_id=schemas[sk],
+                        metadata=dict(c.metadata))
+            for topic, t_ns, data in messages(list(by_topic)):
+                w.add_message(channel_id=by_topic[topic], log_time=t_ns, publish_time=t_ns,
+                              data=bytes(data))
+                counts[topic] = counts.get(topic, 0) + 1
+            w.finish()
+        except OSError as e:
+            raise RecordingError(f"{out}: cannot write: {e.strerror}") from e
+    return counts

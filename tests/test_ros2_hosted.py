@@ -370,3 +370,46 @@ def test_the_schema_defaults_drive_no_robots() -> None:
     cfg = load_config(None)
     assert cfg.ros2.robots == [] and cfg.ros2.connect == ["tcp/localhost:7447"]
     assert cfg.ros2.node_name == "fieldgw_gateway" and cfg.ros2.mode == "peer"
+
+
+def test_inspect_cuts_the_ros2_channels_into_a_file_rosbags_reads(tmp_path) -> None:
+    """``fieldgw inspect RUN.mcap --ros2-out OUT.mcap``: the mission's ROS 2 channels alone, in
+    a new file of profile ros2, which rosbags' rosbag2 reader (refusing the mission's own
+    file) opens and decodes; an existing OUT is refused (exit 2, one line), never written."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from adapters.mcap_record import Recorder
+    from adapters.ros2_wire import Goal, Odom, encode_goal, encode_odom
+
+    goal = encode_goal(Goal("map", 3.0, -4.0, 0.5, 1_700_000_000_123_456_789))
+    odom = encode_odom(Odom("odom", "base_link", 1.0, 2.0, 0.0, 0.1, 0.5, 0.0, 0.0, 17))
+    with Recorder.open(tmp_path / "runs", {"field_id": "demo"}) as rec:
+        rec.write_event("/planner/step", {"step": 1}, 100)
+        rec.write_ros2("out", "/ugv1/goal_pose", POSE_STAMPED, "0/ugv1/goal_pose/x/y", goal,
+                       200, 150)
+        for i in range(3):
+            rec.write_ros2("in", "/ugv1/odom", ODOMETRY, "0/ugv1/odom/x/y", odom, 300 + i, 290)
+        path = rec.path
+    out = tmp_path / "ros2.mcap"
+    cmd = [sys.executable, "-m", "gateway", "inspect", str(path), "--ros2-out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "ROS 2 channels written to" in r.stdout and "/ugv1/odom 3" in r.stdout
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(Path(out)) as bag:
+        got = [(c.topic, t, store.deserialize_cdr(d, c.msgtype))
+               for c, t, d in bag.messages()]
+    assert [(t, ts) for t, ts, _m in got] == [("/ugv1/goal_pose", 200)] + [
+        ("/ugv1/odom", 300 + i) for i in range(3)]
+    assert got[0][2].pose.position.x == 3.0 and got[1][2].child_frame_id == "base_link"
+    with pytest.raises(Exception, match="ros2"), Reader(Path(path)) as bag:  # the mission's
+        list(bag.messages())                                           # own file: refused
+    before = out.read_bytes()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "exists" in r.stderr, r.stderr
+    assert out.read_bytes() == before

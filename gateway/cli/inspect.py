@@ -1,7 +1,10 @@
 """``fieldgw inspect FILE.mcap``: channels, counts, time span, mission summary, where it ends.
 
 Exit 0 for any MCAP file (complete, truncated or corrupt: the intact part is described), 2 with
-one line for a file that does not exist or is not MCAP at all.
+one line for a file that does not exist or is not MCAP at all. ``--ros2-out OUT.mcap`` also
+copies the ROS 2 channels into a new file of profile ``ros2`` (:func:`adapters.ros2_record.
+export_ros2`), which ``ros2 bag`` and rosbags' reader open; the mission's own file mixes them
+with the gateway's JSON channels, which they refuse.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output (one object)")
     p.add_argument("--no-verify", dest="verify", action="store_false",
                    help="trust an intact summary without CRC-checking every chunk")
+    p.add_argument("--ros2-out", metavar="OUT.mcap", default=None,
+                   help="also write the recording's ROS 2 channels (ros2msg/cdr) to OUT.mcap, a "
+                        "new file of profile ros2 that ros2 bag and rosbags read")
     p.set_defaults(func=run)
 
 
@@ -149,6 +155,10 @@ def _print_text(d: dict[str, Any]) -> None:
               f"{c['schema'] or '-'}", file=out)
     for a in d["attachments"]:
         print(f"attachment: {a['name']} ({a['media_type']}, {a['bytes']} bytes)", file=out)
+    if d.get("ros2_out", {}).get("messages"):
+        r = d["ros2_out"]
+        print(f"ROS 2 channels written to {r['file']}: " + ", ".join(
+            f"{t} {n}" for t, n in sorted(r["messages"].items())), file=out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -160,6 +170,18 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with rec:
         d = describe(rec)
+        if args.ros2_out:
+            from adapters.ros2_record import export_ros2
+
+            try:
+                counts = export_ros2(rec.channels(), rec.messages, args.ros2_out, str(args.file))
+            except RecordingError as e:
+                print(f"fieldgw: error: {e}", file=sys.stderr)
+                return 2
+            d["ros2_out"] = {"file": args.ros2_out, "messages": counts}
+            if not counts:
+                print(f"fieldgw: {args.file}: no ROS 2 channels: {args.ros2_out} not written",
+                      file=sys.stderr)
     if args.json:
         print(json.dumps(d, indent=2))
     else:
