@@ -9,11 +9,13 @@ from core_rig import MS, CoreRig, S
 
 from adapters.events import LinkHealth, ObstacleTrack
 from adapters.topics import TOPIC_OBSTACLES, TOPIC_PLANNER_STEP, TOPIC_UAV_STATE
+from adapters.zenoh_payloads import UgvState
 from gateway.core.actions import Finish, RequestPlan, SendWaypoint
 from gateway.core.events import (
     Joined,
     PlanDone,
     RecordingFailed,
+    StateIn,
     Stop,
     Tick,
     decode_record,
@@ -206,6 +208,37 @@ def test_a_ugv_heading_into_the_machine_is_sent_back() -> None:
     assert back and back[-1].node == 18 and not back[-1].hold
     assert s.target == 18
     assert any("ugv1 sent back to node 18" in t for t in rig.logs(acts))
+
+
+def test_a_ugv_that_cannot_turn_back_drives_on_and_is_not_sent_back_again() -> None:
+    """The same UGV refuses the U-turn (a car-like rover behind ``fieldgw ugv-bridge
+    --turn-radius-m``, idle mid-edge with ``refused_node`` 18): the core sends it on to 19,
+    the only way off the edge it has, and never sends it back again (until it rejoins).
+    Left standing on the machine's way it waited for it (a PX4 SIH rover: 0.09 m)."""
+    rig = CoreRig(starts=(18, 40, 56))
+    rig.join_all()
+    s = rig.m.by_name["ugv1"]
+    s.node, s.target = 18, 19
+    rig.feed(rig.state("ugv1", None, xy=(-9.5, LANE_Y), status="driving"), 10 * MS)
+    acts = rig.feed(rig.adsb(104, 16.4, LANE_Y, -14.0, 0.0), 10 * MS)
+    assert [wp.node for u, wp in rig.waypoints(acts) if u == "ugv1"][-1] == 18
+    lat, lon = rig.f.frame.to_geodetic(-9.5, LANE_Y)
+    refusal = StateIn(UgvState(rig.now, float(lat), float(lon), 90.0, 0.0, 18, "idle", -9.5,
+                               LANE_Y, "ugv1", "waypoint to node 18 refused: a 180° turn needs "
+                               "3.00 m beside the lattice line (minimum turning radius 1.50 "
+                               "m), the lane leaves 0.50 m", 18))
+    acts = rig.feed(refusal, 100 * MS)
+    on = [wp for u, wp in rig.waypoints(acts) if u == "ugv1"]
+    assert on and on[0].node == 19 and not on[0].hold, on
+    assert s.target == 19 and s.no_turn_back and 18 not in s.refused
+    assert any("ugv1 cannot turn back to node 18" in t and "drives on to node 19" in t
+               for t in rig.logs(acts))
+    # still driving the edge with the machine coming: not sent back again
+    acts = rig.feed(rig.state("ugv1", None, xy=(-9.2, LANE_Y), status="driving"), 10 * MS)
+    acts += rig.feed(rig.adsb(104, 12.0, LANE_Y, -14.0, 0.0), 100 * MS)
+    assert not any(wp.node == 18 and not wp.hold
+                   for u, wp in rig.waypoints(acts) if u == "ugv1")
+    assert not any("ugv1 sent back" in t for t in rig.logs(acts))
 
 
 # -- ending -------------------------------------------------------------------------------------

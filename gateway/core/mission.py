@@ -428,6 +428,8 @@ class Mission(MissionState):
                             f"(to node {', '.join(str(v) for v in sorted(s.refused))}) "
                             "may be sent to it again")
             s.refused.clear()
+        if back and s.no_turn_back:
+            s.no_turn_back = False
         if back and not math.isnan(s.x_m):
             self._send(s, self.f.nearest_node(s.x_m, s.y_m), now_ns, True)
         self._routes_dirty = self.routes_wanted
@@ -477,6 +479,9 @@ class Mission(MissionState):
         is not sent to it again (until it rejoins); the planner gives it to another UGV,
         and if every UGV refused it, it is not covered (docs/zenoh.md, "Refused moves")."""
         v = st.refused_node
+        if v is not None and s.sent_back is not None and v == s.sent_back[0] == s.target:
+            self._refused_turn_back(s, st, now_ns)
+            return
         if v is None or s.target is None or v != s.target or v == s.node or v in s.refused:
             return                          # not the move outstanding: an old reason
         why = st.reason.split(" refused: ", 1)[-1] if st.reason else "refused"
@@ -490,6 +495,24 @@ class Mission(MissionState):
         self._log(WARNING, f"{s.name} refused to drive from node {s.node} to node {v}: "
                            f"{why}; {then}")
         self._routes_dirty = self.routes_wanted
+        self.plan_needed = True
+
+    def _refused_turn_back(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
+        """The UGV, sent back to node u from edge u -> v because machinery was ahead, refused
+        the U-turn (a vehicle that cannot turn round in the lane). It stands on that edge: it
+        drives on to v, the only way it has off it, and is never sent back again (until it
+        rejoins); left where it is, it would wait on the machinery's way (measured on a PX4
+        Ackermann SITL rover: the tractor passed it at 0.09 m)."""
+        assert s.sent_back is not None
+        u, v = s.sent_back
+        why = st.reason.split(" refused: ", 1)[-1] if st.reason else "refused"
+        s.sent_back = None
+        s.no_turn_back = True
+        s.holding = False
+        self._log(WARNING, f"{s.name} cannot turn back to node {u}: {why}; it drives on to "
+                           f"node {v}, and is not sent back again")
+        s.target = v
+        self._send(s, v, now_ns, False)
         self.plan_needed = True
 
     def _ugv_away(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
@@ -739,9 +762,12 @@ class Mission(MissionState):
             s = self.slots[k]
             if s.node is None or (s.node, s.target) != on_edge.get(k):
                 continue                             # it arrived or left meanwhile
+            ahead = s.target
             s.target = s.node
             self._log(WARNING, f"{s.name} sent back to node {s.node}: machinery ahead on its way")
             moves.append(SendWaypoint(s.name, self.waypoint(s, s.node, now_ns, False)))
+            if ahead is not None:
+                s.sent_back = (s.node, ahead)
         if not out.stepped:
             self._out += moves
             return

@@ -68,6 +68,12 @@ class UgvSlot:
     away_reason: str = ""          # why, in the UGV's words
     state_t_ns: int = 0            # the UGV's own stamp of the last state taken
     refused: dict[int, Refusal] = field(default_factory=dict)   # node -> its refusal
+    #: (u, v): it was sent back to u from edge u -> v (machinery ahead) and has not
+    #: answered yet; a refusal of u then means it cannot turn back
+    sent_back: tuple[int, int] | None = None
+    #: it refused to turn back (a U-turn too tight for it): never sent back again, it
+    #: drives on (until it rejoins)
+    no_turn_back: bool = False
 
 
 @dataclass(frozen=True)
@@ -441,10 +447,12 @@ class MissionState:
         return free, held
 
     def in_transit(self) -> list[tuple[int, int, int, float]]:
-        """``(ugv, u, v, done_m)`` for each UGV driving an edge."""
+        """``(ugv, u, v, done_m)`` for each UGV driving an edge that may be sent back (not one
+        that refused to turn back: it drives on)."""
         out = []
         for s in self.slots:
-            if s.present and s.node is not None and s.target is not None and s.target != s.node:
+            if s.present and s.node is not None and s.target is not None and \
+                    s.target != s.node and not s.no_turn_back:
                 a, b = self.f.xy_m[s.node], self.f.xy_m[s.target]
                 ab = b - a
                 L2 = float(ab @ ab)
@@ -467,8 +475,10 @@ class MissionState:
                 and self.near_ghost(s)]
 
     def waypoint(self, s: UgvSlot, node: int, now_ns: int, hold: bool) -> Waypoint:
-        """The next waypoint of UGV ``s`` (its sequence number counts up)."""
+        """The next waypoint of UGV ``s`` (its sequence number counts up; any earlier
+        send-back is answered by it)."""
         s.seq += 1
+        s.sent_back = None
         x, y = self.f.xy_m[node]
         lat, lon = self.f.frame.to_geodetic(x, y)
         g = self.goals[s.index]
