@@ -162,13 +162,14 @@ def main() -> None:
     fields = doc.setdefault("fields", {})
     doc["about"] = ("best known route plans of bench/coverage.py's static node fields; "
                     "made by bench/coverage_reference.py (its docstring says how)")
+    commit = _commit()          # the code this run loaded (HEAD may move while it runs)
     for name, f, n in static_fields(quick=False):
         key = f"{name}, {n} UGVs"
         if a.fields not in key:
             continue
         print(key, flush=True)
         e = search(key, f, n, a.scale)
-        e["commit"] = _commit()
+        e["commit"] = commit
         e["date"] = time.strftime("%Y-%m-%d")
         old = fields.get(key)
         if old is None or e["total_m"] < old["total_m"] - 1e-6:
