@@ -32,6 +32,7 @@ from typing import Any
 
 import pytest
 
+from gateway.cli.demo import px4_bindir
 from tests.sitl import port_free, px4_ports, sitl_dir
 from tests.test_sitl_ardurover import FIELD_ID, UGV, GatewaySide
 
@@ -55,21 +56,6 @@ _PREARM = 0x10000000     # MAV_SYS_STATUS_PREARM_CHECK, in SYS_STATUS health onl
 
 def _px4_dir() -> Path:
     return sitl_dir("px4-sitl-rover")
-
-
-def px4_bindir(binary: Path, root: Path) -> Path:
-    """A bin folder of ``px4`` and its ``px4-<module>`` links to it: PX4 runs its modules
-    through them, and the shared folder may hold them as plain files."""
-    bindir = root / "bin"
-    bindir.mkdir(exist_ok=True)
-    (bindir / "px4").symlink_to(binary)
-    for p in binary.parent.iterdir():
-        if p.name.startswith("px4-"):
-            if p.name.endswith(".sh"):
-                shutil.copy(p, bindir / p.name)
-            else:
-                (bindir / p.name).symlink_to("px4")
-    return bindir
 
 
 def _mode(cm: int) -> tuple[int, int]:

@@ -38,6 +38,7 @@ import pytest
 
 from adapters.events import LinkHealth, ObstacleTrack, UavState
 from adapters.mavlink_codec import MavlinkDecoder, MavlinkEncoder, RawFrame
+from gateway.cli.demo import px4_bindir
 from planner.field import DEFAULT_ORIGIN, grid_field
 from planner.geo import LocalFrame
 from tests.procs import Proc, start, stop, wait_for
@@ -391,17 +392,9 @@ def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4]:
         pytest.skip(f"PX4 SITL not found: no executable {binary} with {etc} (set "
                     "FIELDGW_SITL_DIR to the folder holding px4-sitl/)")
     root = tmp_path_factory.mktemp("px4")
-    # px4 runs its modules as px4-<name> links to itself next to it: make them here (a copy
-    # of the shared folder may hold them as plain files)
-    bindir = root / "bin"
-    bindir.mkdir()
-    (bindir / "px4").symlink_to(binary)
-    for p in binary.parent.iterdir():
-        if p.name.startswith("px4-"):
-            if p.name.endswith(".sh"):
-                shutil.copy(p, bindir / p.name)
-            else:
-                (bindir / p.name).symlink_to("px4")
+    # px4 runs its modules as px4-<name> links to itself next to it: made here (a copy of
+    # the shared folder may hold them as plain files)
+    bindir = px4_bindir(binary, root)
     env = {**os.environ, "PX4_SYS_AUTOSTART": "10040", "PX4_PARAM_SDLOG_MODE": "-1",
            "PX4_HOME_LAT": str(HOME[0]), "PX4_HOME_LON": str(HOME[1]),
            "PX4_HOME_ALT": str(HOME[2])}

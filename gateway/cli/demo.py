@@ -429,7 +429,7 @@ def _px4_free(taken: set[int]) -> list[int]:
             and all(_port_free(q, socket.SOCK_DGRAM) for q in px4_ports(n))]
 
 
-def _px4_bindir(binary: Path, root: Path) -> Path:
+def px4_bindir(binary: Path, root: Path) -> Path:
     """A bin folder of ``px4`` and its ``px4-<module>`` links to it: PX4 runs its modules
     through them, and the shared folder may hold them as plain files."""
     bindir = root / "bin"
@@ -449,7 +449,7 @@ def _start_px4(u: str, d: Path, wd: Path, lat: float, lon: float, k: float, take
     """One PX4 SIH Ackermann rover in ``wd`` (made afresh), on a free instance number;
     returns it. A number another px4 holds ("already running") is skipped for the next."""
     shutil.rmtree(wd, ignore_errors=True)
-    bindir = _px4_bindir(d / "bin" / "px4", wd)
+    bindir = px4_bindir(d / "bin" / "px4", wd)
     env = {**os.environ, "PX4_SYS_AUTOSTART": _PX4_AIRFRAME, "PX4_PARAM_SDLOG_MODE": "-1",
            "PX4_HOME_LAT": f"{lat:.9f}", "PX4_HOME_LON": f"{lon:.9f}", "PX4_HOME_ALT": "0",
            # the offboard-loss failsafe (1 s of the rover's clock) would be 1/K s of wall time
