@@ -144,3 +144,51 @@ def test_partial_plans_and_crossing_ugvs(seed):
         assert ro.same_decisions(rf), (i, ro, rf)
         assert np.isclose(ro.H_after, rf.H_after, rtol=1e-9)
         state = state.after(ro)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("seed", range(3))
+def test_long_route_legs_from_the_goal_cache_equal_the_oracle(seed, monkeypatch):
+    """Route following with every leg answered from the per-goal reverse search
+    (``FastPlanner._cached_hop``, there for the long legs to the start of a tour split's
+    piece): ``_FULL_SHARE`` 0 sends each hop there first. Many UGVs (their nodes are each
+    other's reserved nodes, so cached least paths are often closed to one of them),
+    machinery and mud; the same moves, targets and reasons as the oracle, and the cache
+    answers most legs."""
+    import planner.fast as fast_mod
+    from planner.routes import plan_routes
+
+    monkeypatch.setattr(fast_mod, "_FULL_SHARE", 0.0)
+    f, starts, obs, mud = _world(300 + seed)
+    rng = np.random.default_rng(seed)
+    extra = [int(s) for s in rng.choice(np.setdiff1d(np.arange(f.n_nodes), starts), size=4,
+                                        replace=False)]
+    starts = starts + extra
+    p = Params()
+    phi = f.phi()
+    fp = FastPlanner(f, p)
+    answered = 0
+    orig = FastPlanner._cached_hop
+
+    def counted(self, *a):
+        nonlocal answered
+        u = orig(self, *a)
+        answered += u is not None
+        return u
+
+    monkeypatch.setattr(FastPlanner, "_cached_hop", counted)
+    state = FleetState.start(starts, f.n_nodes)
+    w = edge_weights(f, [], mud, p)
+    rp = plan_routes(f, w, state, None, p, 0.0, solution_limit=5, tg=fp.tg)
+    for i in range(8):
+        t = max(i - 3, 0)           # static weights first (the cache reused), then machinery
+        moved = [Obstacle(o.track_id, o.x_m + t * o.vx_mps, o.y_m + t * o.vy_mps, o.vx_mps,
+                          o.vy_mps) for o in obs] if i >= 3 else []
+        w = edge_weights(f, moved, mud, p)
+        ro = oracle_step(f, w, phi, state, p, routes=rp)
+        rf = fp.step(w, phi, state, routes=rp)
+        assert ro.moves == rf.moves, (i, ro.moves, rf.moves)
+        assert ro.goals == rf.goals, i
+        assert [d.reason for d in ro.decisions] == [d.reason for d in rf.decisions], i
+        state = state.after(ro)
+    assert answered > 10, answered
