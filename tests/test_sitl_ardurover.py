@@ -378,11 +378,14 @@ def test_bring_up_waits_for_gps_and_ekf_then_guided_and_armed(rig: Rig) -> None:
     assert before and all(s.status == "starting" for s in before), {s.status for s in before}
     reasons = {s.reason for s in before}
     assert any("GPS" in r or "EKF" in r for r in reasons), reasons
-    # the token (the gateway sees the UGV join) only once it is ready
+    # the token (the gateway sees the UGV join) only once it is ready; liveliness and the
+    # states are separate Zenoh streams, so the token may be seen a little after the state
+    from tests.procs import wait_for
+
+    assert wait_for(lambda: any(alive for _t, alive in gw.presence), 5), gw.presence
     joined = [t for t, alive in gw.presence if alive]
     assert joined and joined[0] > obs.t_ekf, (joined, obs.t_ekf)
     # the autopilot's own HEARTBEAT (1 Hz of its clock: 0.2 s here) says GUIDED and armed
-    from tests.procs import wait_for
     assert wait_for(lambda: obs.mode() == (GUIDED, True), 2.0), obs.mode()
     t_armed = min(t for t, m, armed in obs.hb if armed)
     assert obs.t_ekf < t_armed < t_ready + 0.5, (obs.t_ekf, t_armed, t_ready)
