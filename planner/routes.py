@@ -27,6 +27,12 @@ in the background) gives every active UGV a route over the work left in its cell
   the matrix stays small (a 20k-node field with 10 UGVs plans in a few seconds).
   With ``solution_limit`` the result depends only on the input (tests); the time
   limit is the production cap and makes results depend on the machine's load.
+- **The fleet jointly.** Up to ``_JOINT_MAX`` items, one OR-tools problem over every UGV.
+  Nodes coverage: the least total with no route above a cap (``1 + _CAP_SLACK`` times the
+  longest route of the most balanced *tour split*: one boustrophedon tour over all the
+  work, :func:`serpentines`, cut into a consecutive piece per UGV, :func:`split_tour`),
+  from the cheapest split within the cap. Above ``_JOINT_MAX``: that split alone, when
+  cheaper than the cells' routes (:meth:`_Solver.split_only`). Rows: a span cost.
 
 The plan is a frozen :class:`RoutePlan` (JSON round trip, so a recording can carry it and a
 replay feed it back instead of re-solving). Following it is the step's job
