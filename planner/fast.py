@@ -818,7 +818,7 @@ class FastPlanner:
 
                 def stage(v: int, here: int = here,
                           hop: Callable[[int], int | None] = hop) -> tuple[bool, int | None]:
-                    return staging(f, w.arrival_s, w.danger, here, v, hop, w.parked)
+                    return staging(f, w.arrival_s, w.danger, here, v, hop)
 
                 seen = visited
                 if state.refused[k]:            # its refused nodes are not its work

@@ -297,7 +297,7 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
                 return v in direct
 
             def stage(v: int, here: int = here) -> tuple[bool, int | None]:
-                return staging(f, w.arrival_s, w.danger, here, v, route_hop, w.parked)
+                return staging(f, w.arrival_s, w.danger, here, v, route_hop)
 
             seen = visited.copy()
             seen[list(state.refused[k])] = True     # its refused nodes are not its work

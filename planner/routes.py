@@ -75,9 +75,10 @@ _REBAL_SHARE = 0.1       # second round on solved lengths, and (the rest) the jo
 _CAP_SLACK = 0.2         # joint solve: no route above this much over the most balanced
                          # split of one tour over all the work (nodes coverage)
 _CAP_MODEL = True         # with the tour split: a route cap instead of the span cost
-#: the tour split (issue #18 item 3): the joint solve starts from it under a route cap, and
-#: above the joint limit it is the plan when it is cheaper within the cap (nodes coverage)
-_TOUR_SPLIT = True
+#: the tour split in the planner's own joint solve: off. On (issue #18 item 3) the static
+#: fields drive 9-20 % less, but the golden dynamic figure of ``sudden`` on 4x4 went from
+#: 1.27x to 1.58x its (shorter) static plan; the offline reference uses it
+_TOUR_SPLIT = False
 _MAX_SKIP = 4            # route items tried per step before a UGV holds
 #: a leg dearer than this times the straight line (times sqrt 2) plus twice the step's
 #: search scale means the plan is far from the state (StepResult.needs_routes)
@@ -334,12 +335,6 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
                                      [items[j] for j in range(len(items)) if keep[j]],
                                      budget_s * (1.0 - _CELLS_SHARE - _REBAL_SHARE),
                                      tour_split=_TOUR_SPLIT)
-    elif (_TOUR_SPLIT and coverage == "nodes" and len(act) > 1 and not any(refused)
-          and keep.any()):
-        # too big for the joint problem: the tour split alone, against the cells' routes
-        routes, costs = solver.split_only([int(state.positions[k]) for k in act], Jk,
-                                          routes, costs,
-                                          [items[j] for j in range(len(items)) if keep[j]])
     if previous is not None:
         kept = _keep_previous(previous, solver, state, act, Jk, coverage, items, keep, costs)
         if kept is not None:
@@ -859,77 +854,6 @@ class _Solver:
             return new_r, new_c
         return routes, costs
 
-    def tour_legs(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Leg costs along a tour of nodes: ``pts[i] -> pts[i + 1]`` and back. A leg along
-        one edge costs that edge (J's first edge carries no turn); the others (a line that
-        skips a missing box, say) are searched together (:meth:`_j_block`, estimated
-        beyond its reach)."""
-        import scipy.sparse as sp
-
-        f = self.f
-        a, b = pts[:-1], pts[1:]
-        C = sp.csr_matrix((self.c, (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
-        out = []
-        for u, v in ((a, b), (b, a)):
-            leg = np.asarray(C[u, v], dtype=float).ravel()
-            far = np.flatnonzero(leg <= 0)
-            if far.size:
-                su, sv = np.unique(u[far]), np.unique(v[far])
-                J = self._fill(self._j_block(su, sv), su, sv)
-                leg[far] = J[np.searchsorted(su, u[far]), np.searchsorted(sv, v[far])]
-            out.append(leg)
-        return out[0], out[1]
-
-    def split_only(self, starts: list[int], Jk: np.ndarray, routes: list[tuple[int, ...]],
-                   costs: list[float], items: list[Any]
-                   ) -> tuple[list[tuple[int, ...]], list[float]]:
-        """Nodes coverage above the joint limit: the tour split alone, no search (the
-        same rule as :meth:`joint`'s start: the cheapest split within the cap, pieces for
-        fewer UGVs too, unless ``routes`` are within it and cheaper); its legs from
-        :meth:`tour_legs`, so no matrix over all the work."""
-        nv = len(starts)
-        nodes = np.asarray(items, dtype=np.int64)
-        if nv < 2 or len(nodes) < 2:
-            return routes, costs
-        Mstart = np.stack([self._fill(Jk[i][nodes][None, :], np.array([starts[i]]),
-                                      nodes)[0] for i in range(nv)])
-        along, across = _along_across(self.f)
-        cands = []
-        for t in serpentines(along[nodes], across[nodes]):
-            lf, lb = self.tour_legs(nodes[t])
-            at = np.empty(len(t), dtype=np.int64)
-            at[t] = np.arange(len(t))
-            cands.append((t, (lf, lb), at))
-
-        def as_routes(idx: list[list[int]], lf: np.ndarray, lb: np.ndarray, at: np.ndarray
-                      ) -> tuple[list[tuple[int, ...]], list[float]]:
-            rs, cs = [], []
-            for k, r in enumerate(idx):
-                c = 0.0
-                if r:
-                    q = at[np.asarray(r, dtype=np.int64)]
-                    c = float(Mstart[k, r[0]])
-                    if len(q) > 1:
-                        c += float(lf[q[:-1]].sum() if q[1] > q[0] else lb[q[1:]].sum())
-                rs.append(tuple(int(nodes[i]) for i in r))
-                cs.append(c)
-            return rs, cs
-
-        cap = (1.0 + _CAP_SLACK) * min(
-            max(as_routes(split_tour(t, Mstart, None, legs=lg), *lg, at)[1])
-            for t, lg, at in cands)
-        best: tuple[float, list[tuple[int, ...]], list[float]] | None = None
-        for t, lg, at in cands:
-            for j in range(nv, 0, -1):
-                r_, c_ = as_routes(split_tour(t, Mstart, None, j, legs=lg), *lg, at)
-                if max(c_) > cap:
-                    break
-                if best is None or sum(c_) < best[0]:
-                    best = (sum(c_), r_, c_)
-        if best is not None and (max(costs) > cap or sum(costs) > best[0]):
-            return best[1], best[2]
-        return routes, costs
-
     def _solve(self, M: np.ndarray, groups: list[list[int]] | None, budget_s: float
                ) -> tuple[list[int], float]:
         """An open path 0 -> ... -> last (dummy end, reached for 0) over the middle
@@ -1046,9 +970,8 @@ def serpentines(along: np.ndarray, across: np.ndarray, tol_m: float = 0.3) -> li
     return out
 
 
-def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray | None,
-               n_pieces: int | None = None, rounds: int = 4,
-               legs: tuple[np.ndarray, np.ndarray] | None = None) -> list[list[int]]:
+def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray,
+               n_pieces: int | None = None, rounds: int = 4) -> list[list[int]]:
     """Cut ``tour`` (item indices, in order) into consecutive pieces, one per vehicle used,
     each vehicle driving from its start to the nearer end of its piece and along it (tour
     splitting).
@@ -1061,10 +984,6 @@ def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray | None,
     cut, starting from pieces of equal tour length, repeated while it changes. Returns per
     vehicle its items in driving order (none for a vehicle not used): of the rounds, the
     one with the least longest route (then the least total).
-
-    ``legs`` (instead of ``Mmid``, which is then not read): the costs along the tour,
-    ``(fw, bw)``, ``fw[i]`` from ``tour[i]`` to ``tour[i + 1]`` and ``bw[i]`` back (all a
-    split needs; fields too big for a full matrix).
     """
     from scipy.optimize import linear_sum_assignment
 
@@ -1073,11 +992,8 @@ def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray | None,
     j = nv if n_pieces is None else max(1, min(int(n_pieces), nv))
     if m == 0:
         return [[] for _ in range(nv)]
-    if legs is None:
-        assert Mmid is not None
-        legs = (Mmid[t[:-1], t[1:]], Mmid[t[1:], t[:-1]])
-    fw = np.concatenate([[0.0], np.cumsum(legs[0])])
-    bw = np.concatenate([[0.0], np.cumsum(legs[1])])
+    fw = np.concatenate([[0.0], np.cumsum(Mmid[t[:-1], t[1:]])])
+    bw = np.concatenate([[0.0], np.cumsum(Mmid[t[1:], t[:-1]])])
     E = Mstart[:, t]
     pos = np.arange(m)
 
@@ -1286,29 +1202,23 @@ def open_blocked(f: Field, blocked: dict[int, str], coverage: str, visited: np.n
 
 
 def staging(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: int, v: int,
-            hop: Callable[[int], int | None], parked: np.ndarray | None = None
-            ) -> tuple[bool, int | None]:
+            hop: Callable[[int], int | None]) -> tuple[bool, int | None]:
     """Where to wait for route node ``v`` while a *moving* machine passes it.
 
     Only when a machine's timed path is at or next to v (some node of v and its neighbours
     has a finite, positive arrival time): a parked machine (no timed path) is pushed back as
-    before, so no UGV waits for ever next to it. Without timed weights (``arrival`` None,
-    the step model) the same with ``parked`` (:attr:`EdgeWeights.parked`): when some node
-    of v and its neighbours is in danger from a moving machine only. Then: hold if
-    ``here`` is next to v; else take the first safe hop toward the safe neighbour of v
-    nearest ``here`` (straight line, ties by id) that a safe path reaches. ``(False,
-    None)``: no staging (push v back).
+    before, so no UGV waits for ever next to it. Then: hold if ``here`` is next to v; else
+    take the first safe hop toward the safe neighbour of v nearest ``here`` (straight line,
+    ties by id) that a safe path reaches. ``(False, None)``: no staging (push v back).
     """
+    if arrival is None:
+        return False, None
     lo, hi = int(f.out_ptr[v]), int(f.out_ptr[v + 1])
     nbrs = [int(f.dst[e]) for e in range(lo, hi)]
     near = np.asarray([v] + nbrs, dtype=np.int64)
-    if arrival is None:
-        if parked is None or bool(np.any(parked[near])) or not bool(np.any(danger[near])):
-            return False, None
-    else:
-        a = arrival[near]
-        if not bool(np.any((a > 0) & np.isfinite(a))):
-            return False, None
+    a = arrival[near]
+    if not bool(np.any((a > 0) & np.isfinite(a))):
+        return False, None
     if here in nbrs:
         return True, None
     d = np.hypot(*(f.xy_m[np.asarray(nbrs, dtype=np.int64)] - f.xy_m[here]).T)

@@ -234,26 +234,3 @@ def test_no_staging_next_to_a_parked_machine() -> None:
     moving = edge_weights(f, [Obstacle(7, x, y, SPEED, 0.0)], [], DEMO)
     assert moving.danger[35]
     assert staging(f, moving.arrival_s, moving.danger, 43, 35, lambda g: None) == (True, None)
-
-
-def test_the_step_model_waits_for_a_moving_machine_not_a_parked_one() -> None:
-    """Untimed weights (``fieldgw simulate``'s step model: no arrival times): the same rule
-    from ``EdgeWeights.parked``: a node a moving machine puts in danger is staged for, one
-    a standing machine does, pushed back."""
-    f = grid_field(4, 4)
-    p = Params()
-    x, y = (float(c) for c in f.xy_m[35])
-    parked = edge_weights(f, [Obstacle(7, x, y, 0.0, 0.0)], [], p)
-    assert parked.arrival_s is None and parked.parked is not None
-    assert parked.danger[35] and parked.parked[35]
-    assert staging(f, None, parked.danger, 20, 35, lambda g: 28, parked.parked) == (False, None)
-    moving = edge_weights(f, [Obstacle(7, x, y, SPEED, 0.0)], [], p)
-    assert moving.danger[35] and moving.parked is not None and not moving.parked.any()
-    assert staging(f, None, moving.danger, 43, 35, lambda g: None, moving.parked) == (True,
-                                                                                       None)
-    # both at once: the standing machine's node is not waited for
-    both = edge_weights(f, [Obstacle(7, x, y, SPEED, 0.0), Obstacle(8, x, y, 0.0, 0.0)], [], p)
-    assert both.parked is not None and both.parked[35]
-    assert staging(f, None, both.danger, 43, 35, lambda g: None, both.parked) == (False, None)
-    # timed weights carry no such mask (their arrival times decide)
-    assert edge_weights(f, [], [], DEMO).parked is None

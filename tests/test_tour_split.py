@@ -1,6 +1,5 @@
-"""Tour splitting (planner.routes.serpentines, split_tour): the start of the planner's
-joint search and of the offline reference's, and the plan alone above the joint limit
-(issue #18 item 3). The tours visit every point once; the
+"""Tour splitting (planner.routes.serpentines, split_tour): the initial solution of the
+offline reference's joint search (issue #18 item 3). The tours visit every point once; the
 split cuts one tour into consecutive pieces that cover it, balanced at least as well as
 pieces of equal tour length; the joint solve from it covers the work within its cap."""
 
@@ -78,45 +77,3 @@ def test_the_joint_solve_from_a_tour_split_covers_the_work_and_is_shorter():
     r, c = solver.joint(starts, Jk, [()] * n, [1e18] * n, "nodes", items, 0.0, tour_split=True)
     assert sorted(v for x in r for v in x) == items
     assert sum(c) < 165.0              # the planner's own plan on this field: 176 m driven
-
-
-def test_above_the_joint_limit_the_plan_is_the_tour_split_when_cheaper(monkeypatch):
-    """A field above the joint limit (here the limit lowered to 10 items) gets the tour
-    split without a search (its legs along the tour only, ``_Solver.tour_legs``): every
-    node on a route, and fewer metres than the cells' routes without it, the longest
-    route at most 1.2x theirs."""
-    import planner.routes as routes_mod
-    from planner.routes import plan_routes, route_cost
-
-    f = grid_field(6, 6)
-    n = 4
-    p = Params()
-    starts = default_starts(f, n)
-    w = edge_weights(f, [], [], p)
-    state = FleetState.start(starts, f.n_nodes)
-    monkeypatch.setattr(routes_mod, "_JOINT_MAX", 10)
-    todo = sorted(int(v) for v in np.flatnonzero((f.phi() > 0) & ~state.visited))
-
-    def plan(split):
-        monkeypatch.setattr(routes_mod, "_TOUR_SPLIT", split)
-        rp = plan_routes(f, w, state, None, p, 0.0, solution_limit=5)
-        assert sorted(v for r in rp.routes for v in r) == todo
-        return [route_cost(f, w.c, starts[k], rp.routes[k]) for k in range(n)]
-
-    cells, split = plan(False), plan(True)
-    assert sum(split) < 0.95 * sum(cells), (sum(split), sum(cells))  # 365 against 405 m
-    assert max(split) <= (1 + routes_mod._CAP_SLACK) * max(cells) + 1e-6
-
-
-def test_tour_legs_are_the_matrix_legs_on_a_grid():
-    f = grid_field(4, 4)
-    p = Params()
-    w = edge_weights(f, [], [], p)
-    tg = TurnGraph(f, p.turn_deg)
-    solver = _Solver(f, tg, tg.data(w.c, p.lam), w.c, p, None)
-    nodes = np.arange(f.n_nodes)
-    J = solver._fill(solver._j_block(nodes, nodes), nodes, nodes)
-    along, across = _along_across(f)
-    for t in serpentines(along, across):
-        fw, bw = solver.tour_legs(t)
-        assert np.allclose(fw, J[t[:-1], t[1:]]) and np.allclose(bw, J[t[1:], t[:-1]])
