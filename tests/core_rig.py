@@ -33,6 +33,17 @@ S = 1_000_000_000
 P_DEMO = Params(v0_mps=8.0, safety_horizon_s=0.9, ugv_speed_mps=8.0)
 
 
+def note_sent(pending: dict[str, int], acts: Any) -> None:
+    """Keep ``pending`` (UGV -> node it was sent to and has not reached) up to date with the
+    waypoints among ``acts``: a hold cancels the UGV's pending move."""
+    for a in acts:
+        if isinstance(a, SendWaypoint):
+            if a.wp.hold:
+                pending.pop(a.ugv, None)
+            else:
+                pending[a.ugv] = a.wp.node
+
+
 class CoreRig:
     """A :class:`Mission` on fake time, with a solver answering its plan requests."""
 
@@ -173,10 +184,5 @@ class CoreRig:
                 acts = self.arrive(ugv, node)
             for ev in (each_tick() if each_tick is not None else ()):
                 acts += self.feed(ev)
-            for a in acts:
-                if isinstance(a, SendWaypoint):
-                    if a.wp.hold:
-                        pending.pop(a.ugv, None)
-                    else:
-                        pending[a.ugv] = a.wp.node
+            note_sent(pending, acts)
         raise AssertionError("the mission did not finish")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from core_rig import MS, CoreRig, S
+from core_rig import MS, CoreRig, S, note_sent
 
 from adapters.zenoh_payloads import UgvState
 from gateway.core.actions import Finish, SendWaypoint
@@ -41,12 +41,7 @@ def _drive(rig: CoreRig, refuse: dict[str, set[int]], max_steps: int = 4000
     Returns the end and every (ugv, node) refused."""
     pending: dict[str, int] = {}
     refused: list[tuple[str, int]] = []
-    for a in rig.log:
-        if isinstance(a, SendWaypoint):
-            if a.wp.hold:
-                pending.pop(a.ugv, None)
-            else:
-                pending[a.ugv] = a.wp.node
+    note_sent(pending, rig.log)
     for _ in range(max_steps):
         fin = rig.finish(rig.log)
         if fin is not None:
@@ -61,12 +56,7 @@ def _drive(rig: CoreRig, refuse: dict[str, set[int]], max_steps: int = 4000
                 acts = rig.feed(_refuses(rig, ugv, node), 100 * MS)
             else:
                 acts = rig.arrive(ugv, node)
-        for a in acts:
-            if isinstance(a, SendWaypoint):
-                if a.wp.hold:
-                    pending.pop(a.ugv, None)
-                else:
-                    pending[a.ugv] = a.wp.node
+        note_sent(pending, acts)
     raise AssertionError("the mission did not finish")
 
 

@@ -22,7 +22,7 @@ from gateway.core.state import Settings
 from gateway.runtime.planner_worker import solve_routes
 from planner.field import Field, load_field
 from planner.swaths import long_sides
-from tests.core_rig import CoreRig
+from tests.core_rig import CoreRig, note_sent
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -88,12 +88,7 @@ def _drive(rig: CoreRig, max_steps: int = 3000) -> tuple[Finish, list[tuple[set[
         fin = rig.finish(acts)
         if fin is not None:
             return fin, seen
-        for a in acts:
-            if isinstance(a, SendWaypoint):
-                if a.wp.hold:
-                    pending.pop(a.ugv, None)
-                else:
-                    pending[a.ugv] = a.wp.node
+        note_sent(pending, acts)
     raise AssertionError("the mission did not finish")
 
 
