@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import pytest
 from core_rig import MS, CoreRig, S
@@ -196,14 +197,19 @@ def test_last_seen_reports_do_not_grow_with_every_track_ever_heard() -> None:
 # -- in transit: driving on or turning back ---------------------------------------------------
 
 
-def test_a_ugv_heading_into_the_machine_is_sent_back() -> None:
+def _heading_into_the_machine() -> tuple[CoreRig, Any, list[Any]]:
+    """ugv1 1 m out of 18 on its way east to 19; the machine comes west down the lane.
+    Returns the rig, ugv1's slot and what the core did when the machine was seen."""
     rig = CoreRig(starts=(18, 40, 56))
     rig.join_all()
     s = rig.m.by_name["ugv1"]
-    # ugv1 1 m out of 18 on its way east to 19; the machine comes west down the lane
     s.node, s.target = 18, 19
     rig.feed(rig.state("ugv1", None, xy=(-9.5, LANE_Y), status="driving"), 10 * MS)
-    acts = rig.feed(rig.adsb(104, 16.4, LANE_Y, -14.0, 0.0), 10 * MS)
+    return rig, s, rig.feed(rig.adsb(104, 16.4, LANE_Y, -14.0, 0.0), 10 * MS)
+
+
+def test_a_ugv_heading_into_the_machine_is_sent_back() -> None:
+    rig, s, acts = _heading_into_the_machine()
     back = [wp for u, wp in rig.waypoints(acts) if u == "ugv1"]
     assert back and back[-1].node == 18 and not back[-1].hold
     assert s.target == 18
@@ -215,12 +221,7 @@ def test_a_ugv_that_cannot_turn_back_drives_on_and_is_not_sent_back_again() -> N
     --turn-radius-m``, idle mid-edge with ``refused_node`` 18): the core sends it on to 19,
     the only way off the edge it has, and never sends it back again (until it rejoins).
     Left standing on the machine's way it waited for it (a PX4 SIH rover: 0.09 m)."""
-    rig = CoreRig(starts=(18, 40, 56))
-    rig.join_all()
-    s = rig.m.by_name["ugv1"]
-    s.node, s.target = 18, 19
-    rig.feed(rig.state("ugv1", None, xy=(-9.5, LANE_Y), status="driving"), 10 * MS)
-    acts = rig.feed(rig.adsb(104, 16.4, LANE_Y, -14.0, 0.0), 10 * MS)
+    rig, s, acts = _heading_into_the_machine()
     assert [wp.node for u, wp in rig.waypoints(acts) if u == "ugv1"][-1] == 18
     lat, lon = rig.f.frame.to_geodetic(-9.5, LANE_Y)
     refusal = StateIn(UgvState(rig.now, float(lat), float(lon), 90.0, 0.0, 18, "idle", -9.5,
