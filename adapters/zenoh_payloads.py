@@ -160,6 +160,10 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
         ``idle`` or ``holding``, and ``reason`` says why. Optional (not sent when None).
         :func:`decode_state` also fills it from a ``reason`` of the documented form
         ``waypoint to node N refused: ...`` (:data:`REFUSAL_PREFIX`) when it is absent.
+    turn_radius_m : float or None
+        The vehicle's minimum turning radius (0: it turns on the spot), if it knows it: the
+        gateway then plans it only to the nodes it can reach making the turns that fit in
+        the lanes (docs/zenoh.md, "Refused moves"). Optional (not sent when None).
     """
 
     t_ns: int
@@ -174,6 +178,7 @@ class UgvState(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_f
     ugv: str = ""
     reason: str = ""
     refused_node: int | None = None
+    turn_radius_m: float | None = None
 
 
 class PlanUgv(msgspec.Struct, frozen=True, forbid_unknown_fields=False):
@@ -381,6 +386,7 @@ def decode_state(key: str, payload: bytes, now_ns: int | None = None) -> UgvStat
     _check_num("y_m", st.y_m, -1e7, 1e7)
     if st.node is not None and st.node < 0:
         raise DecodeError("out_of_range", f"node = {st.node} must be >= 0 or null")
+    _check_num("turn_radius_m", st.turn_radius_m, 0.0, 100.0)
     # An unknown status keeps the state (position and all), recorded as given: the receiver
     # counts it (``unknown_status``, see :func:`is_known_status`). Only its length is bounded.
     status = st.status if len(st.status) <= MAX_STATUS_CHARS else st.status[:MAX_STATUS_CHARS]

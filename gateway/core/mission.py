@@ -430,6 +430,8 @@ class Mission(MissionState):
             s.refused.clear()
         if back and s.no_turn_back:
             s.no_turn_back = False
+        if back:
+            s.reach_known = False         # its reach is worked out again where it is now
         if back and not math.isnan(s.x_m):
             self._send(s, self.f.nearest_node(s.x_m, s.y_m), now_ns, True)
         self._routes_dirty = self.routes_wanted
@@ -470,6 +472,8 @@ class Mission(MissionState):
             self._refusal(s, st, now_ns)
         if self._arrived(s, st, now_ns):
             self.plan_needed = True
+        if st.turn_radius_m is not None and not s.reach_known and s.node is not None:
+            self._kinematic_reach(s, st, now_ns)
         self.note_clearance(s, now_ns)
         self._out.append(RecordVizUgv(s.name, st.lat, st.lon, st.heading_deg, now_ns))
 
@@ -496,6 +500,44 @@ class Mission(MissionState):
                            f"{why}; {then}")
         self._routes_dirty = self.routes_wanted
         self.plan_needed = True
+
+    def _kinematic_reach(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
+        """A UGV that reports its minimum turning radius (``turn_radius_m``): the nodes it
+        cannot reach from where it stands and faces, making only the turns that fit in the
+        field's lanes (:func:`planner.kinematics.reachable`), count as refused by it from the
+        start, with the reason: the planner gives them to the others, or, if no UGV can reach
+        them, they are reported not covered (``covered except refused nodes``) instead of
+        being sent one at a time and refused (measured before on three PX4 Ackermann SITL
+        rovers: the mission timed out at 12 %). One that cannot turn round in the lane is
+        never sent back (it drives on). Worked out once per presence (docs/zenoh.md, "Refused
+        moves")."""
+        from planner.kinematics import reachable, turn_fits, turn_room_m
+
+        assert s.node is not None
+        s.reach_known = True
+        radius = float(st.turn_radius_m or 0.0)
+        s.turn_radius_m = radius
+        if radius <= 0:
+            return
+        half = self.lane_half_width_m
+        ok = reachable(self.f, s.node, st.heading_deg, radius, half)
+        if not turn_fits(radius, half, 0.0, 180.0):
+            s.no_turn_back = True
+        out = [v for v in range(self.f.n_nodes) if not ok[v] and v not in s.refused]
+        why = (f"out of its reach from node {s.node} heading {st.heading_deg:.0f}°: a 90° turn "
+               f"needs {turn_room_m(radius, 90.0):.2f} m beside the lattice line (minimum "
+               f"turning radius {radius:.2f} m), the lanes leave {half:.2f} m")
+        for v in out:
+            s.refused[v] = Refusal(v, s.node, why, now_ns)
+        self._log(WARNING if out else INFO,
+                  f"{s.name} turns no tighter than {radius:.2f} m: it can reach "
+                  f"{int(ok.sum())} of {self.f.n_nodes} nodes from node {s.node}"
+                  + (f" ({why}); the others go to other UGVs" if out else "")
+                  + ("; it cannot turn round in a lane, so it is never sent back"
+                     if s.no_turn_back else ""))
+        if out:
+            self._routes_dirty = self.routes_wanted
+            self.plan_needed = True
 
     def _refused_turn_back(self, s: UgvSlot, st: UgvState, now_ns: int) -> None:
         """The UGV, sent back to node u from edge u -> v because machinery was ahead, refused

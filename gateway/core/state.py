@@ -74,6 +74,11 @@ class UgvSlot:
     #: it refused to turn back (a U-turn too tight for it): never sent back again, it
     #: drives on (until it rejoins)
     no_turn_back: bool = False
+    #: its minimum turning radius as it reports it (``UgvState.turn_radius_m``; 0: on the spot)
+    turn_radius_m: float = 0.0
+    #: the nodes it cannot reach were set refused from its reported kinematics (once per
+    #: presence: a person may turn or move it while it is away)
+    reach_known: bool = False
 
 
 @dataclass(frozen=True)
@@ -203,6 +208,19 @@ class MissionState:
         self._swath_box: np.ndarray | None = None
 
     # -- rows (coverage "rows") -------------------------------------------------------------
+
+    @property
+    def lane_half_width_m(self) -> float:
+        """Room each side of a lattice line: half the narrowest gap between boxes (the
+        shortest edge between two boxes' corners), 0.5 m if no edge crosses a gap (the rover
+        bridge's own default, ``--lane-half-width-m``)."""
+        nb = self.f.node_box
+        if nb is None or self.f.n_edges == 0:
+            return 0.5
+        cross = np.asarray(nb)[self.f.src] != np.asarray(nb)[self.f.dst]
+        if not cross.any():
+            return 0.5
+        return float(self.f.length_m[cross].min()) / 2.0
 
     def swath_of(self, u: int, v: int) -> int:
         """The box whose long side edge u -> v drives (-1: none, or node coverage)."""

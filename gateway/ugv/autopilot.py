@@ -28,10 +28,11 @@ True
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
+
+from planner.kinematics import turn_room_m
 
 __all__ = ["Health", "mode_name", "takeover_reason", "turn_refusal", "ardurover_turn_radius",
            "SKID_FUNCTIONS", "ARDUROVER_MODES", "GUIDED", "HOLD",
@@ -266,8 +267,7 @@ def turn_refusal(turn_radius_m: float, lane_half_width_m: float, heading_in_deg:
     if turn_radius_m <= 0:
         return None
     theta = abs((heading_out_deg - heading_in_deg + 180.0) % 360.0 - 180.0)
-    t = math.radians(theta)
-    need = turn_radius_m * max(1.0 - math.cos(t), math.sin(t) if theta <= 90.0 else 1.0)
+    need = turn_room_m(turn_radius_m, theta)
     if need <= lane_half_width_m + 1e-9:
         return None
     return (f"a {theta:.0f}° turn needs {need:.2f} m beside the lattice line (minimum turning "
