@@ -211,6 +211,70 @@ def test_hold_on_the_node_just_reached_stops_the_rover_on_it_not_short_of_it() -
 
 
 @pytest.mark.timeout(60)
+def test_a_hold_on_the_start_node_drives_a_rover_standing_off_it_onto_it() -> None:
+    """The mission's first waypoint holds each UGV on its start node. A rover standing 0.15 m
+    off it (within ``--arrive-m``) is driven onto it, so that its first leg starts on the
+    lattice line; one on it stays (no HOLD mode either way, no leg)."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, [], ["--speed-mps", "1", "--arrive-m", "0.25"])
+        rover = procs[0]
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 0, 0.0, 0.15, hold=True))
+        assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
+
+        def off_node() -> float:
+            st = gw.last_state("ugv1")
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return math.hypot(float(x), float(y) - 0.15)
+        assert wait_for(lambda: off_node() < 0.02, 5), off_node()
+        assert gw.last_state("ugv1").node == 0
+        assert not any(ln.startswith("MODE 4 ") for ln in rover.history), rover.history
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
+def test_a_turn_is_made_on_the_node_once_the_rover_has_stopped_there() -> None:
+    """The node is reported at ``--arrive-m`` (1 m) before the rover is on it, and the gateway
+    sends the next one at once. A 90° turn waits until the rover has stopped on the node: the
+    rover drives the lattice lines (here x = 0, then y = 3), not the diagonal across the box
+    inside the corner. Straight on goes at once (no stop)."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, [], ["--speed-mps", "1"])
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        n_before = len(gw.states("ugv1"))
+        gw.link.publish_waypoint("ugv1", _wp(2, 6, 3.0, 3.0))        # 90° to the right
+        assert wait_for(lambda: gw.last_state("ugv1").node == 6, 15), gw.last_state("ugv1")
+        # straight on from node 6 (still moving at 1 m/s when it is reported): no stop
+        gw.link.publish_waypoint("ugv1", _wp(3, 7, 6.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 7, 15), gw.last_state("ugv1")
+        pts = [(st, *(float(v) for v in FRAME.to_enu(st.lat, st.lon)))
+               for st in gw.states("ugv1")[n_before:]]
+        # every position on one of the two lines: x = 0 (until the node) or y = 3
+        off = max(min(abs(x), abs(y - 3.0)) for _st, x, y in pts)
+        assert off < 0.02, off
+        east = [st for st, x, _y in pts if x > 3.05 and x < 5.0]
+        assert east and min(st.speed_mps for st in east) > 0.5, \
+            [round(st.speed_mps, 2) for st in east]          # through node 6 without a stop
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_refused_arm_is_shown_with_the_autopilots_reason_and_retried_with_backoff() -> None:
     """The mock refuses two ARMs (``PreArm: Hardware safety switch``): each refusal reaches
     the gateway as the UGV's reason while it is ``starting``, and the third try arms it."""
@@ -469,3 +533,47 @@ def test_takeover_rules(px4: bool, mode: int, armed: bool, bridge_holds: bool,
     from gateway.ugv.autopilot import takeover_reason
 
     assert takeover_reason(px4, mode, armed, bridge_holds) == taken
+
+
+def test_a_leg_started_off_its_line_is_led_onto_the_line_first() -> None:
+    """A rover stopped 0.12 m beside its node (ArduRover's stop after WP_RADIUS) goes first to
+    a point 0.5 m along the new leg's line, then (before it stops there) on to the node: it
+    drives the line, not a slant beside it for the whole leg. On the line: straight to the
+    node. (The bridge's own logic, with its MAVLink sends replaced by a list.)"""
+    from types import SimpleNamespace
+
+    from gateway.ugv.bridge import BridgeOptions, RoverBridge
+
+    b = RoverBridge(None, BridgeOptions("ugv1", "t1", "udpin:127.0.0.1:0", arrive_m=0.25))  # type: ignore[arg-type]
+    sent: list[Waypoint] = []
+    b._goto = lambda wp: sent.append(wp) or True  # type: ignore[method-assign]
+    b.mode = 15                                   # GUIDED
+
+    def at(x: float, y: float) -> None:
+        lat, lon = FRAME.to_geodetic(x, y)
+        b._position(SimpleNamespace(lat=int(round(float(lat) * 1e7)),
+                                    lon=int(round(float(lon) * 1e7)), vx=0, vy=0, hdg=0))
+
+    at(0.0, 0.0)
+    b._frame = FRAME
+    b._leg = _wp(1, 0, 0.0, 0.0)                  # the node it was sent to, (0, 0)
+    at(0.0, -0.12)                                # stopped 0.12 m south of it
+    east = _wp(2, 1, 10.0, 0.0)
+    b._apply(east)
+    (lead,) = sent
+    lx, ly = (float(v) for v in FRAME.to_enu(lead.lat, lead.lon))
+    assert abs(lx - 0.5) < 0.01 and abs(ly) < 0.01, (lx, ly)   # on the line, 0.5 m along
+    assert b.target is east and b._lead is not None
+    at(0.1, -0.08)
+    b._lead_step()
+    assert len(sent) == 1                         # not there yet
+    at(0.36, -0.02)                               # within a third of the lead-in
+    b._lead_step()
+    assert sent[-1] is east and b._lead is None
+    # on the line (within settle_m): straight to the node
+    sent.clear()
+    at(10.0, 0.03)
+    b._leg = east
+    north = _wp(3, 2, 10.0, 4.0)
+    b._apply(north)
+    assert sent == [north] and b._lead is None

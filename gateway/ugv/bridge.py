@@ -130,10 +130,17 @@ class BridgeOptions:
     turn_radius_auto: bool = False
     lane_half_width_m: float = 0.5   # room each side of a lattice line (plants beyond)
     #: a waypoint that turns by more than ``corner_deg`` from the leg being driven goes to the
-    #: autopilot only once the rover is within ``corner_m`` of the leg's end (or has stopped
-    #: within ``arrive_m`` of it): the node is reported at ``arrive_m``, but the turn is made
-    #: at the node, not 1 m before it across the plants (0: at once, as before)
-    corner_m: float = 0.25
+    #: autopilot only once the rover has stopped (slower than ``corner_stop_mps``) within
+    #: ``arrive_m`` of the leg's end: the node is reported at ``arrive_m``, but the turn is
+    #: made on the node, and the next leg starts there, on the lattice line (0: at once)
+    corner_stop_mps: float = 0.1
+    #: a hold on a node the rover stands off by more than this (within ``arrive_m``) while
+    #: driving nowhere (the start node) drives it onto the node (``_settle_onto``)
+    settle_m: float = 0.05
+    #: a leg that starts more than ``settle_m`` off its lattice line goes first to a point
+    #: this far along the line (then on to its node without a stop): the rover joins the
+    #: line there, not at the far node (0: straight to the node)
+    lead_in_m: float = 0.5
     corner_deg: float = 20.0
 
 
@@ -197,6 +204,8 @@ class RoverBridge:
         self._given = False              # a person gave it back (SIGUSR1): take it as it is
         self._retry: tuple[Waypoint, float] | None = None   # a waypoint refused for now
         self._corner: tuple[Waypoint, float] | None = None  # waiting for the leg's end
+        #: a lead-in being driven: (its point, the waypoint after it)
+        self._lead: tuple[Waypoint, Waypoint] | None = None
         self._leg: Waypoint | None = None    # the last waypoint driven (reported or not)
         self._takeover: str | None = None
         self.target: Waypoint | None = None
@@ -551,7 +560,7 @@ class RoverBridge:
         """The rover is gone (heartbeat lost, link closed) or rebooted."""
         log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
-        self._retry = self._corner = self._leg = None
+        self._retry = self._corner = self._leg = self._lead = None
         self._bringup_t = time.monotonic()      # the ready timeout counts again
         self.unavailable = False
         self._set_phase(CONNECTING, why)
@@ -639,6 +648,7 @@ class RoverBridge:
         self.ready_s = now - self._bringup_t
         self.holding, self.target, self.node = False, None, None
         self._sp, self._retry, self._corner, self._leg = None, None, None, None
+        self._lead = None
         self._px4_mode = self.mode if self.px4 and self._known() else None
         self._takeover = None
         with self._wps.mutex:               # waypoints sent before it was ready are void
@@ -661,7 +671,7 @@ class RoverBridge:
                     "SIGUSR1)", self.opts.ugv, why)
         self.counters["taken_over"] += 1
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
-        self._retry = self._corner = self._leg = None
+        self._retry = self._corner = self._leg = self._lead = None
         with self._wps.mutex:
             self._wps.queue.clear()
         self._set_phase(MANUAL, why)
@@ -736,7 +746,8 @@ class RoverBridge:
             speed = math.hypot(msg.vx, msg.vy) / 100.0
         st = UgvState(t_ns=time.time_ns(), lat=lat, lon=lon, heading_deg=hdg % 360.0,
                       speed_mps=speed, node=self.node if self.phase == READY else None,
-                      status=status, ugv=self.opts.ugv, reason=reason)
+                      status=status, ugv=self.opts.ugv, reason=reason,
+                      turn_radius_m=self.turn_radius_m)
         try:
             self._endpoint.publish_state(st)
         except TransportError as e:
@@ -883,7 +894,7 @@ class RoverBridge:
         ok, _ = self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD)
         if ok:
             self.holding, self.target, self._sp = True, None, None
-            self._corner = self._leg = None
+            self._corner = self._leg = self._lead = None
 
     def _turn_refused(self, wp: Waypoint) -> str | None:
         """The move to ``wp`` needs a turn this vehicle cannot make inside the lane
@@ -907,27 +918,33 @@ class RoverBridge:
         return float(x), float(y)
 
     def _at_corner(self, wp: Waypoint) -> bool:
-        """May ``wp`` go to the autopilot now? Not while the rover, still on its way to the
-        end of the leg it drives (``_leg``, maybe already reported at ``arrive_m``), would
-        turn toward ``wp`` by more than ``corner_deg`` before that end: it would cut the corner
-        (ArduRover drives a GUIDED target straight from where it is). Yes once it is within
-        ``corner_m`` of the leg's end, or stopped within ``arrive_m`` of it. A reversal (back
-        along the leg, as when the gateway sends it away from machinery) goes at once."""
+        """May ``wp`` go to the autopilot now? Not while the rover, on its way to the end of
+        the leg it drives (``_leg``, maybe already reported there at ``arrive_m``), would turn
+        toward ``wp`` by more than ``corner_deg``: yes once it has stopped (below
+        ``corner_stop_mps``) within ``arrive_m`` of the leg's end. Straight on, or a reversal
+        (back along the leg, as when the gateway sends it away from machinery), at once.
+
+        Measured on ArduRover SITL (the demo; docs/rover-bridge.md): a turn sent 0.25 m before
+        the node, the rover still at 0.6-0.7 m/s, is no turn on the node. ArduRover's GUIDED
+        target moves from where it is on the way to the old one (input shaping: it overshoots
+        the node, then heads for the new one), or, once the old one is reached, from the
+        rover's own stopping point; the leg then started 0.1-0.14 m off the lattice line, on
+        the plants' side at a box's corner, and drove there for metres (0.9-5.1 m over the
+        plants a mission). Stopped on the node, the leg starts from the node."""
         leg, msg = self._leg, self._pos
-        if self.opts.corner_m <= 0 or leg is None or msg is None or self._frame is None:
+        if self.opts.corner_stop_mps <= 0 or leg is None or msg is None or self._frame is None:
             return True
         x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
         ex, ey = self._xy(leg.lat, leg.lon)
         tx, ty = self._xy(wp.lat, wp.lon)
         left = math.hypot(ex - x, ey - y)
-        if left <= self.opts.corner_m or math.hypot(tx - ex, ty - ey) < 1e-3:
+        if math.hypot(tx - ex, ty - ey) < 1e-3 or left < 1e-3:
             return True
-        if left <= self.opts.arrive_m and math.hypot(msg.vx, msg.vy) < 10:   # cm/s: stopped
+        if left <= self.opts.arrive_m and \
+                math.hypot(msg.vx, msg.vy) < 100.0 * self.opts.corner_stop_mps:   # cm/s
             return True
         turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - math.atan2(ex - x, ey - y))
                     + 180.0) % 360.0 - 180.0)
-        # straight on, or back along the same line (the gateway sending it away from
-        # machinery: never delayed), stays on the lattice line
         return turn <= self.opts.corner_deg or turn >= 180.0 - self.opts.corner_deg
 
     def _settle(self, wp: Waypoint) -> bool:
@@ -944,6 +961,8 @@ class RoverBridge:
         from the node, or the node is not the one it was driving to: then HOLD, where it is.
         """
         leg, msg = self._leg, self._pos
+        if leg is None and msg is not None and self._frame is not None:
+            return self._settle_onto(wp, msg)
         if leg is None or msg is None or self._frame is None or leg.node != wp.node:
             return False
         if self.px4 and self._sp is None:
@@ -957,6 +976,76 @@ class RoverBridge:
         self.holding, self.target = True, None
         self.counters["hold_on_node"] += 1
         return True
+
+    def _settle_onto(self, wp: Waypoint, msg: Any) -> bool:
+        """A hold on a node while the rover drives nowhere (the mission's first waypoint: the
+        start node) and stands off it, but within ``arrive_m``: drive it onto the node
+        (``settle_m`` or less from it is on it already), so that the first leg starts there.
+        Measured on ArduRover SITL (the demo): the rovers stood 0.1-0.18 m from their start
+        nodes (where the EKF put them), and a first leg started there along a box's side drove
+        0.1-0.14 m inside the plant row for 2 m. True if it was sent there."""
+        assert self._frame is not None
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        ex, ey = self._xy(wp.lat, wp.lon)
+        off = math.hypot(ex - x, ey - y)
+        if off <= self.opts.settle_m or off > self.opts.arrive_m or self.target is not None:
+            return False
+        if not self.px4 and self.mode != GUIDED:
+            return False
+        if not self._goto(wp):
+            return False
+        self.holding, self.target, self.node, self._leg = True, None, wp.node, wp
+        self.counters["settle_onto_node"] += 1
+        log.info("UGV %s: %.2f m off its node %d: driven onto it", self.opts.ugv, off, wp.node)
+        return True
+
+    def _lead_in(self, wp: Waypoint) -> Waypoint | None:
+        """The lead-in point of the leg to ``wp``, or None (straight to it).
+
+        A leg starts at the node the rover was last sent to (``_leg``: it has just stopped
+        there, or was settled on it); ArduRover drives a GUIDED target straight from where it
+        is. Stopped 0.1-0.15 m off the node (measured on ArduRover SITL in the demo: the
+        stop after WP_RADIUS overshoots, pivots leave it aside), it would drive the whole leg
+        at a slant, on the plants' side of a box's edge for metres. Sent first to a point
+        ``lead_in_m`` along the line (half the leg if shorter), it is on the line from there;
+        the node follows before the rover stops at that point (:meth:`_lead_step`)."""
+        leg, msg = self._leg, self._pos
+        if self.opts.lead_in_m <= 0 or leg is None or msg is None or self._frame is None:
+            return None
+        ax, ay = self._xy(leg.lat, leg.lon)
+        bx, by = self._xy(wp.lat, wp.lon)
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        L = math.hypot(bx - ax, by - ay)
+        if L < 1e-3 or math.hypot(x - ax, y - ay) > self.opts.arrive_m:
+            return None
+        ux, uy = (bx - ax) / L, (by - ay) / L
+        if abs((x - ax) * uy - (y - ay) * ux) <= self.opts.settle_m:
+            return None                   # on the line already
+        d = min(self.opts.lead_in_m, L / 2)
+        lx, ly = ax + ux * d, ay + uy * d
+        lat, lon = self._frame.to_geodetic(lx, ly)
+        return Waypoint(seq=wp.seq, t_ns=wp.t_ns, node=wp.node, lat=float(lat), lon=float(lon),
+                        x_m=lx, y_m=ly, hold=False)
+
+    def _lead_step(self) -> None:
+        """Driving a lead-in: once the rover is within a third of ``lead_in_m`` of its point
+        (0.1 m at least) or past it along the leg, the leg's own node goes."""
+        if self._lead is None:
+            return
+        lead, wp = self._lead
+        msg = self._pos
+        if msg is None or self._frame is None or self.target is not wp:
+            self._lead = None
+            return
+        lx, ly = self._xy(lead.lat, lead.lon)
+        bx, by = self._xy(wp.lat, wp.lon)
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        L = math.hypot(bx - lx, by - ly)
+        past = L > 1e-6 and ((x - lx) * (bx - lx) + (y - ly) * (by - ly)) / L > 0
+        if not past and math.hypot(lx - x, ly - y) > max(self.opts.lead_in_m / 3, 0.1):
+            return
+        if self._goto(wp):
+            self._lead = None
 
     def _apply(self, wp: Waypoint) -> None:
         if wp.hold:
@@ -991,7 +1080,8 @@ class RoverBridge:
             ok, _ = self._set_mode(GUIDED)
             if not ok:
                 return
-        if not self._goto(wp):
+        lead = self._lead_in(wp)
+        if not self._goto(lead or wp):
             # refused for now or unanswered (PX4 at times refuses the OFFBOARD switch just
             # after a hold): tried again in 0.5 s unless a newer waypoint comes
             self._retry = (wp, time.monotonic() + 0.5)
@@ -1000,6 +1090,9 @@ class RoverBridge:
         self._retry = None
         self.counters["waypoints_driven"] += 1
         self.holding, self.target, self.node, self._leg = False, wp, None, wp
+        self._lead = (lead, wp) if lead is not None else None
+        if lead is not None:
+            self.counters["lead_in"] += 1
         if self.opts.use_reposition and not self.px4:
             self.mode = GUIDED           # DO_REPOSITION switched it to GUIDED itself
         self._change_speed()
@@ -1027,6 +1120,9 @@ class RoverBridge:
         except queue.Empty:
             if self._corner is not None:
                 self._apply(self._corner[0])   # at the corner yet?
+                return
+            if self._lead is not None:
+                self._lead_step()
                 return
             if self._retry is None or time.monotonic() < self._retry[1]:
                 return
