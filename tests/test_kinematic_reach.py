@@ -124,3 +124,4 @@ def test_a_ugv_that_turns_on_the_spot_says_so_and_nothing_changes() -> None:
     rig.feed(_with_radius(rig, "ugv1", 0, 180.0, 0.0))
     s = rig.m.by_name["ugv1"]
     assert s.reach_known and not s.refused and not s.no_turn_back
+

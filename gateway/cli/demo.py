@@ -303,7 +303,8 @@ def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
 # -- --sitl: ArduRover SITL rovers, each with its bridge ------------------------------------
 
 #: ArduRover SITL parameters the demo sets (a file after ArduPilot's own defaults); the bridge
-#: judges arrival itself (--arrive-m), WP_RADIUS only matters for where ArduRover stops.
+#: judges arrival itself (--arrive-m), WP_RADIUS only matters for where ArduRover stops (the
+#: start of the next leg, and where a rover waits beside the tractor's lane: 0.05, from 0.1).
 #: Measured on the demo (tests/test_sitl_demo.py, docs/rover-bridge.md "The demo on SITL"):
 #: with the defaults (PSC_POS_P 0.2, WP_ACCEL 0 = ATC_ACCEL_MAX 1, WP_JERK 0, pivots at 60
 #: deg/s) a leg started 0.13 m off its node drove 0.1 m inside the plant row for metres
@@ -312,7 +313,7 @@ def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
 #: still there when the tractor came (0.28 m). PSC_POS_P 1 holds the lattice line; WP_ACCEL
 #: 2 m/s^2, WP_JERK 8 m/s^3, ATC_ACCEL_MAX 2 and WP_PIVOT_RATE 90 deg/s make short links as
 #: quick as the gateway's timing (ugv_accel_mps2, _SITL_TURN_RATE_DPS) assumes
-_SITL_PARAMS = {"WP_RADIUS": 0.1, "PSC_POS_P": 1.0, "WP_ACCEL": 2.0, "WP_JERK": 8.0,
+_SITL_PARAMS = {"WP_RADIUS": 0.05, "PSC_POS_P": 1.0, "WP_ACCEL": 2.0, "WP_JERK": 8.0,
                 "ATC_ACCEL_MAX": 2.0, "WP_PIVOT_RATE": 90.0}
 #: the bridges' arrival radius: below half the shortest link (1 m across the gaps between
 #: boxes), else a rover standing on a node is "at" its neighbour across the gap too, and the

@@ -846,7 +846,12 @@ class Mission(MissionState):
                                           ugvs)))
 
     def _note_blocked(self, blocked: dict[int, str], now_ns: int) -> None:
-        """Nodes no safe path reaches, with their cause (as the planner reports them)."""
+        """Nodes no safe path reaches, with their cause (as the planner reports them). Not
+        those every UGV refused (or cannot reach): they are not covered for that reason, not
+        blocked (a car-like fleet's reach would log every other node of the field)."""
+        if blocked and all(s.refused for s in self.slots if s.present):
+            refused = self.refused_by_all()
+            blocked = {v: c for v, c in blocked.items() if v not in refused}
         for v, cause in blocked.items():
             self.blocked_cause[v] = cause
             if v not in self.blocked_since_ns:
