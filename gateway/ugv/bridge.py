@@ -206,6 +206,7 @@ class RoverBridge:
         self._corner: tuple[Waypoint, float] | None = None  # waiting for the leg's end
         #: a lead-in being driven: (its point, the waypoint after it)
         self._lead: tuple[Waypoint, Waypoint] | None = None
+        self._lead_t = 0.0
         self._leg: Waypoint | None = None    # the last waypoint driven (reported or not)
         self._takeover: str | None = None
         self.target: Waypoint | None = None
@@ -990,6 +991,8 @@ class RoverBridge:
         off = math.hypot(ex - x, ey - y)
         if off <= self.opts.settle_m or off > self.opts.arrive_m or self.target is not None:
             return False
+        if (self.turn_radius_m or 0.0) > 0:
+            return False                  # a car cannot drive 0.1 m sideways onto it
         if not self.px4 and self.mode != GUIDED:
             return False
         if not self._goto(wp):
@@ -1011,6 +1014,12 @@ class RoverBridge:
         the node follows before the rover stops at that point (:meth:`_lead_step`)."""
         leg, msg = self._leg, self._pos
         if self.opts.lead_in_m <= 0 or leg is None or msg is None or self._frame is None:
+            return None
+        if self.px4 or (self.turn_radius_m or 0.0) > 0:
+            # ArduRover that turns on the spot only: PX4's rover stops within its own
+            # acceptance radius of the lead-in point and hunted there (measured on the SIH
+            # Ackermann rover: it backed 0.3 m into the plant row), and a car-like rover
+            # cannot steer onto the line in 0.5 m
             return None
         ax, ay = self._xy(leg.lat, leg.lon)
         bx, by = self._xy(wp.lat, wp.lon)
@@ -1042,7 +1051,9 @@ class RoverBridge:
         x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
         L = math.hypot(bx - lx, by - ly)
         past = L > 1e-6 and ((x - lx) * (bx - lx) + (y - ly) * (by - ly)) / L > 0
-        if not past and math.hypot(lx - x, ly - y) > max(self.opts.lead_in_m / 3, 0.1):
+        stopped = math.hypot(msg.vx, msg.vy) < 100.0 * max(self.opts.corner_stop_mps, 0.05)
+        if not past and math.hypot(lx - x, ly - y) > max(self.opts.lead_in_m / 3, 0.1) \
+                and not (stopped and time.monotonic() - self._lead_t > 1.0):
             return
         if self._goto(wp):
             self._lead = None
@@ -1091,6 +1102,7 @@ class RoverBridge:
         self.counters["waypoints_driven"] += 1
         self.holding, self.target, self.node, self._leg = False, wp, None, wp
         self._lead = (lead, wp) if lead is not None else None
+        self._lead_t = time.monotonic()
         if lead is not None:
             self.counters["lead_in"] += 1
         if self.opts.use_reposition and not self.px4:
