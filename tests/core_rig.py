@@ -119,8 +119,10 @@ class CoreRig:
         return StateIn(UgvState(self.now, float(lat), float(lon), 0.0, 0.0, node, status,
                                 xy[0], xy[1], ugv))
 
-    def join_all(self) -> list[Any]:
-        out = []
+    def join_all(self, uav: bool = True) -> list[Any]:
+        """Every UGV joins and reports its start; with ``uav`` the UAV is heard first (the
+        mission waits for it otherwise: docs/mission-core.md, "The start")."""
+        out = self.heartbeat() if uav else []
         for name, node in zip(self.m.by_name, self.starts, strict=True):
             out += self.feed(Joined(name))
             out += self.feed(self.state(name, node))

@@ -40,6 +40,7 @@ def _routes(acts: list[Any]) -> list[RequestRoutes]:
 
 def test_no_move_before_every_ugv_is_in_then_routes_for_the_fleet() -> None:
     rig = CoreRig(settings=_settings())
+    rig.heartbeat()                                 # the UAV is up
     acts = rig.feed(Joined("ugv1")) + rig.feed(rig.state("ugv1", 0))
     assert _holds(acts) == ["ugv1"]                 # told to hold, once
     assert "waiting for UGVs: ugv2, ugv3 (10 s left)" in _texts(acts)
@@ -64,6 +65,7 @@ def test_no_move_before_every_ugv_is_in_then_routes_for_the_fleet() -> None:
 
 def test_the_start_comes_after_the_timeout_and_a_late_ugv_joins_as_before() -> None:
     rig = CoreRig(settings=_settings(timeout_s=3.0))
+    rig.heartbeat()
     acts = rig.feed(Joined("ugv1")) + rig.feed(rig.state("ugv1", 0))
     assert "waiting for UGVs: ugv2, ugv3 (3 s left)" in _texts(acts)
     for _ in range(14):                             # 2.8 s: still waiting
@@ -131,4 +133,34 @@ def test_the_first_routes_wait_ends_after_its_limit() -> None:
         acts += rig.tick(200 * MS)                  # 0.8 s
     assert not _moves(acts)
     acts = rig.tick(200 * MS)                        # 1.0 s: the greedy rule drives
+    assert _moves(acts)
+
+
+def test_the_ugvs_hold_until_the_uav_has_reported_or_the_join_timeout() -> None:
+    """No word from the UAV yet is no knowledge of machinery, not its absence: with every
+    UGV in, they hold until the UAV's first message (measured before on PX4 SITL rovers: the
+    demo's UAV came up 23 s after the start, and the tractor, first seen then, was 0.33 m from
+    a rover that had driven into its lane meanwhile). Without a UAV the mission starts at
+    ``ugv_join_timeout_s`` after the first join, with a warning."""
+    rig = CoreRig(settings=_settings(timeout_s=3.0))
+    acts = rig.join_all(uav=False)
+    assert "all 3 UGVs in: mission starts" in _texts(acts)
+    assert any("waiting for the UAV" in t for t in _texts(acts)), _texts(acts)
+    for _ in range(5):
+        acts += rig.tick(200 * MS)
+    assert not _moves(acts)
+    assert sum("waiting for the UAV" in t for t in _texts(acts)) == 1
+    acts = rig.heartbeat(100 * MS)                   # the UAV: the first moves go out
+    acts += rig.tick()
+    assert {w.ugv for w in _moves(acts)} == {"ugv1", "ugv2", "ugv3"}
+
+    rig = CoreRig(settings=_settings(timeout_s=3.0))
+    acts = rig.join_all(uav=False)
+    for _ in range(14):                              # 2.8 s: still no UAV, still holding
+        acts += rig.tick(200 * MS)
+    assert not _moves(acts)
+    acts = rig.tick(200 * MS)
+    assert any("no word from the UAV 3 s after the first UGV joined" in t
+               for t in _texts(acts)), _texts(acts)
+    acts += rig.tick()
     assert _moves(acts)

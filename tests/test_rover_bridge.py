@@ -549,10 +549,10 @@ def test_a_leg_started_off_its_line_is_led_onto_the_line_first() -> None:
     b._goto = lambda wp: sent.append(wp) or True  # type: ignore[method-assign]
     b.mode = 15                                   # GUIDED
 
-    def at(x: float, y: float) -> None:
+    def at(x: float, y: float, vx: int = 0) -> None:
         lat, lon = FRAME.to_geodetic(x, y)
         b._position(SimpleNamespace(lat=int(round(float(lat) * 1e7)),
-                                    lon=int(round(float(lon) * 1e7)), vx=0, vy=0, hdg=0))
+                                    lon=int(round(float(lon) * 1e7)), vx=vx, vy=0, hdg=0))
 
     at(0.0, 0.0)
     b._frame = FRAME
@@ -564,10 +564,14 @@ def test_a_leg_started_off_its_line_is_led_onto_the_line_first() -> None:
     lx, ly = (float(v) for v in FRAME.to_enu(lead.lat, lead.lon))
     assert abs(lx - 0.5) < 0.01 and abs(ly) < 0.01, (lx, ly)   # on the line, 0.5 m along
     assert b.target is east and b._lead is not None
-    at(0.1, -0.08)
+    at(0.0, -0.12)                                # pivoting toward the point: speed 0
+    b._lead_t -= 2.0
+    b._lead_step()
+    assert len(sent) == 1                         # not on to the node while it pivots
+    at(0.1, -0.08, vx=60)
     b._lead_step()
     assert len(sent) == 1                         # not there yet
-    at(0.36, -0.02)                               # within a third of the lead-in
+    at(0.36, -0.02, vx=60)                        # within a third of the lead-in
     b._lead_step()
     assert sent[-1] is east and b._lead is None
     # on the line (within settle_m): straight to the node

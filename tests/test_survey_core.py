@@ -8,9 +8,10 @@ core and gets the same outputs (the recorded FieldRebuilt carries the exact grap
 
 import numpy as np
 
+from adapters.mavlink_codec import MavlinkEncoder
 from adapters.zenoh_payloads import UgvState, encode_waypoint
 from gateway.core.actions import FieldChanged, Record, RequestPlan, SendWaypoint
-from gateway.core.events import FieldRebuilt, Joined, PlanDone, StateIn, Tick
+from gateway.core.events import FieldRebuilt, Joined, MavlinkIn, PlanDone, StateIn, Tick
 from gateway.core.mission import Mission
 from gateway.core.planning import Solver
 from gateway.core.replay import Recorded, replay
@@ -84,6 +85,7 @@ def test_second_pass_extends_the_running_graph():
     assert first.field.n_nodes == 24 and second.field.n_nodes == 36
     w = _World(first.field)
     f = first.field
+    w.feed(MavlinkIn(MavlinkEncoder(sysid=1).heartbeat()))     # the UAV is up
     for u, v in (("ugv1", 0), ("ugv2", 23)):
         lat, lon = f.frame.to_geodetic(*f.xy_m[v])
         w.pos[u] = (float(lat), float(lon))

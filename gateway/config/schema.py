@@ -188,7 +188,8 @@ class GatewaySection(Section, frozen=True, kw_only=True, forbid_unknown_fields=T
              "nodes are left the mission ends, exit 1"))] = 300.0
     ugv_join_timeout_s: Annotated[float, Meta(ge=0, le=600, extra=_unit(
         "s", "the mission starts when every configured UGV has joined and reported a "
-             "position, or this long after the first one joined (the others join later)"))] = 10.0
+             "position and the UAV has been heard, or this long after the first UGV joined "
+             "(the others join later)"))] = 10.0
     max_ugv_speed_mps: Annotated[float, Meta(gt=0, le=1000, extra=_unit(
         "m/s", "UGV states that jump faster than this are rejected (`rej_jump`); at least "
                "`ugv_speed_mps`"))] = 5.0

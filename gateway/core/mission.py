@@ -175,6 +175,7 @@ class Mission(MissionState):
         self._first_join_ns: int | None = None    # the start: docs/mission-core.md
         self._fleet_in_ns: int | None = None
         self._wait_logged = False
+        self._uav_wait_logged = False
         self._go = False                          # the first moves may go out
         self.result: dict[str, Any] = {}
         self._out: list[Action] = []
@@ -263,6 +264,19 @@ class Mission(MissionState):
                 now_ns - self._fleet_in_ns < int(self.cfg.first_routes_wait_s * 1e9)):
             self._hold_ready(ready, now_ns)         # waiting for the first route plan
             return False
+        if self.uav_heard_ns == 0 and \
+                now_ns - self._first_join_ns < int(self.cfg.ugv_join_timeout_s * 1e9):
+            # nothing heard from the UAV yet: no machinery known is not no machinery
+            if not self._uav_wait_logged:
+                self._uav_wait_logged = True
+                self._log(INFO, "waiting for the UAV: the UGVs hold until it reports "
+                                "(machinery it has not seen yet may be on the field)")
+            self._hold_ready(ready, now_ns)
+            return False
+        if self.uav_heard_ns == 0:
+            self._log(WARNING, f"no word from the UAV {self.cfg.ugv_join_timeout_s:.0f} s "
+                               "after the first UGV joined: the UGVs drive without machinery "
+                               "reports")
         self._go = True
         return True
 

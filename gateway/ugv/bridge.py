@@ -206,7 +206,7 @@ class RoverBridge:
         self._corner: tuple[Waypoint, float] | None = None  # waiting for the leg's end
         #: a lead-in being driven: (its point, the waypoint after it)
         self._lead: tuple[Waypoint, Waypoint] | None = None
-        self._lead_t = 0.0
+        self._lead_t, self._lead_moved = 0.0, False
         self._leg: Waypoint | None = None    # the last waypoint driven (reported or not)
         self._takeover: str | None = None
         self.target: Waypoint | None = None
@@ -1051,9 +1051,14 @@ class RoverBridge:
         x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
         L = math.hypot(bx - lx, by - ly)
         past = L > 1e-6 and ((x - lx) * (bx - lx) + (y - ly) * (by - ly)) / L > 0
-        stopped = math.hypot(msg.vx, msg.vy) < 100.0 * max(self.opts.corner_stop_mps, 0.05)
+        speed = math.hypot(msg.vx, msg.vy) / 100.0
+        if speed > 3 * max(self.opts.corner_stop_mps, 0.05):
+            self._lead_moved = True
+        # stopped short of the point after driving toward it (not while it pivots toward it
+        # first, speed 0: measured on ArduRover SITL, 1.6 s), or 10 s gone: on to the node
+        stopped = self._lead_moved and speed < max(self.opts.corner_stop_mps, 0.05)
         if not past and math.hypot(lx - x, ly - y) > max(self.opts.lead_in_m / 3, 0.1) \
-                and not (stopped and time.monotonic() - self._lead_t > 1.0):
+                and not stopped and time.monotonic() - self._lead_t < 10.0:
             return
         if self._goto(wp):
             self._lead = None
@@ -1102,7 +1107,7 @@ class RoverBridge:
         self.counters["waypoints_driven"] += 1
         self.holding, self.target, self.node, self._leg = False, wp, None, wp
         self._lead = (lead, wp) if lead is not None else None
-        self._lead_t = time.monotonic()
+        self._lead_t, self._lead_moved = time.monotonic(), False
         if lead is not None:
             self.counters["lead_in"] += 1
         if self.opts.use_reposition and not self.px4:
