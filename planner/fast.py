@@ -52,6 +52,7 @@ plus per-search overhead (sub-graph and CSR construction, input validation) on s
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -74,6 +75,7 @@ __all__ = ["FastPlanner"]
 _CACHE_ENTRIES = 96
 #: a region with more than this share of the nodes is searched in full
 _FULL_SHARE = 0.6
+_GOAL_CACHE = 64         # goals whose reverse search is kept (long route legs)
 #: relative and absolute slack on region tests (rounding of summed weights)
 _EPS_REL, _EPS_ABS = 1e-9, 1e-9
 
@@ -162,6 +164,14 @@ class FastPlanner:
         # certificate slack of candidate searches (tuning only; any value >= 0 is exact)
         self._cand_slack = self._slack
         self._hop_cost = math.inf
+        # long route legs: per goal, the reverse search on the graph without the edges
+        # unsafe for everyone (reused while the weights and safety sets stay; _cached_hop)
+        self._goal_base: np.ndarray | None = None
+        self._goal_key = b""
+        self._goals: OrderedDict[int, tuple[np.ndarray, sp.csr_matrix]] = OrderedDict()
+        self._goal_fwd: sp.csr_matrix | None = None
+        self._state_edge = np.full(self.tg.n_states, -1, dtype=np.int64)
+        self._state_edge[self.tg.edge_state] = np.arange(f.n_edges)
         self._route_key: tuple[int, tuple[frozenset[int], ...]] | None = None
         self._route_ref: RoutePlan | None = None
         self._route_mask = np.zeros(0, dtype=bool)
@@ -660,6 +670,10 @@ class FastPlanner:
             self._hop_cost = math.inf
             return None
         fe = sorted(first_edges, key=lambda e: int(f.dst[e]))
+        if self._goal_base is base and goal in self._goals:
+            u = self._cached_hop(w, base, here, goal, fe, reserved, head_on)
+            if u is not None:
+                return u
         heads = np.array([int(f.dst[e]) for e in fe], dtype=np.int64)
         xy = f.xy_m
         M = scale
@@ -708,8 +722,105 @@ class FastPlanner:
                 self._hop_cost = best
                 return best_u
             M *= 4
+        u = self._cached_hop(w, base, here, goal, fe, reserved, head_on)
+        if u is not None:
+            return u
         masked = self._masked(self._unsafe_edges(w, reserved, head_on))
         return self._next_hop(masked[1], here, goal, list(first_edges), scale)
+
+    def _cached_hop(self, w: EdgeWeights, base: np.ndarray, here: int, goal: int,
+                    fe: Sequence[int], reserved: set[int], head_on: set[tuple[int, int]]
+                    ) -> int | None:
+        """:meth:`_next_hop`'s answer from one reverse search per goal, kept while the
+        weights and the safety sets stay the same (a UGV driving a long leg to the start of
+        its route asks the same goal every step; the full search each time cost ~30 ms per
+        UGV at 20k nodes), or None when it cannot tell.
+
+        The search runs on ``base`` (only the edges unsafe for everyone removed), so its
+        costs are lower bounds of this UGV's (its reserved nodes and head-on edges removed
+        too). The first edges are scanned as in :meth:`_next_hop`; if the least path of the
+        chosen one uses none of this UGV's unsafe edges, its cost is the same on this UGV's
+        graph while every other first edge's cost can only rise, so the scan there picks
+        the same edge: the answer is exact. Otherwise None (the caller searches).
+        """
+        tg, f, tol = self.tg, self.f, self.p.tol_rel
+        if base is not self._goal_base:
+            key = w.key + hashlib.blake2b(w.blocked.tobytes() + w.danger.tobytes(),
+                                          digest_size=16).digest()
+            if key != self._goal_key:
+                self._goals.clear()
+                self._goal_key = key
+                self._goal_fwd = None
+            self._goal_base = base
+        hit = self._goals.get(goal)
+        if hit is None:
+            lo = int(tg.node_start[goal])
+            targets = np.arange(lo, lo + int(tg.node_count[goal]))
+            if self._goal_fwd is None:
+                self._goal_fwd = tg.matrix(base)
+            d = dijkstra(tg.transpose(base), directed=True, indices=targets, min_only=True)
+            self.stats["goal_searches"] += 1
+            hit = (d, self._goal_fwd)
+            self._goals[goal] = hit
+            while len(self._goals) > _GOAL_CACHE:
+                self._goals.popitem(last=False)
+        else:
+            self._goals.move_to_end(goal)
+        d, A = hit
+        # this UGV's cost of each first edge: the base cost plus the least excess of a path
+        # it may drive (its unsafe edges removed), searched only up to a small excess B
+        unsafe = self._unsafe_edges(w, reserved, head_on)
+        known: list[tuple[int, float]] = []
+        low: list[float] = []                 # lower bounds of the costs above base + B
+        for e in fe:
+            st = int(tg.edge_state[e])
+            if not np.isfinite(d[st]):
+                continue
+            b0 = float(self._data_first(e)) + float(d[st])
+            B = 20.0 * tol * max(1.0, b0) + 1e-9
+            x = None if unsafe[e] else self._excess(A, d, st, unsafe, B)
+            if x is None:
+                low.append(b0 + B)
+            else:
+                known.append((e, b0 + x))
+        best_e, best = -1, math.inf
+        for e, cost in known:
+            if best_e < 0 or _better(cost, best, tol):
+                best_e, best = e, cost
+        if best_e < 0 or any(lb < (best + 1e-12) / (1.0 - tol) + 1e-12 for lb in low):
+            return None
+        self._hop_cost = best
+        return int(f.dst[best_e])
+
+    def _excess(self, A: sp.csr_matrix, d: np.ndarray, st0: int, unsafe: np.ndarray,
+                B: float) -> float | None:
+        """The least excess over the cost-to-goal ``d[st0]`` of a path from state ``st0`` to
+        the goal without ``unsafe`` edges, if it is at most ``B`` (else None): a search on
+        the reduced costs (weight + cost after - cost before >= 0) that only walks the
+        transitions that keep within B of the least cost."""
+        import heapq
+
+        ptr, idx, dat = A.indptr, A.indices, A.data
+        best = {st0: 0.0}
+        heap = [(0.0, st0)]
+        while heap:
+            x, s_ = heapq.heappop(heap)
+            if x > best.get(s_, math.inf):
+                continue
+            ds = float(d[s_])
+            if ds == 0.0:
+                return x
+            for j in range(int(ptr[s_]), int(ptr[s_ + 1])):
+                t = int(idx[j])
+                y = x + max(float(dat[j]) + float(d[t]) - ds, 0.0)
+                if y > B or y >= best.get(t, math.inf):
+                    continue
+                e = int(self._state_edge[t])
+                if e >= 0 and unsafe[e]:
+                    continue
+                best[t] = y
+                heapq.heappush(heap, (y, t))
+        return None
 
     def _data_first(self, e: int) -> float:
         return float(self._w.c[e])
@@ -818,7 +929,7 @@ class FastPlanner:
 
                 def stage(v: int, here: int = here,
                           hop: Callable[[int], int | None] = hop) -> tuple[bool, int | None]:
-                    return staging(f, w.arrival_s, w.danger, here, v, hop)
+                    return staging(f, w.arrival_s, w.danger, here, v, hop, w.parked)
 
                 seen = visited
                 if state.refused[k]:            # its refused nodes are not its work

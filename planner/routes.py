@@ -28,11 +28,15 @@ in the background) gives every active UGV a route over the work left in its cell
   With ``solution_limit`` the result depends only on the input (tests); the time
   limit is the production cap and makes results depend on the machine's load.
 - **The fleet jointly.** Up to ``_JOINT_MAX`` items, one OR-tools problem over every UGV.
-  Nodes coverage: the least total with no route above a cap (``1 + _CAP_SLACK`` times the
-  longest route of the most balanced *tour split*: one boustrophedon tour over all the
-  work, :func:`serpentines`, cut into a consecutive piece per UGV, :func:`split_tour`),
-  from the cheapest split within the cap. Above ``_JOINT_MAX``: that split alone, when
-  cheaper than the cells' routes (:meth:`_Solver.split_only`). Rows: a span cost.
+  Nodes coverage: the *mission* is the least longest route known (the most balanced
+  *tour split*: one boustrophedon tour over all the work, :func:`serpentines`, cut into a
+  consecutive piece per UGV, :func:`split_tour`; the cells' routes; a short search for
+  the least longest from them). The least total with no route above ``1 + _CAP_SLACK``
+  times the mission, each metre above ``1 + _SOFT_SLACK`` times it costing more (a soft
+  cap per route), from the cheapest split within the cap. The legs the bounded searches
+  do not reach are estimated by a search on the field graph (they see the detours around
+  missing boxes). Above ``_JOINT_MAX``: that split alone, when cheaper than the cells'
+  routes (:meth:`_Solver.split_only`). Rows: a span cost.
 
 The plan is a frozen :class:`RoutePlan` (JSON round trip, so a recording can carry it and a
 replay feed it back instead of re-solving). Following it is the step's job
@@ -72,13 +76,27 @@ _SPAN_COEF = 2.0         # joint solve: cost of the longest route, per metre and
                          # of the sum (balance: the longest route counts as much as 2 means)
 _CELLS_SHARE = 0.6       # joint solve: shares of the budget for the cells' routes, the
 _REBAL_SHARE = 0.1       # second round on solved lengths, and (the rest) the joint search
-_CAP_SLACK = 0.2         # joint solve: no route above this much over the most balanced
-                         # split of one tour over all the work (nodes coverage)
+#: nodes coverage with the tour split: the *mission* is the least longest route known (the
+#: most balanced tour split, the cells' routes, and a short search for the least longest
+#: from the better of them: ``_MINMAX_SHARE`` of the joint budget, a span cost of
+#: ``_MINMAX_COEF`` per metre and UGV). The joint solve then minimises the total with no
+#: route above ``1 + _CAP_SLACK`` times the mission, and each metre a route drives above
+#: ``1 + _SOFT_SLACK`` times it costs ``_SOFT_COEF / n`` metres more (n UGVs): a UGV is not
+#: left a short route when that makes the mission much longer (2x2 field: 24 + 5 m against
+#: 19 + 19 m under the cap alone), while a big fleet that starts side by side may still
+#: leave a UGV near its start (it would drive far for little)
+_CAP_SLACK = 0.2
+_CAP_CELLS = True         # the cells' routes count for the mission (else the splits only)
+_MINMAX_SHARE = 0.3
+_MINMAX_COEF = 10.0
+_SOFT_SLACK: float | None = 0.05
+_SOFT_COEF = 3.0
+_CAP_SPAN = 0.0           # a span cost per metre and UGV on top (tried; none)
+_SPLIT_CELLS_SHARE = 0.3  # the cells' share of the budget with the tour split (a start only)
 _CAP_MODEL = True         # with the tour split: a route cap instead of the span cost
-#: the tour split in the planner's own joint solve: off. On (issue #18 item 3) the static
-#: fields drive 9-20 % less, but the golden dynamic figure of ``sudden`` on 4x4 went from
-#: 1.27x to 1.58x its (shorter) static plan; the offline reference uses it
-_TOUR_SPLIT = False
+#: the tour split (issue #18 item 3): the joint solve starts from it under the mission's
+#: caps, and above the joint limit it is the plan when it is cheaper within the cap
+_TOUR_SPLIT = True
 _MAX_SKIP = 4            # route items tried per step before a UGV holds
 #: a leg dearer than this times the straight line (times sqrt 2) plus twice the step's
 #: search scale means the plan is far from the state (StepResult.needs_routes)
@@ -313,7 +331,11 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
 
     # (the joint problem would move refused items back: with refusals, the cells only)
     joint = len(act) > 1 and int(keep.sum()) <= _JOINT_MAX and not any(refused)
-    routes, costs = solve_all(assign, _CELLS_SHARE if joint else 0.7)
+    # with the tour split the cells' routes are one start of the joint search among others:
+    # most of the budget goes to that search
+    cells_share = (_SPLIT_CELLS_SHARE if _TOUR_SPLIT and coverage == "nodes"
+                   else _CELLS_SHARE)
+    routes, costs = solve_all(assign, cells_share if joint else 0.7)
     mean = float(np.mean(costs))
     if len(act) > 1 and mean > 0 and max(costs) > (1 + _BAL_TOL) * mean:
         # one more round on the solved lengths
@@ -333,8 +355,14 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
         starts = [int(state.positions[k]) for k in act]
         routes, costs = solver.joint(starts, Jk, routes, costs, coverage,
                                      [items[j] for j in range(len(items)) if keep[j]],
-                                     budget_s * (1.0 - _CELLS_SHARE - _REBAL_SHARE),
+                                     budget_s * (1.0 - cells_share - _REBAL_SHARE),
                                      tour_split=_TOUR_SPLIT)
+    elif (_TOUR_SPLIT and coverage == "nodes" and len(act) > 1 and not any(refused)
+          and keep.any()):
+        # too big for the joint problem: the tour split alone, against the cells' routes
+        routes, costs = solver.split_only([int(state.positions[k]) for k in act], Jk,
+                                          routes, costs,
+                                          [items[j] for j in range(len(items)) if keep[j]])
     if previous is not None:
         kept = _keep_previous(previous, solver, state, act, Jk, coverage, items, keep, costs)
         if kept is not None:
@@ -541,15 +569,49 @@ class _Solver:
         J[sources[:, None] == targets[None, :]] = 0.0
         return J
 
-    def _fill(self, J: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Unsearched legs a[i] -> b[j] of ``J`` (inf) estimated (see :meth:`_j_block`)."""
+    def _fill(self, J: np.ndarray, a: np.ndarray, b: np.ndarray, exact: bool = False
+              ) -> np.ndarray:
+        """Unsearched legs a[i] -> b[j] of ``J`` (inf) estimated (see :meth:`_j_block`).
+
+        ``exact``: from a search on the field graph without turns instead (the sub-graph
+        around a and b, weights ``c``; at least ``reach_m``, the searched legs' bound): a
+        lower bound of J that sees the detours around boxes and missing boxes, which the
+        straight-line estimate does not (on a turned field with missing boxes a 27 m
+        estimate stood for a 47 m leg, and the joint solve took such legs). For the joint
+        problem (up to ``_JOINT_MAX`` items); a straight-line estimate where it finds none.
+        """
         bad = ~np.isfinite(J)
         if bad.any():
             xy = self.f.xy_m
             ii, jj = np.nonzero(bad)
             J = J.copy()
-            J[ii, jj] = np.hypot(*(xy[a[ii]] - xy[b[jj]]).T) * math.sqrt(2) + self.reach_m
+            est = np.hypot(*(xy[a[ii]] - xy[b[jj]]).T) * math.sqrt(2) + self.reach_m
+            if exact:
+                D = self._plain(a[ii], b[jj])
+                est = np.where(np.isfinite(D), np.maximum(D, self.reach_m), est)
+            J[ii, jj] = est
         return J
+
+    def _plain(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Least cost u[i] -> v[i] on the field graph (weights ``c``, no turns), on the
+        sub-graph of the nodes within the margin of their bounding box (inf: none)."""
+        import scipy.sparse as sp
+
+        f = self.f
+        xy = f.xy_m[np.concatenate([u, v])]
+        lo, hi = xy.min(axis=0) - self.margin_m, xy.max(axis=0) + self.margin_m
+        region = np.all((f.xy_m >= lo) & (f.xy_m <= hi), axis=1)
+        region[u] = True
+        region[v] = True
+        ok = region[f.src] & region[f.dst] & np.isfinite(self.c)
+        nodes = np.flatnonzero(region)
+        at = np.full(f.n_nodes, -1, dtype=np.int64)
+        at[nodes] = np.arange(len(nodes))
+        A = sp.csr_matrix((self.c[ok], (at[f.src[ok]], at[f.dst[ok]])),
+                          shape=(len(nodes), len(nodes)))
+        su, inv = np.unique(u, return_inverse=True)
+        D = np.atleast_2d(dijkstra(A, directed=True, indices=at[su]))
+        return D[inv, at[v]]
 
     def chain_cost(self, start: int, J_start: np.ndarray, route: Sequence[int],
                    coverage: str) -> float:
@@ -709,7 +771,7 @@ class _Solver:
         coef = int(round(_SPAN_COEF * nv)) if span_coef is None else int(round(span_coef))
         if coverage == "nodes":
             nodes = np.asarray(items, dtype=np.int64)
-            J = self._fill(self._j_block(nodes, nodes), nodes, nodes)
+            J = self._fill(self._j_block(nodes, nodes), nodes, nodes, exact=True)
             rowJ = np.stack([self._fill(Jk[i][nodes][None, :], np.array([starts[i]]),
                                         nodes)[0] for i in range(nv)])
             groups = None
@@ -722,7 +784,7 @@ class _Solver:
             sw, groups_ = self._swath_list(items)
             ends = np.unique([x for s_, t_, _ in sw for x in (s_, t_)])
             col = {int(v): i for i, v in enumerate(ends)}
-            J = self._fill(self._j_block(ends, ends), ends, ends)
+            J = self._fill(self._j_block(ends, ends), ends, ends, exact=True)
             s_idx = np.array([col[s_] for s_, _, _ in sw])
             e_idx = np.array([col[t_] for _, t_, _ in sw])
             L = np.array([x for _, _, x in sw])
@@ -742,8 +804,12 @@ class _Solver:
             M[m + i, :m] = Mstart[i]
         M[:, m + nv:] = 0.0
 
+        soft: float | None = None        # above it each metre of a route costs _SOFT_COEF
+
         def objective(cs: Sequence[float]) -> float:
-            return float(sum(cs)) + coef * float(max(cs, default=0.0))
+            over = 0.0 if soft is None else sum(max(c - soft, 0.0) for c in cs)
+            return (float(sum(cs)) + coef * float(max(cs, default=0.0))
+                    + _SOFT_COEF / nv * over)
 
         def as_routes(idx: list[list[int]]) -> tuple[list[tuple[int, ...]], list[float]]:
             rs, cs = [], []
@@ -758,12 +824,83 @@ class _Solver:
                 cs.append(c)
             return rs, cs
 
+        def search(init: list[list[int]], cap: float | None, coef: int, budget: float,
+                   soft: float | None = None) -> tuple[list[list[int]], list[float]] | None:
+            """OR-tools from ``init`` (item indices per vehicle): the least total plus
+            ``coef`` x the longest route, no route above ``cap``; None: no search."""
+            Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
+            np.fill_diagonal(Mi, 0)
+            man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
+                                               [m + nv + i for i in range(nv)])
+            rm = pywrapcp.RoutingModel(man)
+            cb = rm.RegisterTransitMatrix(Mi.tolist())
+            # the costs in nv-ths of a mm (the soft cap's integer coefficient per UGV)
+            rm.SetArcCostEvaluatorOfAllVehicles(rm.RegisterTransitMatrix((Mi * nv).tolist()))
+            # a route cap (mm; each arc rounds by at most half a mm) and/or a span cost
+            rm.AddDimension(cb, 0, 10**15 if cap is None else int(math.ceil(cap * _SCALE)) + N,
+                            True, "cost")
+            dim = rm.GetDimensionOrDie("cost")
+            dim.SetGlobalSpanCostCoefficient(coef * nv)
+            if soft is not None:
+                for v in range(nv):
+                    dim.SetCumulVarSoftUpperBound(rm.End(v), int(soft * _SCALE),
+                                                  int(_SOFT_COEF))
+            if groups is not None:
+                pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
+                for g in groups:
+                    if g:
+                        rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
+            prm = pywrapcp.DefaultRoutingSearchParameters()
+            prm.local_search_metaheuristic = getattr(
+                routing_enums_pb2.LocalSearchMetaheuristic, metaheuristic)
+            if self.solution_limit is not None:
+                prm.solution_limit = int(self.solution_limit)
+                prm.time_limit.FromSeconds(3600)
+                if cap is not None:
+                    # under a hard cap a small problem may have fewer solutions than the
+                    # limit: guided local search would then run to the time limit; a plain
+                    # descent ends at its local optimum (reproducible, quick)
+                    prm.local_search_metaheuristic = (
+                        routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT)
+            elif budget > 1e-3:
+                prm.time_limit.FromMilliseconds(max(int(budget * 1000), 1))
+            else:
+                return None
+            rm.CloseModelWithParameters(prm)
+            a0 = rm.ReadAssignmentFromRoutes(init, True)
+            if a0 is None:
+                return None
+            sol = rm.SolveFromAssignmentWithParameters(a0, prm)
+            if sol is None:
+                return None
+            out_i: list[list[int]] = []
+            out_c: list[float] = []
+            for v in range(nv):
+                i = rm.Start(v)
+                seq: list[int] = []
+                c = 0.0
+                while not rm.IsEnd(i):
+                    j = sol.Value(rm.NextVar(i))
+                    a, b = man.IndexToNode(i), man.IndexToNode(j)
+                    if b < m:
+                        c += float(M[a, b])
+                        seq.append(b)
+                    i = j
+                out_i.append(seq)
+                out_c.append(c)
+            return out_i, out_c
+
         cap = cap_m
         if coverage == "nodes" and tour_split and nv > 1:
+            if all(math.isfinite(c) and c < 1e17 for c in costs):
+                # the given routes' costs on this problem's legs (comparable with the splits')
+                costs = as_routes(init)[1]
             # one boustrophedon tour over all the work, cut into a piece per UGV: on a
-            # lattice a far better start than the cells' routes. The most balanced cut
-            # sets the cap; the fewest total metres within it is the objective (pieces for
-            # fewer UGVs too: a UGV far from all work may stay where it is)
+            # lattice a far better start than the cells' routes. The mission (the least
+            # longest route known: the most balanced cut, the cells' routes, a short
+            # search for the least longest from them) sets the cap; the fewest total
+            # metres within it is the objective (pieces for fewer UGVs too: a UGV far
+            # from all work may stay where it is)
             along, across = _along_across(self.f)
             tours = serpentines(along[nodes], across[nodes])
             if not _CAP_MODEL:
@@ -775,8 +912,23 @@ class _Solver:
                         routes, costs, init = r_, c_, idx
                 tours = []
             elif cap is None:
-                cap = (1.0 + _CAP_SLACK) * min(
-                    max(as_routes(split_tour(t_, Mstart, Mmid))[1]) for t_ in tours)
+                bal = [split_tour(t_, Mstart, Mmid) for t_ in tours]
+                known = [(max(as_routes(i_)[1]), i_) for i_ in bal]
+                if _CAP_CELLS and costs and max(costs) < 1e17:
+                    known.append((max(costs), init))
+                lbest, ibest = min(known, key=lambda x: x[0])
+                if _MINMAX_SHARE > 0:
+                    res = search(ibest, None, int(round(_MINMAX_COEF * nv)),
+                                 budget_s * _MINMAX_SHARE)
+                    budget_s *= 1.0 - _MINMAX_SHARE
+                    if res is not None and max(res[1]) < lbest - 1e-6:
+                        lbest, ibest = max(res[1]), res[0]
+                cap = (1.0 + _CAP_SLACK) * lbest
+                if _SOFT_SLACK is not None:
+                    soft = (1.0 + _SOFT_SLACK) * lbest
+                if sum(as_routes(ibest)[1]) < sum(costs) or max(costs) > cap:
+                    routes, costs = as_routes(ibest)
+                    init = ibest
             best: tuple[float, list[tuple[int, ...]], list[float], list[list[int]]] | None = None
             for t_ in tours:
                 for j in range(nv, 0, -1):
@@ -790,68 +942,84 @@ class _Solver:
                                                          or sum(costs) > best[0]):
                 _, routes, costs, init = best
             if _CAP_MODEL:
-                coef = 0
-        Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
-        np.fill_diagonal(Mi, 0)
-        man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
-                                           [m + nv + i for i in range(nv)])
-        rm = pywrapcp.RoutingModel(man)
-        cb = rm.RegisterTransitMatrix(Mi.tolist())
-        rm.SetArcCostEvaluatorOfAllVehicles(cb)
-        # a route cap (mm; each arc rounds by at most half a mm) instead of a span cost
-        rm.AddDimension(cb, 0, 10**15 if cap is None else int(math.ceil(cap * _SCALE)) + N,
-                        True, "cost")
-        dim = rm.GetDimensionOrDie("cost")
-        dim.SetGlobalSpanCostCoefficient(coef)
-        if groups is not None:
-            pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
-            for g in groups:
-                if g:
-                    rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
-        prm = pywrapcp.DefaultRoutingSearchParameters()
-        prm.local_search_metaheuristic = getattr(
-            routing_enums_pb2.LocalSearchMetaheuristic, metaheuristic)
-        if self.solution_limit is not None:
-            prm.solution_limit = int(self.solution_limit)
-            prm.time_limit.FromSeconds(3600)
-            if cap is not None:
-                # under a hard cap a small problem may have fewer solutions than the
-                # limit: guided local search would then run to the time limit; a plain
-                # descent ends at its local optimum (reproducible, quick)
-                prm.local_search_metaheuristic = (
-                    routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT)
-        elif budget_s > 1e-3:
-            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
-        else:
+                coef = int(round(_CAP_SPAN * nv))
+        res = search(init, cap, coef, budget_s, soft)
+        if res is None:
             return routes, costs
-        rm.CloseModelWithParameters(prm)
-        a0 = rm.ReadAssignmentFromRoutes(init, True)
-        if a0 is None:
-            return routes, costs
-        sol = rm.SolveFromAssignmentWithParameters(a0, prm)
-        if sol is None:
-            return routes, costs
-
-        new_r: list[tuple[int, ...]] = []
-        new_c: list[float] = []
-        for v in range(nv):
-            i = rm.Start(v)
-            out: list[int] = []
-            c = 0.0
-            while not rm.IsEnd(i):
-                j = sol.Value(rm.NextVar(i))
-                a, b = man.IndexToNode(i), man.IndexToNode(j)
-                if b < m:
-                    c += float(M[a, b])
-                    if coverage == "nodes":
-                        out.append(int(nodes[b]))
-                    else:
-                        out += [sw[b][0], sw[b][1]]
-                i = j
-            new_r.append(tuple(out))
-            new_c.append(c)
+        new_r, new_c = as_routes(res[0])
         if objective(new_c) < objective(costs) - 1e-6:
             return new_r, new_c
+        return routes, costs
+
+    def tour_legs(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Leg costs along a tour of nodes: ``pts[i] -> pts[i + 1]`` and back. A leg along
+        one edge costs that edge (J's first edge carries no turn); the others (a line that
+        skips a missing box, say) are searched together (:meth:`_j_block`, estimated
+        beyond its reach)."""
+        import scipy.sparse as sp
+
+        f = self.f
+        a, b = pts[:-1], pts[1:]
+        C = sp.csr_matrix((self.c, (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
+        out = []
+        for u, v in ((a, b), (b, a)):
+            leg = np.asarray(C[u, v], dtype=float).ravel()
+            far = np.flatnonzero(leg <= 0)
+            if far.size:
+                su, sv = np.unique(u[far]), np.unique(v[far])
+                J = self._fill(self._j_block(su, sv), su, sv, exact=True)
+                leg[far] = J[np.searchsorted(su, u[far]), np.searchsorted(sv, v[far])]
+            out.append(leg)
+        return out[0], out[1]
+
+    def split_only(self, starts: list[int], Jk: np.ndarray, routes: list[tuple[int, ...]],
+                   costs: list[float], items: list[Any]
+                   ) -> tuple[list[tuple[int, ...]], list[float]]:
+        """Nodes coverage above the joint limit: the tour split alone, no search (the
+        same rule as :meth:`joint`'s start: the cheapest split within the cap, pieces for
+        fewer UGVs too, unless ``routes`` are within it and cheaper); its legs from
+        :meth:`tour_legs`, so no matrix over all the work."""
+        nv = len(starts)
+        nodes = np.asarray(items, dtype=np.int64)
+        if nv < 2 or len(nodes) < 2:
+            return routes, costs
+        Mstart = np.stack([self._fill(Jk[i][nodes][None, :], np.array([starts[i]]),
+                                      nodes)[0] for i in range(nv)])
+        along, across = _along_across(self.f)
+        cands = []
+        for t in serpentines(along[nodes], across[nodes]):
+            lf, lb = self.tour_legs(nodes[t])
+            at = np.empty(len(t), dtype=np.int64)
+            at[t] = np.arange(len(t))
+            cands.append((t, (lf, lb), at))
+
+        def as_routes(idx: list[list[int]], lf: np.ndarray, lb: np.ndarray, at: np.ndarray
+                      ) -> tuple[list[tuple[int, ...]], list[float]]:
+            rs, cs = [], []
+            for k, r in enumerate(idx):
+                c = 0.0
+                if r:
+                    q = at[np.asarray(r, dtype=np.int64)]
+                    c = float(Mstart[k, r[0]])
+                    if len(q) > 1:
+                        c += float(lf[q[:-1]].sum() if q[1] > q[0] else lb[q[1:]].sum())
+                rs.append(tuple(int(nodes[i]) for i in r))
+                cs.append(c)
+            return rs, cs
+
+        cap = (1.0 + _CAP_SLACK) * min(
+            max(as_routes(split_tour(t, Mstart, None, legs=lg), *lg, at)[1])
+            for t, lg, at in cands)
+        best: tuple[float, list[tuple[int, ...]], list[float]] | None = None
+        for t, lg, at in cands:
+            for j in range(nv, 0, -1):
+                r_, c_ = as_routes(split_tour(t, Mstart, None, j, legs=lg), *lg, at)
+                if max(c_) > cap:
+                    break
+                if best is None or sum(c_) < best[0]:
+                    best = (sum(c_), r_, c_)
+        if best is not None and (max(costs) > cap or sum(costs) > best[0]):
+            return best[1], best[2]
         return routes, costs
 
     def _solve(self, M: np.ndarray, groups: list[list[int]] | None, budget_s: float
@@ -970,8 +1138,9 @@ def serpentines(along: np.ndarray, across: np.ndarray, tol_m: float = 0.3) -> li
     return out
 
 
-def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray,
-               n_pieces: int | None = None, rounds: int = 4) -> list[list[int]]:
+def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray | None,
+               n_pieces: int | None = None, rounds: int = 4,
+               legs: tuple[np.ndarray, np.ndarray] | None = None) -> list[list[int]]:
     """Cut ``tour`` (item indices, in order) into consecutive pieces, one per vehicle used,
     each vehicle driving from its start to the nearer end of its piece and along it (tour
     splitting).
@@ -984,6 +1153,10 @@ def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray,
     cut, starting from pieces of equal tour length, repeated while it changes. Returns per
     vehicle its items in driving order (none for a vehicle not used): of the rounds, the
     one with the least longest route (then the least total).
+
+    ``legs`` (instead of ``Mmid``, which is then not read): the costs along the tour,
+    ``(fw, bw)``, ``fw[i]`` from ``tour[i]`` to ``tour[i + 1]`` and ``bw[i]`` back (all a
+    split needs; fields too big for a full matrix).
     """
     from scipy.optimize import linear_sum_assignment
 
@@ -992,8 +1165,11 @@ def split_tour(tour: np.ndarray, Mstart: np.ndarray, Mmid: np.ndarray,
     j = nv if n_pieces is None else max(1, min(int(n_pieces), nv))
     if m == 0:
         return [[] for _ in range(nv)]
-    fw = np.concatenate([[0.0], np.cumsum(Mmid[t[:-1], t[1:]])])
-    bw = np.concatenate([[0.0], np.cumsum(Mmid[t[1:], t[:-1]])])
+    if legs is None:
+        assert Mmid is not None
+        legs = (Mmid[t[:-1], t[1:]], Mmid[t[1:], t[:-1]])
+    fw = np.concatenate([[0.0], np.cumsum(legs[0])])
+    bw = np.concatenate([[0.0], np.cumsum(legs[1])])
     E = Mstart[:, t]
     pos = np.arange(m)
 
@@ -1202,23 +1378,32 @@ def open_blocked(f: Field, blocked: dict[int, str], coverage: str, visited: np.n
 
 
 def staging(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: int, v: int,
-            hop: Callable[[int], int | None]) -> tuple[bool, int | None]:
+            hop: Callable[[int], int | None], parked: np.ndarray | None = None
+            ) -> tuple[bool, int | None]:
     """Where to wait for route node ``v`` while a *moving* machine passes it.
 
     Only when a machine's timed path is at or next to v (some node of v and its neighbours
     has a finite, positive arrival time): a parked machine (no timed path) is pushed back as
-    before, so no UGV waits for ever next to it. Then: hold if ``here`` is next to v; else
-    take the first safe hop toward the safe neighbour of v nearest ``here`` (straight line,
-    ties by id) that a safe path reaches. ``(False, None)``: no staging (push v back).
+    before, so no UGV waits for ever next to it. Without timed weights (``arrival`` None,
+    the step model) the same with ``parked`` (:attr:`EdgeWeights.parked`; by default the
+    one ``danger`` carries, :class:`planner.weights.DangerMask`): when some node of v and
+    its neighbours is in danger from a moving machine only. Then: hold if
+    ``here`` is next to v; else take the first safe hop toward the safe neighbour of v
+    nearest ``here`` (straight line, ties by id) that a safe path reaches. ``(False,
+    None)``: no staging (push v back).
     """
-    if arrival is None:
-        return False, None
     lo, hi = int(f.out_ptr[v]), int(f.out_ptr[v + 1])
     nbrs = [int(f.dst[e]) for e in range(lo, hi)]
     near = np.asarray([v] + nbrs, dtype=np.int64)
-    a = arrival[near]
-    if not bool(np.any((a > 0) & np.isfinite(a))):
-        return False, None
+    if arrival is None:
+        if parked is None:
+            parked = getattr(danger, "parked", None)    # weights.DangerMask
+        if parked is None or bool(np.any(parked[near])) or not bool(np.any(danger[near])):
+            return False, None
+    else:
+        a = arrival[near]
+        if not bool(np.any((a > 0) & np.isfinite(a))):
+            return False, None
     if here in nbrs:
         return True, None
     d = np.hypot(*(f.xy_m[np.asarray(nbrs, dtype=np.int64)] - f.xy_m[here]).T)

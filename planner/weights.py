@@ -47,6 +47,20 @@ _EXP_CAP = 700.0
 CLEARANCE_TOL_M = 1e-3
 
 
+class DangerMask(np.ndarray):
+    """A danger mask (bool per node) that also carries :attr:`EdgeWeights.parked`: which of
+    its nodes a *standing* machine puts in danger (the step model's weights), so that route
+    following waits for a moving machine and not for a parked one wherever it is handed
+    the mask (:func:`planner.routes.staging`: the fast planner and the oracle alike).
+    Views, copies and results of operations on it carry no ``parked`` (None: the rule
+    without it, push back)."""
+
+    parked: np.ndarray | None = None
+
+    def __array_finalize__(self, obj: Any) -> None:
+        self.parked = None
+
+
 @dataclass(frozen=True, eq=False)
 class EdgeWeights:
     """The weights of one planning step.
@@ -69,6 +83,11 @@ class EdgeWeights:
         Seconds until the first obstacle reaches each node along its predicted way (inf if
         none does within the safety reach; 0 on a danger node without a time), when the
         safety horizon is timed (``ugv_speed_mps`` > 0).
+    parked : ndarray of bool (V,) or None
+        Without a timed horizon (``arrival_s`` None, the step model of ``fieldgw
+        simulate``): the nodes a *standing* machine (slower than ``min_obstacle_speed_mps``)
+        puts in danger; a danger node not in it is on a moving machine's way, which passes
+        (route following waits for it, :func:`planner.routes.staging`).
     """
 
     c: np.ndarray
@@ -78,6 +97,7 @@ class EdgeWeights:
     key: bytes
     penalty: np.ndarray
     arrival_s: np.ndarray | None = None
+    parked: np.ndarray | None = None
 
 
 def obstacle_factor(speed_mps: float, p: Params) -> float:
@@ -379,10 +399,26 @@ def edge_weights(f: Field, obstacles: Sequence[Obstacle], mud: Sequence[MudPatch
     else:
         for o in obstacles:
             _one_obstacle(f, o, pre, p, c, blocked, danger, arrival)
+    parked: np.ndarray | None = None
     if arrival is not None:
         arrival[danger & np.isinf(arrival)] = 0.0
+    else:
+        # the step model: which danger is a standing machine's (the same rule, on them alone)
+        parked = np.zeros(f.n_nodes, dtype=bool)
+        standing = [o for o in obstacles if not o.speed_mps >= p.min_obstacle_speed_mps]
+        if standing:
+            c_s, blocked_s = pre.copy(), np.zeros(f.n_edges, dtype=bool)
+            if len(standing) > _BATCH_FROM:
+                _obstacle_batch(f, standing, pre, p, c_s, blocked_s, parked, None)
+            else:
+                for o in standing:
+                    _one_obstacle(f, o, pre, p, c_s, blocked_s, parked, None)
     key = hashlib.blake2b(c.tobytes(), digest_size=16).digest()
-    return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m, arrival)
+    if parked is not None:
+        mask = danger.view(DangerMask)
+        mask.parked = parked
+        danger = mask
+    return EdgeWeights(c, pre, blocked, danger, key, c - f.length_m, arrival, parked)
 
 
 def near_field(f: Field, obstacles: Sequence[Obstacle], p: Params) -> Sequence[Obstacle]:

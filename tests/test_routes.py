@@ -375,3 +375,50 @@ def test_a_ugv_joining_or_work_off_the_routes_asks_for_a_new_plan():
     assert fp.step(w, f.phi(), state, routes=joined).needs_routes
     partial = replace(rp, routes=(rp.routes[0][:-3],) + rp.routes[1:])
     assert fp.step(w, f.phi(), state, routes=partial).needs_routes
+
+
+def test_the_step_model_waits_for_a_moving_machine_not_a_parked_one() -> None:
+    """Untimed weights (``fieldgw simulate``'s step model: no arrival times): the same rule
+    from ``EdgeWeights.parked``: a node a moving machine puts in danger is staged for, one
+    a standing machine does, pushed back."""
+    from planner.routes import staging
+
+    SPEED = 24.0
+    DEMO = Params(v0_mps=8.0, safety_horizon_s=0.9, ugv_speed_mps=8.0)
+    f = grid_field(4, 4)
+    p = Params()
+    x, y = (float(c) for c in f.xy_m[35])
+    parked = edge_weights(f, [Obstacle(7, x, y, 0.0, 0.0)], [], p)
+    assert parked.arrival_s is None and parked.parked is not None
+    assert parked.danger[35] and parked.parked[35]
+    assert staging(f, None, parked.danger, 20, 35, lambda g: 28, parked.parked) == (False, None)
+    moving = edge_weights(f, [Obstacle(7, x, y, SPEED, 0.0)], [], p)
+    assert moving.danger[35] and moving.parked is not None and not moving.parked.any()
+    assert staging(f, None, moving.danger, 43, 35, lambda g: None, moving.parked) == (True,
+                                                                                       None)
+    # both at once: the standing machine's node is not waited for
+    both = edge_weights(f, [Obstacle(7, x, y, SPEED, 0.0), Obstacle(8, x, y, 0.0, 0.0)], [], p)
+    assert both.parked is not None and both.parked[35]
+    assert staging(f, None, both.danger, 43, 35, lambda g: None, both.parked) == (False, None)
+    # timed weights carry no such mask (their arrival times decide)
+    assert edge_weights(f, [], [], DEMO).parked is None
+
+
+def test_the_oracle_waits_for_a_moving_machine_as_the_fast_planner_does() -> None:
+    """The step model's danger mask carries the standing machines' part of it
+    (``weights.DangerMask``), so ``staging`` called with the mask alone (the oracle's route
+    following) decides as with ``parked`` given (the fast planner's); a copy of the mask
+    carries none (push back, the rule without it)."""
+    from planner.routes import staging
+    from planner.weights import DangerMask
+
+    f = grid_field(4, 4)
+    x, y = (float(c) for c in f.xy_m[35])
+    for speed in (0.0, 24.0):
+        w = edge_weights(f, [Obstacle(7, x, y, speed, 0.0)], [], Params())
+        assert isinstance(w.danger, DangerMask) and w.danger.parked is w.parked
+        for here in (43, 20):
+            assert (staging(f, None, w.danger, here, 35, lambda g: 28)
+                    == staging(f, None, w.danger, here, 35, lambda g: 28, w.parked))
+        assert staging(f, None, w.danger.copy(), 43, 35, lambda g: None) == (False, None)
+    assert staging(f, None, w.danger, 43, 35, lambda g: None) == (True, None)
