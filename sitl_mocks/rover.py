@@ -76,7 +76,8 @@ class MockRover:
 
     def __init__(self, url: str, lat: float, lon: float, speed_mps: float,
                  ignore_first: int = 0, sysid: int = 1, autopilot: str = "ardupilot",
-                 boot_s: float = 1.0, refuse_arm: int = 0, steering: str = "skid") -> None:
+                 boot_s: float = 1.0, refuse_arm: int = 0, steering: str = "skid",
+                 heading_deg: float = 0.0) -> None:
         self.px4 = autopilot == "px4"
         #: what PARAM_REQUEST_READ answers (ArduRover's names; ArduPilot's SITL defaults:
         #: rover-skid.parm drives its sides on outputs 1 and 3, rover.parm steers on 1 and
@@ -89,7 +90,7 @@ class MockRover:
         self.m = self.mav.mav
         self.frame = LocalFrame(lat, lon)
         self.x_m = self.y_m = 0.0
-        self.yaw_rad = math.pi / 2
+        self.yaw_rad = math.radians(90.0 - heading_deg)     # ENU yaw from a compass heading
         self.v_mps = 0.0
         self.speed_mps = speed_mps
         self.mode = MANUAL
@@ -341,10 +342,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--steering", choices=("skid", "car"), default="skid",
                    help="the parameters it reports: a skid-steer rover that pivots (it turns "
                         "on the spot, as the mock does), or a car-like one (TURN_RADIUS 0.9 m)")
+    p.add_argument("--heading-deg", type=float, default=0.0,
+                   help="where it faces at the start, degrees clockwise from north (0)")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
     rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
-                      a.boot_s, a.refuse_arm, a.steering)
+                      a.boot_s, a.refuse_arm, a.steering, a.heading_deg)
     signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
     signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())

@@ -1,9 +1,11 @@
 """Refused moves end to end, as separate processes on loopback: the gateway, the mock
 ArduPilot rover behind ``fieldgw ugv-bridge --turn-radius-m 1.5`` (it refuses every 90°
 turn: a 1.5 m radius needs 1.5 m beside the lattice line, the lane leaves 0.5 m) and a mock
-UGV that turns on the spot. The gateway reads each refusal from the rover's state, never
-sends the rover that node again, and the mock UGV covers what the rover cannot reach:
-the mission completes (docs/zenoh.md "Refused moves")."""
+UGV that turns on the spot. The bridge reports the radius in the rover's state; the gateway
+works out up front which nodes the rover can reach (the lattice line it faces along), never
+sends it anywhere else, reads any refusal from its state and never sends that node again,
+and the mock UGV covers what the rover cannot reach: the mission completes (docs/zenoh.md
+"Refused moves")."""
 
 from __future__ import annotations
 
@@ -12,9 +14,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from planner.field import DEFAULT_ORIGIN, grid_field
+from planner.kinematics import reachable
 from tests.fault_rig import FaultRig, Rec
 from tests.procs import free_port
 
@@ -33,15 +37,17 @@ def _small_field(rig: FaultRig) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_a_rover_that_refuses_turns_leaves_its_nodes_to_the_mock_ugv(tmp_path: Path) -> None:
+def test_a_rover_that_cannot_turn_leaves_its_nodes_to_the_mock_ugv(tmp_path: Path) -> None:
     with FaultRig(tmp_path, speedup=16.0, ugvs=("ugv1", "ugv2"), max_duration_s=60) as rig:
         _small_field(rig)
         lat, lon = (float(c) for c in rig.field.frame.to_geodetic(*rig.field.xy_m[STARTS[0]]))
         udp = free_port()
         rig.start_gateway()
-        # the mock rover stands on node 0; the bridge refuses every turn of 90° or more
+        # the mock rover stands on node 0 facing east along the row; the bridge refuses every
+        # turn of 90° or more
         rig._start([sys.executable, "-m", "sitl_mocks.rover", "--mavlink",
-                    f"udpout:127.0.0.1:{udp}", "--start", f"{lat},{lon}", "--speed-mps", "6"],
+                    f"udpout:127.0.0.1:{udp}", "--start", f"{lat},{lon}", "--speed-mps", "6",
+                    "--heading-deg", "90"],
                    "READY", 20)
         rig._start([sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", "ugv1",
                     "--field-id", "demo", "--mavlink", f"udpin:127.0.0.1:{udp}",
@@ -54,8 +60,16 @@ def test_a_rover_that_refuses_turns_leaves_its_nodes_to_the_mock_ugv(tmp_path: P
     assert result["reason"] == "covered" and result["exit_code"] == 0, (result, log[-3000:])
     assert result["refusals"] >= 1, result
     assert result["refused_nodes"] == {}
-    assert "ugv1 refused to drive from node" in log and "goes to another UGV (ugv2)" in log
+    assert "ugv1 turns no tighter than 1.50 m: it can reach" in log, log[-3000:]
+    assert "the others go to other UGVs" in log and "never sent back" in log
     rec = Rec(rig.recordings()[-1])
+    # the rover is sent only along the line it can reach from where it stood and faced
+    st0 = next(st for _t, st in rec.states("ugv1")
+               if st.get("status") in ("idle", "holding") and st.get("turn_radius_m"))
+    reach = reachable(rig.field, STARTS[0], float(st0["heading_deg"]), 1.5, 0.5)
+    assert 1 < int(reach.sum()) < rig.field.n_nodes, (st0, reach)
+    sent = [wp["node"] for _t, wp in rec.waypoints("ugv1") if not wp["hold"]]
+    assert sent and all(reach[v] for v in sent), (sent, np.flatnonzero(reach))
     # what the rover said, and that the gateway never sent it a refused node again
     refused: dict[int, int] = {}                 # node -> first time the gateway heard it
     for t, st in rec.states("ugv1"):
@@ -64,14 +78,14 @@ def test_a_rover_that_refuses_turns_leaves_its_nodes_to_the_mock_ugv(tmp_path: P
             node = int(st["reason"].split()[3])
             assert "(minimum turning radius 1.50 m), the lane leaves 0.50 m" in st["reason"]
             refused.setdefault(node, t)
-    assert refused, "the rover refused nothing"
     for t, wp in rec.waypoints("ugv1"):
         for node, t_ref in refused.items():
             assert not (wp["node"] == node and not wp["hold"] and t > t_ref + 50_000_000), (
                 f"node {node} sent to the rover again after it refused it")
     # the mock UGV covered the refused nodes
-    reached = {n for _t, n in rec.arrivals("ugv2")}
-    assert set(refused) <= reached | {n for _t, n in rec.arrivals("ugv1")}
+    reached = {n for _t, n in rec.arrivals("ugv2")} | {n for _t, n in rec.arrivals("ugv1")}
+    assert set(refused) <= reached
+    assert {int(v) for v in np.flatnonzero(~reach)} <= reached | {STARTS[1]}
     # the recorded refusals drive the core as they did: the whole gateway replays identically
     out = subprocess.run([sys.executable, "-m", "gateway", "replay", str(rec.path), "--check"],
                          capture_output=True, text=True, timeout=60)
