@@ -311,9 +311,14 @@ def _secure_zenoh_toml(sec: Path, rel: str, endpoint: str) -> str:
 #: (5-22 m over the plants a mission), and a 1 m link across a gap took 5.5 s (0.37 m/s at
 #: best): the gateway, timing it at 1 m/s, sent a rover into the tractor's lane that was
 #: still there when the tractor came (0.28 m). PSC_POS_P 1 holds the lattice line; WP_ACCEL
-#: 2 m/s^2, WP_JERK 8 m/s^3, ATC_ACCEL_MAX 2 and WP_PIVOT_RATE 90 deg/s make short links as
-#: quick as the gateway's timing (ugv_accel_mps2, _SITL_TURN_RATE_DPS) assumes
-_SITL_PARAMS = {"WP_RADIUS": 0.05, "PSC_POS_P": 1.0, "WP_ACCEL": 2.0, "WP_JERK": 8.0,
+#: 1 m/s^2 (the gateway's ugv_accel_mps2), WP_JERK 8 m/s^3, ATC_ACCEL_MAX 2 and WP_PIVOT_RATE
+#: 90 deg/s make short links as quick as the gateway's timing (ugv_accel_mps2,
+#: _SITL_TURN_RATE_DPS) assumes, and a planned stop one the rover follows (its 2 m/s^2 above
+#: the plan's 1): at speedup 1 it stops p95 0.10 m, at most 0.11 m, off its node (WP_ACCEL 2:
+#: p95 0.14-0.20, at most 0.29 m, overshooting toward the tractor's lane). A planner
+#: clearance of 1.15 m (that stop error on top of the 1 m) stalled the mission at 47 %: the
+#: lane's nodes are reached only across the gap from nodes it then puts in danger
+_SITL_PARAMS = {"WP_RADIUS": 0.05, "PSC_POS_P": 1.0, "WP_ACCEL": 1.0, "WP_JERK": 8.0,
                 "ATC_ACCEL_MAX": 2.0, "WP_PIVOT_RATE": 90.0}
 #: the bridges' arrival radius: below half the shortest link (1 m across the gaps between
 #: boxes), else a rover standing on a node is "at" its neighbour across the gap too, and the
