@@ -97,6 +97,11 @@ _CAP_MODEL = True         # with the tour split: a route cap instead of the span
 #: the tour split (issue #18 item 3): the joint solve starts from it under the mission's
 #: caps, and above the joint limit it is the plan when it is cheaper within the cap
 _TOUR_SPLIT = True
+#: a re-plan keeps what is left of the plan being followed unless the new plan is better by
+#: more than this share of the joint cost (sum + span): each re-plan that moves work between
+#: UGVs costs metres the plan does not see (turned 16x16 field, 10 UGVs: 1802 m driven in
+#: 3 re-plans, 1730 m in 2 with the margin)
+_KEEP_MARGIN = 0.1
 _MAX_SKIP = 4            # route items tried per step before a UGV holds
 #: a leg dearer than this times the straight line (times sqrt 2) plus twice the step's
 #: search scale means the plan is far from the state (StepResult.needs_routes)
@@ -252,9 +257,9 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
         The field's turn-aware graph, if one exists already.
     previous : RoutePlan, optional
         The plan being followed. If it still covers all the open work for the same fleet
-        and what is left of it costs no more (by the joint cost: sum + span) than the new
-        plan, what is left of it is returned instead: a re-plan never makes the fleet's
-        remaining work dearer.
+        and what is left of it costs at most ``1 + _KEEP_MARGIN`` times the new plan (by
+        the joint cost: sum + span), what is left of it is returned instead: a re-plan
+        replaces the plan being followed only when it is clearly better.
 
     Returns
     -------
@@ -364,7 +369,8 @@ def plan_routes(field: Field, weights: EdgeWeights, state: FleetState, owner: np
                                           routes, costs,
                                           [items[j] for j in range(len(items)) if keep[j]])
     if previous is not None:
-        kept = _keep_previous(previous, solver, state, act, Jk, coverage, items, keep, costs)
+        kept = _keep_previous(previous, solver, state, act, Jk, coverage, items, keep, costs,
+                              joint)
         if kept is not None:
             routes, costs = kept
     out: list[tuple[int, ...]] = list(empty)
@@ -461,9 +467,12 @@ def _objective(costs: Sequence[float]) -> float:
 
 def _keep_previous(prev: RoutePlan, solver: _Solver, state: FleetState, act: list[int],
                    Jk: np.ndarray, coverage: str, items: list[Any], keep: np.ndarray,
-                   costs: list[float]) -> tuple[list[tuple[int, ...]], list[float]] | None:
+                   costs: list[float], exact: bool = False
+                   ) -> tuple[list[tuple[int, ...]], list[float]] | None:
     """What is left of ``prev`` and its cost, if it is for the same fleet and coverage,
-    covers every work item, and costs no more than ``costs``; else None."""
+    covers every work item, and costs at most ``1 + _KEEP_MARGIN`` times ``costs``; else
+    None. ``exact``: ``costs`` are the joint problem's (its far-leg estimates, which
+    ``prev``'s cost then uses too)."""
     n = len(state.positions)
     if (prev.coverage != coverage or len(prev.routes) != n
             or (prev.active and tuple(prev.active) != tuple(state.active))):
@@ -490,9 +499,9 @@ def _keep_previous(prev: RoutePlan, solver: _Solver, state: FleetState, act: lis
                 for i in range(0, len(r), 2)}
     if not want <= have:
         return None
-    old = [solver.chain_cost(int(state.positions[k]), Jk[i], left[i], coverage)
+    old = [solver.chain_cost(int(state.positions[k]), Jk[i], left[i], coverage, exact)
            for i, k in enumerate(act)]
-    if _objective(old) <= _objective(costs) + 1e-6:
+    if _objective(old) <= (1.0 + _KEEP_MARGIN) * _objective(costs) + 1e-6:
         return left, old
     return None
 
@@ -614,27 +623,40 @@ class _Solver:
         return D[inv, at[v]]
 
     def chain_cost(self, start: int, J_start: np.ndarray, route: Sequence[int],
-                   coverage: str) -> float:
+                   coverage: str, exact: bool = False) -> float:
         """The planned cost of following ``route`` from ``start`` (same leg costs as the
-        solver's)."""
+        solver's; ``exact``: far legs as the joint problem estimates them, :meth:`_fill`)."""
         if not route:
             return 0.0
         if coverage == "nodes":
             pts = np.asarray(route, dtype=np.int64)
-            first = float(self._fill(J_start[pts[:1]][None, :], np.array([start]), pts[:1])[0, 0])
+            first = float(self._fill(J_start[pts[:1]][None, :], np.array([start]), pts[:1],
+                                     exact)[0, 0])
             if len(pts) == 1:
                 return first
-            J = self._fill(self._j_block(pts[:-1], pts[1:]), pts[:-1], pts[1:])
-            return first + float(np.trace(J))
+            return first + float(self._legs(pts[:-1], pts[1:], exact).sum())
         s_ = np.asarray(route[0::2], dtype=np.int64)
         e_ = np.asarray(route[1::2], dtype=np.int64)
         L = sum(float(self.c[self.f.edge_index(int(a), int(b))]) for a, b in zip(s_, e_,
                                                                                   strict=True))
-        first = float(self._fill(J_start[s_[:1]][None, :], np.array([start]), s_[:1])[0, 0])
+        first = float(self._fill(J_start[s_[:1]][None, :], np.array([start]), s_[:1],
+                                 exact)[0, 0])
         if len(s_) == 1:
             return first + L
-        J = self._fill(self._j_block(e_[:-1], s_[1:]), e_[:-1], s_[1:])
-        return first + L + float(np.trace(J))
+        return first + L + float(self._legs(e_[:-1], s_[1:], exact).sum())
+
+    def _legs(self, a: np.ndarray, b: np.ndarray, exact: bool) -> np.ndarray:
+        """J of the legs ``a[i] -> b[i]``, far ones estimated as :meth:`_fill` does."""
+        J = np.diag(self._j_block(a, b)).copy()
+        bad = ~np.isfinite(J)
+        if bad.any():
+            xy = self.f.xy_m
+            est = np.hypot(*(xy[a[bad]] - xy[b[bad]]).T) * math.sqrt(2) + self.reach_m
+            if exact:
+                D = self._plain(a[bad], b[bad])
+                est = np.where(np.isfinite(D), np.maximum(D, self.reach_m), est)
+            J[bad] = est
+        return J
 
     # -- one cell ---------------------------------------------------------------------
 

@@ -422,3 +422,30 @@ def test_the_oracle_waits_for_a_moving_machine_as_the_fast_planner_does() -> Non
                     == staging(f, None, w.danger, here, 35, lambda g: 28, w.parked))
         assert staging(f, None, w.danger.copy(), 43, 35, lambda g: None) == (False, None)
     assert staging(f, None, w.danger, 43, 35, lambda g: None) == (True, None)
+
+
+def test_a_replan_keeps_the_plan_being_followed_unless_clearly_better() -> None:
+    """``previous``: what is left of the plan being followed is kept when it costs at most
+    ``1 + _KEEP_MARGIN`` times the new plan (joint cost: sum + span), so re-plans do not move
+    work between UGVs for a small gain; a much dearer one is replaced."""
+    import planner.routes as routes_mod
+    from planner.routes import route_cost
+
+    f = grid_field(4, 4)
+    p = Params()
+    starts = default_starts(f, 3)
+    w = edge_weights(f, [], [], p)
+    state = FleetState.start(starts, f.n_nodes)
+    new = _plan(f, w, state, p)
+    r = [list(x) for x in new.routes]
+    k = max(range(3), key=lambda i: len(r[i]))
+    r[k][-2], r[k][-1] = r[k][-1], r[k][-2]          # a little dearer: the last two swapped
+    near = RoutePlan(tuple(tuple(x) for x in r), "nodes", new.starts, new.active)
+    c_new = [route_cost(f, w.c, starts[i], new.routes[i]) for i in range(3)]
+    c_near = [route_cost(f, w.c, starts[i], near.routes[i]) for i in range(3)]
+    assert routes_mod._objective(c_near) <= (1 + routes_mod._KEEP_MARGIN) * routes_mod._objective(
+        c_new)
+    assert _plan(f, w, state, p, previous=near).routes == near.routes
+    one = RoutePlan((tuple(v for x in new.routes for v in x), (), ()), "nodes", new.starts,
+                    new.active)                       # one UGV does it all: far dearer
+    assert _plan(f, w, state, p, previous=one).routes == new.routes
