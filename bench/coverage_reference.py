@@ -6,9 +6,12 @@ found by a long offline search and kept in ``bench/coverage_reference.json``.
 What a patient user would get from the planner's own multi-vehicle model (issue #18 item 3):
 the same field graph, starts (``default_starts``), work (every node with phi > 0), leg costs
 (J on the empty field: metres plus lambda per turn) and objective as the planner's joint
-solve (``planner.routes._Solver.joint``): the least total with no route above the cap,
-``1 + _CAP_SLACK`` times the longest route of the most balanced split of one boustrophedon
-tour. Per field, every search below runs and the least total (expanded into shortest paths
+solve (``planner.routes._Solver.joint``). The stored entries (5b1857c, bfb7037) were found
+under the objective of that time: the least total with no route above ``1 + _CAP_SLACK``
+times the longest route of the most balanced split of one boustrophedon tour. Since
+091ef0d's round the joint solve caps routes against the *mission* (the least longest
+route known) and adds a soft cap (docs/planner.md): a new run searches that model, and
+keeps the least total as before. Per field, every search below runs and the least total (expanded into shortest paths
 on the base lengths, metres) is kept; a field's entry is only replaced by a better one
 (``--out`` the same file, the default), so the file holds the best solution ever found:
 
