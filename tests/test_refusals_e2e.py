@@ -84,7 +84,7 @@ def test_a_rover_that_cannot_turn_leaves_its_nodes_to_the_mock_ugv(tmp_path: Pat
                 f"node {node} sent to the rover again after it refused it")
     # the mock UGV covered the refused nodes
     reached = {n for _t, n in rec.arrivals("ugv2")} | {n for _t, n in rec.arrivals("ugv1")}
-    assert set(refused) <= reached
+    assert set(refused) <= reached | set(STARTS)          # a start is covered from the start
     assert {int(v) for v in np.flatnonzero(~reach)} <= reached | {STARTS[1]}
     # the recorded refusals drive the core as they did: the whole gateway replays identically
     out = subprocess.run([sys.executable, "-m", "gateway", "replay", str(rec.path), "--check"],
