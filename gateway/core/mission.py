@@ -530,7 +530,6 @@ class Mission(MissionState):
         assert s.node is not None
         s.reach_known = True
         radius = float(st.turn_radius_m or 0.0)
-        s.turn_radius_m = radius
         if radius <= 0:
             return
         half = self.lane_half_width_m

@@ -74,8 +74,6 @@ class UgvSlot:
     #: it refused to turn back (a U-turn too tight for it): never sent back again, it
     #: drives on (until it rejoins)
     no_turn_back: bool = False
-    #: its minimum turning radius as it reports it (``UgvState.turn_radius_m``; 0: on the spot)
-    turn_radius_m: float = 0.0
     #: the nodes it cannot reach were set refused from its reported kinematics (once per
     #: presence: a person may turn or move it while it is away)
     reach_known: bool = False
