@@ -600,7 +600,13 @@ class Mission(MissionState):
             else:
                 stale.discard(s.name)
         if s.node is None:
-            # first fix: the configured start if it stands on it, else the nearest node
+            # first fix: the node id it reports if its position agrees (an impostor's state
+            # 30-300 m off claiming a node must not put the UGV there: tests/
+            # test_zenoh_impostor.py), else the configured start if it stands on it, else the
+            # nearest node
+            if node is not None and not (math.isnan(s.x_m) or math.isnan(s.y_m)) and \
+                    math.hypot(*(self.f.xy_m[node] - (s.x_m, s.y_m))) > NODE_SNAP_M:
+                node = None
             if node is None:
                 node = self._first_node(s)
             if node is None:
