@@ -106,6 +106,20 @@ def _digest(files: list[Path]) -> str:
     return h.hexdigest()[:16]
 
 
+def _compiled(src: Path) -> None:
+    """Compile the generated module into its ``__pycache__`` once, so that every process
+    after imports bytecode (0.4-0.5 s of each start compiling the 1 MB source when Python
+    writes no bytecode: ``PYTHONDONTWRITEBYTECODE``, a read-only cache). A cache that cannot
+    be written only costs that time."""
+    import py_compile
+
+    cfile = importlib.util.cache_from_source(str(src))
+    if Path(cfile).is_file():
+        return
+    with contextlib.suppress(OSError, py_compile.PyCompileError):
+        py_compile.compile(str(src), cfile=cfile, doraise=True)
+
+
 def _generate(files: list[Path], dest: Path) -> None:
     """Run mavgen into a temporary sibling of ``dest`` and rename it into place."""
     from pymavlink.generator import mavgen
@@ -184,6 +198,7 @@ def load_dialect(xml: Path | None = None) -> ModuleType:
         if name in sys.modules:
             mod = sys.modules[name]
         else:
+            _compiled(dest / f"{_DIALECT}.py")
             spec = importlib.util.spec_from_file_location(name, dest / f"{_DIALECT}.py")
             if spec is None or spec.loader is None:  # pragma: no cover
                 raise DialectError(f"cannot import {dest / (_DIALECT + '.py')}")

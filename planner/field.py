@@ -22,7 +22,7 @@ from planner.errors import FieldError
 from planner.geo import LocalFrame, mean_origin, wrap_lon
 from planner.model import Box, Interest, MudPatch
 
-__all__ = ["Field", "load_field", "parse_field", "grid_field", "grid_geojson", "build_graph",
+__all__ = ["Field", "load_field", "parse_field", "grid_field", "grid_geojson", "build_graph", "near_points", "n_groups",
            "DEFAULT_ORIGIN", "gaussian_phi", "MAX_BOXES", "MAX_FEATURES", "MAX_FIELD_FILE_BYTES",
            "MAX_RING_VERTICES", "FOREIGN_MEMBER", "file_origin", "check_box_count"]
 
@@ -293,10 +293,7 @@ def build_graph(boxes: Sequence[Box], max_link_m: float = 6.0,
             a, b = ids[k], ids[(k + 1) % 4]
             pairs.add((min(a, b), max(a, b)))
 
-    from scipy.spatial import cKDTree
-
-    kd = cKDTree(xy)
-    near = kd.query_ball_point(xy, max_link_m)
+    near = near_points(xy, max_link_m)
     n = len(xy)
     for v in range(n):
         bi = int(node_box[v])
@@ -338,6 +335,55 @@ def build_graph(boxes: Sequence[Box], max_link_m: float = 6.0,
     return xy, src, dst, length, node_box
 
 
+_NEAR_KD_MIN = 3000     # points above which near_points uses scipy's k-d tree
+
+
+def near_points(xy: np.ndarray, radius_m: float) -> list[np.ndarray]:
+    """For each point, the indices (ascending) of the points within ``radius_m`` of it, itself
+    included (and any a rounding error beyond): scipy's ``cKDTree.query_ball_point``, on a
+    square grid of ``radius_m`` cells in numpy up to ``_NEAR_KD_MIN`` points (importing
+    scipy.spatial took 0.4-0.5 s of every mock vehicle's start).
+
+    Parameters
+    ----------
+    xy : ndarray, shape (N, 2)
+        Points, metres.
+    radius_m : float
+        The search radius, > 0.
+
+    Returns
+    -------
+    list of ndarray of int64
+        ``near[i]``: the points ``j`` with ``|xy[j] - xy[i]| <= radius_m``, ascending.
+    """
+    n = len(xy)
+    if n == 0:
+        return []
+    if n > _NEAR_KD_MIN:     # there the import pays for itself (16k points: 0.09 s, 0.45 here)
+        from scipy.spatial import cKDTree
+
+        return [np.asarray(v, dtype=np.int64)
+                for v in cKDTree(xy).query_ball_point(xy, radius_m, return_sorted=True)]
+    cell = np.floor((xy - xy.min(axis=0)) / radius_m).astype(np.int64)
+    width = int(cell[:, 1].max()) + 3
+    key = (cell[:, 0] + 1) * width + (cell[:, 1] + 1)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    uniq, first = np.unique(ks, return_index=True)
+    bucket = {int(k): order[f:f2] for k, f, f2 in zip(uniq, first, list(first[1:]) + [n],
+                                                       strict=True)}
+    r2 = radius_m * radius_m * (1 + 1e-9)   # a hair wide: callers filter on the distance
+    empty = np.empty(0, dtype=np.int64)
+    out: list[np.ndarray] = []
+    for i in range(n):
+        k = int(key[i])
+        cand = np.concatenate([bucket.get(k + dx * width + dy, empty)
+                               for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+        d = xy[cand] - xy[i]
+        out.append(np.sort(cand[(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= r2]))
+    return out
+
+
 def _crosses_box(seg: LineString, tree: shapely.STRtree, polys: list[Polygon]) -> bool:
     return any(seg.relate_pattern(polys[int(j)], "T********") for j in tree.query(seg))
 
@@ -361,12 +407,46 @@ def _make_field(boxes: Sequence[Box], frame: LocalFrame, name: str, source: str,
     return f
 
 
-def _check_connected(f: Field, source: str) -> None:
+def n_groups(n_nodes: int, src: np.ndarray, dst: np.ndarray) -> int:
+    """The number of strongly connected groups of the directed graph ``src -> dst``.
+
+    Up to ``_NEAR_KD_MIN`` nodes with every edge both ways (build_graph's graphs), by label
+    propagation in numpy (importing scipy.sparse took 0.4 s of every mock vehicle's start);
+    otherwise scipy's ``connected_components``.
+
+    Parameters
+    ----------
+    n_nodes : int
+        Number of nodes.
+    src, dst : ndarray of int
+        The directed edges.
+
+    Returns
+    -------
+    int
+        The number of groups (1: every node reaches every other).
+    """
+    src = np.asarray(src, dtype=np.int64)
+    dst = np.asarray(dst, dtype=np.int64)
+    fwd = np.unique(src * n_nodes + dst)
+    if n_nodes <= _NEAR_KD_MIN and np.array_equal(fwd, np.unique(dst * n_nodes + src)):
+        lab = np.arange(n_nodes)
+        while True:            # each node takes its least neighbour's label, then jumps
+            new = lab.copy()
+            np.minimum.at(new, src, lab[dst])
+            new = new[new]
+            if np.array_equal(new, lab):
+                return int(np.unique(lab).size)
+            lab = new
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
-    g = csr_matrix((np.ones(f.n_edges), (f.src, f.dst)), shape=(f.n_nodes, f.n_nodes))
-    ncomp, _ = connected_components(g, directed=True, connection="strong")
+    g = csr_matrix((np.ones(len(src)), (src, dst)), shape=(n_nodes, n_nodes))
+    return int(connected_components(g, directed=True, connection="strong")[0])
+
+
+def _check_connected(f: Field, source: str) -> None:
+    ncomp = n_groups(f.n_nodes, f.src, f.dst)
     if ncomp != 1:
         raise FieldError(source, "rows", f"the rows make {ncomp} separate groups that no edge "
                          "joins (gaps wider than max_link_m?); a UGV could not reach them all")

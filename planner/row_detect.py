@@ -205,8 +205,15 @@ def _profile_score(xy: np.ndarray, ang: float) -> float:
     return float(h @ h)
 
 
-def estimate_row_angle(point_sets: Sequence[np.ndarray], max_points: int = 60_000) -> float:
+def estimate_row_angle(point_sets: Sequence[np.ndarray], max_points: int = 60_000,
+                       coarse_points: int = 8_000) -> float:
     """The row direction (radians in [0, pi)) from vegetation pixel positions.
+
+    A coarse search every 0.5 degrees on each set thinned to ``coarse_points``, then two
+    finer ones (0.05 and 0.005 degrees) round the best on the sets thinned to ``max_points``:
+    the coarse pass only has to land within 0.75 degrees of the peak, which a few thousand
+    points do (a 0.5 degree turn smears a row across a 1600 px window by 14 px), and it was
+    nine tenths of the time.
 
     Parameters
     ----------
@@ -214,7 +221,9 @@ def estimate_row_angle(point_sets: Sequence[np.ndarray], max_points: int = 60_00
         Vegetation pixel centres (x = column, y = row) of separate sample windows; each set
         is scored on its own (windows far apart would alias by whole row spacings).
     max_points : int
-        Each set is thinned to about this many points.
+        Each set is thinned to about this many points for the fine searches.
+    coarse_points : int
+        ... and to about this many for the coarse one.
 
     Returns
     -------
@@ -226,23 +235,21 @@ def estimate_row_angle(point_sets: Sequence[np.ndarray], max_points: int = 60_00
     InputError
         No set has enough points to see a direction.
     """
-    sets = []
-    for p in point_sets:
-        if len(p) < 50:
-            continue
-        step = max(1, len(p) // max_points)
-        sets.append(np.asarray(p[::step], dtype=np.float64))
-    if not sets:
+    full = [np.asarray(p, dtype=np.float64) for p in point_sets if len(p) >= 50]
+    if not full:
         raise InputError("image", "", "no vegetation found to estimate the row direction")
 
-    def score(a: float) -> float:
-        return float(sum(_profile_score(p, a) for p in sets))
+    def thinned(n: int) -> list[np.ndarray]:
+        return [p[:: max(1, len(p) // n)] for p in full]
 
-    grid = np.arange(0.0, 180.0, 0.5)
-    best = float(grid[int(np.argmax([score(math.radians(g)) for g in grid]))])
+    def best_of(sets: list[np.ndarray], grid: np.ndarray) -> float:
+        scores = [sum(_profile_score(p, math.radians(g)) for p in sets) for g in grid]
+        return float(grid[int(np.argmax(scores))])
+
+    best = best_of(thinned(coarse_points), np.arange(0.0, 180.0, 0.5))
+    fine = thinned(max_points)
     for half, inc in ((0.75, 0.05), (0.06, 0.005)):
-        grid = best + np.arange(-half, half + inc / 2, inc)
-        best = float(grid[int(np.argmax([score(math.radians(g)) for g in grid]))])
+        best = best_of(fine, best + np.arange(-half, half + inc / 2, inc))
     return math.radians(best % 180.0)
 
 

@@ -40,9 +40,30 @@ settings.load_profile("fieldgw")
 DEFAULT_EXAMPLES_SHARE = 0.34
 
 
+#: The files whose tests take longest, longest first (worker seconds of each file's tests in
+#: the default suite on the 2-core machine; an xdist_group's file runs on one worker, so it
+#: goes first). xdist hands the tests out in collection order: a 50 s mission collected last
+#: kept one worker busy for 40 s after the other three had finished (docs/testing.md).
+_LONG_FILES = (
+    "test_ortho_detect", "test_sitl_ardurover", "test_sitl_uav", "test_wheel",
+    "test_faults", "test_gateway_e2e", "test_supervision", "test_zenoh_gateway_alive",
+    "test_survey_e2e", "test_rows_gateway", "test_ros2_bridge", "test_ros2_hosted",
+    "test_zenoh_impostor", "test_multi_field", "test_complete_random", "test_refusals_e2e",
+    "test_hostile_mavlink_e2e", "test_rover_bridge", "test_golden", "test_mavlink_udp",
+    "test_fast_paths", "test_tour_split", "test_ugv_link", "test_routes",
+)
+
+
+def _longest_first(items: list[pytest.Item]) -> None:
+    """Reorder ``items`` so the long files' tests come first (stable within a file)."""
+    rank = {name: i for i, name in enumerate(_LONG_FILES)}
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).stem, len(rank)))
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The default suite runs a third of each property test's examples (derandomised: the
     same ones everywhere); ``--hypothesis-profile=random`` and ``-m soak`` run all of them."""
+    _longest_first(items)
     if config.getoption("hypothesis_profile", None) == "random":
         return
     for item in items:

@@ -151,8 +151,12 @@ def test_ugv_frozen_seen_through_lease_then_held_and_rejoins(tmp_path: Path) -> 
     assert lag_s < 2.0
     _cells_shared_at_next_step(rec, "ugv3", left)
     _rejoined_with_cell_and_moves(rec, "ugv3", back)
+    # back, it is told to hold first (where it stands), then given its moves
+    first = next((wp for t, wp in rec.waypoints("ugv3") if t > back), None)
+    assert first is not None and first["hold"] is True, first
 
 
+@pytest.mark.soak      # the default suite checks the hold first after the 2 s freeze above
 @pytest.mark.timeout(150)
 def test_ugv_resumed_after_freeze_is_told_to_hold_first(tmp_path: Path) -> None:
     with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:

@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planner.errors import FieldError
 from planner.field import grid_field, grid_geojson, load_field, parse_field
@@ -297,3 +299,48 @@ def test_huge_grid_is_refused_before_allocating(fieldgw_cmd):
     assert time.monotonic() - t0 < 30
     with pytest.raises(FieldError, match="boxes is more than"):
         grid_field(317, 317)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 300), st.floats(0.3, 8.0), st.sampled_from([0.05, 1.0, 20.0]),
+       st.integers(0, 2**32 - 1))
+def test_near_points_are_the_k_d_tree_s(n, radius_m, spread, seed):
+    """build_graph's neighbour search in numpy gives the points scipy's k-d tree gives, in
+    the same order, on clustered, spread and lattice points (a lattice puts points exactly
+    on the radius and on the grid cells' edges)."""
+    from scipy.spatial import cKDTree
+
+    from planner.field import near_points
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-30, 30, (n, 2)) * spread
+    if seed % 3 == 0:
+        xy = np.round(xy / radius_m) * radius_m        # points radius_m apart exactly
+    want = cKDTree(xy).query_ball_point(xy, radius_m, return_sorted=True)
+    got = near_points(xy, radius_m)
+    assert len(got) == n
+    for i in range(n):
+        d = np.hypot(*(xy[got[i]] - xy[i]).T)
+        extra = set(got[i].tolist()) - set(want[i])
+        assert set(want[i]) <= set(got[i].tolist()), i
+        assert all(d[list(got[i]).index(j)] <= radius_m * (1 + 1e-6) for j in extra), i
+        assert list(got[i]) == sorted(got[i].tolist())
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 200), st.floats(0.0, 3.0), st.booleans(), st.integers(0, 2**32 - 1))
+def test_n_groups_is_scipy_s_strong_components(n, edges_per_node, one_way, seed):
+    """The field check's group count in numpy equals scipy's strongly connected components,
+    on graphs with every edge both ways (the numpy path) and with one-way edges (scipy's)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from planner.field import n_groups
+
+    rng = np.random.default_rng(seed)
+    m = int(n * edges_per_node)
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    src, dst = (a, b) if one_way else (np.r_[a, b], np.r_[b, a])
+    g = csr_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
+    want = connected_components(g, directed=True, connection="strong")[0]
+    assert n_groups(n, src, dst) == want

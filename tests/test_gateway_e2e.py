@@ -14,7 +14,11 @@ CHANNELS = {"/mavlink/in", "/uav/state", "/obstacles", "/planner/step", "/viz/fi
 
 
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("scenario", ["regular", "sudden", "mud", "headon"])
+# regular and sudden in the default suite; mud and headon (their plans are the golden
+# scenarios' of tests/test_golden.py) through the whole gateway with the soaks
+@pytest.mark.parametrize("scenario", ["regular", "sudden",
+                                      pytest.param("mud", marks=pytest.mark.soak),
+                                      pytest.param("headon", marks=pytest.mark.soak)])
 def test_demo_mission_completes_and_replays(tmp_path, scenario):
     out = tmp_path / "demo"
     r = subprocess.run(CMD + ["demo", "--scenario", scenario, "--out", str(out), "--speedup", "8", "--route-budget", "0.5",

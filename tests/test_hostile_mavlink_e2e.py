@@ -207,6 +207,10 @@ def test_under_the_flood_steps_stay_within_2x_and_status_within_100_ms(
     assert max(status) <= 100.0, sorted(status)[-5:]
 
 
+# SIGINT mid-flood ends the run with a complete recording in the default suite through
+# tests/test_faults.py (a Zenoh and MAVLink garbage flood); this hostile MAVLink one with the
+# soaks
+@pytest.mark.soak
 @pytest.mark.timeout(180)
 def test_sigint_during_the_flood_ends_the_run_with_a_complete_recording(tmp_path: Path) -> None:
     with FaultRig(tmp_path, scenario="regular", speedup=SPEEDUP,

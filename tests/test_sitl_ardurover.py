@@ -608,7 +608,7 @@ def test_the_gateway_shares_the_cells_of_a_rover_taken_in_manual(rig: Rig, tmp_p
     cfg = tmp_path / "mission.toml"
     cfg.write_text(f'[mission]\nfield_id = "{FIELD_ID}"\nfield = "{field_file}"\n'
                    f'ugvs = ["{UGV}", "ugv2"]\n[gateway]\nmax_ugv_speed_mps = 60.0\n'
-                   f'ugv_join_timeout_s = 20.0\n[mavlink]\nurl = "udpin:127.0.0.1:{mav}"\n'
+                   f'ugv_join_timeout_s = 6.0\n[mavlink]\nurl = "udpin:127.0.0.1:{mav}"\n'
                    f'[zenoh]\nlisten = ["{ep}"]\n[record]\ndir = "{tmp_path / "runs"}"\n')
     procs = []
     try:

@@ -135,6 +135,7 @@ def test_secure_demo_from_the_wheel(installed: Installed) -> None:
     if shutil.which("openssl") is None:
         pytest.skip("needs openssl")
     r = installed.run(str(installed.fieldgw), "demo", "--secure", "--scenario", "none",
-                      "--out", "demo-secure", "--timeout", "150", timeout=240)
+                      "--out", "demo-secure", "--timeout", "150", "--speedup", "8",
+                      "--route-budget", "0.5", timeout=240)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-2000:])
     assert "covered" in r.stdout

@@ -46,6 +46,21 @@ def _version() -> str:
         return "0+unknown"
 
 
+class _VersionAction(argparse.Action):
+    """``--version``, looked up only when asked (the package metadata's lookup took 0.1 s of
+    every start, each mock vehicle's and bridge's too)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest=dest, default=default, nargs=0,
+                         help=help or "show the program's version number and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        sys.stdout.write(f"fieldgw {_version()}\n")    # on stdout, as argparse's own
+        parser.exit()
+
+
 def _load(name: str) -> object | None:
     try:
         return importlib.import_module(f"gateway.cli.{name}")
@@ -80,7 +95,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         description="Field gateway for UAV-UGV robot fleets: plans coverage from what the "
                     "drone sees, drives the ground robots over Zenoh, records every message "
                     "to MCAP.")
-    p.add_argument("--version", action="version", version=f"fieldgw {_version()}")
+    p.add_argument("--version", action=_VersionAction)
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
