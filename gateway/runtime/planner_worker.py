@@ -1,7 +1,7 @@
 """The planner in its own process, so that planning never holds the I/O loop's GIL.
 
-:class:`PlannerWorker` starts one process (``spawn`` start method: nothing of the gateway's
-threads or sockets is inherited) that builds its :class:`gateway.core.planning.Solver` (the
+:class:`PlannerWorker` starts one process (forked by a ``forkserver`` that imported the
+planner once, :func:`_context`: nothing of the gateway's threads or sockets is inherited) that builds its :class:`gateway.core.planning.Solver` (the
 field's :class:`planner.fast.FastPlanner` and mud cache) once, then answers
 :class:`~gateway.core.planning.PlanJob` snapshots with
 :class:`~gateway.core.planning.PlanOutcome` over a pipe, one at a time. A reader thread in
@@ -58,6 +58,29 @@ log = logging.getLogger("fieldgw.planner_worker")
 
 _READY = "ready"
 _CANCELLED = "cancelled"
+
+
+#: what the fork server imports once for every worker it forks (the planner, OR-tools)
+_PRELOAD = ["gateway.runtime.planner_worker", "gateway.core.planning", "planner.fast",
+            "planner.routes", "planner.weights", "ortools.constraint_solver.pywrapcp"]
+_ctx: Any = None
+
+
+def _context() -> Any:
+    """The multiprocessing context of the workers: ``forkserver`` where there is one (a clean
+    process, started once, that imports the planner and forks each worker from that: a
+    worker is up in tens of ms where a ``spawn`` one took 1-1.3 s of a core to import it all,
+    at every start and restart), else ``spawn``. Neither inherits the gateway's threads or
+    sockets."""
+    global _ctx
+    if _ctx is None:
+        if "forkserver" in mp.get_all_start_methods():
+            ctx: Any = mp.get_context("forkserver")
+            ctx.set_forkserver_preload(_PRELOAD)
+        else:  # pragma: no cover - no fork server (Windows, macOS without it)
+            ctx = mp.get_context("spawn")
+        _ctx = ctx
+    return _ctx
 
 
 def _pickle(obj: Any) -> bytes:
@@ -193,7 +216,7 @@ class PlannerWorker:
     def __init__(self, f: Field, p: Params, on_done: Callable[[int, Any, float], None],
                  on_died: Callable[[str], None], kind: str = "steps", fault: str = "") -> None:
         self.kind = kind
-        ctx = mp.get_context("spawn")
+        ctx = _context()
         self._conn, child = ctx.Pipe()
         # the job to interrupt (steps only: a route plan is never replaced)
         self._cancel: Any = ctx.Value("q", 0, lock=False) if kind == "steps" else None
