@@ -92,7 +92,7 @@ _MINMAX_COEF = 10.0
 _SOFT_SLACK: float | None = 0.05
 _SOFT_COEF = 3.0
 _CAP_SPAN = 0.0           # a span cost per metre and UGV on top (tried; none)
-_SPLIT_CELLS_SHARE = 0.3  # the cells' share of the budget with the tour split (a start only)
+_SPLIT_CELLS_SHARE = 0.05  # the cells' share of the budget with the tour split (a start only)
 _CAP_MODEL = True         # with the tour split: a route cap instead of the span cost
 #: the tour split (issue #18 item 3): the joint solve starts from it under the mission's
 #: caps, and above the joint limit it is the plan when it is cheaper within the cap
