@@ -364,7 +364,9 @@ def near_points(xy: np.ndarray, radius_m: float) -> list[np.ndarray]:
 
         return [np.asarray(v, dtype=np.int64)
                 for v in cKDTree(xy).query_ball_point(xy, radius_m, return_sorted=True)]
-    cell = np.floor((xy - xy.min(axis=0)) / radius_m).astype(np.int64)
+    # cells a hair wider than the radius: with cells of exactly radius_m, two points
+    # radius_m apart could round into cells two apart and never meet
+    cell = np.floor((xy - xy.min(axis=0)) / (radius_m * (1 + 1e-6))).astype(np.int64)
     width = int(cell[:, 1].max()) + 3
     key = (cell[:, 0] + 1) * width + (cell[:, 1] + 1)
     order = np.argsort(key, kind="stable")

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner.errors import FieldError
@@ -304,6 +304,8 @@ def test_huge_grid_is_refused_before_allocating(fieldgw_cmd):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(1, 300), st.floats(0.3, 8.0), st.sampled_from([0.05, 1.0, 20.0]),
        st.integers(0, 2**32 - 1))
+# found by the random profile: lattice points radius_m apart rounded into cells two apart
+@example(59, 7.494214835485576, 20.0, 2250126)
 def test_near_points_are_the_k_d_tree_s(n, radius_m, spread, seed):
     """build_graph's neighbour search in numpy gives the points scipy's k-d tree gives, in
     the same order, on clustered, spread and lattice points (a lattice puts points exactly
