@@ -59,3 +59,15 @@ def test_a_mock_ugv_starts_without_the_planner() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "[]", out
+
+
+@pytest.mark.parametrize("flag,value", [("--lane-half-width-m", "-0.5"), ("--arrive-m", "0"),
+                                        ("--turn-radius-m", "100"), ("--speed-mps", "60")])
+def test_ugv_bridge_refuses_a_bad_value_in_one_line_exit_2(flag, value, capsys):
+    """``fieldgw ugv-bridge`` checks its numbers before it opens anything."""
+    from gateway.cli import main
+
+    assert main(["ugv-bridge", "--ugv", "ugv1", "--field-id", "f", "--mavlink",
+                 "udpin:127.0.0.1:0", flag, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flag in err[0], err
