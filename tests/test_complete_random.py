@@ -1,6 +1,6 @@
 """Complete mode (routes) covers 100% on random fields up to 8x8 boxes with 2-10 UGVs.
 
-The default suite runs the first ten fields (every scenario twice); ``pytest -m soak`` runs
+The default suite runs the first five fields (every scenario once); ``pytest -m soak`` runs
 all fifty."""
 
 import numpy as np
@@ -24,7 +24,7 @@ def _case(i):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("cases", [pytest.param(range(10), id="ten"),
+@pytest.mark.parametrize("cases", [pytest.param(range(5), id="five"),
                                    pytest.param(range(50), id="fifty", marks=pytest.mark.soak)])
 def test_random_fields_are_fully_covered(cases):
     ratios = []

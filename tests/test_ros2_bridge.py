@@ -119,7 +119,8 @@ def _covered(result: dict[str, Any]) -> None:
     assert float(result["covered_fraction"]) == 1.0, result
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.soak      # the default suite: the bridge in test_mixed_fleet_and_a_lost_ros2_robot,
+@pytest.mark.timeout(150)   # three Nav2 robots covering the field in tests/test_ros2_hosted.py
 def test_three_nav2_robots_cover_the_field_and_the_bridge_is_in_their_graph(tmp_path) -> None:
     with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
         r2 = Ros2Rig(rig, rig.ugvs, tmp_path)

@@ -42,7 +42,10 @@ def _last_waypoints(rec: Rec, ugvs: tuple[str, ...]) -> dict[str, dict[str, obje
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.parametrize("fault", sorted(_FAULTS))
+# the default suite crashes the core's handler; the clock tick's raise and the planner
+# worker's exit (its restart: test_a_dead_planner_worker_is_restarted...) with the soaks
+@pytest.mark.parametrize("fault", [pytest.param(f, marks=pytest.mark.soak) if f != "handle-raise"
+                                   else f for f in sorted(_FAULTS)])
 def test_a_crash_holds_every_ugv_closes_the_recording_and_exits_1(tmp_path: Path,
                                                                   fault: str) -> None:
     with FaultRig(tmp_path, scenario="regular", max_duration_s=120) as rig:

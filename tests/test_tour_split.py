@@ -200,7 +200,7 @@ def test_tour_legs_are_the_matrix_legs_on_a_grid():
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("seed", [0, 1, pytest.param(2, marks=pytest.mark.soak)])
+@pytest.mark.parametrize("seed", [0] + [pytest.param(s, marks=pytest.mark.soak) for s in (1, 2)])
 def test_long_route_legs_from_the_goal_cache_equal_the_oracle(seed, monkeypatch):
     """Route following with every leg answered from the per-goal reverse search
     (``FastPlanner._cached_hop``, there for the long legs to the start of a tour split's

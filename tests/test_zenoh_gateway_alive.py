@@ -253,7 +253,10 @@ def test_frozen_gateway_process_makes_the_ugvs_hold_and_the_mission_resumes(
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+# ArduPilot's hold on a lost gateway is shown on the real firmware in the default suite
+# (tests/test_sitl_ardurover.py); the mock ArduPilot rover's with the soaks
+@pytest.mark.parametrize("autopilot", [pytest.param("ardupilot", marks=pytest.mark.soak),
+                                       "px4"])
 def test_rover_bridge_holds_the_rover_when_the_gateway_goes(router: str, autopilot: str) -> None:
     """``fieldgw ugv-bridge`` on the mock rover: the gateway's token drops while the rover
     drives, the bridge sets HOLD (ArduPilot) or AUTO.LOITER (PX4) (status ``holding``, the rover
