@@ -14,9 +14,9 @@ CHANNELS = {"/mavlink/in", "/uav/state", "/obstacles", "/planner/step", "/viz/fi
 
 
 @pytest.mark.timeout(240)
-# regular and sudden in the default suite; mud and headon (their plans are the golden
+# regular in the default suite; sudden, mud and headon (their plans are the golden
 # scenarios' of tests/test_golden.py) through the whole gateway with the soaks
-@pytest.mark.parametrize("scenario", ["regular", "sudden",
+@pytest.mark.parametrize("scenario", ["regular", pytest.param("sudden", marks=pytest.mark.soak),
                                       pytest.param("mud", marks=pytest.mark.soak),
                                       pytest.param("headon", marks=pytest.mark.soak)])
 def test_demo_mission_completes_and_replays(tmp_path, scenario):
