@@ -22,8 +22,8 @@ from planner.errors import FieldError
 from planner.geo import LocalFrame, mean_origin, wrap_lon
 from planner.model import Box, Interest, MudPatch
 
-__all__ = ["Field", "load_field", "parse_field", "grid_field", "grid_geojson", "build_graph", "near_points", "n_groups",
-           "DEFAULT_ORIGIN", "gaussian_phi", "MAX_BOXES", "MAX_FEATURES", "MAX_FIELD_FILE_BYTES",
+__all__ = ["Field", "load_field", "parse_field", "grid_field", "grid_geojson", "build_graph",
+           "near_points", "n_groups", "DEFAULT_ORIGIN", "gaussian_phi", "MAX_BOXES", "MAX_FEATURES", "MAX_FIELD_FILE_BYTES",
            "MAX_RING_VERTICES", "FOREIGN_MEMBER", "file_origin", "check_box_count"]
 
 #: Where synthetic fields are put on the globe when no origin is given (a farm near Davis, CA).
@@ -335,13 +335,15 @@ def build_graph(boxes: Sequence[Box], max_link_m: float = 6.0,
     return xy, src, dst, length, node_box
 
 
-_NEAR_KD_MIN = 3000     # points above which near_points uses scipy's k-d tree
+#: fields up to this many nodes are searched in numpy, larger ones with scipy (whose import,
+#: 0.4-0.5 s, then pays for itself): near_points, n_groups
+_NUMPY_MAX_NODES = 3000
 
 
 def near_points(xy: np.ndarray, radius_m: float) -> list[np.ndarray]:
     """For each point, the indices (ascending) of the points within ``radius_m`` of it, itself
     included (and any a rounding error beyond): scipy's ``cKDTree.query_ball_point``, on a
-    square grid of ``radius_m`` cells in numpy up to ``_NEAR_KD_MIN`` points (importing
+    square grid of ``radius_m`` cells in numpy up to ``_NUMPY_MAX_NODES`` points (importing
     scipy.spatial took 0.4-0.5 s of every mock vehicle's start).
 
     Parameters
@@ -359,7 +361,7 @@ def near_points(xy: np.ndarray, radius_m: float) -> list[np.ndarray]:
     n = len(xy)
     if n == 0:
         return []
-    if n > _NEAR_KD_MIN:     # there the import pays for itself (16k points: 0.09 s, 0.45 here)
+    if n > _NUMPY_MAX_NODES:     # there the import pays for itself (16k points: 0.09 s, 0.45 here)
         from scipy.spatial import cKDTree
 
         return [np.asarray(v, dtype=np.int64)
@@ -412,7 +414,7 @@ def _make_field(boxes: Sequence[Box], frame: LocalFrame, name: str, source: str,
 def n_groups(n_nodes: int, src: np.ndarray, dst: np.ndarray) -> int:
     """The number of strongly connected groups of the directed graph ``src -> dst``.
 
-    Up to ``_NEAR_KD_MIN`` nodes with every edge both ways (build_graph's graphs), by label
+    Up to ``_NUMPY_MAX_NODES`` nodes with every edge both ways (build_graph's graphs), by label
     propagation in numpy (importing scipy.sparse took 0.4 s of every mock vehicle's start);
     otherwise scipy's ``connected_components``.
 
@@ -431,7 +433,7 @@ def n_groups(n_nodes: int, src: np.ndarray, dst: np.ndarray) -> int:
     src = np.asarray(src, dtype=np.int64)
     dst = np.asarray(dst, dtype=np.int64)
     fwd = np.unique(src * n_nodes + dst)
-    if n_nodes <= _NEAR_KD_MIN and np.array_equal(fwd, np.unique(dst * n_nodes + src)):
+    if n_nodes <= _NUMPY_MAX_NODES and np.array_equal(fwd, np.unique(dst * n_nodes + src)):
         lab = np.arange(n_nodes)
         while True:            # each node takes its least neighbour's label, then jumps
             new = lab.copy()
