@@ -57,7 +57,7 @@ _LONG_FILES = (
 def _longest_first(items: list[pytest.Item]) -> None:
     """Reorder ``items`` so the long files' tests come first (stable within a file)."""
     rank = {name: i for i, name in enumerate(_LONG_FILES)}
-    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).stem, len(rank)))
+    items.sort(key=lambda it: rank.get(it.path.stem, len(rank)))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
