@@ -111,6 +111,7 @@ def test_weights_below_the_base_length_drop_the_geometric_bound():
     assert not fp._eu_ok
 
 
+@pytest.mark.soak     # the default suite: the same equivalence on the smaller worlds here
 @pytest.mark.timeout(300)
 def test_many_ugvs_on_a_medium_field():
     f = grid_field(6, 10)

@@ -223,6 +223,7 @@ def test_uav_link_lost_reported_no_collision_mission_completes(tmp_path: Path) -
     _covered(result)
 
 
+@pytest.mark.soak     # the default suite: the UAV link lost, reported, no collision
 @pytest.mark.timeout(120)
 def test_uav_link_lost_ugvs_near_last_known_machinery_hold(tmp_path: Path) -> None:
     pause_at_s, pause_s, timeout_s = 4.0, 5.0, 2.0

@@ -221,7 +221,8 @@ def test_resume_in_rows_mode_carries_the_rows_driven_over() -> None:
                 assert not swaths & set(before), swaths & set(before)
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.soak     # the default suite: a rows mission through the gateway, killed and
+@pytest.mark.timeout(300)   # resumed to the end (test_gateway_sigkill_then_resume_in_rows_mode...)
 def test_demo_rows_covers_every_row_and_replays_byte_identical(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     r = subprocess.run(

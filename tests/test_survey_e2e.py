@@ -19,7 +19,8 @@ from planner.survey import carry_nodes
 CMD = [sys.executable, "-m", "gateway"]
 
 
-@pytest.mark.timeout(400)
+@pytest.mark.soak     # the default suite: a mission from the survey alone, rebuilt on the
+@pytest.mark.timeout(400)   # second pass (test_second_pass_extends_the_graph_mid_mission)
 def test_mission_from_the_survey_alone(tmp_path):
     out = tmp_path / "demo"
     # no machinery: on jittered graphs the planner can stall next to a machine's lane (seen in
