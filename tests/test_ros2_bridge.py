@@ -281,7 +281,9 @@ def test_bad_input_from_the_robot_side_is_logged_and_changes_nothing(tmp_path) -
             assert f": {reason}:" in log, (reason, log[-3000:])
         assert "in ROS domain 7; the bridge is in domain 0" in log, log[-2000:]
         for reason in ("wrong_hash", "no_attachment", "wrong_frame"):
-            assert robot.wait_line(rf"^REJECT {reason} ", 3), robot.history
+            # (up to 10 s: in a clean-clone CI run, the suite's missions on both cores, the
+            # robot's line came just after a 3 s wait)
+            assert robot.wait_line(rf"^REJECT {reason} ", 10), robot.history
         # nothing else changed: the robot still stands where it stood, the UGV is still there
         after = gw.last_state("ugv1")
         assert after.t_ns > before.t_ns and after.status == before.status
