@@ -89,8 +89,11 @@ def _rejoined_with_cell_and_moves(rec: Rec, ugv: str, back_ns: int) -> None:
 def test_ugv_killed_cell_shared_mission_completes_and_restart_rejoins(tmp_path: Path) -> None:
     with FaultRig(tmp_path, speedup=SPEEDUP, max_duration_s=MISSION_S) as rig:
         gw = rig.start_gateway()
-        rig.start_ugvs({"ugv2": ["--die-after", "5"]})
+        # the UAV first: the mission starts once every UGV is in and the UAV has reported, and
+        # ugv2 dies 5 s after its own start (with the UAV started after the UGVs on a loaded
+        # machine, it died before the mission had given it a cell)
         rig.start_uav()
+        rig.start_ugvs({"ugv2": ["--die-after", "5"]})
         dead = rig.ugv_procs["ugv2"]
         assert wait_for(lambda: dead.poll() is not None, 30), "ugv2 did not die"
         assert wait_for(lambda: rig.status()["links"]["ugvs"]["ugv2"] is False, 5)
