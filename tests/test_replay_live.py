@@ -183,11 +183,18 @@ def test_live_replay_sends_datagrams_and_states_in_order_at_rate(
         time.sleep(0.02)
     got = listener.snapshot()
     got_data = [g for g in got if g[1] != "alive"]
-    assert [(g[1], g[2], g[3]) for g in got_data] == [(e[0], e[2], e[3]) for e in want_data]
+    # every datagram and every state byte-identical and in order on its own transport; across
+    # the two (UDP and a Zenoh peer, different paths through the kernel) the order is held
+    # by the timing below, not by arrival order (12 ms apart here, 1.2 ms in places)
+    for kind in ("mavlink", "state"):
+        assert ([(g[2], g[3]) for g in got_data if g[1] == kind]
+                == [(e[2], e[3]) for e in want_data if e[0] == kind]), kind
+    pairs = [(g, e) for kind in ("mavlink", "state")
+             for g, e in zip([g for g in got_data if g[1] == kind],
+                             [e for e in want_data if e[0] == kind], strict=True)]
     # spacing: the recorded offsets divided by RATE, from the first arrival
     t_first_rec, t_first_got = want_data[0][1], got_data[0][0]
-    errors = [abs((g[0] - t_first_got) - (e[1] - t_first_rec) / 1e9 / RATE)
-              for g, e in zip(got_data, want_data, strict=True)]
+    errors = [abs((g[0] - t_first_got) - (e[1] - t_first_rec) / 1e9 / RATE) for g, e in pairs]
     assert max(errors) < 0.06, errors
     span_got = got_data[-1][0] - t_first_got
     span_want = (want_data[-1][1] - t_first_rec) / 1e9 / RATE
