@@ -29,13 +29,17 @@ from planner.model import Params
 from planner.weights import EdgeWeights
 
 __all__ = ["yielders", "plan_order", "make_way", "transit_margins", "turn_back",
-           "refuge_forbidden", "UNDER_WAY_SHARE"]
+           "refuge_forbidden", "machinery_ways", "standoff", "UNDER_WAY_SHARE", "STANDOFF_EDGE_SHARE"]
 
 #: Share of the fixed part of the safety horizon (``safety_horizon_s``: two half turns and
 #: two planning periods) a UGV already under way still needs when it drives on: one
 #: planning period and one half turn at the node it reaches (the other half was its
 #: start-up, spent once the move was sent). See :func:`turn_back`.
 UNDER_WAY_SHARE = 0.5
+
+#: A stand-off point lies at most this share of its edge's length from the node (so that it
+#: stays nearer its node than any other, on every field).
+STANDOFF_EDGE_SHARE = 0.25
 
 
 def yielders(f: Field, w: EdgeWeights, positions: Sequence[int], active: Sequence[bool],
@@ -295,3 +299,93 @@ def refuge_forbidden(f: Field, w: EdgeWeights, positions: Sequence[int],
         if len(exits) == 1:
             out |= exits
     return out
+
+
+def _segment_distance(q: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distance of each point q[i] (n, 2) to the nearest of the segments A[j] -> B[j]."""
+    AB = B - A                                         # (S, 2)
+    L2 = np.einsum("ij,ij->i", AB, AB)                 # (S,)
+    P = q[:, None, :] - A[None, :, :]                  # (n, S, 2)
+    t = np.einsum("ijk,jk->ij", P, AB) / np.where(L2 > 0, L2, 1.0)
+    t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
+    d = P - t[..., None] * AB[None]
+    return np.hypot(d[..., 0], d[..., 1]).min(axis=1)
+
+
+def machinery_ways(f: Field, w: EdgeWeights, machines_xy_m: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The machinery's ways as segments A[i] -> B[i] (ENU metres): each machine where it is
+    (a point), and the edges between nodes it reaches along its predicted way (both ends
+    with a finite ``w.arrival_s``; without timed weights, the blocked edges between two
+    danger nodes). Not the edges merely blocked because they lead onto its way."""
+    if w.arrival_s is not None:
+        on = np.isfinite(w.arrival_s)
+        way = on[f.src] & on[f.dst]
+    else:
+        way = w.blocked & w.danger[f.src] & w.danger[f.dst]
+    pts = np.asarray(machines_xy_m, dtype=float).reshape(-1, 2)
+    e = np.nonzero(way)[0]
+    return (np.vstack([f.xy_m[f.src[e]], pts]), np.vstack([f.xy_m[f.dst[e]], pts]))
+
+
+def standoff(f: Field, w: EdgeWeights, ways: tuple[np.ndarray, np.ndarray], node: int,
+             clearance_m: float, standoff_m: float) -> tuple[float, float] | None:
+    """Where a UGV told to hold on ``node`` should stand: a little back from the machinery.
+
+    A UGV that stops on a node ``clearance_m`` from a machine's way stops closer whenever
+    it stops short of or past the node toward it (measured on ArduRover SITL: p95 0.10 m
+    off its node; docs/rover-bridge.md "Holding back from the machinery"). When the node is
+    less than ``clearance_m + standoff_m`` from the machinery's ways (``ways``, from
+    :func:`machinery_ways`), the UGV holds ``standoff_m`` along the one of the node's
+    unblocked edges that leads farthest from them (at most :data:`STANDOFF_EDGE_SHARE` of
+    that edge, on the lattice line: never into the plants), if that takes it at least half
+    of that step farther away.
+
+    Parameters
+    ----------
+    f : Field
+        The field graph.
+    w : EdgeWeights
+        This moment's weights (an edge they block is no way to stand back along).
+    ways : (A, B) of ndarray (S, 2)
+        The machinery's ways, :func:`machinery_ways`.
+    node : int
+        The node the UGV holds on.
+    clearance_m, standoff_m : float
+        The clearance the planner keeps, and how far the UGV may stand back from its node.
+
+    Returns
+    -------
+    (x_m, y_m) or None
+        The point to hold at, or None: hold on the node (nothing near, no edge leads away,
+        ``standoff_m`` 0).
+    """
+    A, B = ways
+    if standoff_m <= 0 or len(A) == 0:
+        return None
+    xy = f.xy_m
+    here = xy[node]
+    reach = clearance_m + standoff_m
+    near = ((np.minimum(A[:, 0], B[:, 0]) <= here[0] + reach)
+            & (np.maximum(A[:, 0], B[:, 0]) >= here[0] - reach)
+            & (np.minimum(A[:, 1], B[:, 1]) <= here[1] + reach)
+            & (np.maximum(A[:, 1], B[:, 1]) >= here[1] - reach))
+    if not near.any():
+        return None
+    A, B = A[near], B[near]
+    d0 = float(_segment_distance(here[None], A, B)[0])
+    if d0 >= reach - 1e-9:
+        return None
+    lo, hi = int(f.out_ptr[node]), int(f.out_ptr[node + 1])
+    out = np.arange(lo, hi)
+    out = out[~w.blocked[out] & (f.length_m[out] > 0)]
+    if out.size == 0:
+        return None
+    L = f.length_m[out]
+    step = np.minimum(standoff_m, STANDOFF_EDGE_SHARE * L)
+    cand = here[None] + (xy[f.dst[out]] - here[None]) * (step / L)[:, None]
+    d = _segment_distance(cand, A, B)
+    best = int(np.argmax(d))
+    if d[best] < d0 + 0.5 * float(step[best]):
+        return None                  # no edge leads away (along the machine's way, say)
+    return float(cand[best, 0]), float(cand[best, 1])

@@ -5,7 +5,7 @@ waypoint key and publishes its state at 10 Hz (:class:`adapters.ugv_link.UgvEndp
 waypoint (the next node, one edge away) is driven to along the straight line: the UGV first
 turns in place at ``turn_rate_dps`` until it faces the target, then drives at ``speed_mps``.
 On arrival it reports ``node`` = the waypoint's node and status ``idle``; ``hold=true`` stops
-it (status ``holding``).
+it (status ``holding``), on a stand-off point beside its node if the hold names one.
 
 It watches the gateway's liveliness token ``fieldgw/<field>/gateway/alive``: when it drops
 (the gateway closed its link, or froze or lost the network for longer than its lease), the
@@ -44,6 +44,9 @@ from planner.geo import LocalFrame
 __all__ = ["Unicycle", "Faults", "MockUgv"]
 
 _ARRIVE_M = 1e-3
+#: a hold whose point is at most this far from where the UGV stands on its node is a
+#: stand-off, driven to (docs/zenoh.md "Waypoint"); farther, it holds where it is
+_STANDOFF_MAX_M = 0.5
 _FACING_RAD = math.radians(1.0)
 
 
@@ -215,6 +218,12 @@ class MockUgv:
             self.model.target = None
             self.target_node = None
             self.status = "holding"
+            x, y = self.frame.to_enu(wp.lat, wp.lon)
+            off = math.hypot(float(x) - self.model.x_m, float(y) - self.model.y_m)
+            if self.node == wp.node and _ARRIVE_M < off <= _STANDOFF_MAX_M:
+                # a stand-off beside the node it stands on (docs/zenoh.md "Waypoint"): it
+                # drives there and holds, still on its node
+                self.model.target = (float(x), float(y))
             return
         x, y = self.frame.to_enu(wp.lat, wp.lon)
         tx, ty = float(x), float(y)
@@ -233,7 +242,7 @@ class MockUgv:
             pending, self._pending = self._pending, []
         for wp in pending:
             self._apply(wp)
-        if self.model.step(dt_s):
+        if self.model.step(dt_s) and self.status != "holding":
             self.node, self.target_node = self.target_node, None
             self.status = "idle"
 

@@ -240,6 +240,45 @@ def test_a_hold_on_the_start_node_drives_a_rover_standing_off_it_onto_it() -> No
 
 
 @pytest.mark.timeout(60)
+def test_a_hold_beside_the_node_stands_the_rover_there_still_on_its_node() -> None:
+    """The gateway holds a rover back from machinery passing beside its node: a hold whose
+    point is within ``--arrive-m`` of the node just reached (a stand-off, docs/zenoh.md
+    "Waypoint") drives it there and it stays on its node, holding; a hold on the node itself
+    brings it back; no HOLD mode either way."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, [], ["--speed-mps", "1", "--arrive-m", "0.25"])
+        rover = procs[0]
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+
+        def at(x_m: float, y_m: float) -> float:
+            st = gw.last_state("ugv1")
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return math.hypot(float(x) - x_m, float(y) - y_m)
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 2.85, hold=True))
+        assert wait_for(lambda: at(0.0, 2.85) < 0.03, 8), at(0.0, 2.85)
+        st = gw.last_state("ugv1")
+        assert (st.status, st.node) == ("holding", 5), st
+        gw.link.publish_waypoint("ugv1", _wp(3, 5, 0.0, 3.0, hold=True))     # back on it
+        assert wait_for(lambda: at(0.0, 3.0) < 0.03, 8), at(0.0, 3.0)
+        st = gw.last_state("ugv1")
+        assert (st.status, st.node) == ("holding", 5), st
+        assert not any(ln.startswith("MODE 4 ") for ln in rover.history), rover.history
+        # and on from there as from the node
+        gw.link.publish_waypoint("ugv1", _wp(4, 6, 0.0, 5.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 6, 15), gw.last_state("ugv1")
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_a_turn_is_made_on_the_node_once_the_rover_has_stopped_there() -> None:
     """The node is reported at ``--arrive-m`` (1 m) before the rover is on it, and the gateway
     sends the next one at once. A 90° turn waits until the rover has stopped on the node: the

@@ -193,6 +193,10 @@ class GatewaySection(Section, frozen=True, kw_only=True, forbid_unknown_fields=T
     max_ugv_speed_mps: Annotated[float, Meta(gt=0, le=1000, extra=_unit(
         "m/s", "UGV states that jump faster than this are rejected (`rej_jump`); at least "
                "`ugv_speed_mps`"))] = 5.0
+    hold_standoff_m: Annotated[float, Meta(ge=0, le=1, extra=_unit(
+        "m", "a UGV told to hold within `planner.clearance_m` + this of the machinery "
+             "stands this far back from its node, along the edge leading away (at most a "
+             "quarter of it); 0: on the node"))] = 0.15
 
 
 

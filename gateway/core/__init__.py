@@ -52,4 +52,5 @@ def settings_from(cfg: MissionConfig, signing_key: bytes | None = None) -> Setti
         # the gateway holds for its first route plan, its budget + 2 s at most (measured:
         # docs/mission-core.md, "The start")
         first_routes_wait_s=cfg.planner.route_budget_s + 2.0,
+        hold_standoff_m=g.hold_standoff_m,
     )

@@ -105,6 +105,13 @@ RUNNING, SURVEYING, FINISHED = "running", "surveying", "finished"
 WORKER_DEATHS, WORKER_DEATHS_WINDOW_S = 3, 60.0
 
 
+def _same_point(a: tuple[float, float] | None, b: tuple[float, float] | None) -> bool:
+    """Two hold points (None: on the node) within 5 cm of each other."""
+    if a is None or b is None:
+        return a is b
+    return math.hypot(a[0] - b[0], a[1] - b[1]) <= 0.05
+
+
 def _metres(d: float) -> float | None:
     return None if math.isinf(d) else round(d, 3)
 
@@ -730,7 +737,8 @@ class Mission(MissionState):
         self._job_no += 1
         job = PlanJob(self._job_no, self.inputs(now_ns, free), tuple(held), tuple(transit),
                       self.cfg.turn_back_s, self.routes,
-                      self._routes_job if self.routes is not None else 0)
+                      self._routes_job if self.routes is not None else 0,
+                      self.cfg.hold_standoff_m)
         self.pending = _Pending(job, now_ns, supersede)
         self._last_job_ns = now_ns
         self._out.append(RequestPlan(job))
@@ -806,6 +814,7 @@ class Mission(MissionState):
             self.last_H = out.H
             self.decision_times.add(ev.decision_time_s)
             self.goals = list(out.goals)
+            stand = {k: (x, y) for k, x, y in out.standoff}
             for k, move, reason in out.decisions:
                 s = self.slots[k]
                 if reason == Reason.IDLE or s.node is None:
@@ -815,9 +824,14 @@ class Mission(MissionState):
                     s.target = move
                     s.holding = False
                     moves.append(SendWaypoint(s.name, self.waypoint(s, move, now_ns, False)))
-                elif not s.holding:
+                    continue
+                at = stand.get(k)
+                # told once, and again when where it should stand changes (the machinery
+                # came near, or left: back onto the node)
+                if not s.holding or not _same_point(at, s.hold_xy):
                     s.holding = True
-                    moves.append(SendWaypoint(s.name, self.waypoint(s, s.node, now_ns, True)))
+                    moves.append(SendWaypoint(s.name, self.waypoint(s, s.node, now_ns, True,
+                                                                    at)))
         on_edge = {k: (u, v) for k, u, v, _d in pend.job.transit}
         for k in out.send_back:
             s = self.slots[k]

@@ -19,9 +19,9 @@ import numpy as np
 
 from planner.fast import FastPlanner
 from planner.field import Field
-from planner.fleet import FleetState, StepResult
+from planner.fleet import FleetState, Reason, StepResult
 from planner.model import Interest, MudPatch, Obstacle, Params
-from planner.safety import turn_back
+from planner.safety import machinery_ways, standoff, turn_back
 from planner.weights import EdgeWeights, MudCache, edge_weights
 
 __all__ = ["StepInputs", "PlanJob", "PlanOutcome", "RouteJob", "Solver", "solve", "run_step",
@@ -97,6 +97,9 @@ class PlanJob:
         The current ``planner.routes.RoutePlan`` (mode "complete"), else None.
     routes_job : int
         The route job that plan came from (its record on ``/planner/routes``), 0: none.
+    standoff_m : float
+        How far a UGV told to hold beside the machinery stands back from its node
+        (``gateway.hold_standoff_m``; :func:`planner.safety.standoff`), 0: on the node.
     """
 
     job: int
@@ -106,6 +109,7 @@ class PlanJob:
     turn_back_s: float = 0.0
     routes: Any = None
     routes_job: int = 0
+    standoff_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -131,6 +135,9 @@ class PlanOutcome:
     weights_time_s: float = 0.0     # of decision_time_s: the weights (the rest: the step)
     cpu_time_s: float = 0.0         # the CPU time of the solve (thread time); less than
     #                                 decision_time_s when the process waited for a core
+    #: (ugv, x_m, y_m): where a UGV told to hold stands back from its node, away from the
+    #: machinery (:func:`planner.safety.standoff`); the others hold on their node
+    standoff: tuple[tuple[int, float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -243,9 +250,17 @@ def solve(s: Solver, job: PlanJob) -> PlanOutcome:
                            weights_time_s=tw, cpu_time_s=cpu)
     cells = tuple(int(c) for c in np.bincount(res.owner[res.owner >= 0], minlength=n)[:n]) \
         if res.owner.size else (0,) * n
+    stand: list[tuple[int, float, float]] = []
+    holds = [d for d in res.decisions if d.move is None and d.reason != Reason.IDLE]
+    if job.standoff_m > 0 and holds and inp.obstacles:
+        ways = machinery_ways(f, w, np.array([(o.x_m, o.y_m) for o in inp.obstacles]))
+        for d in holds:
+            pt = standoff(f, w, ways, int(inp.positions[d.ugv]), p.clearance_m, job.standoff_m)
+            if pt is not None:
+                stand.append((int(d.ugv), pt[0], pt[1]))
     return PlanOutcome(
         job.job, inp.plan, True, tuple(res.moves),
         tuple((d.ugv, d.move, str(d.reason)) for d in res.decisions), tuple(res.goals),
         float(res.H), float(res.H_after), cells, w.key, back,
         tuple(sorted((int(k), str(v)) for k, v in res.blocked.items())),
-        res.needs_routes, dt, tw, cpu)
+        res.needs_routes, dt, tw, cpu, tuple(stand))

@@ -62,6 +62,7 @@ class UgvSlot:
     y_m: float = math.nan
     last_t_ns: int = 0
     holding: bool = False
+    hold_xy: tuple[float, float] | None = None   # where it was told to hold, off its node
     reason: str = ""
     left_before: bool = False      # it left once: it is told to hold when it comes back
     away: str = ""                 # it reports starting / unavailable / manual: not planned
@@ -107,6 +108,9 @@ class Settings:
     first_routes_wait_s :
         At the start (mode "complete"), hold for the first route plan at most this long
         instead of driving the greedy rule until it comes; 0: do not wait.
+    hold_standoff_m :
+        A UGV told to hold beside the machinery stands this far back from its node
+        (``gateway.hold_standoff_m``); 0: on the node.
     """
 
     obstacle_ttl_s: float = 3.0
@@ -129,6 +133,7 @@ class Settings:
     record_on_error: str = "hold"
     ugv_join_timeout_s: float = 10.0
     first_routes_wait_s: float = 0.0
+    hold_standoff_m: float = 0.0
 
 
 class DecisionTimes:
@@ -490,12 +495,15 @@ class MissionState:
         return [s.name for s in self.slots if s.present and not self.link_up
                 and self.near_ghost(s)]
 
-    def waypoint(self, s: UgvSlot, node: int, now_ns: int, hold: bool) -> Waypoint:
+    def waypoint(self, s: UgvSlot, node: int, now_ns: int, hold: bool,
+                 at_xy_m: tuple[float, float] | None = None) -> Waypoint:
         """The next waypoint of UGV ``s`` (its sequence number counts up; any earlier
-        send-back is answered by it)."""
+        send-back is answered by it). ``at_xy_m``: a hold's stand-off point beside ``node``
+        (:func:`planner.safety.standoff`), else the node itself."""
         s.seq += 1
         s.sent_back = None
-        x, y = self.f.xy_m[node]
+        s.hold_xy = at_xy_m if hold else None
+        x, y = self.f.xy_m[node] if at_xy_m is None else at_xy_m
         lat, lon = self.f.frame.to_geodetic(x, y)
         g = self.goals[s.index]
         return Waypoint(s.seq, now_ns, int(node), float(lat), float(lon), float(x), float(y),

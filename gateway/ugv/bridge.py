@@ -207,6 +207,7 @@ class RoverBridge:
         #: a lead-in being driven: (its point, the waypoint after it)
         self._lead: tuple[Waypoint, Waypoint] | None = None
         self._lead_t, self._lead_moved = 0.0, False
+        self._standoff = False       # holding on a stand-off point beside its node
         self._leg: Waypoint | None = None    # the last waypoint driven (reported or not)
         self._takeover: str | None = None
         self.target: Waypoint | None = None
@@ -896,6 +897,7 @@ class RoverBridge:
         if ok:
             self.holding, self.target, self._sp = True, None, None
             self._corner = self._leg = self._lead = None
+            self._standoff = False
 
     def _turn_refused(self, wp: Waypoint) -> str | None:
         """The move to ``wp`` needs a turn this vehicle cannot make inside the lane
@@ -974,8 +976,24 @@ class RoverBridge:
         ex, ey = self._xy(leg.lat, leg.lon)
         if math.hypot(ex - x, ey - y) > self.opts.arrive_m:
             return False
+        hx, hy = self._xy(wp.lat, wp.lon)
+        off = math.hypot(hx - ex, hy - ey)
+        standoff = self.opts.settle_m < off <= self.opts.arrive_m and \
+            (self.turn_radius_m or 0.0) <= 0
+        if standoff or self._standoff:
+            # a stand-off beside the node (docs/zenoh.md "Waypoint": the gateway holds a
+            # rover back from machinery passing beside its node), or back onto the node
+            # from one; a car-like rover stays where it is (it cannot drive 0.15 m aside)
+            if not self._goto(wp if standoff else leg):
+                return False
+            self._standoff = standoff
+            self.counters["hold_standoff" if standoff else "hold_on_node"] += 1
+            if standoff:
+                log.info("UGV %s: holds %.2f m off node %d, away from the machinery",
+                         self.opts.ugv, off, wp.node)
+        else:
+            self.counters["hold_on_node"] += 1
         self.holding, self.target = True, None
-        self.counters["hold_on_node"] += 1
         return True
 
     def _settle_onto(self, wp: Waypoint, msg: Any) -> bool:
@@ -1106,6 +1124,7 @@ class RoverBridge:
         self._retry = None
         self.counters["waypoints_driven"] += 1
         self.holding, self.target, self.node, self._leg = False, wp, None, wp
+        self._standoff = False
         self._lead = (lead, wp) if lead is not None else None
         self._lead_t, self._lead_moved = time.monotonic(), False
         if lead is not None:
