@@ -208,6 +208,8 @@ class RoverBridge:
         self._lead: tuple[Waypoint, Waypoint] | None = None
         self._lead_t, self._lead_moved = 0.0, False
         self._standoff = False       # holding on a stand-off point beside its node
+        #: a stand-off hold waiting for the rover to stop on its node (and since when)
+        self._standoff_wait: tuple[Waypoint, float] | None = None
         self._leg: Waypoint | None = None    # the last waypoint driven (reported or not)
         self._takeover: str | None = None
         self.target: Waypoint | None = None
@@ -563,6 +565,7 @@ class RoverBridge:
         log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
         self._retry = self._corner = self._leg = self._lead = None
+        self._standoff, self._standoff_wait = False, None
         self._bringup_t = time.monotonic()      # the ready timeout counts again
         self.unavailable = False
         self._set_phase(CONNECTING, why)
@@ -650,6 +653,7 @@ class RoverBridge:
         self.ready_s = now - self._bringup_t
         self.holding, self.target, self.node = False, None, None
         self._sp, self._retry, self._corner, self._leg = None, None, None, None
+        self._standoff, self._standoff_wait = False, None
         self._lead = None
         self._px4_mode = self.mode if self.px4 and self._known() else None
         self._takeover = None
@@ -674,6 +678,7 @@ class RoverBridge:
         self.counters["taken_over"] += 1
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
         self._retry = self._corner = self._leg = self._lead = None
+        self._standoff, self._standoff_wait = False, None
         with self._wps.mutex:
             self._wps.queue.clear()
         self._set_phase(MANUAL, why)
@@ -897,7 +902,7 @@ class RoverBridge:
         if ok:
             self.holding, self.target, self._sp = True, None, None
             self._corner = self._leg = self._lead = None
-            self._standoff = False
+            self._standoff, self._standoff_wait = False, None
 
     def _turn_refused(self, wp: Waypoint) -> str | None:
         """The move to ``wp`` needs a turn this vehicle cannot make inside the lane
@@ -980,7 +985,13 @@ class RoverBridge:
         off = math.hypot(hx - ex, hy - ey)
         standoff = self.opts.settle_m < off <= self.opts.arrive_m and \
             (self.turn_radius_m or 0.0) <= 0
-        if standoff or self._standoff:
+        if standoff and math.hypot(msg.vx, msg.vy) >= 100.0 * self.opts.corner_stop_mps:
+            # still coming to the node: it stops there first (its GUIDED target), then
+            # goes to the stand-off (_standoff_step). Sent at once, while it drove on at
+            # 0.5 m/s, ArduRover SITL kept to its line and never went to it
+            self._standoff_wait = (wp, time.monotonic())
+            self.counters["hold_on_node"] += 1
+        elif standoff or self._standoff:
             # a stand-off beside the node (docs/zenoh.md "Waypoint": the gateway holds a
             # rover back from machinery passing beside its node), or back onto the node
             # from one; a car-like rover stays where it is (it cannot drive 0.15 m aside)
@@ -995,6 +1006,22 @@ class RoverBridge:
             self.counters["hold_on_node"] += 1
         self.holding, self.target = True, None
         return True
+
+    def _standoff_step(self) -> None:
+        """A stand-off hold that came while the rover was still driving onto its node: once
+        it has stopped (slower than ``corner_stop_mps``; 10 s at most), to the stand-off."""
+        assert self._standoff_wait is not None
+        wp, t0 = self._standoff_wait
+        msg = self._pos
+        if msg is not None and math.hypot(msg.vx, msg.vy) >= 100.0 * self.opts.corner_stop_mps \
+                and time.monotonic() - t0 < 10.0:
+            return
+        self._standoff_wait = None
+        if self._goto(wp):
+            self._standoff = True
+            self.counters["hold_standoff"] += 1
+            log.info("UGV %s: holds off node %d, away from the machinery (once stopped)",
+                     self.opts.ugv, wp.node)
 
     def _settle_onto(self, wp: Waypoint, msg: Any) -> bool:
         """A hold on a node while the rover drives nowhere (the mission's first waypoint: the
@@ -1082,6 +1109,7 @@ class RoverBridge:
             self._lead = None
 
     def _apply(self, wp: Waypoint) -> None:
+        self._standoff_wait = None           # whatever comes next supersedes it
         if wp.hold:
             self._corner = None
             if not self._settle(wp):
@@ -1159,6 +1187,9 @@ class RoverBridge:
                 return
             if self._lead is not None:
                 self._lead_step()
+                return
+            if self._standoff_wait is not None:
+                self._standoff_step()
                 return
             if self._retry is None or time.monotonic() < self._retry[1]:
                 return
