@@ -7,10 +7,13 @@ MAVSDK's C++ MAVLink), which also shows that MAVSDK discovers the bridge by its 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import sys
 import time
+from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -210,19 +213,30 @@ def test_hold_on_the_node_just_reached_stops_the_rover_on_it_not_short_of_it() -
         close_gateway(gw)
 
 
-@pytest.mark.timeout(60)
-def test_a_hold_on_the_start_node_drives_a_rover_standing_off_it_onto_it() -> None:
-    """The mission's first waypoint holds each UGV on its start node. A rover standing 0.15 m
-    off it (within ``--arrive-m``) is driven onto it, so that its first leg starts on the
-    lattice line; one on it stays (no HOLD mode either way, no leg)."""
+@contextlib.contextmanager
+def _idle_rover_at_quarter_metre() -> Iterator[tuple[Any, Proc]]:
+    """A gateway side, the mock rover and its bridge (``--arrive-m 0.25``), the rover
+    reported idle; everything stopped afterwards."""
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
     procs: list[Proc] = []
     try:
         procs += _mock_and_bridge(ep, [], ["--speed-mps", "1", "--arrive-m", "0.25"])
-        rover = procs[0]
         assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
                         and s.status == "idle", 10)
+        yield gw, procs[0]
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
+def test_a_hold_on_the_start_node_drives_a_rover_standing_off_it_onto_it() -> None:
+    """The mission's first waypoint holds each UGV on its start node. A rover standing 0.15 m
+    off it (within ``--arrive-m``) is driven onto it, so that its first leg starts on the
+    lattice line; one on it stays (no HOLD mode either way, no leg)."""
+    with _idle_rover_at_quarter_metre() as (gw, rover):
         gw.link.publish_waypoint("ugv1", _wp(1, 0, 0.0, 0.15, hold=True))
         assert wait_for(lambda: gw.last_state("ugv1").status == "holding", 5)
 
@@ -233,10 +247,6 @@ def test_a_hold_on_the_start_node_drives_a_rover_standing_off_it_onto_it() -> No
         assert wait_for(lambda: off_node() < 0.02, 5), off_node()
         assert gw.last_state("ugv1").node == 0
         assert not any(ln.startswith("MODE 4 ") for ln in rover.history), rover.history
-    finally:
-        for p in procs[::-1]:
-            stop(p)
-        close_gateway(gw)
 
 
 @pytest.mark.timeout(60)
@@ -245,14 +255,7 @@ def test_a_hold_beside_the_node_stands_the_rover_there_still_on_its_node() -> No
     point is within ``--arrive-m`` of the node just reached (a stand-off, docs/zenoh.md
     "Waypoint") drives it there and it stays on its node, holding; a hold on the node itself
     brings it back; no HOLD mode either way."""
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
-    procs: list[Proc] = []
-    try:
-        procs += _mock_and_bridge(ep, [], ["--speed-mps", "1", "--arrive-m", "0.25"])
-        rover = procs[0]
-        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
-                        and s.status == "idle", 10)
+    with _idle_rover_at_quarter_metre() as (gw, rover):
         gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
         assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
 
@@ -272,10 +275,6 @@ def test_a_hold_beside_the_node_stands_the_rover_there_still_on_its_node() -> No
         # and on from there as from the node
         gw.link.publish_waypoint("ugv1", _wp(4, 6, 0.0, 5.0))
         assert wait_for(lambda: gw.last_state("ugv1").node == 6, 15), gw.last_state("ugv1")
-    finally:
-        for p in procs[::-1]:
-            stop(p)
-        close_gateway(gw)
 
 
 @pytest.mark.timeout(60)
