@@ -260,8 +260,12 @@ def test_a_hold_beside_the_node_stands_the_rover_there_still_on_its_node() -> No
         assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
 
         def at(x_m: float, y_m: float) -> float:
+            """How far from (x_m, y_m) the rover holds, stopped (inf until it does: on its
+            way north it passes 2.85 m before it stops on the node)."""
             st = gw.last_state("ugv1")
             x, y = FRAME.to_enu(st.lat, st.lon)
+            if st.status != "holding" or st.speed_mps > 0.05:
+                return math.inf
             return math.hypot(float(x) - x_m, float(y) - y_m)
         gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 2.85, hold=True))
         assert wait_for(lambda: at(0.0, 2.85) < 0.03, 8), at(0.0, 2.85)
