@@ -38,7 +38,7 @@ CHANGED: dict[str, dict[str, Any]] = {
                 "ugv_accel_mps2": 0.5,
                 "replan_period_s": 0.3, "status_period_s": 2.5, "max_duration_s": 900.0,
                 "max_tracks": 40, "blocked_timeout_s": 120.0, "ugv_join_timeout_s": 7.0,
-                "max_ugv_speed_mps": 6.0},
+                "max_ugv_speed_mps": 6.0, "hold_standoff_m": 0.2},
     "mavlink": {"url": "tcp:127.0.0.1:5760", "uav_sysid": 3, "uav_timeout_s": 8.0,
                 "sysid": 240, "compid": 190, "heartbeat_hz": 2.0},
     "record": {"on_error": "continue"},
@@ -62,6 +62,7 @@ def _settings_expected(c: dict[str, dict[str, Any]]) -> dict[str, Any]:
         "coverage": c["mission"]["coverage"], "record_on_error": c["record"]["on_error"],
         "ugv_join_timeout_s": g["ugv_join_timeout_s"],
         "first_routes_wait_s": c["planner"]["route_budget_s"] + 2.0,
+        "hold_standoff_m": g["hold_standoff_m"],
     }
 
 
@@ -108,7 +109,8 @@ def test_settings_from_the_schema_defaults() -> None:
     copied = {"obstacle_ttl_s", "hold_radius_m", "uav_timeout_s", "replan_period_s",
               "status_period_s", "max_duration_s", "blocked_timeout_s", "uav_sysid",
               "field_margin_m", "max_obstacle_speed_mps", "mavlink_stream", "max_tracks", "mode",
-              "route_budget_s", "coverage", "record_on_error", "ugv_join_timeout_s"}
+              "route_budget_s", "coverage", "record_on_error", "ugv_join_timeout_s",
+              "hold_standoff_m"}
     core = dataclasses.asdict(Settings())
     assert {k: core[k] for k in copied} == {k: got[k] for k in copied}
 

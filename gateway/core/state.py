@@ -133,7 +133,7 @@ class Settings:
     record_on_error: str = "hold"
     ugv_join_timeout_s: float = 10.0
     first_routes_wait_s: float = 0.0
-    hold_standoff_m: float = 0.0
+    hold_standoff_m: float = 0.15
 
 
 class DecisionTimes:
