@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from gateway.core.planning import PlanJob, Solver, StepInputs
@@ -107,6 +107,7 @@ def test_no_standoff_along_the_machines_way():
 
 
 @settings(max_examples=60, deadline=None)
+@example(x=0.5, vx=0.0, node=0, margin=0.5)     # a standing machine on a node
 @given(
     x=st.floats(-21.5, 21.5),
     vx=st.sampled_from([-3.0, -1.0, 0.0, 1.0, 3.0]),
@@ -120,9 +121,10 @@ def test_a_standoff_is_on_an_edge_of_the_node_and_farther_from_the_machinery(
     w = edge_weights(F, [o], [], P)
     A, B = machinery_ways(F, w, np.array([[o.x_m, o.y_m]]))
     pt = standoff(F, w, (A, B), node, P.clearance_m, margin)
-    # the ways are the machine's own: where it is and lane edges it reaches, not the edges
-    # leading onto them from beside
-    assert np.all(np.isclose(A[:, 1], LANE_Y) & np.isclose(B[:, 1], LANE_Y))
+    # a moving machine's ways are its own: where it is and lane edges it reaches, not the
+    # edges leading onto them from beside (a standing one's reach is the nodes around it)
+    if vx != 0.0:
+        assert np.all(np.isclose(A[:, 1], LANE_Y) & np.isclose(B[:, 1], LANE_Y))
     d_node = float(_segment_distance(F.xy_m[node][None], A, B)[0])
     if d_node >= P.clearance_m + margin:
         assert pt is None
@@ -212,3 +214,15 @@ def test_the_mission_sends_the_standoff_once_and_again_when_it_changes():
     back = answer(())                                  # nothing near any more: on the node
     assert len(back) == 1 and back[0][1].hold and (back[0][1].x_m, back[0][1].y_m) == (nx, ny)
     assert answer(()) == []
+
+
+def test_a_recording_from_before_the_standoff_replays_as_it_was():
+    """A recording holds its whole config; one without ``hold_standoff_m`` came from a
+    gateway that held UGVs on their node, and ``replay --check`` re-runs it so."""
+    from gateway.cli.replay import as_recorded
+
+    old = {"gateway": {"hold_radius_m": 15.0}, "mission": {"field_id": "demo"}}
+    assert as_recorded(old)["gateway"]["hold_standoff_m"] == 0.0
+    new = {"gateway": {"hold_standoff_m": 0.15}}
+    assert as_recorded(new)["gateway"]["hold_standoff_m"] == 0.15
+    assert as_recorded({"mission": {}}) == {"mission": {}}     # no table: the schema decides

@@ -3,9 +3,11 @@ offline reference's joint search (issue #18 item 3). The tours visit every point
 split cuts one tour into consecutive pieces that cover it, balanced at least as well as
 pieces of equal tour length; the joint solve from it covers the work within its cap."""
 
+import itertools
+
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner.field import grid_field
@@ -25,6 +27,9 @@ def _route_costs(routes, Ms, Mm):
 
 @settings(max_examples=30, deadline=None)
 @given(st.integers(2, 40), st.integers(1, 6), st.integers(0, 10**6))
+# found by .ci/run's random run: items 0 and 2 apart on the tour, both nearest one UGV (the
+# bound once let that UGV take two pieces)
+@example(m=3, nv=4, seed=262144)
 def test_split_covers_the_tour_in_consecutive_pieces_and_balances(m, nv, seed):
     rng = np.random.default_rng(seed)
     xy = rng.uniform(0, 50, size=(m, 2))
@@ -38,10 +43,16 @@ def test_split_covers_the_tour_in_consecutive_pieces_and_balances(m, nv, seed):
     for r in routes:
         idx = sorted(pos[v] for v in r)
         assert idx == list(range(idx[0], idx[0] + len(idx))) if r else True
-    # no worse than cutting the tour into nv pieces of equal count, each to its best UGV
+    # no worse than cutting the tour into nv pieces of equal count, one UGV each (the best
+    # such assignment: a UGV drives one piece, as in the split)
     eq = np.array_split(tour, nv)
-    eq_cost = max(min(float(min(Ms[k, p[0]], Ms[k, p[-1]]) + Mm[p[:-1], p[1:]].sum())
-                      for k in range(nv)) for p in eq if len(p))
+
+    def piece_cost(k: int, p: np.ndarray) -> float:
+        if not len(p):
+            return 0.0
+        return float(min(Ms[k, p[0]], Ms[k, p[-1]]) + Mm[p[:-1], p[1:]].sum())
+    eq_cost = min(max(piece_cost(k, p) for k, p in zip(perm, eq, strict=True))
+                  for perm in itertools.permutations(range(nv)))
     assert max(_route_costs(routes, Ms, Mm)) <= eq_cost * (nv if nv > 1 else 1) + 1e-6
 
 

@@ -19,6 +19,22 @@ from planner.errors import InputError
 from planner.fast import FastPlanner
 from planner.weights import MudCache
 
+#: keys added since the first recordings, with the value that reproduces what a gateway
+#: without them did (a recording holds its whole config, every key written out): a
+#: recording from before the stand-off holds held its UGVs on the node
+_BEFORE_KEYS = {"gateway": {"hold_standoff_m": 0.0}}
+
+
+def as_recorded(doc: dict[str, Any]) -> dict[str, Any]:
+    """The recorded mission config, with the keys it predates set as its gateway ran
+    (:data:`_BEFORE_KEYS`), so that ``replay --check`` re-runs what was recorded."""
+    for sec, keys in _BEFORE_KEYS.items():
+        table = doc.get(sec)
+        if isinstance(table, dict):
+            for k, v in keys.items():
+                table.setdefault(k, v)
+    return doc
+
 
 def add_parser(sub: Any) -> None:
     from gateway.cli.args import add_zenoh_flags
@@ -203,7 +219,7 @@ def _whole(path: Path, args: argparse.Namespace) -> int:
         att = {a.name: a.data for a in rec.attachments()}
         where = "attachment mission.toml"
         try:
-            doc = tomllib.loads(att["mission.toml"].decode())
+            doc = as_recorded(tomllib.loads(att["mission.toml"].decode()))
             cfg = parse_config(doc, f"{path} ({where})", path.parent, check_files=False)
         except KeyError:
             raise BadRecordError(str(path), where, "missing") from None
