@@ -26,7 +26,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from planner.field import Field
 from planner.model import Params
-from planner.weights import EdgeWeights
+from planner.weights import EdgeWeights, segment_distance
 
 __all__ = ["yielders", "plan_order", "make_way", "transit_margins", "turn_back",
            "refuge_forbidden", "machinery_ways", "standoff", "UNDER_WAY_SHARE", "STANDOFF_EDGE_SHARE"]
@@ -301,17 +301,6 @@ def refuge_forbidden(f: Field, w: EdgeWeights, positions: Sequence[int],
     return out
 
 
-def _segment_distance(q: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Distance of each point q[i] (n, 2) to the nearest of the segments A[j] -> B[j]."""
-    AB = B - A                                         # (S, 2)
-    L2 = np.einsum("ij,ij->i", AB, AB)                 # (S,)
-    P = q[:, None, :] - A[None, :, :]                  # (n, S, 2)
-    t = np.einsum("ijk,jk->ij", P, AB) / np.where(L2 > 0, L2, 1.0)
-    t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
-    d = P - t[..., None] * AB[None]
-    return np.hypot(d[..., 0], d[..., 1]).min(axis=1)
-
-
 def machinery_ways(f: Field, w: EdgeWeights, machines_xy_m: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The machinery's ways as segments A[i] -> B[i] (ENU metres): each machine where it is
@@ -373,7 +362,7 @@ def standoff(f: Field, w: EdgeWeights, ways: tuple[np.ndarray, np.ndarray], node
     if not near.any():
         return None
     A, B = A[near], B[near]
-    d0 = float(_segment_distance(here[None], A, B)[0])
+    d0 = float(segment_distance(here[None], A, B)[0])
     if d0 >= reach - 1e-9:
         return None
     lo, hi = int(f.out_ptr[node]), int(f.out_ptr[node + 1])
@@ -384,7 +373,7 @@ def standoff(f: Field, w: EdgeWeights, ways: tuple[np.ndarray, np.ndarray], node
     L = f.length_m[out]
     step = np.minimum(standoff_m, STANDOFF_EDGE_SHARE * L)
     cand = here[None] + (xy[f.dst[out]] - here[None]) * (step / L)[:, None]
-    d = _segment_distance(cand, A, B)
+    d = segment_distance(cand, A, B)
     best = int(np.argmax(d))
     if d[best] < d0 + 0.5 * float(step[best]):
         return None                  # no edge leads away (along the machine's way, say)

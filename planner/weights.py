@@ -37,6 +37,7 @@ from planner.model import MudPatch, Obstacle, Params
 
 __all__ = ["EdgeWeights", "edge_weights", "snap_edge", "MudCache", "mud_penalty", "obstacle_path", "obstacle_factor",
            "predict_obstacle", "route_edges", "COS_CONTINUE", "CLEARANCE_TOL_M",
+           "segment_distance",
            "snap_edges", "predict_obstacles", "near_field"]
 
 #: A look-ahead edge continues the motion if its direction is within 45 degrees of it.
@@ -524,6 +525,19 @@ def _timed_safety(f: Field, o: Obstacle, path: list[tuple[int, float]], p: Param
     return soon
 
 
+def segment_distance(q: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distance (n,) of each point q[i] (n, 2) to the nearest of the segments A[j] -> B[j]
+    (points where A == B); S >= 1 segments."""
+    P = q[:, None, :]                            # (n, 1, 2)
+    AB = (B - A)[None, :, :]                     # (1, S, 2)
+    L2 = np.einsum("ijk,ijk->ij", AB, AB)        # (1, S)
+    t = np.einsum("ijk,ijk->ij", P - A[None], AB) / np.where(L2 > 0, L2, 1.0)
+    t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
+    proj = A[None] + t[..., None] * AB
+    d = np.hypot(P[..., 0] - proj[..., 0], P[..., 1] - proj[..., 1])
+    return d.min(axis=1)
+
+
 def _near_segments(xy: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np.ndarray:
     """Nodes closer than r to any of the segments A[i] -> B[i] (points where A == B)."""
     lo = np.minimum(A, B).min(axis=0) - r
@@ -532,14 +546,7 @@ def _near_segments(xy: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np
     out = np.zeros(len(xy), dtype=bool)
     if cand.size == 0:
         return out
-    P = xy[cand][:, None, :]                     # (n, 1, 2)
-    AB = (B - A)[None, :, :]                     # (1, S, 2)
-    L2 = np.einsum("ijk,ijk->ij", AB, AB)        # (1, S)
-    t = np.einsum("ijk,ijk->ij", P - A[None], AB) / np.where(L2 > 0, L2, 1.0)
-    t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
-    proj = A[None] + t[..., None] * AB
-    d = np.hypot(P[..., 0] - proj[..., 0], P[..., 1] - proj[..., 1])
-    out[cand] = d.min(axis=1) < r - CLEARANCE_TOL_M
+    out[cand] = segment_distance(xy[cand], A, B) < r - CLEARANCE_TOL_M
     return out
 
 

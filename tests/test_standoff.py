@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from gateway.core.planning import PlanJob, Solver, StepInputs
 from planner.field import grid_field
 from planner.model import Obstacle, Params
-from planner.safety import STANDOFF_EDGE_SHARE, _segment_distance, machinery_ways, standoff
-from planner.weights import edge_weights
+from planner.safety import STANDOFF_EDGE_SHARE, machinery_ways, standoff
+from planner.weights import edge_weights, segment_distance
 
 F = grid_field(4, 4, 10, 2, 1)  # the demo's field; lanes y = -0.5, 0.5, ...
 P = Params(safety_horizon_s=3.0, ugv_speed_mps=1.0)  # the gateway's timed horizon
@@ -125,7 +125,7 @@ def test_a_standoff_is_on_an_edge_of_the_node_and_farther_from_the_machinery(
     # edges leading onto them from beside (a standing one's reach is the nodes around it)
     if vx != 0.0:
         assert np.all(np.isclose(A[:, 1], LANE_Y) & np.isclose(B[:, 1], LANE_Y))
-    d_node = float(_segment_distance(F.xy_m[node][None], A, B)[0])
+    d_node = float(segment_distance(F.xy_m[node][None], A, B)[0])
     if d_node >= P.clearance_m + margin:
         assert pt is None
     if pt is None:
@@ -142,7 +142,7 @@ def test_a_standoff_is_on_an_edge_of_the_node_and_farther_from_the_machinery(
     assert on, "not on an unblocked edge of its node"
     step = math.hypot(pt[0] - here[0], pt[1] - here[1])
     assert step <= min(margin, STANDOFF_EDGE_SHARE * float(F.length_m[on[0]])) + 1e-9
-    d_pt = float(_segment_distance(np.array([pt]), A, B)[0])
+    d_pt = float(segment_distance(np.array([pt]), A, B)[0])
     assert d_pt >= d_node + 0.5 * step - 1e-9
 
 

@@ -948,8 +948,7 @@ class RoverBridge:
         left = math.hypot(ex - x, ey - y)
         if math.hypot(tx - ex, ty - ey) < 1e-3 or left < 1e-3:
             return True
-        if left <= self.opts.arrive_m and \
-                math.hypot(msg.vx, msg.vy) < 100.0 * self.opts.corner_stop_mps:   # cm/s
+        if left <= self.opts.arrive_m and not self._moving(msg):
             return True
         turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - math.atan2(ex - x, ey - y))
                     + 180.0) % 360.0 - 180.0)
@@ -985,7 +984,7 @@ class RoverBridge:
         off = math.hypot(hx - ex, hy - ey)
         standoff = self.opts.settle_m < off <= self.opts.arrive_m and \
             (self.turn_radius_m or 0.0) <= 0
-        if standoff and math.hypot(msg.vx, msg.vy) >= 100.0 * self.opts.corner_stop_mps:
+        if standoff and self._moving(msg):
             # still coming to the node: it stops there first (its GUIDED target), then
             # goes to the stand-off (_standoff_step). Sent at once, while it drove on at
             # 0.5 m/s, ArduRover SITL kept to its line and never went to it
@@ -1007,14 +1006,18 @@ class RoverBridge:
         self.holding, self.target = True, None
         return True
 
+    def _moving(self, msg: Any) -> bool:
+        """The rover's GLOBAL_POSITION_INT says it moves (``corner_stop_mps`` or faster;
+        vx, vy in cm/s)."""
+        return math.hypot(msg.vx, msg.vy) >= 100.0 * self.opts.corner_stop_mps
+
     def _standoff_step(self) -> None:
         """A stand-off hold that came while the rover was still driving onto its node: once
         it has stopped (slower than ``corner_stop_mps``; 10 s at most), to the stand-off."""
         assert self._standoff_wait is not None
         wp, t0 = self._standoff_wait
         msg = self._pos
-        if msg is not None and math.hypot(msg.vx, msg.vy) >= 100.0 * self.opts.corner_stop_mps \
-                and time.monotonic() - t0 < 10.0:
+        if msg is not None and self._moving(msg) and time.monotonic() - t0 < 10.0:
             return
         self._standoff_wait = None
         if self._goto(wp):
