@@ -97,6 +97,21 @@ _CAP_MODEL = True         # with the tour split: a route cap instead of the span
 #: the tour split (issue #18 item 3): the joint solve starts from it under the mission's
 #: caps, and above the joint limit it is the plan when it is cheaper within the cap
 _TOUR_SPLIT = True
+#: tour segments (issue #18 item 3): the tour of the most balanced split cut at its long
+#: legs (above ``_SEG_CUT`` times the median: band to band, across a missing box) and into
+#: pieces of at most ``1 / _SEG_COUNT`` of its length, shared among the UGVs whole (either
+#: way) by a small OR-tools problem under the mission's soft cap and a hard cap of each of
+#: ``_SEG_CAPS`` times the mission (``_SEG_QUICK_SHARE`` of the joint budget each, not taken
+#: from it unless used). When the cheapest is ``_SEG_GAIN`` cheaper than the start the
+#: consecutive pieces give, it is searched on for ``_SEG_SHARE`` of the budget and starts the
+#: joint search: UGVs spread round a field take the bands near them (turned 16x16 field, 10
+#: UGVs: a start of 1568 m against the pieces' 1778 m, the best known plan 1549 m)
+_SEG_SHARE = 0.4
+_SEG_QUICK_SHARE = 0.05
+_SEG_COUNT = 40
+_SEG_CAPS = (1.0, 1.05, 1.1)
+_SEG_GAIN = 0.05
+_SEG_CUT = 3.0
 #: a re-plan keeps what is left of the plan being followed unless the new plan is better by
 #: more than this share of the joint cost (sum + span): each re-plan that moves work between
 #: UGVs costs metres the plan does not see (turned 16x16 field, 10 UGVs: 1802 m driven in
@@ -925,6 +940,8 @@ class _Solver:
             # from all work may stay where it is)
             along, across = _along_across(self.f)
             tours = serpentines(along[nodes], across[nodes])
+            lbest: float | None = None
+            t_best: np.ndarray | None = None      # the tour of the most balanced split
             if not _CAP_MODEL:
                 # the span-cost objective: the most balanced split of each tour competes
                 for t_ in tours:
@@ -939,6 +956,7 @@ class _Solver:
                 if _CAP_CELLS and costs and max(costs) < 1e17:
                     known.append((max(costs), init))
                 lbest, ibest = min(known, key=lambda x: x[0])
+                t_best = tours[int(np.argmin([k_ for k_, _ in known[:len(bal)]]))]
                 if _MINMAX_SHARE > 0:
                     res = search(ibest, None, int(round(_MINMAX_COEF * nv)),
                                  budget_s * _MINMAX_SHARE)
@@ -965,6 +983,35 @@ class _Solver:
                 _, routes, costs, init = best
             if _CAP_MODEL:
                 coef = int(round(_CAP_SPAN * nv))
+            if t_best is not None and lbest is not None and _SEG_SHARE > 0 and cap is not None:
+                # the best tour's segments shared out whole under caps round the mission:
+                # a start (and a mission) no consecutive pieces give when the UGVs start
+                # spread round the field. A short solve per cap (not counted in the
+                # budget unless used); the best, if clearly cheaper than the start above,
+                # searched on at the segments' level, then the start of the search below
+                quick_s = budget_s * _SEG_QUICK_SHARE
+                segs = tour_segments(t_best, Mmid, _SEG_COUNT)
+                tried = []
+                for frac in _SEG_CAPS:
+                    got = self.segment_routes(segs, Mstart, Mmid, frac * lbest, quick_s,
+                                              soft_m=soft)
+                    if got is not None:
+                        tried.append((objective(as_routes(got[0])[1]), frac * lbest, got))
+                if tried and min(tried, key=lambda x: x[0])[0] < (
+                        1.0 - _SEG_GAIN) * objective(costs):
+                    key0, cap0, got = min(tried, key=lambda x: x[0])
+                    more = self.segment_routes(segs, Mstart, Mmid, cap0,
+                                               budget_s * _SEG_SHARE, init=got[1], soft_m=soft)
+                    budget_s *= 1.0 - _SEG_SHARE - len(_SEG_CAPS) * _SEG_QUICK_SHARE
+                    if more is not None and objective(as_routes(more[0])[1]) < key0:
+                        got = more
+                    routes, costs = as_routes(got[0])
+                    init = got[0]
+                    if max(costs) < lbest:          # a shorter mission
+                        lbest = max(costs)
+                        cap = (1.0 + _CAP_SLACK) * lbest
+                        if _SOFT_SLACK is not None:
+                            soft = (1.0 + _SOFT_SLACK) * lbest
         res = search(init, cap, coef, budget_s, soft)
         if res is None:
             return routes, costs
@@ -972,6 +1019,89 @@ class _Solver:
         if objective(new_c) < objective(costs) - 1e-6:
             return new_r, new_c
         return routes, costs
+
+    def segment_routes(self, segs: list[np.ndarray], Mstart: np.ndarray, Mmid: np.ndarray,
+                       cap_m: float, budget_s: float, init: list[list[int]] | None = None,
+                       soft_m: float | None = None
+                       ) -> tuple[list[list[int]], list[list[int]]] | None:
+        """Share tour segments (:func:`tour_segments`) among the vehicles: one small OR-tools
+        problem, each segment driven whole and either way (a disjunction of its two
+        directions), every vehicle from its start with a free end, the least total with no
+        route above ``cap_m`` and each metre above ``soft_m`` costing ``_SOFT_COEF / n``
+        more (as in :meth:`joint`), from ``init`` if given (a previous result's second part).
+        Returns per vehicle its items in driving order and its segments (``2 g + d``:
+        segment g, d = 1 backwards), or None (no solution within the cap or the time).
+
+        ``Mstart[k, i]``: vehicle k's start to item i; ``Mmid[i, j]``: item to item."""
+        from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+
+        nv, S = Mstart.shape[0], len(segs)
+        if S == 0:
+            return None
+        ent = np.array([x for g in segs for x in (g[0], g[-1])], dtype=np.int64)
+        ext = np.array([x for g in segs for x in (g[-1], g[0])], dtype=np.int64)
+        inner = np.array([x for g in segs for x in (float(Mmid[g[:-1], g[1:]].sum()),
+                                                     float(Mmid[g[1:], g[:-1]].sum()))])
+        m = 2 * S
+        N = m + 2 * nv
+        M = np.zeros((N, N))
+        M[:m, :m] = Mmid[ext][:, ent] + inner[None, :]
+        M[m:m + nv, :m] = Mstart[:, ent] + inner[None, :]
+        M[:m + nv, m:m + nv] = np.inf         # no way back to a start
+        Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
+        np.fill_diagonal(Mi, 0)
+        man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
+                                           [m + nv + i for i in range(nv)])
+        rm = pywrapcp.RoutingModel(man)
+        cb = rm.RegisterTransitMatrix(Mi.tolist())
+        rm.SetArcCostEvaluatorOfAllVehicles(rm.RegisterTransitMatrix((Mi * nv).tolist()))
+        rm.AddDimension(cb, 0, int(math.ceil(cap_m * _SCALE)) + N, True, "cost")
+        if soft_m is not None:
+            dim = rm.GetDimensionOrDie("cost")
+            for v in range(nv):
+                dim.SetCumulVarSoftUpperBound(rm.End(v), int(soft_m * _SCALE), int(_SOFT_COEF))
+        pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * S)))
+        for g in range(S):
+            rm.AddDisjunction([man.NodeToIndex(2 * g), man.NodeToIndex(2 * g + 1)], pen, 1)
+        prm = pywrapcp.DefaultRoutingSearchParameters()
+        prm.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
+        if self.solution_limit is not None:
+            prm.local_search_metaheuristic = (
+                routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT)
+            prm.solution_limit = int(self.solution_limit)
+            prm.time_limit.FromSeconds(3600)
+        elif budget_s > 1e-3:
+            prm.local_search_metaheuristic = (
+                routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
+            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
+        else:
+            return None
+        if init is not None:
+            rm.CloseModelWithParameters(prm)
+            a0 = rm.ReadAssignmentFromRoutes(init, True)
+            sol = None if a0 is None else rm.SolveFromAssignmentWithParameters(a0, prm)
+        else:
+            sol = rm.SolveWithParameters(prm)
+        if sol is None:
+            return None
+        out: list[list[int]] = []
+        by_seg: list[list[int]] = []
+        for v in range(nv):
+            i = rm.Start(v)
+            seq: list[int] = []
+            gs: list[int] = []
+            while not rm.IsEnd(i):
+                i = sol.Value(rm.NextVar(i))
+                b = man.IndexToNode(i)
+                if b < m:
+                    g, d = divmod(b, 2)
+                    gs.append(b)
+                    seq.extend(int(x) for x in (segs[g] if d == 0 else segs[g][::-1]))
+            out.append(seq)
+            by_seg.append(gs)
+        if sum(len(r) for r in out) != sum(len(g) for g in segs):
+            return None                         # a segment left out (no room under the cap)
+        return out, by_seg
 
     def tour_legs(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Leg costs along a tour of nodes: ``pts[i] -> pts[i + 1]`` and back. A leg along
@@ -1157,6 +1287,31 @@ def serpentines(along: np.ndarray, across: np.ndarray, tol_m: float = 0.3) -> li
                 lv = lv[np.argsort(key[lv], kind="stable")]
                 tour.extend(int(v) for v in (lv if h % 2 == 0 else lv[::-1]))
         out.append(np.asarray(tour, dtype=np.int64))
+    return out
+
+
+def tour_segments(tour: np.ndarray, Mmid: np.ndarray, n_pieces: int) -> list[np.ndarray]:
+    """Cut ``tour`` (item indices, in order) into segments: at its long legs (above
+    ``_SEG_CUT`` times the median leg: from one band of the field to the next, across a
+    missing box), then each part into equal pieces of at most ``1 / n_pieces`` of the
+    tour's length. The pieces :meth:`_Solver.segment_routes` shares out.
+
+    >>> M = np.abs(np.subtract.outer(np.arange(6.), np.arange(6.)))
+    >>> M[2, 3] = M[3, 2] = 9.0
+    >>> [g.tolist() for g in tour_segments(np.arange(6), M, 2)]
+    [[0, 1, 2], [3, 4, 5]]
+    """
+    t = np.asarray(tour, dtype=np.int64)
+    if len(t) < 2:
+        return [t] if len(t) else []
+    legs = Mmid[t[:-1], t[1:]]
+    cut = np.flatnonzero(legs > _SEG_CUT * float(np.median(legs))) + 1
+    seg_m = max(float(np.sum(legs[np.isfinite(legs)])) / max(n_pieces, 1), 1e-9)
+    out: list[np.ndarray] = []
+    for part in np.split(t, cut):
+        inner = np.nan_to_num(Mmid[part[:-1], part[1:]], posinf=0.0)
+        k = min(max(1, int(math.ceil(float(inner.sum()) / seg_m))), len(part))
+        out.extend(np.array_split(part, k))
     return out
 
 
