@@ -865,28 +865,6 @@ class _Solver:
                    soft: float | None = None) -> tuple[list[list[int]], list[float]] | None:
             """OR-tools from ``init`` (item indices per vehicle): the least total plus
             ``coef`` x the longest route, no route above ``cap``; None: no search."""
-            Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
-            np.fill_diagonal(Mi, 0)
-            man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
-                                               [m + nv + i for i in range(nv)])
-            rm = pywrapcp.RoutingModel(man)
-            cb = rm.RegisterTransitMatrix(Mi.tolist())
-            # the costs in nv-ths of a mm (the soft cap's integer coefficient per UGV)
-            rm.SetArcCostEvaluatorOfAllVehicles(rm.RegisterTransitMatrix((Mi * nv).tolist()))
-            # a route cap (mm; each arc rounds by at most half a mm) and/or a span cost
-            rm.AddDimension(cb, 0, 10**15 if cap is None else int(math.ceil(cap * _SCALE)) + N,
-                            True, "cost")
-            dim = rm.GetDimensionOrDie("cost")
-            dim.SetGlobalSpanCostCoefficient(coef * nv)
-            if soft is not None:
-                for v in range(nv):
-                    dim.SetCumulVarSoftUpperBound(rm.End(v), int(soft * _SCALE),
-                                                  int(_SOFT_COEF))
-            if groups is not None:
-                pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
-                for g in groups:
-                    if g:
-                        rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
             prm = pywrapcp.DefaultRoutingSearchParameters()
             prm.local_search_metaheuristic = getattr(
                 routing_enums_pb2.LocalSearchMetaheuristic, metaheuristic)
@@ -903,28 +881,11 @@ class _Solver:
                 prm.time_limit.FromMilliseconds(max(int(budget * 1000), 1))
             else:
                 return None
-            rm.CloseModelWithParameters(prm)
-            a0 = rm.ReadAssignmentFromRoutes(init, True)
-            if a0 is None:
+            out_i = _fleet_solve(M, m, nv, prm, cap, coef, soft, groups, init)
+            if out_i is None:
                 return None
-            sol = rm.SolveFromAssignmentWithParameters(a0, prm)
-            if sol is None:
-                return None
-            out_i: list[list[int]] = []
-            out_c: list[float] = []
-            for v in range(nv):
-                i = rm.Start(v)
-                seq: list[int] = []
-                c = 0.0
-                while not rm.IsEnd(i):
-                    j = sol.Value(rm.NextVar(i))
-                    a, b = man.IndexToNode(i), man.IndexToNode(j)
-                    if b < m:
-                        c += float(M[a, b])
-                        seq.append(b)
-                    i = j
-                out_i.append(seq)
-                out_c.append(c)
+            out_c = [float(M[m + v, r[0]] + M[r[:-1], r[1:]].sum()) if r else 0.0
+                     for v, r in enumerate(out_i)]
             return out_i, out_c
 
         cap = cap_m
@@ -1048,21 +1009,6 @@ class _Solver:
         M[:m, :m] = Mmid[ext][:, ent] + inner[None, :]
         M[m:m + nv, :m] = Mstart[:, ent] + inner[None, :]
         M[:m + nv, m:m + nv] = np.inf         # no way back to a start
-        Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
-        np.fill_diagonal(Mi, 0)
-        man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
-                                           [m + nv + i for i in range(nv)])
-        rm = pywrapcp.RoutingModel(man)
-        cb = rm.RegisterTransitMatrix(Mi.tolist())
-        rm.SetArcCostEvaluatorOfAllVehicles(rm.RegisterTransitMatrix((Mi * nv).tolist()))
-        rm.AddDimension(cb, 0, int(math.ceil(cap_m * _SCALE)) + N, True, "cost")
-        if soft_m is not None:
-            dim = rm.GetDimensionOrDie("cost")
-            for v in range(nv):
-                dim.SetCumulVarSoftUpperBound(rm.End(v), int(soft_m * _SCALE), int(_SOFT_COEF))
-        pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * S)))
-        for g in range(S):
-            rm.AddDisjunction([man.NodeToIndex(2 * g), man.NodeToIndex(2 * g + 1)], pen, 1)
         prm = pywrapcp.DefaultRoutingSearchParameters()
         prm.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
         if self.solution_limit is not None:
@@ -1076,29 +1022,12 @@ class _Solver:
             prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
         else:
             return None
-        if init is not None:
-            rm.CloseModelWithParameters(prm)
-            a0 = rm.ReadAssignmentFromRoutes(init, True)
-            sol = None if a0 is None else rm.SolveFromAssignmentWithParameters(a0, prm)
-        else:
-            sol = rm.SolveWithParameters(prm)
-        if sol is None:
+        by_seg = _fleet_solve(M, m, nv, prm, cap_m, 0, soft_m,
+                              [[2 * g, 2 * g + 1] for g in range(S)], init)
+        if by_seg is None:
             return None
-        out: list[list[int]] = []
-        by_seg: list[list[int]] = []
-        for v in range(nv):
-            i = rm.Start(v)
-            seq: list[int] = []
-            gs: list[int] = []
-            while not rm.IsEnd(i):
-                i = sol.Value(rm.NextVar(i))
-                b = man.IndexToNode(i)
-                if b < m:
-                    g, d = divmod(b, 2)
-                    gs.append(b)
-                    seq.extend(int(x) for x in (segs[g] if d == 0 else segs[g][::-1]))
-            out.append(seq)
-            by_seg.append(gs)
+        out = [[int(x) for b in gs for x in (segs[b // 2] if b % 2 == 0 else segs[b // 2][::-1])]
+               for gs in by_seg]
         if sum(len(r) for r in out) != sum(len(g) for g in segs):
             return None                         # a segment left out (no room under the cap)
         return out, by_seg
@@ -1287,6 +1216,61 @@ def serpentines(along: np.ndarray, across: np.ndarray, tol_m: float = 0.3) -> li
                 lv = lv[np.argsort(key[lv], kind="stable")]
                 tour.extend(int(v) for v in (lv if h % 2 == 0 else lv[::-1]))
         out.append(np.asarray(tour, dtype=np.int64))
+    return out
+
+
+def _fleet_solve(M: np.ndarray, m: int, nv: int, prm: Any, cap: float | None, coef: int,
+                 soft: float | None, groups: list[list[int]] | None,
+                 init: list[list[int]] | None) -> list[list[int]] | None:
+    """One OR-tools routing problem over a fleet: items ``0 .. m-1``, vehicle v from node
+    ``m + v`` to its free end ``m + nv + v`` (``M``, metres, inf: no arc). The least total
+    (arc costs in nv-ths of a mm, for the soft cap's integer coefficient per UGV) plus
+    ``coef`` x the longest route, no route above ``cap`` (each arc rounds by at most half a
+    mm), each mm a route drives above ``soft`` costing ``_SOFT_COEF``; ``groups``: visit
+    one item of each. From ``init`` (items per vehicle) if given, else ``prm``'s first
+    solution. Returns the items per vehicle, or None (no solution)."""
+    from ortools.constraint_solver import pywrapcp
+
+    N = m + 2 * nv
+    Mi = np.where(np.isfinite(M), np.rint(M * _SCALE), _BIG).astype(np.int64)
+    np.fill_diagonal(Mi, 0)
+    man = pywrapcp.RoutingIndexManager(N, nv, [m + i for i in range(nv)],
+                                       [m + nv + i for i in range(nv)])
+    rm = pywrapcp.RoutingModel(man)
+    cb = rm.RegisterTransitMatrix(Mi.tolist())
+    rm.SetArcCostEvaluatorOfAllVehicles(rm.RegisterTransitMatrix((Mi * nv).tolist()))
+    rm.AddDimension(cb, 0, 10**15 if cap is None else int(math.ceil(cap * _SCALE)) + N,
+                    True, "cost")
+    dim = rm.GetDimensionOrDie("cost")
+    dim.SetGlobalSpanCostCoefficient(coef * nv)
+    if soft is not None:
+        for v in range(nv):
+            dim.SetCumulVarSoftUpperBound(rm.End(v), int(soft * _SCALE), int(_SOFT_COEF))
+    if groups is not None:
+        pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
+        for g in groups:
+            if g:
+                rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
+    if init is None:
+        sol = rm.SolveWithParameters(prm)
+    else:
+        rm.CloseModelWithParameters(prm)
+        a0 = rm.ReadAssignmentFromRoutes(init, True)
+        if a0 is None:
+            return None
+        sol = rm.SolveFromAssignmentWithParameters(a0, prm)
+    if sol is None:
+        return None
+    out: list[list[int]] = []
+    for v in range(nv):
+        i = rm.Start(v)
+        seq: list[int] = []
+        while not rm.IsEnd(i):
+            i = sol.Value(rm.NextVar(i))
+            b = man.IndexToNode(i)
+            if b < m:
+                seq.append(int(b))
+        out.append(seq)
     return out
 
 
