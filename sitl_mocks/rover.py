@@ -100,6 +100,11 @@ class MockRover:
         self.operator: int | None = None     # a mode an operator asked for (signal)
         self._shown: tuple[int, bool] | None = None
         self.target: tuple[float, float] | None = None
+        #: PX4's rover passes within 0.1 m of its setpoint and settles about 0.3 m short of
+        #: it (../shared/px4-sitl-rover/README.md): this far back along its way, 0.5 s after
+        #: it got there (0: it stays on the target)
+        self.settle_short_m = 0.0
+        self._settle: tuple[float, float, float] | None = None     # (when, x, y)
         self.ignore_left = ignore_first
         self.stop = threading.Event()
         self.t0 = time.monotonic()
@@ -242,10 +247,14 @@ class MockRover:
     def _goto(self, lat: float, lon: float) -> None:
         x, y = self.frame.to_enu(lat, lon)
         self.target = (float(x), float(y))
+        self._settle = None
 
     def step(self, dt_s: float) -> None:
         """Drive toward the target (GUIDED only)."""
         self.v_mps = 0.0
+        if self._settle is not None and time.monotonic() >= self._settle[0]:
+            _, self.x_m, self.y_m = self._settle
+            self._settle = None
         if self.mode != GUIDED or self.target is None or not self.armed:
             return
         dx, dy = self.target[0] - self.x_m, self.target[1] - self.y_m
@@ -254,6 +263,10 @@ class MockRover:
         if d <= run:
             self.x_m, self.y_m = self.target
             self.target = None
+            if self.settle_short_m > 0:
+                s = self.settle_short_m
+                self._settle = (time.monotonic() + 0.5, self.x_m - s * math.cos(self.yaw_rad),
+                                self.y_m - s * math.sin(self.yaw_rad))
             return
         self.yaw_rad = math.atan2(dy, dx)
         self.x_m += dx / d * run
@@ -344,10 +357,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "on the spot, as the mock does), or a car-like one (TURN_RADIUS 0.9 m)")
     p.add_argument("--heading-deg", type=float, default=0.0,
                    help="where it faces at the start, degrees clockwise from north (0)")
+    p.add_argument("--settle-short-m", type=float, default=0.0,
+                   help="after reaching a target, settle this far back along the way (PX4's "
+                        "rover: about 0.3 m)")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
     rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
                       a.boot_s, a.refuse_arm, a.steering, a.heading_deg)
+    rover.settle_short_m = max(a.settle_short_m, 0.0)
     signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
     signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())

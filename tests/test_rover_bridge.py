@@ -317,6 +317,47 @@ def test_a_turn_is_made_on_the_node_once_the_rover_has_stopped_there() -> None:
 
 
 @pytest.mark.timeout(60)
+def test_a_rover_held_where_it_settled_off_its_node_turns_on_and_resends_keep_the_wait() -> None:
+    """PX4's rover passes within 0.1 m of its setpoint, then settles about 0.3 m short of it
+    (the mock: ``--settle-short-m 0.35``). Reported at its node (``--arrive-m 0.25``) and held
+    there, it stood 0.35 m off: a 90° turn waited for it to come within ``arrive_m`` of the
+    node, which it never does, and each re-send of the waypoint by the gateway (every 3 s)
+    started the bridge's 10 s wait again. On the PX4 mixed-fleet demo the rover so stayed on
+    the tractor's lane, 0.04 m from the tractor. Now a held rover that has stopped is at its
+    corner: the turn goes at once, re-sends or not."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--settle-short-m", "0.35"],
+                                  ["--speed-mps", "1", "--arrive-m", "0.25"])
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 3.0, hold=True))
+
+        def off_node() -> float:
+            st = gw.last_state("ugv1")
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return math.hypot(float(x), float(y) - 3.0)
+        assert wait_for(lambda: off_node() > 0.3 and gw.last_state("ugv1").speed_mps < 0.05,
+                        5), off_node()                      # settled short, held there
+        turn = _wp(3, 6, 3.0, 3.0)                          # 90° to the right
+        t0 = time.monotonic()
+        gw.link.publish_waypoint("ugv1", turn)
+        while time.monotonic() - t0 < 6.0 and gw.last_state("ugv1").node != 6:
+            time.sleep(1.0)
+            gw.link.publish_waypoint("ugv1", turn)           # the gateway's re-sends
+        assert gw.last_state("ugv1").node == 6, gw.last_state("ugv1")
+        assert time.monotonic() - t0 < 6.0
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_refused_arm_is_shown_with_the_autopilots_reason_and_retried_with_backoff() -> None:
     """The mock refuses two ARMs (``PreArm: Hardware safety switch``): each refusal reaches
     the gateway as the UGV's reason while it is ``starting``, and the third try arms it."""

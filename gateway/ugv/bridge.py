@@ -948,7 +948,11 @@ class RoverBridge:
         left = math.hypot(ex - x, ey - y)
         if math.hypot(tx - ex, ty - ey) < 1e-3 or left < 1e-3:
             return True
-        if left <= self.opts.arrive_m and not self._moving(msg):
+        if (left <= self.opts.arrive_m or self.holding) and not self._moving(msg):
+            # stopped at the node, or held where it stopped: it comes no nearer. PX4's rover
+            # passes within 0.1 m of its setpoint, then settles about 0.3 m off it: reported
+            # at the node (arrive_m 0.25) and held, its next turn waited for ever (the PX4
+            # mixed-fleet demo: on the tractor's lane, 0.04 m from the tractor)
             return True
         turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - math.atan2(ex - x, ey - y))
                     + 180.0) % 360.0 - 180.0)
@@ -1119,9 +1123,14 @@ class RoverBridge:
                 self._hold()
             return
         if not self._at_corner(wp):
-            if self._corner is None or self._corner[0] is not wp:
+            if self._corner is None or (self._corner[0].seq, self._corner[0].node) != (
+                    wp.seq, wp.node):
                 self._corner = (wp, time.monotonic())
                 self.counters["corner_waits"] += 1
+            else:
+                # the same waypoint again (the gateway re-sends one a standing UGV has not
+                # reached, every few seconds): the wait goes on, it does not start again
+                self._corner = (wp, self._corner[1])
             if time.monotonic() - self._corner[1] < 10.0:
                 return                     # sent from _ready_step once at the corner
             log.warning("UGV %s: not at the corner 10 s after the next waypoint came: "
