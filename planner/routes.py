@@ -981,6 +981,26 @@ class _Solver:
             return new_r, new_c
         return routes, costs
 
+    def _search_params(self, budget_s: float, limited: str) -> Any | None:
+        """OR-tools search parameters from path-cheapest-arc: with ``solution_limit``, the
+        metaheuristic ``limited`` for that many solutions (reproducible); else guided local
+        search for ``budget_s``; None when there is no budget."""
+        from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+
+        meta = routing_enums_pb2.LocalSearchMetaheuristic
+        prm = pywrapcp.DefaultRoutingSearchParameters()
+        prm.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
+        if self.solution_limit is not None:
+            prm.local_search_metaheuristic = getattr(meta, limited)
+            prm.solution_limit = int(self.solution_limit)
+            prm.time_limit.FromSeconds(3600)
+        elif budget_s > 1e-3:
+            prm.local_search_metaheuristic = meta.GUIDED_LOCAL_SEARCH
+            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
+        else:
+            return None
+        return prm
+
     def segment_routes(self, segs: list[np.ndarray], Mstart: np.ndarray, Mmid: np.ndarray,
                        cap_m: float, budget_s: float, init: list[list[int]] | None = None,
                        soft_m: float | None = None
@@ -994,7 +1014,6 @@ class _Solver:
         segment g, d = 1 backwards), or None (no solution within the cap or the time).
 
         ``Mstart[k, i]``: vehicle k's start to item i; ``Mmid[i, j]``: item to item."""
-        from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
         nv, S = Mstart.shape[0], len(segs)
         if S == 0:
@@ -1009,18 +1028,8 @@ class _Solver:
         M[:m, :m] = Mmid[ext][:, ent] + inner[None, :]
         M[m:m + nv, :m] = Mstart[:, ent] + inner[None, :]
         M[:m + nv, m:m + nv] = np.inf         # no way back to a start
-        prm = pywrapcp.DefaultRoutingSearchParameters()
-        prm.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
-        if self.solution_limit is not None:
-            prm.local_search_metaheuristic = (
-                routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT)
-            prm.solution_limit = int(self.solution_limit)
-            prm.time_limit.FromSeconds(3600)
-        elif budget_s > 1e-3:
-            prm.local_search_metaheuristic = (
-                routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
-            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
-        else:
+        prm = self._search_params(budget_s, "GREEDY_DESCENT")
+        if prm is None:
             return None
         by_seg = _fleet_solve(M, m, nv, prm, cap_m, 0, soft_m,
                               [[2 * g, 2 * g + 1] for g in range(S)], init)
@@ -1127,18 +1136,11 @@ class _Solver:
             pen = int(min(_BIG * 4, np.iinfo(np.int64).max // (4 * max(len(groups), 1))))
             for g in groups:
                 rm.AddDisjunction([man.NodeToIndex(i) for i in g], pen, 1)
-        prm = pywrapcp.DefaultRoutingSearchParameters()
-        prm.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
-        if self.solution_limit is not None:
-            prm.local_search_metaheuristic = (
-                routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
-            prm.solution_limit = int(self.solution_limit)
-            prm.time_limit.FromSeconds(3600)
-        elif budget_s > 1e-3:
-            prm.local_search_metaheuristic = (
-                routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
-            prm.time_limit.FromMilliseconds(max(int(budget_s * 1000), 1))
-        else:
+        prm = self._search_params(budget_s, "GUIDED_LOCAL_SEARCH")
+        if prm is None:                     # no time: the first solution
+            prm = pywrapcp.DefaultRoutingSearchParameters()
+            prm.first_solution_strategy = (
+                routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC)
             prm.solution_limit = 1
         sol = rm.SolveWithParameters(prm)
         if sol is None and self.solution_limit is None:
