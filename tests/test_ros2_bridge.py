@@ -309,7 +309,8 @@ def test_odometry_stopping_is_a_lost_ugv(tmp_path) -> None:
         r2.start_robot("ugv1", ["--stop-odom-after", "3"])
         assert wait_for(lambda: gw.last_state("ugv1") is not None, 10), br.stderr_text()
         assert wait_for(lambda: any(k == "UgvLeft" for k, _ in gw.presence("ugv1")), 8)
-        assert "lost: no odometry for 1 s" in br.stderr_text()
+        # the bridge drops the token before it logs why, and its stderr is read by a thread
+        assert wait_for(lambda: "lost: no odometry for 1 s" in br.stderr_text(), 5), br.stderr_text()
         # the node is still in the graph: it is the odometry that made it lost
         assert any(parse_entity(k).node == "bt_navigator" for k in r2.graph())
     finally:
