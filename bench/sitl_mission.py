@@ -197,6 +197,10 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/fieldgw-sitl-bench")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
+    # killed (SIGTERM, SIGHUP): through run_once's finally, which stops the demo (its own
+    # session: without this it ran on, with its SITL rovers, after the benchmark was gone)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda n, _f: sys.exit(128 + n))
     sitl = Path(a.sitl)
     if (sitl / "ardupilot-sitl").is_dir():
         sitl = sitl / "ardupilot-sitl"
