@@ -929,6 +929,8 @@ class FastPlanner:
 
                 def stage(v: int, here: int = here,
                           hop: Callable[[int], int | None] = hop) -> tuple[bool, int | None]:
+                    if v in state.given_up:       # no more waiting for it
+                        return False, None
                     return staging(f, w.arrival_s, w.danger, here, v, hop, w.parked)
 
                 seen = visited

@@ -55,6 +55,12 @@ class FleetState:
         Per UGV, the nodes it refused to drive to (a move it cannot make: docs/planner.md,
         "Refused nodes"): it is never sent onto one of them, no path of its goes through
         one, and no route of the plan gives it one. Empty (the default): none.
+    given_up : frozenset of int
+        Nodes the mission gave up after they were blocked too long (``gateway.
+        blocked_timeout_s``; ``give_up_steps`` of :func:`planner.simulate.simulate`): route
+        following no longer waits beside one for a moving machine to pass
+        (:func:`planner.routes.staging`), it drives on to the rest of its route and tries
+        the node again later, as for a node a parked machine blocks. Empty (the default).
     """
 
     positions: tuple[int, ...]
@@ -64,6 +70,7 @@ class FleetState:
     crossing: tuple[tuple[int, int] | None, ...] = ()
     rows_done: frozenset[int] = frozenset()
     refused: tuple[frozenset[int], ...] = ()
+    given_up: frozenset[int] = frozenset()
 
     def __post_init__(self) -> None:
         n = len(self.positions)

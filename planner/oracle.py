@@ -297,6 +297,8 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
                 return v in direct
 
             def stage(v: int, here: int = here) -> tuple[bool, int | None]:
+                if v in state.given_up:           # no more waiting for it
+                    return False, None
                 return staging(f, w.arrival_s, w.danger, here, v, route_hop)
 
             seen = visited.copy()

@@ -139,7 +139,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
              step_fn: Callable[..., StepResult] | None = None, *,
              coverage: str = "nodes", route_budget_s: float = 2.0,
              route_solution_limit: int | None = None, replan_every: int = 5,
-             leave: Mapping[int, int] | None = None) -> SimResult:
+             leave: Mapping[int, int] | None = None, give_up_steps: int = 20) -> SimResult:
     """Run the adaptive planner on a scenario until coverage, a stall or ``max_steps``.
 
     Parameters
@@ -171,6 +171,12 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
         steps; the gateway makes it in the background while the old plan serves.
     leave : mapping of int to int, optional
         UGV index -> step at which it leaves the fleet (becomes inactive).
+    give_up_steps : int
+        A node reported blocked in this many steps in all is given up (the step model's
+        ``gateway.blocked_timeout_s``): route following stops waiting beside it for a moving
+        machine to pass (``FleetState.given_up``). When every node left is given up and
+        nothing moves any more, the run ends ``"covered except blocked nodes"``, as the
+        gateway's mission does; 0: never.
     """
     if coverage not in COVERAGES:
         raise PlanningError(f"coverage must be one of {COVERAGES}, not {coverage!r}")
@@ -193,6 +199,7 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
     dynamic = any(r.speed_mps > 0 for r in sc.routes)
     last_detect = max([r.detect_s for r in sc.routes] + list(sc.mud_detect_s) + [0.0])
     leaving = dict(leave or {})
+    blocked_steps: dict[int, int] = {}
     idle = 0
     routes: RoutePlan | None = None
     last_plan = -10**9
@@ -247,6 +254,14 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
         res.H.append(float(r.H))
         res.reasons.append([d.reason for d in r.decisions])
         res.blocked = {int(v): c for v, c in r.blocked.items()}
+        if give_up_steps > 0 and res.blocked:
+            gone = set(new.given_up)
+            for v in res.blocked:
+                blocked_steps[v] = blocked_steps.get(v, 0) + 1
+                if blocked_steps[v] >= give_up_steps:
+                    gone.add(v)
+            if len(gone) > len(new.given_up):
+                new = replace(new, given_up=frozenset(gone))
         state = new
         res.positions.append(list(state.positions))
         res.steps = i + 1
@@ -262,7 +277,10 @@ def simulate(f: Field, sc: ResolvedScenario, p: Params, starts: Sequence[int],
             waiting = p.mode == "complete" and (replanned or r.needs_routes) and (
                 idle <= replan_every)
             if idle >= stall_steps or (not dynamic and t_s >= last_detect and not waiting):
-                res.reason = "stalled"
+                left = np.flatnonzero(todo & ~state.visited)
+                res.reason = ("covered except blocked nodes" if coverage == "nodes" and
+                              left.size and state.given_up.issuperset(left.tolist())
+                              else "stalled")
                 break
     else:
         if done(state):

@@ -409,3 +409,26 @@ def test_a_node_blocked_on_and_off_is_given_up_on_its_total_blocked_time() -> No
     fin = rig.finish(rig.log)
     assert fin is not None and fin.exit_code == 1
     assert fin.result["blocked_nodes"] == {str(last): "machinery"}
+
+
+def test_a_node_given_up_goes_to_the_planner_and_the_recording() -> None:
+    """A node blocked past ``blocked_timeout_s`` is given up: the planner's inputs carry it
+    (``StepInputs.given_up``, ``FleetState.given_up``), so route following stops waiting
+    beside it for a machine that never passes (planner.routes.staging), and the step
+    records carry it too, so a replay decides the same."""
+    rig = _ready_rig(settings=Settings(blocked_timeout_s=5.0, obstacle_ttl_s=0.6))
+    m = rig.m
+    v = next(u for u in range(rig.f.n_nodes) if not m.visited[u])
+    m._note_blocked({v: "machinery"}, rig.now)
+    rig.tick(1 * S)
+    assert v not in m.given_up
+    rig.tick(5 * S)
+    assert v in m.given_up and m.phase != FINISHED
+    _standing(rig)
+    acts = rig.tick(1 * S)
+    jobs = [a.job for a in acts if isinstance(a, RequestPlan)]
+    assert jobs and v in jobs[-1].inputs.given_up
+    rec = rig.records(rig.log, TOPIC_PLANNER_STEP)[-1]
+    assert v in rec["inputs"]["given_up"]
+    from gateway.core.planning import StepInputs
+    assert StepInputs.from_json(rec["inputs"]).given_up == jobs[-1].inputs.given_up

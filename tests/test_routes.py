@@ -213,7 +213,39 @@ def test_simulated_missions_complete_on_graph_edges(world, scen, coverage):
             assert u == v or G.has_edge(u, v), "a step that is no edge of the graph"
     if r.min_detected_obstacle_distance_m is not None:
         assert r.min_detected_obstacle_distance_m >= p_clear() - 1e-6
+    if dyn and coverage == "nodes" and r.reason == "covered except blocked nodes":
+        # a machine that shuttles on a row for good: its nodes are given up, the rest done
+        left = _left(f, r)
+        assert left and all(r.blocked.get(v) == "machinery" for v in left), (left, r.blocked)
+        return
     assert r.reason == "covered" and r.covered_fraction == 1.0, (r.reason, r.blocked)
+
+
+def _left(f, r) -> set[int]:
+    """Nodes of interest no UGV stood on during the run ``r``."""
+    seen = {v for pos in r.positions for v in pos}
+    return {v for v in range(f.n_nodes) if f.phi()[v] > 0 and v not in seen}
+
+
+def test_a_machine_shuttling_beside_the_route_is_given_up_not_waited_for():
+    """Found by hypothesis: a machine shuttles for good on the one 10 m row of a field's
+    top (a box is missing), and the UGV's route starts at that row's end. Route following
+    waits beside a node for a moving machine to pass (staging); this one never passes. The
+    UGV waited at its start for the whole run (8 % covered, "stalled"). Now the node is
+    given up after ``give_up_steps`` steps blocked, as the gateway gives one up after
+    ``blocked_timeout_s``: the UGV covers the rest, and the run ends as the gateway's
+    mission does, naming the two nodes the machine never leaves."""
+    f = grid_field(2, 2, missing=0.15, seed=1)
+    sc = resolve(load_scenario("headon"), f)
+    r = simulate(f, sc, Params(), [2], max_steps=30 * f.n_nodes, route_solution_limit=LIMIT)
+    assert r.reason == "covered except blocked nodes", (r.reason, r.covered_fraction)
+    assert _left(f, r) == {0, 1} and r.blocked == {0: "machinery", 1: "machinery"}
+    assert r.covered_fraction == pytest.approx(10 / 12, abs=1e-6)
+    assert r.min_detected_obstacle_distance_m >= p_clear() - 1e-6
+    # without giving up, the old stall
+    r0 = simulate(f, sc, Params(), [2], max_steps=30 * f.n_nodes, route_solution_limit=LIMIT,
+                  give_up_steps=0)
+    assert r0.reason == "stalled" and r0.covered_fraction < 0.1
 
 
 def p_clear():

@@ -44,6 +44,8 @@ class StepInputs:
     rows_done: tuple[int, ...] = ()     # coverage "rows": boxes whose long side was driven
     #: per UGV, the nodes it refused to drive to (sorted; ``FleetState.refused``); () if none
     refused: tuple[tuple[int, ...], ...] = ()
+    #: nodes given up, blocked past ``gateway.blocked_timeout_s`` (``FleetState.given_up``)
+    given_up: tuple[int, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -60,6 +62,8 @@ class StepInputs:
             d["rows_done"] = list(self.rows_done)
         if any(self.refused):               # absent without refusals (older records alike)
             d["refused"] = [list(r) for r in self.refused]
+        if self.given_up:                   # absent when none (older records alike)
+            d["given_up"] = list(self.given_up)
         return d
 
     @classmethod
@@ -73,7 +77,8 @@ class StepInputs:
             tuple(d["positions"]), tuple(bool(a) for a in d["active"]), tuple(d["visited"]),
             tuple(d["goals"]), tuple(tuple(c) if c else None for c in d["crossing"]),
             tuple(d["plan"]), tuple(int(b) for b in d.get("rows_done", ())),
-            tuple(tuple(int(v) for v in r) for r in d.get("refused", ())))
+            tuple(tuple(int(v) for v in r) for r in d.get("refused", ())),
+            tuple(int(v) for v in d.get("given_up", ())))
 
 
 @dataclass(frozen=True)
@@ -165,7 +170,8 @@ def _state(f: Field, inp: StepInputs) -> FleetState:
     visited = np.zeros(f.n_nodes, dtype=bool)
     visited[list(inp.visited)] = True
     return FleetState(inp.positions, visited, inp.active, inp.goals, inp.crossing,
-                      frozenset(inp.rows_done), tuple(frozenset(r) for r in inp.refused))
+                      frozenset(inp.rows_done), tuple(frozenset(r) for r in inp.refused),
+                      frozenset(inp.given_up))
 
 
 def run_step(planner: FastPlanner, f: Field, p: Params, inp: StepInputs,

@@ -426,7 +426,7 @@ class MissionState:
                           tuple(self.hotspots.values()), tuple(pos), tuple(active),
                           tuple(np.flatnonzero(visited).tolist()), tuple(self.goals),
                           tuple(crossing), tuple(plan), tuple(sorted(rows)),
-                          refused if any(refused) else ())
+                          refused if any(refused) else (), tuple(sorted(self.given_up)))
 
     def refused_by_all(self) -> dict[int, str]:
         """Nodes left to visit that every UGV in the mission now (present) refused, or can

@@ -107,6 +107,11 @@ class StepInputsRecord(msgspec.Struct):
     #: gateway.recordings.resume), by index in the field's boxes
     rows_done: Annotated[list[Annotated[int, msgspec.Meta(ge=0, le=MAX_NODE)]],
                          msgspec.Meta(max_length=MAX_ITEMS)] = []
+    #: per UGV, the nodes it refused to drive to (absent: none)
+    refused: Annotated[list[Annotated[list[Node], msgspec.Meta(max_length=MAX_ITEMS)]],
+                       msgspec.Meta(max_length=MAX_UGVS)] = []
+    #: nodes given up, blocked past ``gateway.blocked_timeout_s`` (absent: none)
+    given_up: Annotated[list[Node], msgspec.Meta(max_length=MAX_ITEMS)] = []
 
 
 class StepRecord(msgspec.Struct):
