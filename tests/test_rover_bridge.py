@@ -282,6 +282,46 @@ def test_a_hold_beside_the_node_stands_the_rover_there_still_on_its_node() -> No
 
 
 @pytest.mark.timeout(60)
+def test_a_stand_off_on_the_way_in_stops_the_rover_short_of_its_node() -> None:
+    """A stand-off hold that comes while the rover is still driving onto its node, the
+    stand-off on the edge it drives in on (the gateway's: the edge leading farthest from the
+    machinery, often the way the rover came): the rover stops there, short of the node,
+    instead of driving onto the node and back. On ArduRover SITL the way back took a stop,
+    a 180° pivot and the 0.15 m, over 3 s: the rover stood 0.1 m past its node toward the
+    tractor's lane, still pivoting when the tractor passed 0.90 m off."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, [], ["--speed-mps", "0.5", "--arrive-m", "0.25"])
+        bridge = procs[1]
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 20, interval=0.005), \
+            gw.last_state("ugv1")
+        n0 = len(gw.states("ugv1"))
+        y_then = float(FRAME.to_enu(gw.last_state("ugv1").lat, gw.last_state("ugv1").lon)[1])
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 2.85, hold=True))
+
+        def stopped_at() -> float | None:
+            st = gw.last_state("ugv1")
+            if st.status != "holding" or st.speed_mps > 0.02:
+                return None
+            return float(FRAME.to_enu(st.lat, st.lon)[1])
+        assert wait_for(lambda: (y := stopped_at()) is not None and abs(y - 2.85) < 0.03, 8), \
+            stopped_at()
+        ys = [float(FRAME.to_enu(st.lat, st.lon)[1]) for st in gw.states("ugv1")[n0:]]
+        assert y_then < 2.85 and max(ys) < 2.9, (y_then, max(ys))   # never onto the node
+        assert "short of node 5" in bridge.stderr_text(), bridge.stderr_text()[-1500:]
+        assert gw.last_state("ugv1").node == 5
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_a_turn_is_made_on_the_node_once_the_rover_has_stopped_there() -> None:
     """The node is reported at ``--arrive-m`` (1 m) before the rover is on it, and the gateway
     sends the next one at once. A 90° turn waits until the rover has stopped on the node: the

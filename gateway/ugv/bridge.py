@@ -988,10 +988,22 @@ class RoverBridge:
         off = math.hypot(hx - ex, hy - ey)
         standoff = self.opts.settle_m < off <= self.opts.arrive_m and \
             (self.turn_radius_m or 0.0) <= 0
-        if standoff and self._moving(msg):
-            # still coming to the node: it stops there first (its GUIDED target), then
-            # goes to the stand-off (_standoff_step). Sent at once, while it drove on at
-            # 0.5 m/s, ArduRover SITL kept to its line and never went to it
+        if standoff and self._moving(msg) and _on_the_way_in(x, y, ex, ey, hx, hy):
+            # still coming to the node along the edge the stand-off is on: it stops short
+            # of the node, there. Stopping on the node and going back took a stop, a 180°
+            # pivot and the 0.15 m (ArduRover SITL: over 3 s; it stopped 0.1 m past the
+            # node toward the tractor's lane and was still pivoting when the tractor
+            # passed, 0.90 m off)
+            if not self._goto(wp):
+                return False
+            self._standoff = True
+            self.counters["hold_standoff"] += 1
+            log.info("UGV %s: holds %.2f m short of node %d, away from the machinery",
+                     self.opts.ugv, off, wp.node)
+        elif standoff and self._moving(msg):
+            # still coming to the node from elsewhere: it stops there first (its GUIDED
+            # target), then goes to the stand-off (_standoff_step). Sent at once, while it
+            # drove on at 0.5 m/s, ArduRover SITL kept to its line and never went to it
             self._standoff_wait = (wp, time.monotonic())
             self.counters["hold_on_node"] += 1
         elif standoff or self._standoff:
@@ -1263,3 +1275,22 @@ class RoverBridge:
                 self._endpoint.close()
             if self.mav is not None:
                 self.mav.close()
+
+
+#: A stand-off is on the rover's way in when it lies within this angle of the line from the
+#: node back to the rover (the lattice edge it drives in on, give or take its cross-track
+#: error and the stand-off's own offset).
+_WAY_IN_DEG = 20.0
+
+
+def _on_the_way_in(x: float, y: float, ex: float, ey: float, hx: float, hy: float) -> bool:
+    """Whether the stand-off (hx, hy) of node (ex, ey) lies on the way in of a rover at
+    (x, y) driving onto the node: back from the node toward the rover, no farther than the
+    rover (local metres)."""
+    bx, by = x - ex, y - ey
+    sx, sy = hx - ex, hy - ey
+    b, h = math.hypot(bx, by), math.hypot(sx, sy)
+    if b <= 1e-6 or h <= 1e-6 or h > b:
+        return False
+    return (bx * sx + by * sy) / (b * h) >= math.cos(math.radians(_WAY_IN_DEG))
+
