@@ -322,6 +322,49 @@ def test_a_stand_off_on_the_way_in_stops_the_rover_short_of_its_node() -> None:
 
 
 @pytest.mark.timeout(60)
+def test_a_car_like_rover_stands_off_straight_on_past_its_node_and_stays_there() -> None:
+    """A car-like rover (turning radius 0.9 m) cannot drive 0.15 m aside, but a stand-off on
+    its own line, straight on past the node it drives onto, needs no turn: it stops there.
+    A hold on the node afterwards leaves it where it is (back onto the node would be a
+    reversal). Before, a car-like rover held on its node whatever the stand-off: PX4's, 0.21 m
+    short of it toward the tractor's lane, 0.79 m from the tractor."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(ep, ["--steering", "car"],
+                                  ["--turn-radius-m", "auto", "--speed-mps", "0.5",
+                                   "--arrive-m", "0.25"])
+        bridge = procs[1]
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        st0 = gw.last_state("ugv1")
+        h = math.radians(st0.heading_deg)            # straight ahead, 3 m
+        nx, ny = 3 * math.sin(h), 3 * math.cos(h)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, nx, ny))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 20, interval=0.005), \
+            gw.last_state("ugv1")
+        sx, sy = 3.15 * math.sin(h), 3.15 * math.cos(h)
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, sx, sy, hold=True))
+
+        def off(x_m: float, y_m: float) -> float:
+            st = gw.last_state("ugv1")
+            if st.status != "holding" or st.speed_mps > 0.02:
+                return math.inf
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return math.hypot(float(x) - x_m, float(y) - y_m)
+        assert wait_for(lambda: off(sx, sy) < 0.03, 8), off(sx, sy)
+        assert "past node 5" in bridge.stderr_text(), bridge.stderr_text()[-1500:]
+        gw.link.publish_waypoint("ugv1", _wp(3, 5, nx, ny, hold=True))    # the node again
+        time.sleep(1.5)
+        assert off(sx, sy) < 0.03 and gw.last_state("ugv1").node == 5
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_a_turn_is_made_on_the_node_once_the_rover_has_stopped_there() -> None:
     """The node is reported at ``--arrive-m`` (1 m) before the rover is on it, and the gateway
     sends the next one at once. A 90° turn waits until the rover has stopped on the node: the

@@ -986,30 +986,35 @@ class RoverBridge:
             return False
         hx, hy = self._xy(wp.lat, wp.lon)
         off = math.hypot(hx - ex, hy - ey)
-        standoff = self.opts.settle_m < off <= self.opts.arrive_m and \
-            (self.turn_radius_m or 0.0) <= 0
-        if standoff and self._moving(msg) and _on_the_way_in(x, y, ex, ey, hx, hy):
-            # still coming to the node along the edge the stand-off is on: it stops short
-            # of the node, there. Stopping on the node and going back took a stop, a 180°
-            # pivot and the 0.15 m (ArduRover SITL: over 3 s; it stopped 0.1 m past the
-            # node toward the tractor's lane and was still pivoting when the tractor
-            # passed, 0.90 m off)
+        aside = self.opts.settle_m < off <= self.opts.arrive_m
+        # on the rover's own line (short of the node or straight on past it): no turn, so a
+        # car-like rover stands off too
+        line = _on_its_line(x, y, ex, ey, hx, hy) if aside else None
+        standoff = aside and (line is not None or (self.turn_radius_m or 0.0) <= 0)
+        if standoff and line is not None and (self._moving(msg) or line == "past"):
+            # still coming to the node along the line the stand-off is on: it stops there,
+            # short of the node or straight on past it. Stopping on the node and going back
+            # took a stop, a 180° pivot and the 0.15 m (ArduRover SITL: over 3 s; it stopped
+            # 0.1 m past the node toward the tractor's lane and was still pivoting when the
+            # tractor passed, 0.90 m off); a car-like rover got no stand-off at all (PX4's
+            # settled 0.21 m short of its node, toward the lane: 0.79 m from the tractor)
             if not self._goto(wp):
                 return False
             self._standoff = True
             self.counters["hold_standoff"] += 1
-            log.info("UGV %s: holds %.2f m short of node %d, away from the machinery",
-                     self.opts.ugv, off, wp.node)
+            log.info("UGV %s: holds %.2f m %s node %d, away from the machinery",
+                     self.opts.ugv, off, "past" if line == "past" else "short of", wp.node)
         elif standoff and self._moving(msg):
             # still coming to the node from elsewhere: it stops there first (its GUIDED
             # target), then goes to the stand-off (_standoff_step). Sent at once, while it
             # drove on at 0.5 m/s, ArduRover SITL kept to its line and never went to it
             self._standoff_wait = (wp, time.monotonic())
             self.counters["hold_on_node"] += 1
-        elif standoff or self._standoff:
+        elif standoff or (self._standoff and (self.turn_radius_m or 0.0) <= 0):
             # a stand-off beside the node (docs/zenoh.md "Waypoint": the gateway holds a
             # rover back from machinery passing beside its node), or back onto the node
-            # from one; a car-like rover stays where it is (it cannot drive 0.15 m aside)
+            # from one; a car-like rover stays where it is (it cannot drive 0.15 m aside,
+            # nor back onto its node from a stand-off on its line)
             if not self._goto(wp if standoff else leg):
                 return False
             self._standoff = standoff
@@ -1277,20 +1282,26 @@ class RoverBridge:
                 self.mav.close()
 
 
-#: A stand-off is on the rover's way in when it lies within this angle of the line from the
-#: node back to the rover (the lattice edge it drives in on, give or take its cross-track
-#: error and the stand-off's own offset).
-_WAY_IN_DEG = 20.0
+#: A stand-off is on the rover's line when the line from the node to it is within this angle
+#: of the rover's line to the node (the lattice edge it drives in on, give or take its
+#: cross-track error).
+_ON_LINE_DEG = 20.0
 
 
-def _on_the_way_in(x: float, y: float, ex: float, ey: float, hx: float, hy: float) -> bool:
-    """Whether the stand-off (hx, hy) of node (ex, ey) lies on the way in of a rover at
-    (x, y) driving onto the node: back from the node toward the rover, no farther than the
-    rover (local metres)."""
-    bx, by = x - ex, y - ey
+def _on_its_line(x: float, y: float, ex: float, ey: float, hx: float, hy: float) -> str | None:
+    """Where the stand-off (hx, hy) of node (ex, ey) lies for a rover at (x, y) on its way
+    onto the node (local metres): ``"past"`` the node straight on, ``"short"`` of it (between
+    the rover and the node), or None (off to the side, behind the rover, or the rover too
+    near its node to tell its line: 5 cm)."""
+    dx, dy = ex - x, ey - y
     sx, sy = hx - ex, hy - ey
-    b, h = math.hypot(bx, by), math.hypot(sx, sy)
-    if b <= 1e-6 or h <= 1e-6 or h > b:
-        return False
-    return (bx * sx + by * sy) / (b * h) >= math.cos(math.radians(_WAY_IN_DEG))
-
+    b, h = math.hypot(dx, dy), math.hypot(sx, sy)
+    if b < 0.05 or h <= 1e-6:
+        return None
+    c = (dx * sx + dy * sy) / (b * h)
+    lim = math.cos(math.radians(_ON_LINE_DEG))
+    if c >= lim:
+        return "past"
+    if c <= -lim and h < b:
+        return "short"
+    return None
