@@ -87,7 +87,7 @@ _REBAL_SHARE = 0.1       # second round on solved lengths, and (the rest) the jo
 #: leave a UGV near its start (it would drive far for little)
 _CAP_SLACK = 0.2
 _CAP_CELLS = True         # the cells' routes count for the mission (else the splits only)
-_MINMAX_SHARE = 0.3
+_MINMAX_SHARE = 0.15
 _MINMAX_COEF = 10.0
 _SOFT_SLACK: float | None = 0.05
 _SOFT_COEF = 3.0
