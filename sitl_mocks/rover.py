@@ -33,7 +33,10 @@ GUIDED (as a ground station or an RC mode switch would).
 and custom modes as main mode << 16 | sub mode << 24; ``DO_SET_MODE`` takes the main mode in
 param2 and the sub mode in param3 (AUTO.LOITER = Hold, MANUAL); a guided ``MISSION_ITEM_INT``
 is answered ``MAV_MISSION_UNSUPPORTED``, as PX4 does; ``DO_REPOSITION`` drives it to the
-point (in AUTO.LOITER).
+point (in AUTO.LOITER). With ``--offboard`` it also takes OFFBOARD (main mode 6) and, in it,
+drives straight toward the point of each ``SET_POSITION_TARGET_GLOBAL_INT`` (as PX4's rover
+steers at its position setpoint), and stops at one that gives a velocity only (position
+ignored: the bridge's zero velocity); without, OFFBOARD is denied.
 """
 
 from __future__ import annotations
@@ -57,13 +60,14 @@ from planner.geo import LocalFrame  # noqa: E402
 __all__ = ["MockRover", "main", "GUIDED", "HOLD", "MANUAL"]
 
 GUIDED, HOLD, MANUAL, ACRO = 15, 4, 0, 1
+OFFBOARD = 106                   # the mock's own number for PX4's OFFBOARD (``--offboard``)
 _MODES = {GUIDED, HOLD, MANUAL, ACRO}
 # EKF_STATUS_REPORT flags: booting (constant-position mode) and using GPS (as ArduPilot SITL)
 _EKF_BOOTING, _EKF_GPS = 0xA7, 0x33F
 # SYS_STATUS sensors: GPS, AHRS, pre-arm check
 _SYS_GPS, _SYS_AHRS, _SYS_PREARM = 0x20, 0x200000, 0x10000000
 #: PX4 custom modes: main mode in bits 16-23, sub mode in bits 24-31.
-PX4_MANUAL, PX4_AUTO, PX4_AUTO_LOITER = 1, 4, 3
+PX4_MANUAL, PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD = 1, 4, 3, 6
 
 
 def px4_mode(main: int, sub: int = 0) -> int:
@@ -79,6 +83,8 @@ class MockRover:
                  boot_s: float = 1.0, refuse_arm: int = 0, steering: str = "skid",
                  heading_deg: float = 0.0) -> None:
         self.px4 = autopilot == "px4"
+        self.offboard = False                # PX4: OFFBOARD taken (``--offboard``)
+        self._sp: tuple[int, int] | None = None   # the last OFFBOARD setpoint (lat, lon e7)
         #: what PARAM_REQUEST_READ answers (ArduRover's names; ArduPilot's SITL defaults:
         #: rover-skid.parm drives its sides on outputs 1 and 3, rover.parm steers on 1 and
         #: throttles on 3, TURN_RADIUS 0.9 m in both)
@@ -200,6 +206,17 @@ class MockRover:
             else:
                 res = mv.MAV_MISSION_DENIED
             self.m.mission_ack_send(src[0], src[1], res, mv.MAV_MISSION_TYPE_MISSION)
+        elif t == "SET_POSITION_TARGET_GLOBAL_INT" and self.px4 and self.offboard \
+                and int(msg.type_mask) & 0x7 == 0x7:  # type: ignore[attr-defined]
+            self._sp = None                   # a velocity only (the bridge's zero): stop
+            if self.mode == OFFBOARD:
+                self.target = None
+        elif t == "SET_POSITION_TARGET_GLOBAL_INT" and self.px4 and self.offboard:
+            sp = (int(msg.lat_int), int(msg.lon_int))  # type: ignore[attr-defined]
+            if sp != self._sp:        # streamed at 10 Hz: a new point only when it moves
+                self._sp = sp
+                if self.mode == OFFBOARD:
+                    self._goto(sp[0] / 1e7, sp[1] / 1e7)
         elif t == "COMMAND_INT" and msg.command == mv.MAV_CMD_DO_REPOSITION:  # type: ignore[attr-defined]
             if not self.ekf_ok():
                 self.m.command_ack_send(mv.MAV_CMD_DO_REPOSITION, mv.MAV_RESULT_FAILED)
@@ -212,7 +229,7 @@ class MockRover:
     def _mode_request(self, mode: int) -> int:
         """Switch to ``mode`` if it may be; the COMMAND_ACK result."""
         mv = mavutil.mavlink
-        if mode not in _MODES:
+        if mode not in _MODES and not (mode == OFFBOARD and self.offboard):
             return int(mv.MAV_RESULT_DENIED)
         if mode == GUIDED and not self.ekf_ok():
             self._text(mv.MAV_SEVERITY_WARNING, "Mode change to GUIDED failed: requires "
@@ -228,6 +245,8 @@ class MockRover:
             return HOLD
         if main == PX4_MANUAL:
             return MANUAL
+        if main == PX4_OFFBOARD:
+            return OFFBOARD
         return -1
 
     def custom_mode(self) -> int:
@@ -237,12 +256,16 @@ class MockRover:
             return self.mode
         if self.mode in (MANUAL, ACRO):
             return px4_mode(PX4_MANUAL)
+        if self.mode == OFFBOARD:
+            return px4_mode(PX4_OFFBOARD)
         return px4_mode(PX4_AUTO, PX4_AUTO_LOITER)
 
     def _set_mode(self, mode: int) -> None:
         self.mode = mode
         if mode != GUIDED:
             self.target = None
+        if mode == OFFBOARD and self._sp is not None:   # PX4 wants the setpoint first
+            self._goto(self._sp[0] / 1e7, self._sp[1] / 1e7)
 
     def _goto(self, lat: float, lon: float) -> None:
         x, y = self.frame.to_enu(lat, lon)
@@ -255,7 +278,7 @@ class MockRover:
         if self._settle is not None and time.monotonic() >= self._settle[0]:
             _, self.x_m, self.y_m = self._settle
             self._settle = None
-        if self.mode != GUIDED or self.target is None or not self.armed:
+        if self.mode not in (GUIDED, OFFBOARD) or self.target is None or not self.armed:
             return
         dx, dy = self.target[0] - self.x_m, self.target[1] - self.y_m
         d = math.hypot(dx, dy)
@@ -360,11 +383,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--settle-short-m", type=float, default=0.0,
                    help="after reaching a target, settle this far back along the way (PX4's "
                         "rover: about 0.3 m)")
+    p.add_argument("--offboard", action="store_true",
+                   help="with --autopilot px4: take OFFBOARD and drive to its position "
+                        "setpoints (else OFFBOARD is denied: DO_REPOSITION)")
     a = p.parse_args(argv)
     lat, lon = (float(v) for v in a.start.split(","))
     rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
                       a.boot_s, a.refuse_arm, a.steering, a.heading_deg)
     rover.settle_short_m = max(a.settle_short_m, 0.0)
+    rover.offboard = a.offboard and rover.px4
     signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
     signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))
     signal.signal(signal.SIGTERM, lambda *_: rover.stop.set())

@@ -441,6 +441,96 @@ def test_a_rover_held_where_it_settled_off_its_node_turns_on_and_resends_keep_th
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize("carrot", [True, False], ids=["carrot", "node"])
+def test_px4_offboard_setpoint_leads_the_rover_back_onto_its_line(carrot: bool) -> None:
+    """PX4's rover steers straight at its OFFBOARD position setpoint (the mock with
+    ``--offboard`` does the same). Settled 0.35 m short of node 5 and turned toward node 6,
+    it drove the leg at a slant with the node as its setpoint, beside the lattice line for
+    metres (on the SIH Ackermann rover: across the line and 0.19 m into the row). The bridge
+    now streams a point ``carrot_m`` (1 m) ahead of the rover along the leg's line: the rover
+    is back on the line within about two metres. ``node``: the same with ``carrot_m`` 0 (the
+    behaviour before), to show what the test tells apart."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(
+            ep, ["--autopilot", "px4", "--offboard", "--settle-short-m", "0.35",
+                 "--speed-mps", "1"],
+            ["--speed-mps", "1", "--arrive-m", "0.25", *([] if carrot else ["--carrot-m", "0"])])
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        gw.link.publish_waypoint("ugv1", _wp(2, 5, 0.0, 3.0, hold=True))
+
+        def xy() -> tuple[float, float]:
+            st = gw.last_state("ugv1")
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return float(x), float(y)
+        assert wait_for(lambda: xy()[1] < 2.7 and gw.last_state("ugv1").speed_mps < 0.05,
+                        5), xy()                             # settled 0.35 m short
+        n0 = len(gw.states("ugv1"))
+        gw.link.publish_waypoint("ugv1", _wp(3, 6, 3.0, 3.0))   # 90° right, along y = 3
+        assert wait_for(lambda: gw.last_state("ugv1").node == 6, 15), gw.last_state("ugv1")
+        off = [abs(float(y) - 3.0) for s in gw.states("ugv1")[n0:]
+               for x, y in [FRAME.to_enu(s.lat, s.lon)] if 1.8 <= float(x) <= 2.2]
+        assert off, gw.states("ugv1")[n0:]
+        # the pursuit of a point 1 m ahead: 0.35 m e^-s, 0.06 m at 1.8 m along; at a slant
+        # from where it settled to the node: 0.09-0.14 m
+        if carrot:
+            assert max(off) <= 0.08, off
+        else:
+            assert min(off) > 0.08, off
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+def test_a_car_held_on_a_setpoint_it_has_overshot_stops_where_it_is() -> None:
+    """A car-like PX4 rover held on a point behind it (a stand-off it overshot at speed) was
+    kept on it: 12 s later PX4's Ackermann rover drove a loop back to it, through the row, to
+    0.47 m from the tractor passing its node. Now, held with the setpoint more than 90° off the
+    way it faces, the bridge streams a zero velocity instead (velocity-only type_mask), and
+    the rover stays where it stopped; a setpoint ahead, or a rover that turns on the spot,
+    keeps the point. The bridge's own setpoint stream, fed a position, without a link."""
+    from types import SimpleNamespace
+
+    from gateway.ugv.bridge import BridgeOptions, RoverBridge
+
+    b = RoverBridge(None, BridgeOptions("ugv1", "t1", f"udpin:127.0.0.1:{free_port()}"))  # type: ignore[arg-type]
+    link = b.mav
+    sent: list[tuple[int, int, int]] = []
+    b.mav = SimpleNamespace(target_component=1, close=lambda: None, mav=SimpleNamespace(
+        set_position_target_global_int_send=lambda *a: sent.append((a[4], a[5], a[6]))))
+    b._frame = FRAME
+    lat, lon = FRAME.to_geodetic(0.0, 3.3)              # 0.3 m past (0, 3), facing north
+    b._pos = SimpleNamespace(lat=int(round(float(lat) * 1e7)), lon=int(round(float(lon) * 1e7)),
+                             hdg=0, vx=0, vy=0)
+
+    def point(y_m: float) -> tuple[int, int]:
+        la, lo = FRAME.to_geodetic(0.0, y_m)
+        return int(round(float(la) * 1e7)), int(round(float(lo) * 1e7))
+
+    def stream(sp: tuple[int, int], radius: float, holding: bool = True) -> int:
+        sent.clear()
+        b._sp, b._stop_sp, b.holding, b.turn_radius_m, b._next_sp = sp, False, holding, radius, 0.0
+        b._send_setpoint()
+        return sent[-1][0]
+    assert stream(point(3.15), 0.56) == 0x0DC7 and b._sp is None      # behind: stop
+    assert b.counters["hold_passed_setpoint"] == 1
+    b._next_sp = 0.0
+    b._send_setpoint()
+    assert sent[-1][0] == 0x0DC7                                      # and stays stopped
+    assert stream(point(3.6), 0.56) == 0x0DF8                         # ahead: the point
+    assert stream(point(3.15), 0.0) == 0x0DF8                         # turns on the spot
+    assert stream(point(3.15), 0.56, holding=False) == 0x0DF8         # driving, not held
+    assert stream(point(3.28), 0.56) == 0x0DF8                        # within settle_m
+    link.close()
+
+
+@pytest.mark.timeout(60)
 def test_refused_arm_is_shown_with_the_autopilots_reason_and_retried_with_backoff() -> None:
     """The mock refuses two ARMs (``PreArm: Hardware safety switch``): each refusal reaches
     the gateway as the UGV's reason while it is ``starting``, and the third try arms it."""

@@ -54,6 +54,33 @@ def test_figures_of_a_known_drive(tmp_path: Path) -> None:
     assert [s for _t, s in t.modes["ugv1"]] == ["idle", "driving", "idle"]
 
 
+def test_positions_before_bring_up_and_standing_are_no_driving(tmp_path: Path) -> None:
+    """A rover that reports itself inside a box while its bridge still brings it up
+    (``starting``: disarmed, its EKF settling; PX4's SIH rover did, 0.34 m into a row for 9 s)
+    has not driven there, nor one held still whose estimate wanders 2-4 cm a state (its
+    reported speed lingering at 0.1 m/s): metres driven and over the plants count from its
+    first state after bring-up, and steps while it moves. Its nearest approach to the nodes
+    counts every state."""
+    f = grid_field(1, 1, 10, 2, 1)
+    rec = Recorder.open(tmp_path, {"field_id": "t", "ugvs": "ugv1"}, start_t_ns=T0)
+    path = [(-4.7, -0.7, "starting"), (-4.6, -0.7, "starting"), (-4.7, -0.6, "starting"),
+            (-5, -1, "idle"), (0, -1, "driving"), (0, -0.5, "driving"),
+            (0.02, -0.48, "holding"), (0.0, -0.52, "holding"), (0.03, -0.49, "holding")]
+    speed = {"driving": 1.0, "holding": 0.1}
+    for i, (x, y, status) in enumerate(path):
+        lat, lon = f.frame.to_geodetic(float(x), float(y))
+        st = {"t_ns": T0 + i * S, "lat": float(lat), "lon": float(lon), "heading_deg": 90.0,
+              "speed_mps": speed.get(status, 0.0), "node": None, "status": status}
+        rec.write_zenoh("in", state_key("t", "ugv1"), json.dumps(st).encode(), T0 + i * S)
+    rec.close()
+    t = tracking(Path(rec.path), f)
+    stop = 0.02 * 2 ** 0.5                    # the step from driving into the hold counts
+    assert t.driven_m == pytest.approx(5.5 + stop, abs=1e-3)   # from (-5, -1) on
+    assert t.over_m == pytest.approx(0.4 + stop, abs=1e-3)     # the step in, not the jitter
+    assert t.states == {"ugv1": 9}
+    assert t.reached(0.5) == 1                                  # (-5, -1), by the idle state
+
+
 def test_no_states_no_figures(tmp_path: Path) -> None:
     f = grid_field(1, 1)
     rec = Recorder.open(tmp_path, {"field_id": "t"}, start_t_ns=T0)

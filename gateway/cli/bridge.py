@@ -75,6 +75,10 @@ def add_parser(subparsers: Any) -> None:
                         "in the UGV's state")
     p.add_argument("--lane-half-width-m", type=float, default=0.5,
                    help="room each side of a lattice line before the plants (m; 0.5)")
+    p.add_argument("--carrot-m", type=float, default=1.0,
+                   help="PX4 in OFFBOARD: stream a setpoint this far ahead of the rover along "
+                        "its leg's lattice line, not the node, so that it steers back onto the "
+                        "line (m; 1; 0: the node)")
     add_zenoh_flags(p)
     p.set_defaults(func=run)
 
@@ -109,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
     auto = args.turn_radius_m == "auto"
     radius = 0.0 if auto else float(args.turn_radius_m)
     for flag, v in (("--turn-radius-m", radius),
-                    ("--lane-half-width-m", args.lane_half_width_m)):
+                    ("--lane-half-width-m", args.lane_half_width_m),
+                    ("--carrot-m", args.carrot_m)):
         if not (0 <= v < 100):
             raise UsageError(f"{flag} must be 0..100, not {v}")
     if not (0 <= args.speed_mps <= 50):
@@ -121,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
                          ready_timeout_s=args.ready_timeout_s, speed_mps=args.speed_mps,
                          backoff_s=args.backoff_s, backoff_max_s=args.backoff_max_s,
                          state_hz=args.state_hz, turn_radius_m=radius, turn_radius_auto=auto,
-                         lane_half_width_m=args.lane_half_width_m)
+                         lane_half_width_m=args.lane_half_width_m, carrot_m=args.carrot_m)
     settings = zenoh_settings_from_args(args)
     warning = exposure_warning(settings)
     if warning:

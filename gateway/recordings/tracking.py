@@ -8,7 +8,12 @@ issue #15 figures ask (docs/rover-bridge.md, "The demo on SITL"):
 - each node's nearest approach by any UGV's own position (a node "reached within 1 m");
 - metres driven over the plants: the UGVs' paths inside the row boxes, deeper than
   ``inset_m`` (the lattice lines along the rows are the boxes' own long sides, so a UGV that
-  drives them exactly is on the edge, not over the plants);
+  drives them exactly is on the edge, not over the plants), and metres driven: both while
+  moving (the reported ground speed above ``moving_mps`` at either end of a step) and from a
+  UGV's first state after its bring-up (``connecting``, ``starting``). A rover standing still
+  is not driving: its autopilot's position estimate wanders about it (PX4's SIH rover, held,
+  0.1 m about for a minute, its reported speed lingering at 0.1-0.3 m/s, 0.02 m a state:
+  metres of "path"; before bring-up it reported itself 0.34 m into a row box for 9 s);
 - cross-track error while moving: the distance to the nearest lattice line (a line of nodes
   of equal x or equal y in the field's frame: meaningful on fields whose rows run east, as
   the demo's and the grid fields do);
@@ -39,6 +44,8 @@ __all__ = ["Tracking", "tracking", "INSET_M", "MOVING_MPS"]
 INSET_M = 0.1
 #: moving: the UGV's own reported ground speed above this (m/s)
 MOVING_MPS = 0.3
+#: a UGV's statuses while its bridge brings the autopilot up (not yet driving)
+_BRINGUP = frozenset({"connecting", "starting"})
 #: a gap of more than this between two track reports: the machine's position is unknown
 _TRACK_GAP_NS = 2_000_000_000
 
@@ -92,7 +99,8 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
     inset_m : float
         Depth inside a row box from which a position is over the plants.
     moving_mps : float
-        States faster than this count for the cross-track error.
+        States faster than this count for the cross-track error, and a step between two
+        states for metres driven (and over the plants) when either is.
 
     Returns
     -------
@@ -104,6 +112,7 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
     rec = open_recording(rec_path)
     tracks: dict[int, tuple[list[int], list[tuple[float, float]]]] = {}
     paths: dict[str, list[tuple[int, float, float, float]]] = {}
+    up: dict[str, int] = {}                  # per UGV: states before its bring-up ended
     modes: dict[str, list[tuple[int, str]]] = {}
     skipped = 0
     try:
@@ -128,8 +137,10 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
                 if lat == 0.0 and lon == 0.0:
                     continue                      # no fix yet
                 x, y = (float(v) for v in f.frame.to_enu(lat, lon))
-                paths.setdefault(ugv, []).append((t_ns, x, y,
-                                                  float(d.get("speed_mps") or 0.0)))
+                pts = paths.setdefault(ugv, [])
+                if ugv not in up and status not in _BRINGUP:
+                    up[ugv] = len(pts)
+                pts.append((t_ns, x, y, float(d.get("speed_mps") or 0.0)))
             except (ValueError, TypeError, KeyError, AttributeError):
                 skipped += 1
     finally:
@@ -145,11 +156,15 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
         d2 = np.hypot(f.xy_m[:, None, 0] - p[None, :, 0], f.xy_m[:, None, 1] - p[None, :, 1])
         nearest = np.minimum(nearest, d2.min(axis=1))
         over_by[ugv] = 0.0
-        if len(p) >= 2:
-            line = LineString(p)
-            driven_m += line.length
-            over_by[ugv] = float(line.intersection(plants).length)
-            over_m += over_by[ugv]
+        k0 = up.get(ugv, len(p))
+        speed = np.array([sp for _t, _x, _y, sp in pts])
+        for i in range(k0, len(p) - 1):
+            if max(speed[i], speed[i + 1]) <= moving_mps:
+                continue                  # standing: its estimate wanders, it does not drive
+            seg = LineString(p[i:i + 2])
+            driven_m += seg.length
+            over_by[ugv] += float(seg.intersection(plants).length)
+        over_m += over_by[ugv]
         for t, x, y, v in pts:
             if v > moving_mps:
                 xte.append(min(float(np.abs(xs_lat - x).min()), float(np.abs(ys_lat - y).min())))

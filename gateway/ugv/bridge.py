@@ -81,6 +81,8 @@ PX4_OFFBOARD = (6, 0)
 _SETPOINT_HZ = 10.0
 #: type_mask: position only (velocity, acceleration, yaw and yaw rate ignored)
 _POSITION_ONLY = 0x0DF8
+#: type_mask: velocity only (a zero velocity: stop where it is)
+_VELOCITY_ONLY = 0x0DC7
 CONNECTING, STARTING, READY, MANUAL = "connecting", "starting", "ready", "manual"
 _ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 #: Streams asked for at bring-up (message id -> Hz of the autopilot's clock).
@@ -142,6 +144,11 @@ class BridgeOptions:
     #: line there, not at the far node (0: straight to the node)
     lead_in_m: float = 0.5
     corner_deg: float = 20.0
+    #: PX4 in OFFBOARD: the setpoint streamed is a point this far ahead of the rover along
+    #: the leg's lattice line (the node once that is nearer), not the node: PX4 steers
+    #: straight at its setpoint, so a leg started 0.1-0.15 m off the line drove at a slant
+    #: and crossed it, into the row (0: the node)
+    carrot_m: float = 1.0
 
 
 class RoverBridge:
@@ -189,7 +196,13 @@ class RoverBridge:
         self.px4_offboard: bool | None = None   # PX4 took OFFBOARD (None: not tried yet)
         self._px4_mode: int | None = None       # PX4: the custom_mode the bridge last set
         self._sp: tuple[int, int] | None = None  # PX4 OFFBOARD: the setpoint streamed
+        #: PX4 OFFBOARD: the leg's line (its setpoint, start x, y, end x, y) for ``carrot_m``
+        self._line: tuple[tuple[int, int], float, float, float, float] | None = None
+        #: the last leg driven (a hold does not forget it), or the first hold: the start node
+        self._from: Waypoint | None = None
         self._next_sp = 0.0
+        self._stop_sp = False                  # PX4 OFFBOARD: streaming a zero velocity
+        #: (a car-like rover held on a setpoint it has overshot: ``_passed``)
         self.autopilot = -1
         self.health = Health()
         self.phase = CONNECTING
@@ -305,14 +318,79 @@ class RoverBridge:
         (PX4 would leave OFFBOARD after ``COM_OF_LOSS_T`` without one: its offboard-loss
         failsafe, which the bridge then reports as a takeover)."""
         now = time.monotonic()
-        if self._sp is None or now < self._next_sp or self.mav is None or self._link_dead:
+        if (self._sp is None and not self._stop_sp) or now < self._next_sp or self.mav is None \
+                or self._link_dead:
             return
         self._next_sp = max(self._next_sp + 1.0 / _SETPOINT_HZ, now)
         mv = mavutil.mavlink
-        lat_i, lon_i = self._sp
+        if self._sp is not None and self.holding and self._passed(self._sp):
+            # a car-like rover held on a point it has overshot: it stops where it is. Kept on
+            # the point, PX4's Ackermann rover drove a loop back to it 12 s later, through
+            # the row and to 0.47 m from the tractor passing its node
+            self._sp, self._stop_sp = None, True
+            self.counters["hold_passed_setpoint"] += 1
+        if self._sp is None:                 # held past its setpoint: stop, and stay stopped
+            self._send("setpoint", lambda: self.mav.mav.set_position_target_global_int_send(
+                0, self._sysid, self.mav.target_component, mv.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                _VELOCITY_ONLY, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
+            return
+        lat_i, lon_i = self._carrot() or self._sp
         self._send("setpoint", lambda: self.mav.mav.set_position_target_global_int_send(
             0, self._sysid, self.mav.target_component, mv.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
             _POSITION_ONLY, lat_i, lon_i, 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def _passed(self, sp: tuple[int, int]) -> bool:
+        """A car-like rover (a turning radius) has the setpoint ``sp`` behind it: more than
+        90° off the way it faces and more than ``settle_m`` away."""
+        msg = self._pos
+        if (self.turn_radius_m or 0.0) <= 0 or msg is None or self._frame is None \
+                or msg.hdg == 65535:
+            return False
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        tx, ty = self._xy(sp[0] / 1e7, sp[1] / 1e7)
+        if math.hypot(tx - x, ty - y) <= self.opts.settle_m:
+            return False
+        off = (math.degrees(math.atan2(tx - x, ty - y)) - msg.hdg / 100.0 + 180.0) % 360.0
+        return abs(off - 180.0) > 90.0
+
+    def _carrot(self) -> tuple[int, int] | None:
+        """The setpoint ``carrot_m`` ahead of the rover's projection on its leg's lattice
+        line, or None (the node itself: no line, the node nearer, the rover more than
+        ``lane_half_width_m`` off the line)."""
+        line, msg = self._line, self._pos
+        if line is None or line[0] != self._sp or msg is None or self._frame is None \
+                or self.opts.carrot_m <= 0:
+            return None
+        _sp, ax, ay, bx, by = line
+        L = math.hypot(bx - ax, by - ay)
+        if L < 1e-3:
+            return None
+        ux, uy = (bx - ax) / L, (by - ay) / L
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        along = (x - ax) * ux + (y - ay) * uy
+        if along < 0.0 or abs((x - ax) * uy - (y - ay) * ux) > self.opts.lane_half_width_m:
+            return None
+        t = along + self.opts.carrot_m
+        if t >= L:
+            return None
+        lat, lon = self._frame.to_geodetic(ax + ux * t, ay + uy * t)
+        self.counters["carrot_setpoints"] += 1
+        return int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7))
+
+    def _leg_line(self, wp: Waypoint) -> tuple[tuple[int, int], float, float, float,
+                                               float] | None:
+        """PX4 in OFFBOARD: the lattice line of the leg to ``wp`` for :meth:`_carrot`, from
+        the node of the last leg driven (held there or not) when the rover is within
+        ``lane_half_width_m`` of it; else None (the setpoint is the node)."""
+        prev, msg = self._from, self._pos
+        if not self.px4 or self._sp is None or prev is None or msg is None \
+                or self._frame is None or self.opts.carrot_m <= 0:
+            return None
+        ax, ay = self._xy(prev.lat, prev.lon)
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        if math.hypot(x - ax, y - ay) > self.opts.lane_half_width_m:
+            return None
+        return (self._sp, ax, ay, *self._xy(wp.lat, wp.lon))
 
     def _recv(self, timeout_s: float) -> Any:
         if self.mav is None or self._link_dead:
@@ -489,6 +567,7 @@ class RoverBridge:
         self.unavailable = False
         self.target, self.node, self.holding = None, None, False
         self._sp = self._px4_mode = None
+        self._stop_sp = False
         self._takeover = None
         with self._wps.mutex:
             self._wps.queue.clear()
@@ -565,7 +644,7 @@ class RoverBridge:
         log.warning("UGV %s: %s: dropping the UGV's token", self.opts.ugv, why)
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
         self._retry = self._corner = self._leg = self._lead = None
-        self._standoff, self._standoff_wait = False, None
+        self._standoff, self._standoff_wait, self._stop_sp = False, None, False
         self._bringup_t = time.monotonic()      # the ready timeout counts again
         self.unavailable = False
         self._set_phase(CONNECTING, why)
@@ -653,7 +732,7 @@ class RoverBridge:
         self.ready_s = now - self._bringup_t
         self.holding, self.target, self.node = False, None, None
         self._sp, self._retry, self._corner, self._leg = None, None, None, None
-        self._standoff, self._standoff_wait = False, None
+        self._standoff, self._standoff_wait, self._stop_sp = False, None, False
         self._lead = None
         self._px4_mode = self.mode if self.px4 and self._known() else None
         self._takeover = None
@@ -678,7 +757,7 @@ class RoverBridge:
         self.counters["taken_over"] += 1
         self.target, self.holding, self._sp, self._px4_mode = None, False, None, None
         self._retry = self._corner = self._leg = self._lead = None
-        self._standoff, self._standoff_wait = False, None
+        self._standoff, self._standoff_wait, self._stop_sp = False, None, False
         with self._wps.mutex:
             self._wps.queue.clear()
         self._set_phase(MANUAL, why)
@@ -838,7 +917,7 @@ class RoverBridge:
         ``DO_SET_MODE`` OFFBOARD when not in it yet). True: driving; False: this autopilot
         has no OFFBOARD for the bridge (denied or unsupported: DO_REPOSITION from now on);
         None: refused for now (the waypoint is not driven)."""
-        self._sp = (lat_i, lon_i)
+        self._sp, self._stop_sp = (lat_i, lon_i), False
         if self._px4_mode == self.mode and self.mode == (PX4_OFFBOARD[0] << 16):
             return True
         self._next_sp = 0.0
@@ -898,6 +977,8 @@ class RoverBridge:
         return self._until_ack(send_item, ack_item, "mission_item")[0]
 
     def _hold(self) -> None:
+        """Stop where it is: HOLD (PX4: AUTO.LOITER)."""
+        self._stop_sp = False
         ok, _ = self._set_mode(*PX4_HOLD) if self.px4 else self._set_mode(HOLD)
         if ok:
             self.holding, self.target, self._sp = True, None, None
@@ -954,8 +1035,14 @@ class RoverBridge:
             # at the node (arrive_m 0.25) and held, its next turn waited for ever (the PX4
             # mixed-fleet demo: on the tractor's lane, 0.04 m from the tractor)
             return True
-        turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - math.atan2(ex - x, ey - y))
-                    + 180.0) % 360.0 - 180.0)
+        if left <= self.opts.arrive_m and msg.hdg != 65535:
+            # at the node already: the way it faces, not the way to the node (a rover 0.13 m
+            # beside it, straight on to the next, read as a 65° turn: PX4's Ackermann rover,
+            # held to its node as the setpoint meanwhile, backed 0.5 m into the row to reach it)
+            came = math.radians(msg.hdg / 100.0)
+        else:
+            came = math.atan2(ex - x, ey - y)
+        turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - came) + 180.0) % 360.0 - 180.0)
         return turn <= self.opts.corner_deg or turn >= 180.0 - self.opts.corner_deg
 
     def _settle(self, wp: Waypoint) -> bool:
@@ -1135,6 +1222,8 @@ class RoverBridge:
     def _apply(self, wp: Waypoint) -> None:
         self._standoff_wait = None           # whatever comes next supersedes it
         if wp.hold:
+            if self._from is None:
+                self._from = wp              # before any leg: the start node (its line's end)
             self._corner = None
             if not self._settle(wp):
                 self._hold()
@@ -1180,6 +1269,8 @@ class RoverBridge:
             return
         self._retry = None
         self.counters["waypoints_driven"] += 1
+        self._line = self._leg_line(wp)
+        self._from = wp
         self.holding, self.target, self.node, self._leg = False, wp, None, wp
         self._standoff = False
         self._lead = (lead, wp) if lead is not None else None
