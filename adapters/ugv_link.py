@@ -602,6 +602,13 @@ class UgvLink:
                 doc = dict(doc)
                 doc.setdefault("t_ns", self._clock())
                 payload = encode_status(doc)
+            except concurrent.futures.TimeoutError:
+                # (its str is empty: the log said "status handler failed: " and nothing more)
+                why = f"the gateway's loop did not answer within {_STATUS_TIMEOUT_S:g} s"
+                self._counters.add("status_timeouts")
+                log.warning("status query not answered: %s", why)
+                query.reply_err(f"status unavailable: {why}".encode())
+                return
             except Exception as e:  # the handler's failure must not kill zenoh's thread
                 log.warning("status handler failed: %s", e)
                 query.reply_err(f"status unavailable: {e}".encode())

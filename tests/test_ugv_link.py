@@ -226,6 +226,36 @@ def test_freeze_switch_stops_in_process() -> None:
 
 
 @pytest.mark.timeout(60)
+def test_a_status_query_the_loop_does_not_answer_says_why(caplog: pytest.LogCaptureFixture) -> None:
+    """A status handler the gateway's loop does not run within 1 s (the loop busy: seen on the
+    three-PX4 demo with the machine loaded) gets an error reply that says so, a counted
+    timeout and a log line with the reason; it was ``status handler failed: `` and nothing
+    more (the timeout's text is empty)."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    other = open_session({"mode": "peer", "connect": [ep]})
+    try:
+        def busy() -> dict[str, object]:
+            time.sleep(1.5)                 # on the loop: it answers too late
+            return {"progress": {}}
+        gw.link.serve_status(busy)
+        replies: list[object] = []
+        deadline = time.monotonic() + 10
+        with caplog.at_level("WARNING", logger="adapters.ugv_link"):
+            while not replies and time.monotonic() < deadline:   # the peers find each other
+                replies = list(other.get(status_key(FIELD_ID), timeout=5))
+        assert len(replies) == 1 and replies[0].err is not None, replies  # type: ignore[attr-defined]
+        why = replies[0].err.payload.to_bytes().decode()  # type: ignore[attr-defined]
+        assert why == "status unavailable: the gateway's loop did not answer within 1 s", why
+        assert gw.link.counters.get("status_timeouts", 0) >= 1, gw.link.counters
+        assert any("status query not answered: the gateway's loop did not answer within 1 s"
+                   in r.getMessage() for r in caplog.records), caplog.text
+    finally:
+        other.close()
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 def test_status_queryable_and_rejections_counted() -> None:
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
