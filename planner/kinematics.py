@@ -21,10 +21,15 @@ import numpy as np
 
 from planner.field import Field
 
-__all__ = ["turn_room_m", "turn_fits", "reachable"]
+__all__ = ["turn_deg", "turn_room_m", "turn_fits", "reachable"]
 
 
-def _turn_deg(heading_in_deg: float, heading_out_deg: float) -> float:
+def turn_deg(heading_in_deg: float, heading_out_deg: float) -> float:
+    """The turn from one heading to another, 0-180° either way (degrees clockwise from north).
+
+    >>> turn_deg(350.0, 20.0), turn_deg(0.0, 270.0)
+    (30.0, 90.0)
+    """
     return abs((heading_out_deg - heading_in_deg + 180.0) % 360.0 - 180.0)
 
 
@@ -50,7 +55,7 @@ def turn_fits(turn_radius_m: float, lane_half_width_m: float, heading_in_deg: fl
               heading_out_deg: float) -> bool:
     """Can a vehicle of minimum turning radius ``turn_radius_m`` (0: on the spot) turn from
     ``heading_in_deg`` to ``heading_out_deg`` (degrees, either convention) inside the lane?"""
-    return turn_room_m(turn_radius_m, _turn_deg(heading_in_deg, heading_out_deg)) \
+    return turn_room_m(turn_radius_m, turn_deg(heading_in_deg, heading_out_deg)) \
         <= lane_half_width_m + 1e-9
 
 

@@ -32,7 +32,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from planner.kinematics import turn_room_m
+from planner.kinematics import turn_deg, turn_room_m
 
 __all__ = ["Health", "mode_name", "takeover_reason", "turn_refusal", "ardurover_turn_radius",
            "SKID_FUNCTIONS", "ARDUROVER_MODES", "GUIDED", "HOLD",
@@ -266,7 +266,7 @@ def turn_refusal(turn_radius_m: float, lane_half_width_m: float, heading_in_deg:
     """
     if turn_radius_m <= 0:
         return None
-    theta = abs((heading_out_deg - heading_in_deg + 180.0) % 360.0 - 180.0)
+    theta = turn_deg(heading_in_deg, heading_out_deg)
     need = turn_room_m(turn_radius_m, theta)
     if need <= lane_half_width_m + 1e-9:
         return None

@@ -59,6 +59,7 @@ from adapters.errors import TransportError  # noqa: E402
 from adapters.ugv_link import UgvEndpoint  # noqa: E402
 from adapters.zenoh_payloads import UgvState, Waypoint  # noqa: E402
 from planner.geo import LocalFrame  # noqa: E402
+from planner.kinematics import turn_deg  # noqa: E402
 
 from .autopilot import (  # noqa: E402
     GUIDED,
@@ -350,8 +351,7 @@ class RoverBridge:
         tx, ty = self._xy(sp[0] / 1e7, sp[1] / 1e7)
         if math.hypot(tx - x, ty - y) <= self.opts.settle_m:
             return False
-        off = (math.degrees(math.atan2(tx - x, ty - y)) - msg.hdg / 100.0 + 180.0) % 360.0
-        return abs(off - 180.0) > 90.0
+        return turn_deg(msg.hdg / 100.0, math.degrees(math.atan2(tx - x, ty - y))) > 90.0
 
     def _carrot(self) -> tuple[int, int] | None:
         """The setpoint ``carrot_m`` ahead of the rover's projection on its leg's lattice
@@ -1039,10 +1039,10 @@ class RoverBridge:
             # at the node already: the way it faces, not the way to the node (a rover 0.13 m
             # beside it, straight on to the next, read as a 65° turn: PX4's Ackermann rover,
             # held to its node as the setpoint meanwhile, backed 0.5 m into the row to reach it)
-            came = math.radians(msg.hdg / 100.0)
+            came = msg.hdg / 100.0
         else:
-            came = math.atan2(ex - x, ey - y)
-        turn = abs((math.degrees(math.atan2(tx - ex, ty - ey) - came) + 180.0) % 360.0 - 180.0)
+            came = math.degrees(math.atan2(ex - x, ey - y))
+        turn = turn_deg(came, math.degrees(math.atan2(tx - ex, ty - ey)))
         return turn <= self.opts.corner_deg or turn >= 180.0 - self.opts.corner_deg
 
     def _settle(self, wp: Waypoint) -> bool:
