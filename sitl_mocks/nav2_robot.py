@@ -61,6 +61,17 @@ from adapters.ros2_wire import (
 from planner.geo import LocalFrame
 from sitl_mocks.ugv import Unicycle
 
+_OUT = threading.Lock()
+
+
+def _say(line: str) -> None:
+    """One stdout line, whole: the zenoh callbacks print from several threads, and two
+    ``print`` calls interleaved ("REJECT a ...REJECT b ...", then two newlines: a test waiting
+    for the second line never saw it)."""
+    with _OUT:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
 __all__ = ["main", "FakeNav2Robot"]
 
 
@@ -121,7 +132,7 @@ class FakeNav2Robot:
 
     @staticmethod
     def _reject(reason: str, detail: str) -> None:
-        print(f"REJECT {reason} {detail}", flush=True)
+        _say(f"REJECT {reason} {detail}")
 
     def _on_any_goal(self, sample: zenoh.Sample) -> None:
         """What rmw_zenoh's exact-key subscriber never receives: say why."""
@@ -159,7 +170,7 @@ class FakeNav2Robot:
             self.model.target = None if math.hypot(goal.x_m - here[0], goal.y_m - here[1]) < 1e-3 \
                 else (goal.x_m, goal.y_m)
             self.goal_yaw = goal.yaw_rad
-        print(f"GOAL {att.seq} {att.t_ns} {rx_ns} {goal.x_m:.3f} {goal.y_m:.3f}", flush=True)
+        _say(f"GOAL {att.seq} {att.t_ns} {rx_ns} {goal.x_m:.3f} {goal.y_m:.3f}")
 
     def _put(self, pub: zenoh.Publisher, eid: int, payload: bytes, t_ns: int) -> None:
         self._seq[eid] += 1
@@ -233,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           args.stop_odom_after)
     signal.signal(signal.SIGTERM, lambda *_: robot.stop())
     signal.signal(signal.SIGINT, lambda *_: robot.stop())
-    print(f"READY nav2 {robot.ns}", flush=True)
+    _say(f"READY nav2 {robot.ns}")
     try:
         robot.run()
     finally:
