@@ -64,7 +64,15 @@ from scipy.sparse.csgraph import dijkstra
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult, out_of_reach
 from planner.model import Params
-from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
+from planner.routes import (
+    FAR_FACTOR,
+    RoutePlan,
+    detour_wait,
+    follow,
+    open_blocked,
+    staging,
+    work_nodes,
+)
 from planner.safety import make_way, plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.turns import TurnGraph
@@ -933,13 +941,20 @@ class FastPlanner:
                         return False, None
                     return staging(f, w.arrival_s, w.danger, here, v, hop, w.parked)
 
+                def wait(v: int, here: int = here,
+                         hops: dict[int, tuple[int | None, float]] = hops) -> bool:
+                    if v in state.given_up:
+                        return False
+                    return detour_wait(f, w.arrival_s, w.danger, here, v, hops[v][1], scale,
+                                       w.parked)
+
                 seen = visited
                 if state.refused[k]:            # its refused nodes are not its work
                     seen = visited.copy()
                     seen[list(state.refused[k])] = True
                 mv, target, bl, left = follow(routes.routes[k], routes.coverage, here,
                                               seen, rows_done, box_of, w.danger,
-                                              direct_ok, hop, stage)
+                                              direct_ok, hop, stage, wait)
                 blocked.update(bl)
                 if bl:
                     far = True          # work pushed back: a new order may do better

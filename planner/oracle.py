@@ -61,7 +61,15 @@ import numpy as np
 from planner.field import Field
 from planner.fleet import Decision, FleetState, Reason, StepResult, out_of_reach
 from planner.model import Params
-from planner.routes import FAR_FACTOR, RoutePlan, follow, open_blocked, staging, work_nodes
+from planner.routes import (
+    FAR_FACTOR,
+    RoutePlan,
+    detour_wait,
+    follow,
+    open_blocked,
+    staging,
+    work_nodes,
+)
 from planner.safety import make_way, plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.weights import EdgeWeights
@@ -301,11 +309,16 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
                     return False, None
                 return staging(f, w.arrival_s, w.danger, here, v, route_hop)
 
+            def wait(v: int, here: int = here, hops: dict[int, float] = hops) -> bool:
+                if v in state.given_up:
+                    return False
+                return detour_wait(f, w.arrival_s, w.danger, here, v, hops[v], scale)
+
             seen = visited.copy()
             seen[list(state.refused[k])] = True     # its refused nodes are not its work
             mv, target, bl, left = follow(routes.routes[k], routes.coverage, here, seen,
                                           rows_done, box_of, w.danger, direct_ok, route_hop,
-                                          stage)
+                                          stage, wait)
             blocked.update(bl)
             far |= bool(bl)
             stuck = [v for v, c in bl.items() if c == "no safe path"]

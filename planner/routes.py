@@ -63,7 +63,7 @@ from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
 
 __all__ = ["RoutePlan", "plan_routes", "follow", "COVERAGES", "route_cost", "check_plan",
-           "FAR_FACTOR", "pending_items", "staging", "open_blocked", "work_nodes"]
+           "FAR_FACTOR", "pending_items", "staging", "detour_wait", "open_blocked", "work_nodes"]
 
 COVERAGES = ("nodes", "rows")
 _SCALE = 1000.0          # OR-tools integer arc costs: millimetres
@@ -1425,7 +1425,8 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
            rows_done: frozenset[int] | set[int], box_of: Callable[[int, int], int],
            danger: np.ndarray, direct: Callable[[int], bool],
            hop: Callable[[int], int | None],
-           stage: Callable[[int], tuple[bool, int | None]] | None = None
+           stage: Callable[[int], tuple[bool, int | None]] | None = None,
+           wait: Callable[[int], bool] | None = None
            ) -> tuple[int | None, int | None, dict[int, str], bool]:
     """The route-following rule for one UGV (shared by the fast planner and the oracle).
 
@@ -1447,6 +1448,10 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
         when a machine only passes it (:func:`staging`): wait next to it (move None) or go
         there, instead of pushing it back and driving off to a later item, then back again
         when the machine has passed (the demo's oscillation between two lane targets).
+    wait : ``wait(v) -> bool``, optional (nodes coverage): for the *first* item left, after
+        a safe path to it was found: True when that path is a long detour round a moving
+        machine (:func:`detour_wait`): hold where it is (reported blocked by "machinery")
+        rather than drive off round it and back when the machine has gone by.
 
     Returns
     -------
@@ -1472,6 +1477,9 @@ def follow(route: Sequence[int], coverage: str, here: int, visited: np.ndarray,
                 continue
             u = hop(v)
             if u is not None:
+                if tried == 1 and wait is not None and wait(v):
+                    blocked[v] = "machinery"
+                    return None, v, blocked, True
                 return u, v, blocked, True
             blocked[v] = "no safe path"
         return None, None, blocked, left
@@ -1578,3 +1586,36 @@ def staging(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: int,
         if u is not None:
             return True, u
     return False, None
+
+
+def detour_wait(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: int, v: int,
+                cost: float, scale: float, parked: np.ndarray | None = None) -> bool:
+    """Whether a UGV at ``here`` should wait for a moving machine to pass rather than drive
+    the least safe path to its route node ``v`` (of turn-aware cost ``cost``).
+
+    True when that path is far dearer than the straight line (``cost`` above
+    :data:`FAR_FACTOR` x the straight line x sqrt 2 + 2 ``scale``, the rule that calls for a
+    new route plan) and a *moving* machine is what makes it so: some node of the corridor
+    from ``here`` to ``v`` (the nodes x with |x - here| + |x - v| <= 2 |v - here| + 1 m) has
+    a finite, positive ``arrival`` time (without timed weights: is in danger, and none of
+    them from a parked machine, as in :func:`staging`). A parked machine blocks for good,
+    so the detour is driven.
+
+    Measured on the SITL demo (speed factor 5): a rover at node 45, its next route node 29
+    across the tractor's lane, was sent 10 m to node 44 and round by the far end of the lane
+    while the tractor came toward 45's crossing, and back from 44 when it bounced toward
+    44's: to and fro for 50 s until the mission timed out at 80 %.
+    """
+    xy = f.xy_m
+    d = float(np.hypot(*(xy[v] - xy[here])))
+    if not cost > FAR_FACTOR * d * math.sqrt(2) + 2 * scale:
+        return False
+    span = (np.hypot(*(xy - xy[here]).T) + np.hypot(*(xy - xy[v]).T))
+    near = np.nonzero(span <= 2 * d + 1.0)[0]
+    if arrival is None:
+        if parked is None:
+            parked = getattr(danger, "parked", None)    # weights.DangerMask
+        return (parked is not None and not bool(np.any(parked[near]))
+                and bool(np.any(danger[near])))
+    a = arrival[near]
+    return bool(np.any((a > 0) & np.isfinite(a)))

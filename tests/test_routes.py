@@ -481,3 +481,41 @@ def test_a_replan_keeps_the_plan_being_followed_unless_clearly_better() -> None:
     one = RoutePlan((tuple(v for x in new.routes for v in x), (), ()), "nodes", new.starts,
                     new.active)                       # one UGV does it all: far dearer
     assert _plan(f, w, state, p, previous=one).routes == new.routes
+
+
+def test_a_ugv_waits_for_a_machine_to_cross_its_way_rather_than_drive_round_it() -> None:
+    """Seen on the SITL demo (speed factor 5, recorded step 258): a UGV on node 45, its next
+    route node 29 across the tractor's lane (one node, 37, between them), was sent 10 m to
+    node 44 to cross the lane behind the tractor coming toward 37, and from 44 back to 45
+    when the tractor bounced toward 44's crossing: to and fro for 50 s, the mission timed
+    out at 80 %. It now waits on 45 (reported blocked by the machinery), fast planner and
+    oracle alike, and crosses once the machine is by; a parked machine on 37 is driven
+    round, and so is one that would not make the way a long detour."""
+    f = grid_field(4, 4)
+    p = Params(v0_mps=5.0, ugv_speed_mps=5.0, safety_horizon_s=2.0, mode="complete")
+    rp = RoutePlan(((29, 54, 53), (), ()))
+    state = FleetState.start([45, 26, 16], f.n_nodes)
+
+    def step(obstacles):
+        w = edge_weights(f, obstacles, [], p)
+        fast = FastPlanner(f, p).step(w, f.phi(), state, plan=[0], routes=rp)
+        slow = oracle_step(f, w, f.phi(), state, p, plan=[0], routes=rp)
+        assert fast.moves[0] == slow.moves[0], (fast.moves, slow.moves)
+        assert fast.decisions[0].reason == slow.decisions[0].reason
+        return fast, w
+
+    coming = [Obstacle(101, -8.2, -0.5, 15.0, 0.0)]       # toward 37, 1.2 s off
+    r, w = step(coming)
+    assert w.blocked[f.edge_index(45, 37)] or w.danger[37]
+    assert r.moves[0] is None and r.decisions[0].reason == Reason.BLOCKED
+    assert r.blocked.get(29) == "machinery"
+    # the machine is by, on its way to the lane's far end: straight across
+    r, _ = step([Obstacle(101, 0.0, -0.5, -15.0, 0.0)])
+    assert r.moves[0] == 37 and r.decisions[0].reason == Reason.ROUTE
+    # a parked machine between 37 and 38 never passes: round it (the detour by 44)
+    r, _ = step([Obstacle(101, 11.0, -0.5, 0.0, 0.0)])
+    assert r.moves[0] == 44 and r.decisions[0].reason == Reason.ROUTE
+    # from 44 the way by 45 is no long detour: taken while the machine comes toward 37
+    state = FleetState.start([44, 26, 16], f.n_nodes)
+    r, _ = step(coming)
+    assert r.moves[0] is not None and r.decisions[0].reason == Reason.ROUTE
