@@ -73,7 +73,7 @@ from planner.routes import (
     staging,
     work_nodes,
 )
-from planner.safety import make_way, plan_order, refuge_forbidden
+from planner.safety import make_way, park_clear, plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.turns import TurnGraph
 from planner.weights import EdgeWeights
@@ -1038,6 +1038,24 @@ class FastPlanner:
                     need[u] = False
                     moves[k] = u
                     decisions[k] = Decision(k, u, Reason.YIELD)
+        for k in idle:                      # finished beside a machine's way: off it
+            if moves[k] is not None:
+                continue
+            to = park_clear(f, w, pos[k], [int(f.dst[e]) for e in
+                                          _safe_edges(f, w, state, pos, k)[0]], p.clearance_m)
+            if to is None:
+                continue
+            e = f.edge_index(pos[k], to)
+            if sbox[e] >= 0:
+                swaths.append(int(sbox[e]))
+                rows_done.add(int(sbox[e]))
+            pos[k] = to
+            self._ensure(to, [pos[j] for j in act])
+            visited[to] = True
+            phi[to] = 0.0
+            need[to] = False
+            moves[k] = to
+            decisions[k] = Decision(k, to, Reason.YIELD)
         fleet = [pos[k] for k in act]
         self._seed(fleet)       # a no-op unless a UGV moved to a node without an entry
         qs = [pos[k] if active[k] else None for k in range(n)]

@@ -70,7 +70,7 @@ from planner.routes import (
     staging,
     work_nodes,
 )
-from planner.safety import make_way, plan_order, refuge_forbidden
+from planner.safety import make_way, park_clear, plan_order, refuge_forbidden
 from planner.swaths import swath_box
 from planner.weights import EdgeWeights
 
@@ -401,6 +401,20 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             visited[u] = True
             moves[k] = u
             decisions[k] = Decision(k, u, Reason.YIELD)
+    for k in idle:                          # finished beside a machine's way: off it
+        if moves[k] is not None:
+            continue
+        to = park_clear(f, w, pos[k], safe_heads(k), p.clearance_m)
+        if to is None:
+            continue
+        e = f.edge_index(pos[k], to)
+        if sbox[e] >= 0:
+            swaths.append(int(sbox[e]))
+            rows_done.add(int(sbox[e]))
+        pos[k] = to
+        visited[to] = True
+        moves[k] = to
+        decisions[k] = Decision(k, to, Reason.YIELD)
     Js = Js_for(pos)
     owner = partition(Js, tol)
     H_after = coverage_cost(Js, phi0 * ~visited, tol)

@@ -8,7 +8,8 @@ is planned.
 
 An idle UGV (nothing left on its route) that stands in the way of a UGV blocked on its
 route moves aside (:func:`make_way`), through a chain of idle UGVs if its own neighbours
-are held: a UGV that has finished never keeps another from its work.
+are held: a UGV that has finished never keeps another from its work. One that has
+finished beside a machine's way drives a node off it (:func:`park_clear`).
 
 A UGV between two nodes when its way becomes unsafe drives on while that still leaves it
 time to spare, else drives on or turns back (:func:`turn_back`), whichever leaves it more
@@ -29,7 +30,8 @@ from planner.model import Params
 from planner.weights import EdgeWeights, segment_distance
 
 __all__ = ["yielders", "plan_order", "make_way", "transit_margins", "turn_back",
-           "refuge_forbidden", "machinery_ways", "standoff", "UNDER_WAY_SHARE", "STANDOFF_EDGE_SHARE"]
+           "refuge_forbidden", "machinery_ways", "standoff", "park_clear", "UNDER_WAY_SHARE",
+           "STANDOFF_EDGE_SHARE", "PARK_CLEAR_FACTOR"]
 
 #: Share of the fixed part of the safety horizon (``safety_horizon_s``: two half turns and
 #: two planning periods) a UGV already under way still needs when it drives on: one
@@ -40,6 +42,10 @@ UNDER_WAY_SHARE = 0.5
 #: A stand-off point lies at most this share of its edge's length from the node (so that it
 #: stays nearer its node than any other, on every field).
 STANDOFF_EDGE_SHARE = 0.25
+
+#: An idle UGV nearer than this times ``clearance_m`` to a machine's way parks off it
+#: (:func:`park_clear`).
+PARK_CLEAR_FACTOR = 1.5
 
 
 def yielders(f: Field, w: EdgeWeights, positions: Sequence[int], active: Sequence[bool],
@@ -378,3 +384,33 @@ def standoff(f: Field, w: EdgeWeights, ways: tuple[np.ndarray, np.ndarray], node
     if d[best] < d0 + 0.5 * float(step[best]):
         return None                  # no edge leads away (along the machine's way, say)
     return float(cand[best, 0]), float(cand[best, 1])
+
+
+def park_clear(f: Field, w: EdgeWeights, here: int, heads: Collection[int],
+               clearance_m: float) -> int | None:
+    """Where an idle UGV (nothing left on its route) at ``here`` parks, off a machine's way.
+
+    A UGV that has finished beside a machine's way (the edges between the nodes its timed
+    path reaches, or the edge it stands on: :func:`machinery_ways` without the machines'
+    points; a standing machine may drive off at any moment) nearer than
+    :data:`PARK_CLEAR_FACTOR` x ``clearance_m`` waits there for the rest of the mission, the
+    machine passing by it again and again at the clearance, less what its autopilot lets it
+    settle off its node: measured on the SITL mixed-fleet demo, a PX4 Ackermann rover
+    finished on node 24 beside the tractor's turning point and stood 0.15-0.2 m off it toward
+    the lane for 25 s, 0.78-0.84 m from the tractor each time it turned. It moves to the one
+    of ``heads`` (its safe neighbours) farthest from the way, if that is farther than
+    ``here`` (ties to the lowest id); None: it stays (no way near, no neighbour farther).
+    """
+    A, B = machinery_ways(f, w, np.empty((0, 2)))
+    if len(A) == 0 or not heads:
+        return None
+    xy = f.xy_m
+    d0 = float(segment_distance(xy[here][None], A, B)[0])
+    if d0 >= PARK_CLEAR_FACTOR * clearance_m:
+        return None
+    cands = sorted(int(u) for u in heads)
+    d = segment_distance(xy[cands], A, B)
+    best = int(np.argmax(d))
+    if d[best] <= d0 + 1e-9:
+        return None
+    return cands[best]

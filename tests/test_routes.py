@@ -519,3 +519,41 @@ def test_a_ugv_waits_for_a_machine_to_cross_its_way_rather_than_drive_round_it()
     state = FleetState.start([44, 26, 16], f.n_nodes)
     r, _ = step(coming)
     assert r.moves[0] is not None and r.decisions[0].reason == Reason.ROUTE
+
+
+def test_a_ugv_that_has_finished_beside_a_machine_s_way_parks_off_it() -> None:
+    """Seen on the SITL mixed-fleet demo: a PX4 rover finished its route on node 24, 1 m
+    from the tractor's lane where the tractor turns, and stood there (0.15-0.2 m off its
+    node toward the lane, as PX4 settles) for the rest of the mission, 0.78-0.84 m from the
+    tractor each time it turned. A UGV with nothing left on its route nearer than 1.5 x the
+    clearance to a machine's way now drives to the neighbour farthest from it (node
+    16, 3 m off), fast planner and oracle alike, as it does from a machine standing on the
+    lane beside it; with the machine far, or none, it stays."""
+    from planner.safety import PARK_CLEAR_FACTOR
+
+    f = grid_field(4, 4)
+    p = Params(v0_mps=5.0, ugv_speed_mps=5.0, safety_horizon_s=2.0, mode="complete")
+    rp = RoutePlan(((), (29, 30), ()))
+    state = FleetState.start([24, 26, 54], f.n_nodes)
+
+    def step(obstacles):
+        w = edge_weights(f, obstacles, [], p)
+        fast = FastPlanner(f, p).step(w, f.phi(), state, plan=[0, 1, 2], routes=rp)
+        slow = oracle_step(f, w, f.phi(), state, p, plan=[0, 1, 2], routes=rp)
+        assert fast.moves == slow.moves
+        assert [d.reason for d in fast.decisions] == [d.reason for d in slow.decisions]
+        return fast
+
+    assert PARK_CLEAR_FACTOR * p.clearance_m > 1.0       # node 24 is 1 m from the lane
+    r = step([Obstacle(101, -12.0, -0.5, -15.0, 0.0)])   # toward the lane's end by 24
+    assert r.moves[0] == 16 and r.decisions[0].reason == Reason.YIELD
+    assert r.moves[2] is None          # ugv3, finished on node 54 3 m from the lane: stays
+    # one standing on the lane by 24 may drive off any moment: off it too
+    r = step([Obstacle(101, -12.0, -0.5, 0.0, 0.0)])
+    assert r.moves[0] == 16 and r.decisions[0].reason == Reason.YIELD
+    # one standing on the lane's other half is 10 m off: it stays
+    r = step([Obstacle(101, 12.0, -0.5, 0.0, 0.0)])
+    assert r.moves[0] is None and r.decisions[0].reason == Reason.HOLD
+    # no machine: it stays
+    r = step([])
+    assert r.moves[0] is None and r.decisions[0].reason == Reason.HOLD
