@@ -400,7 +400,14 @@ def park_clear(f: Field, w: EdgeWeights, here: int, heads: Collection[int],
     the lane for 25 s, 0.78-0.84 m from the tractor each time it turned. It moves to the one
     of ``heads`` (its safe neighbours) farthest from the way, if that is farther than
     ``here`` (ties to the lowest id); None: it stays (no way near, no neighbour farther).
+
+    With timed weights only (``w.arrival_s``: the gateway's, for vehicles that settle off
+    their nodes); the step model's UGVs stand exactly on their nodes, and there a parking
+    move was metres for nothing (``bench/coverage.py``, 4x4 field: headon 161 -> 169 m,
+    sudden 149 -> 163 m).
     """
+    if w.arrival_s is None:
+        return None
     A, B = machinery_ways(f, w, np.empty((0, 2)))
     if len(A) == 0 or not heads:
         return None

@@ -528,7 +528,8 @@ def test_a_ugv_that_has_finished_beside_a_machine_s_way_parks_off_it() -> None:
     tractor each time it turned. A UGV with nothing left on its route nearer than 1.5 x the
     clearance to a machine's way now drives to the neighbour farthest from it (node
     16, 3 m off), fast planner and oracle alike, as it does from a machine standing on the
-    lane beside it; with the machine far, or none, it stays."""
+    lane beside it; with the machine far, or none, it stays, and the step model (its UGVs
+    stand exactly on their nodes) does not park."""
     from planner.safety import PARK_CLEAR_FACTOR
 
     f = grid_field(4, 4)
@@ -556,4 +557,8 @@ def test_a_ugv_that_has_finished_beside_a_machine_s_way_parks_off_it() -> None:
     assert r.moves[0] is None and r.decisions[0].reason == Reason.HOLD
     # no machine: it stays
     r = step([])
+    assert r.moves[0] is None and r.decisions[0].reason == Reason.HOLD
+    # the step model (untimed weights: UGVs stand exactly on their nodes) does not park
+    p = Params(mode="complete")
+    r = step([Obstacle(101, -12.0, -0.5, -3.0, 0.0)])
     assert r.moves[0] is None and r.decisions[0].reason == Reason.HOLD
