@@ -110,6 +110,7 @@ class MockRover:
         #: it (../shared/px4-sitl-rover/README.md): this far back along its way, 0.5 s after
         #: it got there (0: it stays on the target)
         self.settle_short_m = 0.0
+        self.stop_short_m = 0.0
         self._settle: tuple[float, float, float] | None = None     # (when, x, y)
         self.ignore_left = ignore_first
         self.stop = threading.Event()
@@ -283,6 +284,9 @@ class MockRover:
         dx, dy = self.target[0] - self.x_m, self.target[1] - self.y_m
         d = math.hypot(dx, dy)
         run = self.speed_mps * dt_s
+        if d <= self.stop_short_m:          # its acceptance radius: it comes no nearer
+            self.target = None
+            return
         if d <= run:
             self.x_m, self.y_m = self.target
             self.target = None
@@ -383,6 +387,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--settle-short-m", type=float, default=0.0,
                    help="after reaching a target, settle this far back along the way (PX4's "
                         "rover: about 0.3 m)")
+    p.add_argument("--stop-short-m", type=float, default=0.0,
+                   help="stop this far short of each target and come no nearer (PX4's "
+                        "Ackermann rover stopped 0.27 m short of a node)")
     p.add_argument("--offboard", action="store_true",
                    help="with --autopilot px4: take OFFBOARD and drive to its position "
                         "setpoints (else OFFBOARD is denied: DO_REPOSITION)")
@@ -391,6 +398,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rover = MockRover(a.mavlink, lat, lon, a.speed_mps, a.ignore_first, a.sysid, a.autopilot,
                       a.boot_s, a.refuse_arm, a.steering, a.heading_deg)
     rover.settle_short_m = max(a.settle_short_m, 0.0)
+    rover.stop_short_m = max(a.stop_short_m, 0.0)
     rover.offboard = a.offboard and rover.px4
     signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
     signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))

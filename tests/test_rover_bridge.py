@@ -441,6 +441,47 @@ def test_a_rover_held_where_it_settled_off_its_node_turns_on_and_resends_keep_th
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize("stop_arrive", [True, False], ids=["arrives", "off"])
+def test_a_rover_that_stops_short_of_its_node_has_arrived_there(stop_arrive: bool) -> None:
+    """PX4's Ackermann rover stopped 0.27 m short of a node of the tractor's lane (its own
+    acceptance radius) and crawled there for 3 s; within ``--arrive-m 0.25`` it never came,
+    so the gateway took it for under way, planned nothing for it, and when the tractor came
+    sent it on through the lane's end as the tractor turned there (the gateway's own
+    figure: 0.02 m). A rover stopped within ``--stop-arrive-m`` (0.4 m) of its node for five
+    positions has arrived (the mock: ``--stop-short-m 0.3``). ``off``: ``--stop-arrive-m
+    0``, the behaviour before: still driving, never at the node."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(
+            ep, ["--stop-short-m", "0.3"],
+            ["--speed-mps", "1", "--arrive-m", "0.25",
+             *([] if stop_arrive else ["--stop-arrive-m", "0"])])
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+
+        def off_node() -> float:
+            st = gw.last_state("ugv1")
+            x, y = FRAME.to_enu(st.lat, st.lon)
+            return math.hypot(float(x), float(y) - 3.0)
+        if stop_arrive:
+            assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+            assert gw.last_state("ugv1").status == "idle" and 0.25 < off_node() <= 0.4
+        else:
+            assert wait_for(lambda: off_node() < 0.45 and gw.last_state("ugv1").speed_mps < 0.05,
+                            15), off_node()
+            time.sleep(2.0)                   # stopped 0.3 m short: no arrival, ever
+            st = gw.last_state("ugv1")
+            assert st.node != 5 and st.status == "driving" and off_node() > 0.25, st
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 @pytest.mark.parametrize("carrot", [True, False], ids=["carrot", "node"])
 def test_px4_offboard_setpoint_leads_the_rover_back_onto_its_line(carrot: bool) -> None:
     """PX4's rover steers straight at its OFFBOARD position setpoint (the mock with

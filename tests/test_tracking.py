@@ -88,3 +88,33 @@ def test_no_states_no_figures(tmp_path: Path) -> None:
     t = tracking(Path(rec.path), f)
     assert t.reached() == 0 and np.isinf(t.nearest_m).all() and t.min_machine_m == np.inf
     assert np.isnan(t.xte_p95_m()) and t.driven_m == 0.0
+
+
+def test_a_machine_turning_round_between_two_reports_follows_the_lane(tmp_path: Path) -> None:
+    """The demo's tractor turns round at the end of its lane (node 32, (-21.5, -0.5)) between
+    two reports 0.2 s apart (15 m/s at speed factor 5: 1.5 m to the end and 1.5 m back). A
+    UGV passing 0.1 m from the lane's end at that moment was 0.1 m from the tractor; linear
+    between the reports put the tractor still 1.5 m short of the end (seen on the SITL
+    mixed-fleet demo: 1.04 m read, the gateway's own figure 0.02 m). Between reports the
+    tractor now moves along the lanes as the gateway predicts it, when that meets the next
+    report; a machine that did something else (the next report elsewhere) is linear."""
+    f = grid_field(4, 4)
+    end_x, lane_y = -21.5, -0.5
+    assert np.isclose(f.xy_m, [end_x, lane_y]).all(axis=1).any()
+
+    def run(sub: str, x1: float, vx1: float) -> float:
+        rec = Recorder.open(tmp_path / sub, {"field_id": "t", "ugvs": "ugv1"}, start_t_ns=T0)
+        for t_ns, x, vx in ((T0, end_x + 1.5, -15.0), (T0 + S // 5, x1, vx1)):
+            lat, lon = f.frame.to_geodetic(x, lane_y)
+            rec.write_event("/obstacles", ObstacleTrack(t_ns, 101, "adsb", float(lat),
+                                                         float(lon), x, lane_y, vx, 0.0), t_ns)
+        lat, lon = f.frame.to_geodetic(end_x, lane_y + 0.1)
+        st = {"t_ns": T0 + S // 10, "lat": float(lat), "lon": float(lon), "heading_deg": 0.0,
+              "speed_mps": 1.0, "node": None, "status": "driving"}
+        rec.write_zenoh("in", state_key("t", "ugv1"), json.dumps(st).encode(), T0 + S // 10)
+        rec.close()
+        return tracking(Path(rec.path), f).min_machine_m
+
+    assert run("turned", end_x + 1.5, 15.0) == pytest.approx(0.1, abs=0.02)
+    # reported next 1 m from where the lane says (it slowed, say): linear between the two
+    assert run("other", end_x + 2.5, 0.0) == pytest.approx(np.hypot(2.0, 0.1), abs=0.02)

@@ -79,6 +79,9 @@ def add_parser(subparsers: Any) -> None:
                    help="PX4 in OFFBOARD: stream a setpoint this far ahead of the rover along "
                         "its leg's lattice line, not the node, so that it steers back onto the "
                         "line (m; 1; 0: the node)")
+    p.add_argument("--stop-arrive-m", type=float, default=0.4,
+                   help="a rover that has stopped this close to its node (but farther than "
+                        "--arrive-m) has arrived: it comes no nearer (m; 0.4; 0: off)")
     add_zenoh_flags(p)
     p.set_defaults(func=run)
 
@@ -114,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     radius = 0.0 if auto else float(args.turn_radius_m)
     for flag, v in (("--turn-radius-m", radius),
                     ("--lane-half-width-m", args.lane_half_width_m),
-                    ("--carrot-m", args.carrot_m)):
+                    ("--carrot-m", args.carrot_m), ("--stop-arrive-m", args.stop_arrive_m)):
         if not (0 <= v < 100):
             raise UsageError(f"{flag} must be 0..100, not {v}")
     if not (0 <= args.speed_mps <= 50):
@@ -126,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
                          ready_timeout_s=args.ready_timeout_s, speed_mps=args.speed_mps,
                          backoff_s=args.backoff_s, backoff_max_s=args.backoff_max_s,
                          state_hz=args.state_hz, turn_radius_m=radius, turn_radius_auto=auto,
-                         lane_half_width_m=args.lane_half_width_m, carrot_m=args.carrot_m)
+                         lane_half_width_m=args.lane_half_width_m, carrot_m=args.carrot_m,
+                         stop_arrive_m=args.stop_arrive_m)
     settings = zenoh_settings_from_args(args)
     warning = exposure_warning(settings)
     if warning:

@@ -18,7 +18,13 @@ issue #15 figures ask (docs/rover-bridge.md, "The demo on SITL"):
   of equal x or equal y in the field's frame: meaningful on fields whose rows run east, as
   the demo's and the grid fields do);
 - the nearest a UGV came to the machinery: its position against the track's position at the
-  same time (linear between two reports less than 2 s apart, unknown otherwise).
+  same time, between two reports less than 2 s apart (unknown otherwise): along the lanes
+  from the earlier report by its velocity, as the gateway predicts it
+  (:func:`planner.weights.predict_obstacle`, turning round at the end of a row), when that
+  prediction meets the later report within 0.5 m; else linear between them. Linear alone cut
+  the corner where the demo's tractor turns round between two reports (0.2 s at speed
+  factor 5, 3 m of lane): a PX4 rover crossing the lane's end as the tractor turned there
+  read 1.04 m off, the gateway's own figure 0.02 m.
 
 It reads the recording through :func:`adapters.mcap_read.open_recording`; records that do not
 decode (another version, garbage) are skipped and counted, never fatal. Used by
@@ -37,6 +43,8 @@ import numpy as np
 
 from adapters.mcap_read import open_recording
 from planner.field import Field
+from planner.model import Obstacle, Params
+from planner.weights import predict_obstacle
 
 __all__ = ["Tracking", "tracking", "INSET_M", "MOVING_MPS"]
 
@@ -48,6 +56,9 @@ MOVING_MPS = 0.3
 _BRINGUP = frozenset({"connecting", "starting"})
 #: a gap of more than this between two track reports: the machine's position is unknown
 _TRACK_GAP_NS = 2_000_000_000
+#: the lane prediction from one report is used between it and the next when it meets the
+#: next this close (m); else linear between them
+_PREDICT_AGREES_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -73,21 +84,29 @@ class Tracking:
         return float(np.percentile(self.xte_m, 95)) if len(self.xte_m) else math.nan
 
 
-def _interp(ts: list[int], xs: list[tuple[float, float]], t: int) -> tuple[float, float] | None:
-    """The machine's position at ``t`` (linear between its reports; None outside them)."""
+def _interp(ts: list[int], xs: list[tuple[float, float, float, float]], t: int,
+            f: Field | None = None, p: Params | None = None) -> tuple[float, float] | None:
+    """The machine's position at ``t`` between its reports (None outside them): along the
+    lanes from the earlier one (``f`` given) when that meets the later one, else linear."""
     i = bisect.bisect_left(ts, t)
     if i == 0 or i >= len(ts):
         return None
     t0, t1 = ts[i - 1], ts[i]
     if t1 - t0 > _TRACK_GAP_NS:
         return None
+    (x0, y0, vx, vy), (x1, y1, _vx, _vy) = xs[i - 1], xs[i]
+    if f is not None and p is not None and (vx or vy):
+        o = Obstacle(0, x0, y0, vx, vy)
+        end = predict_obstacle(f, o, (t1 - t0) / 1e9, p)
+        if math.hypot(end.x_m - x1, end.y_m - y1) <= _PREDICT_AGREES_M:
+            q = predict_obstacle(f, o, (t - t0) / 1e9, p)
+            return q.x_m, q.y_m
     a = (t - t0) / max(1, t1 - t0)
-    (x0, y0), (x1, y1) = xs[i - 1], xs[i]
     return x0 + a * (x1 - x0), y0 + a * (y1 - y0)
 
 
 def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
-             moving_mps: float = MOVING_MPS) -> Tracking:
+             moving_mps: float = MOVING_MPS, params: Params | None = None) -> Tracking:
     """Measure how the UGVs drove in the recording ``rec_path`` of a mission on field ``f``.
 
     Parameters
@@ -101,6 +120,9 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
     moving_mps : float
         States faster than this count for the cross-track error, and a step between two
         states for metres driven (and over the plants) when either is.
+    params : Params, optional
+        The planner parameters for the machines' lane prediction between their reports
+        (default ``Params()``: the snapping and speed limits are what it uses).
 
     Returns
     -------
@@ -110,7 +132,8 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
     from shapely.geometry import LineString, Polygon
 
     rec = open_recording(rec_path)
-    tracks: dict[int, tuple[list[int], list[tuple[float, float]]]] = {}
+    tracks: dict[int, tuple[list[int], list[tuple[float, float, float, float]]]] = {}
+    prm = params if params is not None else Params()
     paths: dict[str, list[tuple[int, float, float, float]]] = {}
     up: dict[str, int] = {}                  # per UGV: states before its bring-up ended
     modes: dict[str, list[tuple[int, str]]] = {}
@@ -126,7 +149,8 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
                     if d.get("type") == "ObstacleTrack":
                         ts, xs = tracks.setdefault(int(d["track_id"]), ([], []))
                         ts.append(t_ns)
-                        xs.append((float(d["x_m"]), float(d["y_m"])))
+                        xs.append((float(d["x_m"]), float(d["y_m"]),
+                                   float(d.get("vx_mps") or 0.0), float(d.get("vy_mps") or 0.0)))
                     continue
                 ugv = topic.split("/")[-2]
                 status = str(d.get("status"))
@@ -169,7 +193,7 @@ def tracking(rec_path: Path, f: Field, inset_m: float = INSET_M,
             if v > moving_mps:
                 xte.append(min(float(np.abs(xs_lat - x).min()), float(np.abs(ys_lat - y).min())))
             for ts, xy in tracks.values():
-                q = _interp(ts, xy, t)
+                q = _interp(ts, xy, t, f, prm)
                 if q is not None:
                     min_machine = min(min_machine, math.hypot(q[0] - x, q[1] - y))
     return Tracking(n_nodes=f.n_nodes, nearest_m=nearest, over_m=over_m, over_by=over_by,

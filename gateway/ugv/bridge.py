@@ -150,6 +150,17 @@ class BridgeOptions:
     #: straight at its setpoint, so a leg started 0.1-0.15 m off the line drove at a slant
     #: and crossed it, into the row (0: the node)
     carrot_m: float = 1.0
+    #: a rover that has stopped (slower than ``corner_stop_mps`` for
+    #: :data:`STOPPED_SHORT_STATES` positions) within this of its node, but not within
+    #: ``arrive_m``, has arrived there: it comes no nearer (PX4's Ackermann rover stopped 0.27
+    #: m short of a node of the tractor's lane and crawled there 3 s, the gateway taking it
+    #: for under way, until the tractor came; 0: only ``arrive_m``)
+    stop_arrive_m: float = 0.4
+
+
+#: consecutive stopped positions (GLOBAL_POSITION_INT, 10 a second of the autopilot's clock)
+#: within ``stop_arrive_m`` of its node that make a rover arrived there
+STOPPED_SHORT_STATES = 5
 
 
 class RoverBridge:
@@ -231,6 +242,7 @@ class RoverBridge:
         self.holding = False
         self._frame: LocalFrame | None = None
         self._pos: Any = None
+        self._stopped_n = 0                  # consecutive stopped positions short of the node
         self._next_state = 0.0
         self._published: tuple[str, str] | None = None
         self._gateway_lost = threading.Event()
@@ -797,9 +809,22 @@ class RoverBridge:
         if self.target is not None:
             tx, ty = self._frame.to_enu(self.target.lat, self.target.lon)
             x, y = self._frame.to_enu(lat, lon)
-            if math.hypot(float(tx) - float(x), float(ty) - float(y)) <= self.opts.arrive_m:
+            d = math.hypot(float(tx) - float(x), float(ty) - float(y))
+            if d <= self.opts.arrive_m:
                 self.node, self.target = self.target.node, None
                 self._next_state = 0.0
+                self._stopped_n = 0
+            elif d <= self.opts.stop_arrive_m and not self._moving(msg):
+                self._stopped_n += 1
+                if self._stopped_n >= STOPPED_SHORT_STATES:
+                    log.info("UGV %s: stopped %.2f m short of node %d: arrived there",
+                             self.opts.ugv, d, self.target.node)
+                    self.counters["arrived_stopped_short"] += 1
+                    self.node, self.target = self.target.node, None
+                    self._next_state = 0.0
+                    self._stopped_n = 0
+            else:
+                self._stopped_n = 0
 
     def status(self) -> str:
         if self.phase == READY:
@@ -1029,7 +1054,8 @@ class RoverBridge:
         left = math.hypot(ex - x, ey - y)
         if math.hypot(tx - ex, ty - ey) < 1e-3 or left < 1e-3:
             return True
-        if (left <= self.opts.arrive_m or self.holding) and not self._moving(msg):
+        if (left <= max(self.opts.arrive_m, self.opts.stop_arrive_m) or self.holding) \
+                and not self._moving(msg):
             # stopped at the node, or held where it stopped: it comes no nearer. PX4's rover
             # passes within 0.1 m of its setpoint, then settles about 0.3 m off it: reported
             # at the node (arrive_m 0.25) and held, its next turn waited for ever (the PX4
