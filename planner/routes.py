@@ -1594,8 +1594,10 @@ def detour_wait(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: 
     the least safe path to its route node ``v`` (of turn-aware cost ``cost``).
 
     True when that path is far dearer than the straight line (``cost`` above
-    :data:`FAR_FACTOR` x the straight line x sqrt 2 + 2 ``scale``, the rule that calls for a
-    new route plan) and a *moving* machine is what makes it so: some node of the corridor
+    :data:`FAR_FACTOR` x the straight line x sqrt 2 + ``scale`` / 2; the rule that calls for
+    a new route plan allows 2 ``scale``, 19 m on the demo's field, and a 25 m detour round the
+    tractor's lane for a 4 m leg passed it) and a *moving* machine is what makes it so: some
+    node of the corridor
     from ``here`` to ``v`` (the nodes x with |x - here| + |x - v| <= 2 |v - here| + 1 m) has
     a finite, positive ``arrival`` time (without timed weights: is in danger, and none of
     them from a parked machine, as in :func:`staging`). A parked machine blocks for good,
@@ -1604,11 +1606,12 @@ def detour_wait(f: Field, arrival: np.ndarray | None, danger: np.ndarray, here: 
     Measured on the SITL demo (speed factor 5): a rover at node 45, its next route node 29
     across the tractor's lane, was sent 10 m to node 44 and round by the far end of the lane
     while the tractor came toward 45's crossing, and back from 44 when it bounced toward
-    44's: to and fro for 50 s until the mission timed out at 80 %.
+    44's: to and fro for 50 s until the mission timed out at 80 %; and one on node 26, its
+    next node 49 across the lane, sent 10 m along the lane's neighbour line to 27 and back.
     """
     xy = f.xy_m
     d = float(np.hypot(*(xy[v] - xy[here])))
-    if not cost > FAR_FACTOR * d * math.sqrt(2) + 2 * scale:
+    if not cost > FAR_FACTOR * d * math.sqrt(2) + 0.5 * scale:
         return False
     span = (np.hypot(*(xy - xy[here]).T) + np.hypot(*(xy - xy[v]).T))
     near = np.nonzero(span <= 2 * d + 1.0)[0]

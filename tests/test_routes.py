@@ -490,7 +490,8 @@ def test_a_ugv_waits_for_a_machine_to_cross_its_way_rather_than_drive_round_it()
     when the tractor bounced toward 44's crossing: to and fro for 50 s, the mission timed
     out at 80 %. It now waits on 45 (reported blocked by the machinery), fast planner and
     oracle alike, and crosses once the machine is by; a parked machine on 37 is driven
-    round, and so is one that would not make the way a long detour."""
+    round, and so is one that would not make the way a long detour. The same on node 26 with
+    node 49 across the lane (seen in a later run: to and fro between 26 and 27)."""
     f = grid_field(4, 4)
     p = Params(v0_mps=5.0, ugv_speed_mps=5.0, safety_horizon_s=2.0, mode="complete")
     rp = RoutePlan(((29, 54, 53), (), ()))
@@ -515,10 +516,19 @@ def test_a_ugv_waits_for_a_machine_to_cross_its_way_rather_than_drive_round_it()
     # a parked machine between 37 and 38 never passes: round it (the detour by 44)
     r, _ = step([Obstacle(101, 11.0, -0.5, 0.0, 0.0)])
     assert r.moves[0] == 44 and r.decisions[0].reason == Reason.ROUTE
-    # from 44 the way by 45 is no long detour: taken while the machine comes toward 37
+    # from 44 (recorded step 272), the machine past 37 toward 36: by 45 and 37 is no long
+    # detour, and is taken
     state = FleetState.start([44, 26, 16], f.n_nodes)
-    r, _ = step(coming)
-    assert r.moves[0] is not None and r.decisions[0].reason == Reason.ROUTE
+    r, _ = step([Obstacle(101, 8.7, -0.5, -15.0, 0.0)])
+    assert r.moves[0] == 45 and r.decisions[0].reason == Reason.ROUTE
+    # recorded step 239 of another run: on node 26, its next node 49 across the lane, the
+    # tractor coming toward 26's crossing (34): it was sent 10 m along the line to 27 (a 25 m
+    # way round for a 4 m leg) and back from there when the tractor turned; now it waits
+    rp = RoutePlan(((49, 48), (), ()))
+    state = FleetState.start([26, 7, 16], f.n_nodes)
+    r, _ = step([Obstacle(101, -2.5, -0.5, -15.0, 0.0)])
+    assert r.moves[0] is None and r.decisions[0].reason == Reason.BLOCKED
+    assert r.blocked.get(49) == "machinery"
 
 
 def test_a_ugv_that_has_finished_beside_a_machine_s_way_parks_off_it() -> None:
