@@ -19,11 +19,14 @@ over plants, cross-track p95 <= 0.5 m). About 60 s (bring-up 9 s; a mission that
 near the tractor ends at the demo's timeout, 180 s at speedup 5).
 
 Marked ``sitl_unstable`` and left out of the default suite and of ``.ci/run``
-(``pytest -m sitl_unstable`` runs it): the rovers still come 0.94-1.0 m from the tractor
-(target 1 m); three PX4 rovers drive 0-3.2 m over the plants a run (median 0.46 m of five,
-Dec 2026; 2.0 m before the bridge's setpoint on the line), the mixed fleet's PX4 rover 0-0.43
-m; and the mixed fleet can time out with an ArduRover driving to and fro between two nodes
-while the tractor passes (2 of 15 runs; all open in issue #15, docs/rover-bridge.md). The real-firmware tests that CI runs are tests/test_sitl_ardurover.py and
+(``pytest -m sitl_unstable`` runs it): the ArduRovers still come 0.95-1.0 m from the
+tractor (target 1 m); three PX4 rovers drive 0-3.2 m over the plants a run (median 0.46 m of
+five, Dec 2026), the mixed fleet's PX4 rover 0-2.6 m (four runs, Dec 25 2026: its position
+creeping sideways while held at speed factor 5), so the <= 0.5 m assertion on it fails in
+about half the runs. The mixed fleet's to and fro that timed runs out (2 of 15) and its
+approaches to the tractor (0.47-0.96 m, re-measured with the tractor along its lane) are
+fixed: 100 % covered, 0.98-1.03 m, in four of four (docs/rover-bridge.md, "The demo on
+SITL"). The real-firmware tests that CI runs are tests/test_sitl_ardurover.py and
 test_sitl_uav.py.
 """
 
