@@ -111,6 +111,7 @@ class MockRover:
         #: it got there (0: it stays on the target)
         self.settle_short_m = 0.0
         self.stop_short_m = 0.0
+        self.overshoot_m = 0.0
         self._settle: tuple[float, float, float] | None = None     # (when, x, y)
         self.ignore_left = ignore_first
         self.stop = threading.Event()
@@ -289,6 +290,9 @@ class MockRover:
             return
         if d <= run:
             self.x_m, self.y_m = self.target
+            if self.overshoot_m > 0 and d > 0:        # it stops past its target
+                self.x_m += dx / d * self.overshoot_m
+                self.y_m += dy / d * self.overshoot_m
             self.target = None
             if self.settle_short_m > 0:
                 s = self.settle_short_m
@@ -390,6 +394,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--stop-short-m", type=float, default=0.0,
                    help="stop this far short of each target and come no nearer (PX4's "
                         "Ackermann rover stopped 0.27 m short of a node)")
+    p.add_argument("--overshoot-m", type=float, default=0.0,
+                   help="stop this far past each target, along the way (ArduRover SITL: "
+                        "about 0.07 m)")
     p.add_argument("--offboard", action="store_true",
                    help="with --autopilot px4: take OFFBOARD and drive to its position "
                         "setpoints (else OFFBOARD is denied: DO_REPOSITION)")
@@ -399,6 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       a.boot_s, a.refuse_arm, a.steering, a.heading_deg)
     rover.settle_short_m = max(a.settle_short_m, 0.0)
     rover.stop_short_m = max(a.stop_short_m, 0.0)
+    rover.overshoot_m = max(a.overshoot_m, 0.0)
     rover.offboard = a.offboard and rover.px4
     signal.signal(signal.SIGUSR1, lambda *_: setattr(rover, "operator", MANUAL))
     signal.signal(signal.SIGUSR2, lambda *_: setattr(rover, "operator", GUIDED))

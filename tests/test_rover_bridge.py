@@ -441,6 +441,42 @@ def test_a_rover_held_where_it_settled_off_its_node_turns_on_and_resends_keep_th
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize("aim", [True, False], ids=["aimed-short", "node"])
+def test_an_ardupilot_rover_that_stops_past_its_target_is_aimed_short(aim: bool) -> None:
+    """ArduRover SITL stops 0.07 m past its GUIDED target on average (0.00-0.11 m along the
+    leg); driving toward the tractor's lane, a rover so stood 0.09 m past its node toward
+    the lane while it pivoted there, 0.91 m from the tractor passing. With
+    ``--stop-overshoot-m`` the bridge sends each leg's target that far short of its node,
+    along the way (the mock: ``--overshoot-m 0.08``): the rover stops on its node.
+    ``node``: without, it stops 0.08 m past."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    gw = open_gateway({"mode": "peer", "listen": [ep]}, ["ugv1"])
+    procs: list[Proc] = []
+    try:
+        procs += _mock_and_bridge(
+            ep, ["--overshoot-m", "0.08"],
+            ["--speed-mps", "1", "--arrive-m", "0.25",
+             *(["--stop-overshoot-m", "0.08"] if aim else [])])
+        assert wait_for(lambda: (s := gw.last_state("ugv1")) is not None
+                        and s.status == "idle", 10)
+        gw.link.publish_waypoint("ugv1", _wp(1, 5, 0.0, 3.0))
+        assert wait_for(lambda: gw.last_state("ugv1").node == 5, 15), gw.last_state("ugv1")
+        assert wait_for(lambda: gw.last_state("ugv1").speed_mps < 0.05, 5)
+        time.sleep(0.5)
+        st = gw.last_state("ugv1")
+        x, y = (float(v) for v in FRAME.to_enu(st.lat, st.lon))
+        assert abs(x) < 0.02
+        if aim:
+            assert abs(y - 3.0) < 0.02, y
+        else:
+            assert y - 3.0 == pytest.approx(0.08, abs=0.02)
+    finally:
+        for p in procs[::-1]:
+            stop(p)
+        close_gateway(gw)
+
+
+@pytest.mark.timeout(60)
 @pytest.mark.parametrize("stop_arrive", [True, False], ids=["arrives", "off"])
 def test_a_rover_that_stops_short_of_its_node_has_arrived_there(stop_arrive: bool) -> None:
     """PX4's Ackermann rover stopped 0.27 m short of a node of the tractor's lane (its own

@@ -82,6 +82,10 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--stop-arrive-m", type=float, default=0.4,
                    help="a rover that has stopped this close to its node (but farther than "
                         "--arrive-m) has arrived: it comes no nearer (m; 0.4; 0: off)")
+    p.add_argument("--stop-overshoot-m", type=float, default=0.0,
+                   help="ArduPilot: send each leg's target this far short of its node along "
+                        "the way (the autopilot's stop overshoot; ArduRover SITL 0.07) so "
+                        "that the rover stops on the node (m; 0)")
     add_zenoh_flags(p)
     p.set_defaults(func=run)
 
@@ -117,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     radius = 0.0 if auto else float(args.turn_radius_m)
     for flag, v in (("--turn-radius-m", radius),
                     ("--lane-half-width-m", args.lane_half_width_m),
-                    ("--carrot-m", args.carrot_m), ("--stop-arrive-m", args.stop_arrive_m)):
+                    ("--carrot-m", args.carrot_m), ("--stop-arrive-m", args.stop_arrive_m),
+                    ("--stop-overshoot-m", args.stop_overshoot_m)):
         if not (0 <= v < 100):
             raise UsageError(f"{flag} must be 0..100, not {v}")
     if not (0 <= args.speed_mps <= 50):
@@ -130,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
                          backoff_s=args.backoff_s, backoff_max_s=args.backoff_max_s,
                          state_hz=args.state_hz, turn_radius_m=radius, turn_radius_auto=auto,
                          lane_half_width_m=args.lane_half_width_m, carrot_m=args.carrot_m,
-                         stop_arrive_m=args.stop_arrive_m)
+                         stop_arrive_m=args.stop_arrive_m,
+                         stop_overshoot_m=args.stop_overshoot_m)
     settings = zenoh_settings_from_args(args)
     warning = exposure_warning(settings)
     if warning:

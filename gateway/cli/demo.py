@@ -325,6 +325,10 @@ _SITL_PARAMS = {"WP_RADIUS": 0.05, "PSC_POS_P": 1.0, "WP_ACCEL": 1.0, "WP_JERK":
 #: gateway plans it from where it is not (measured with 1 m: a rover sent into the tractor's
 #: lane, 0.13 m from it)
 _SITL_ARRIVE_M = 0.25
+#: ArduRover's stop past its GUIDED target with the parameters above (measured at speedup 1,
+#: 91 stops: 0.073 m on average, 0.00-0.11 m along the leg): each leg's target goes that far
+#: short of its node (the bridge's --stop-overshoot-m)
+_SITL_OVERSHOOT_M = 0.07
 #: the rovers' ground speed on their own clock (the paper's v0, 1 m/s; K m/s of wall time)
 _SITL_SPEED_MPS = 1.0
 #: the rovers' turn rate on the spot on their own clock, for the gateway's safety horizon
@@ -547,7 +551,8 @@ def _start_sitl_rovers(args: argparse.Namespace, f: Any, out: Path, logs: Path, 
                 "ground station)")
             # the turning radius read from the autopilot: 0 for rover-skid (it pivots),
             # TURN_RADIUS (0.9 m) for the car-like rover, whose 90-degree turns are refused
-            link = [f"tcp:127.0.0.1:{5760 + 10 * n}", "--turn-radius-m", "auto"]
+            link = [f"tcp:127.0.0.1:{5760 + 10 * n}", "--turn-radius-m", "auto",
+                    "--stop-overshoot-m", f"{_SITL_OVERSHOOT_M:g}"]
         b = _Child(f"{u} bridge", [sys.executable, "-m", "gateway", "ugv-bridge", "--ugv", u,
                                    "--field-id", "demo", "--mavlink", *link,
                                    "--zenoh-connect", z_ep,

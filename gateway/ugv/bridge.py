@@ -156,6 +156,12 @@ class BridgeOptions:
     #: m short of a node of the tractor's lane and crawled there 3 s, the gateway taking it
     #: for under way, until the tractor came; 0: only ``arrive_m``)
     stop_arrive_m: float = 0.4
+    #: ArduPilot: the GUIDED target of a leg (0.5 m or longer) goes this far short of its
+    #: node, along the way from the rover to it: the autopilot stops that much past its
+    #: target (ArduRover 4.6.2 SITL with the demo's parameters: 0.073 m on average, 0.00-0.11
+    #: m, over 91 stops), and a rover driving toward the tractor's lane stopped past its node
+    #: toward it (0.9 m off the tractor passing while it pivoted there); 0: the node itself
+    stop_overshoot_m: float = 0.0
 
 
 #: consecutive stopped positions (GLOBAL_POSITION_INT, 10 a second of the autopilot's clock)
@@ -966,6 +972,25 @@ class RoverBridge:
             return False
         return None
 
+    def _aim(self, wp: Waypoint) -> tuple[int, int]:
+        """Where the autopilot is sent for ``wp`` (1e7 degrees): the node, or, for ArduPilot
+        with ``stop_overshoot_m`` and a leg of 0.5 m or more, that far short of it along the
+        way from the rover (counted ``aim_short``)."""
+        lat_i, lon_i = int(round(wp.lat * 1e7)), int(round(wp.lon * 1e7))
+        back = self.opts.stop_overshoot_m
+        msg = self._pos
+        if self.px4 or back <= 0 or msg is None or self._frame is None:
+            return lat_i, lon_i
+        x, y = self._xy(msg.lat / 1e7, msg.lon / 1e7)
+        tx, ty = self._xy(wp.lat, wp.lon)
+        L = math.hypot(tx - x, ty - y)
+        if L < 0.5:
+            return lat_i, lon_i
+        ax, ay = tx - (tx - x) / L * back, ty - (ty - y) / L * back
+        lat, lon = self._frame.to_geodetic(ax, ay)
+        self.counters["aim_short"] += 1
+        return int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7))
+
     def _goto(self, wp: Waypoint) -> bool:
         mv = mavutil.mavlink
         lat_i, lon_i = int(round(wp.lat * 1e7)), int(round(wp.lon * 1e7))
@@ -974,6 +999,7 @@ class RoverBridge:
             if took is not None:
                 return took or self._goto(wp)
             return False
+        lat_i, lon_i = self._aim(wp)
         if self.opts.use_reposition or self.px4:
             def send() -> None:
                 self.mav.mav.command_int_send(self._sysid, self.mav.target_component,
