@@ -1019,6 +1019,20 @@ class FastPlanner:
                 if goals[k] == move:
                     goals[k] = None
             decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
+        def aside(k: int, u: int) -> None:
+            """UGV k makes way, or parks, by the edge to u (reason ``yield``)."""
+            e = f.edge_index(pos[k], u)
+            if sbox[e] >= 0:
+                swaths.append(int(sbox[e]))
+                rows_done.add(int(sbox[e]))
+            pos[k] = u
+            self._ensure(u, [pos[j] for j in act])
+            visited[u] = True
+            phi[u] = 0.0
+            need[u] = False
+            moves[k] = u
+            decisions[k] = Decision(k, u, Reason.YIELD)
+
         if idle and needs_way:
             qs0 = [pos[k] if active[k] else None for k in range(n)]
             assert routes is not None
@@ -1027,35 +1041,14 @@ class FastPlanner:
                 for k, u in chain:
                     if u not in {int(f.dst[e]) for e in _safe_edges(f, w, state, pos, k)[0]}:
                         break               # the rest of the chain holds
-                    e = f.edge_index(pos[k], u)
-                    if sbox[e] >= 0:
-                        swaths.append(int(sbox[e]))
-                        rows_done.add(int(sbox[e]))
-                    pos[k] = u
-                    self._ensure(u, [pos[j] for j in act])
-                    visited[u] = True
-                    phi[u] = 0.0
-                    need[u] = False
-                    moves[k] = u
-                    decisions[k] = Decision(k, u, Reason.YIELD)
+                    aside(k, u)
         for k in idle:                      # finished beside a machine's way: off it
-            if moves[k] is not None:
-                continue
-            to = park_clear(f, w, pos[k], [int(f.dst[e]) for e in
-                                          _safe_edges(f, w, state, pos, k)[0]], p.clearance_m)
-            if to is None:
-                continue
-            e = f.edge_index(pos[k], to)
-            if sbox[e] >= 0:
-                swaths.append(int(sbox[e]))
-                rows_done.add(int(sbox[e]))
-            pos[k] = to
-            self._ensure(to, [pos[j] for j in act])
-            visited[to] = True
-            phi[to] = 0.0
-            need[to] = False
-            moves[k] = to
-            decisions[k] = Decision(k, to, Reason.YIELD)
+            if moves[k] is None:
+                to = park_clear(f, w, pos[k], [int(f.dst[e]) for e in
+                                              _safe_edges(f, w, state, pos, k)[0]],
+                                p.clearance_m)
+                if to is not None:
+                    aside(k, to)
         fleet = [pos[k] for k in act]
         self._seed(fleet)       # a no-op unless a UGV moved to a node without an entry
         qs = [pos[k] if active[k] else None for k in range(n)]

@@ -37,7 +37,9 @@ moved (and their new nodes visited):
    or swath whose box is not done) that is not a danger node and that a safe path
    reaches is the target; k takes the first edge of the least safe turn-aware path there
    (ROUTE; a swath it stands at the end of is driven along its edge, if that edge is a
-   safe candidate). Items before it are pushed back (kept, reported as blocked). No
+   safe candidate). Items before it are pushed back (kept, reported as blocked); the first
+   item is waited for where k stands when the path is a long detour round a moving machine
+   (:func:`planner.routes.detour_wait`; BLOCKED, the item reported). No
    target: BLOCKED if work is left on the route, else HOLD. ``needs_routes``: no plan,
    a UGV left or joined, open work (reached by some UGV, not blocked) on no active
    route, or a leg dearer than ``FAR_FACTOR`` x the straight line x sqrt(2) + 2 scale.
@@ -45,6 +47,8 @@ moved (and their new nodes visited):
    UGVs whose route nodes no safe path reaches (:func:`planner.safety.make_way`; YIELD),
    each move checked by rule 1 with the fleet as it is then. ``blocked`` keeps what is
    still work after the moves (:func:`planner.routes.open_blocked`).
+8. Then those of them that did not move and stand beside a machine's way (timed weights)
+   park a node off it (:func:`planner.safety.park_clear`; YIELD), checked by rule 1.
 
 Ties: candidates whose scores are equal within ``tol_rel`` go to the lowest node id; a node
 whose J from two UGVs is equal within ``tol_rel`` goes to the lower UGV index.
@@ -384,6 +388,17 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             if goals[k] == move:
                 goals[k] = None
         decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
+    def aside(k: int, u: int) -> None:
+        """UGV k makes way, or parks, by the edge to u (reason ``yield``)."""
+        e = f.edge_index(pos[k], u)
+        if sbox[e] >= 0:
+            swaths.append(int(sbox[e]))
+            rows_done.add(int(sbox[e]))
+        pos[k] = u
+        visited[u] = True
+        moves[k] = u
+        decisions[k] = Decision(k, u, Reason.YIELD)
+
     # rule 7: idle UGVs make way for blocked ones
     work = (work_nodes(f, routes, active, visited, rows_done)
             if routes is not None and idle and needs_way else set())
@@ -393,28 +408,13 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
         for k, u in chain:
             if u not in safe_heads(k):
                 break
-            e = f.edge_index(pos[k], u)
-            if sbox[e] >= 0:
-                swaths.append(int(sbox[e]))
-                rows_done.add(int(sbox[e]))
-            pos[k] = u
-            visited[u] = True
-            moves[k] = u
-            decisions[k] = Decision(k, u, Reason.YIELD)
-    for k in idle:                          # finished beside a machine's way: off it
-        if moves[k] is not None:
-            continue
-        to = park_clear(f, w, pos[k], safe_heads(k), p.clearance_m)
-        if to is None:
-            continue
-        e = f.edge_index(pos[k], to)
-        if sbox[e] >= 0:
-            swaths.append(int(sbox[e]))
-            rows_done.add(int(sbox[e]))
-        pos[k] = to
-        visited[to] = True
-        moves[k] = to
-        decisions[k] = Decision(k, to, Reason.YIELD)
+            aside(k, u)
+    # rule 8: idle UGVs beside a machine's way park off it
+    for k in idle:
+        if moves[k] is None:
+            to = park_clear(f, w, pos[k], safe_heads(k), p.clearance_m)
+            if to is not None:
+                aside(k, to)
     Js = Js_for(pos)
     owner = partition(Js, tol)
     H_after = coverage_cost(Js, phi0 * ~visited, tol)
