@@ -884,6 +884,20 @@ class FastPlanner:
         idle: list[int] = []                # on route, nothing left, holding
         needs_way: list[tuple[int, list[int]]] = []     # on route, blocked at these nodes
         order, must_yield = plan_order(f, w, pos, active, sorted(todo))
+
+        def take(k: int, u: int) -> None:
+            """UGV k moves by the edge to u: the fleet, the swaths and phi as after it."""
+            e = f.edge_index(pos[k], u)
+            if e >= 0 and sbox[e] >= 0:
+                swaths.append(int(sbox[e]))
+                rows_done.add(int(sbox[e]))
+            pos[k] = u
+            self._ensure(u, [pos[j] for j in act])
+            visited[u] = True
+            phi[u] = 0.0
+            need[u] = False
+            moves[k] = u
+
         for k in order:
             if k not in todo or not active[k]:
                 decisions[k] = Decision(k, None, Reason.IDLE)
@@ -1006,31 +1020,14 @@ class FastPlanner:
                 elif move is None and best_u is not None and _better(best_s, H_cur, tol):
                     move, reason = best_u, Reason.DESCENT
             if move is not None:
-                e = f.edge_index(here, move)
-                if e >= 0 and sbox[e] >= 0:
-                    swaths.append(int(sbox[e]))
-                    rows_done.add(int(sbox[e]))
-                pos[k] = move
-                self._ensure(move, [pos[j] for j in act])
-                visited[move] = True
-                phi[move] = 0.0
-                need[move] = False
-                moves[k] = move
+                take(k, move)
                 if goals[k] == move:
                     goals[k] = None
             decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
+
         def aside(k: int, u: int) -> None:
             """UGV k makes way, or parks, by the edge to u (reason ``yield``)."""
-            e = f.edge_index(pos[k], u)
-            if sbox[e] >= 0:
-                swaths.append(int(sbox[e]))
-                rows_done.add(int(sbox[e]))
-            pos[k] = u
-            self._ensure(u, [pos[j] for j in act])
-            visited[u] = True
-            phi[u] = 0.0
-            need[u] = False
-            moves[k] = u
+            take(k, u)
             decisions[k] = Decision(k, u, Reason.YIELD)
 
         if idle and needs_way:

@@ -388,6 +388,7 @@ def oracle_step(f: Field, w: EdgeWeights, phi0: np.ndarray, state: FleetState, p
             if goals[k] == move:
                 goals[k] = None
         decisions[k] = Decision(k, move, reason, best_s if best_u is not None else math.nan)
+
     def aside(k: int, u: int) -> None:
         """UGV k makes way, or parks, by the edge to u (reason ``yield``)."""
         e = f.edge_index(pos[k], u)
